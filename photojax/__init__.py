@@ -1,0 +1,8 @@
+"""photojax: differentiable photoelastic force inversion and the jamming transition in JAX."""
+from .scene import (NONE, WALL, Contacts, Disks, Forces, Optics, balance_residual, from_fnft, from_vectors,
+                    nullspace_basis, pad_contacts, to_fnft, to_vectors)
+from .stress import principal_difference, stress, stress_batched
+from .optics import photoelastic_intensity
+from .render import PixelSet, disk_intensity, disk_pixels, gaussian_blur, render
+
+__version__ = "0.1.0"

@@ -1,0 +1,62 @@
+"""The ``photojax`` console script. Each subcommand lives with its concept and is imported
+lazily, so ``photojax --help`` stays fast."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). Each module defines ``cli_arguments_<name>(parser)`` and
+# ``cli_<name>(args) -> int`` (name with '-' replaced by '_').
+SUBCOMMANDS = {
+    "demo": ("photojax.demo", "end-to-end demo on built-in synthetic data (the paper's experiment)"),
+    "render-example": ("photojax.examples", "render a synthetic photoelastic packing to a PNG"),
+    "solve": ("photojax.pipeline", "photographs -> disks, contacts, forces (CSV, JSON, overlays)"),
+    "calibrate": ("photojax.calibrate", "fit f_sigma (and I0, background, blur) from a known load"),
+    "jamming": ("photojax.jamming", "frictionless jamming simulation (jax-md) and analysis"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    p = argparse.ArgumentParser(prog="photojax", description=(
+        "Photoelastic force inversion for granular packings, and the jamming transition, in JAX."))
+    p.add_argument("--version", action="version", version=f"photojax {__version__}")
+    p.add_argument("--x64", action="store_true", help="compute in float64 (default float32)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (mod, help_) in SUBCOMMANDS.items():
+        sp = sub.add_parser(name, help=help_, description=help_)
+        fn = name.replace("-", "_")
+        try:
+            m = importlib.import_module(mod)
+            getattr(m, f"cli_arguments_{fn}")(sp)
+        except (ImportError, AttributeError) as e:  # pragma: no cover - development only
+            sp.set_defaults(_unavailable=f"{name} is unavailable: {e}")
+        sp.set_defaults(_module=mod, _func=f"cli_{fn}")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if getattr(args, "_unavailable", None):
+        print(f"photojax: {args._unavailable}", file=sys.stderr)
+        return 2
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+    func = getattr(importlib.import_module(args._module), args._func)
+    try:
+        return int(func(args) or 0)
+    except (ValueError, FileNotFoundError, OSError) as e:
+        print(f"photojax {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

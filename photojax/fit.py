@@ -1,0 +1,310 @@
+"""Shared nonlinear least squares: batched, autodiff Jacobians, per-problem status.
+
+Every fit in photojax (contact forces, calibration, power laws, phi_c scans, the
+Henkes-Chakraborty relation) goes through :func:`least_squares`::
+
+    minimise_p  cost(p) = 1/2 sum_i w_i r_i(p, args)^2
+
+for a batch of independent problems at once (``vmap`` over the leading axis of
+``params0`` and of ``args``). The residual function has the optimistix signature
+``fn(params, args) -> r`` with ``r`` of shape (m,), or ``(r, valid)`` where ``valid`` (m,) bool
+marks residuals that count (the others must be 0). ``params`` is a flat (n,) vector.
+
+Uncertainties: ``cov = s^2 (J^T J)^{-1}`` with ``s^2 = 2 cost / (m_valid - n_free)`` evaluated at
+the solution; ``stderr = sqrt(diag(cov))``. Parameters flagged inactive by ``param_mask``
+(e.g. padded null-space directions) get zero step, zero covariance.
+
+Status codes (per problem, never an exception under vmap): see :class:`Status`.
+"""
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Status:
+    """Per-problem result codes."""
+
+    CONVERGED = 0  #: relative cost decrease or step below tolerance
+    MAX_STEPS = 1  #: iteration budget exhausted
+    DIVERGED = 2  #: non-finite residuals/parameters or damping blew up
+    NAMES = {0: "converged", 1: "max_steps", 2: "diverged"}
+
+    @staticmethod
+    def name(code) -> str:
+        return Status.NAMES.get(int(code), f"unknown({int(code)})")
+
+
+class LSQResult(NamedTuple):
+    """Result of a batched least-squares solve (leading axis = problems).
+
+    Attributes:
+      params: (B, n) solution.
+      cost: (B,) ``1/2 sum r^2`` at the solution.
+      status: (B,) int, :class:`Status` code.
+      iterations: (B,) int.
+      covariance: (B, n, n) ``s^2 (J^T J)^-1`` (zero on inactive parameters).
+      stderr: (B, n) square roots of the covariance diagonal.
+      dof: (B,) ``m_valid - n_free`` (residual degrees of freedom).
+    """
+
+    params: jnp.ndarray
+    cost: jnp.ndarray
+    status: jnp.ndarray
+    iterations: jnp.ndarray
+    covariance: jnp.ndarray
+    stderr: jnp.ndarray
+    dof: jnp.ndarray
+
+
+def _split(out):
+    if isinstance(out, tuple):
+        r, valid = out
+        return r, valid
+    return out, jnp.ones(out.shape, bool)
+
+
+def _residual(fn, p, args):
+    r, valid = _split(fn(p, args))
+    r = jnp.where(valid, r, 0.0)
+    return r, valid
+
+
+def covariance(fn, params, args, param_mask=None):
+    """Covariance and stderr of one problem at ``params`` (see module docstring)."""
+    n = params.shape[0]
+    pm = jnp.ones((n,), bool) if param_mask is None else param_mask
+    r, valid = _residual(fn, params, args)
+    J = jax.jacfwd(lambda p: _residual(fn, p, args)[0])(params)
+    J = jnp.where(pm[None, :], J, 0.0)
+    JTJ = J.T @ J
+    eye = jnp.eye(n, dtype=JTJ.dtype)
+    inactive = ~pm
+    A = jnp.where(inactive[:, None] | inactive[None, :], eye, JTJ)
+    scale = jnp.sqrt(jnp.maximum(jnp.diag(A), jnp.finfo(A.dtype).tiny))
+    An = A / scale[:, None] / scale[None, :]
+    Ainv = jnp.linalg.pinv(An, rtol=1e3 * jnp.finfo(A.dtype).eps) / scale[:, None] / scale[None, :]
+    dof = jnp.sum(valid) - jnp.sum(pm)
+    s2 = jnp.where(dof > 0, jnp.sum(r * r) / jnp.maximum(dof, 1), jnp.inf)
+    cov = jnp.where(inactive[:, None] | inactive[None, :], 0.0, Ainv * s2)
+    return cov, jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0)), dof
+
+
+# --------------------------------------------------------------------------- engines
+
+
+def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
+    """Levenberg-Marquardt (Marquardt scaling, Nielsen damping update) for one problem."""
+    dtype = p0.dtype
+    n = p0.shape[0]
+
+    def lin(p):
+        r, _ = _residual(fn, p, args)
+        J = jax.jacfwd(lambda q: _residual(fn, q, args)[0])(p)
+        return r, jnp.where(pm[None, :], J, 0.0)
+
+    r0, J0 = lin(p0)
+    c0 = 0.5 * jnp.sum(r0 * r0)
+    # state: p, r, J, cost, lam, nu, it, done, status
+    init = (p0, r0, J0, c0, jnp.asarray(lam0, dtype), jnp.asarray(2.0, dtype), 0, ~jnp.isfinite(c0),
+            jnp.where(jnp.isfinite(c0), Status.MAX_STEPS, Status.DIVERGED))
+
+    def cond(s):
+        return (~s[7]) & (s[6] < max_steps)
+
+    def body(s):
+        p, r, J, c, lam, nu, it, done, status = s
+        g = J.T @ r
+        JTJ = J.T @ J
+        d = jnp.maximum(jnp.diag(JTJ), 1e-12 * jnp.max(jnp.diag(JTJ)) + jnp.finfo(dtype).tiny)
+        A = JTJ + lam * jnp.diag(d) + jnp.diag(jnp.where(pm, 0.0, 1.0))
+        step = -jnp.linalg.solve(A, g)
+        step = jnp.where(pm & jnp.isfinite(step), step, 0.0)
+        pn = p + step
+        rn, Jn = lin(pn)
+        cn = 0.5 * jnp.sum(rn * rn)
+        pred = -(g @ step) - 0.5 * step @ (JTJ @ step)  # predicted decrease (> 0)
+        rho = (c - cn) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
+        ok = jnp.isfinite(cn) & (cn < c)
+        lam_ok = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        p2 = jnp.where(ok, pn, p)
+        r2 = jnp.where(ok, rn, r)
+        J2 = jnp.where(ok, Jn, J)
+        c2 = jnp.where(ok, cn, c)
+        lam2 = jnp.where(ok, lam_ok, lam * nu)
+        nu2 = jnp.where(ok, 2.0, nu * 2.0)
+        small_step = jnp.sqrt(step @ step) <= tol * (jnp.sqrt(p @ p) + tol)
+        small_dec = ok & ((c - cn) <= tol * c)
+        tiny_cost = c2 <= jnp.finfo(dtype).tiny * 1e3
+        grad_small = jnp.max(jnp.abs(J2.T @ r2)) <= tol * 1e-3 * (1.0 + c2)
+        conv = small_dec | (small_step & ok) | tiny_cost | grad_small | (small_step & (lam > 1e8))
+        blown = (lam2 > 1e16) | ~jnp.isfinite(c2)
+        # a damping blow-up at a stationary point counts as converged
+        status2 = jnp.where(conv, Status.CONVERGED, jnp.where(blown, Status.DIVERGED, status))
+        done2 = conv | blown
+        return (p2, r2, J2, c2, lam2, nu2, it + 1, done2, status2)
+
+    p, r, J, c, lam, nu, it, done, status = jax.lax.while_loop(cond, body, init)
+    return p, c, status, it
+
+
+def _jaxopt_single(fn, p0, args, pm, max_steps, tol, lam0):
+    import jaxopt
+
+    def res(p):
+        return _residual(fn, jnp.where(pm, p, p0), args)[0]
+
+    solver = jaxopt.LevenbergMarquardt(lambda p: res(p), maxiter=max_steps, tol=tol, xtol=tol, gtol=tol,
+                                       damping_parameter=lam0, materialize_jac=True, jit=True)
+    sol, state = solver.run(p0)
+    sol = jnp.where(pm, sol, p0)
+    r = res(sol)
+    c = 0.5 * jnp.sum(r * r)
+    it = state.iter_num
+    st = jnp.where(~jnp.isfinite(c), Status.DIVERGED, jnp.where(it < max_steps, Status.CONVERGED, Status.MAX_STEPS))
+    return sol, c, st, it
+
+
+def _optimistix_single(fn, p0, args, pm, max_steps, tol, lam0):
+    import optimistix as optx
+
+    def res(p, a):
+        return _residual(fn, jnp.where(pm, p, p0), a)[0]
+
+    solver = optx.LevenbergMarquardt(rtol=tol, atol=tol * 1e-3)
+    sol = optx.least_squares(res, solver, p0, args=args, max_steps=max_steps, throw=False)
+    p = jnp.where(pm, sol.value, p0)
+    r = res(p, args)
+    c = 0.5 * jnp.sum(r * r)
+    ok = sol.result == optx.RESULTS.successful
+    st = jnp.where(~jnp.isfinite(c), Status.DIVERGED, jnp.where(ok, Status.CONVERGED, Status.MAX_STEPS))
+    return p, c, st, sol.stats["num_steps"]
+
+
+ENGINES = {"lm": _lm_single, "jaxopt": _jaxopt_single, "optimistix": _optimistix_single}
+DEFAULT_ENGINE = "lm"
+
+
+@partial(jax.jit, static_argnames=("fn", "engine", "max_steps", "with_cov"))
+def _solve(fn, params0, args, param_mask, *, engine, max_steps, tol, lam0, with_cov):
+    single = ENGINES[engine]
+
+    def one(p0, a, pm):
+        p, c, st, it = single(fn, p0, a, pm, max_steps, tol, lam0)
+        bad = ~jnp.all(jnp.isfinite(p))
+        p = jnp.where(bad, p0, p)
+        st = jnp.where(bad, Status.DIVERGED, st)
+        if with_cov:
+            cov, se, dof = covariance(fn, p, a, pm)
+        else:
+            n = p.shape[0]
+            cov, se, dof = jnp.zeros((n, n), p.dtype), jnp.zeros((n,), p.dtype), jnp.asarray(0)
+        return LSQResult(p, c, st, it, cov, se, dof)
+
+    return jax.vmap(one)(params0, args, param_mask)
+
+
+def least_squares(fn: Callable[[jnp.ndarray, Any], Any], params0, args=None, *, param_mask=None,
+                  engine: str | None = None, max_steps: int = 50, tol: float = 1e-10, lam0: float = 1e-3,
+                  covariance: bool = True) -> LSQResult:
+    """Solve a batch of independent nonlinear least-squares problems.
+
+    Args:
+      fn: ``fn(params (n,), args) -> r (m,)`` or ``(r, valid)``, for ONE problem. Must be a
+        hashable callable (a module-level function or a ``functools.partial`` of one) so the
+        compiled solver is cached.
+      params0: (B, n) initial parameters.
+      args: pytree whose leaves have leading axis B (per-problem data), or None.
+      param_mask: (B, n) bool, parameters to fit (default all).
+      engine: ``"lm"`` (photojax's batched LM, the measured default), ``"jaxopt"``
+        (``jaxopt.LevenbergMarquardt``) or ``"optimistix"`` (``optimistix.LevenbergMarquardt``).
+      max_steps: iteration budget per problem.
+      tol: relative tolerance on cost decrease / step size.
+      lam0: initial damping.
+      covariance: also return ``(J^T J)^-1 s^2`` and stderr.
+
+    Returns:
+      :class:`LSQResult`, leading axis B.
+    """
+    engine = engine or DEFAULT_ENGINE
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {sorted(ENGINES)}, got {engine!r}")
+    params0 = jnp.asarray(params0)
+    if params0.ndim != 2:
+        raise ValueError(f"params0 must have shape (B, n), got {params0.shape}")
+    if not bool(jnp.all(jnp.isfinite(params0))):
+        raise ValueError("params0 contains non-finite values")
+    B, n = params0.shape
+    pm = jnp.ones((B, n), bool) if param_mask is None else jnp.asarray(param_mask, bool)
+    if pm.shape != (B, n):
+        raise ValueError(f"param_mask must have shape {(B, n)}, got {pm.shape}")
+    if args is None:
+        args = jnp.zeros((B,), params0.dtype)
+    return _solve(fn, params0, args, pm, engine=engine, max_steps=int(max_steps), tol=tol, lam0=lam0,
+                  with_cov=bool(covariance))
+
+
+def fit_curve(model: Callable, x, y, p0, *, sigma=None, **kw) -> LSQResult:
+    """Fit ``y ~ model(x, p)`` for ONE data set (convenience wrapper, B = 1).
+
+    ``model(x, p)`` must be a hashable module-level function. ``sigma`` (per point) weights
+    the residuals ``(model - y) / sigma``. Returns an :class:`LSQResult` with B = 1.
+    """
+    x = jnp.asarray(x)
+    y = jnp.asarray(y)
+    s = jnp.ones_like(y) if sigma is None else jnp.asarray(sigma)
+    ok = jnp.isfinite(y) & jnp.isfinite(x if x.ndim == 1 else x[..., 0]) & (s > 0)
+    args = (x[None], jnp.where(ok, y, 0.0)[None], jnp.where(ok, s, 1.0)[None], ok[None])
+    return least_squares(partial(_curve_residual, model), jnp.asarray(p0, y.dtype)[None], args, **kw)
+
+
+def _curve_residual(model, p, args):
+    x, y, s, ok = args
+    return jnp.where(ok, (model(x, p) - y) / s, 0.0), ok
+
+
+def confidence_interval(result: LSQResult, level: float = 0.95):
+    """Two-sided Student-t intervals ``params +- t * stderr``, each (B, n)."""
+    from scipy import stats
+
+    dof = np.maximum(np.asarray(result.dof), 1)
+    t = stats.t.ppf(0.5 + level / 2, dof)[..., None]
+    p = np.asarray(result.params)
+    se = np.asarray(result.stderr)
+    return p - t * se, p + t * se
+
+
+def minimize_optax(loss: Callable, params0, args=None, *, optimizer=None, steps: int = 500, tol: float = 1e-10):
+    """Minimise a scalar ``loss(params, args)`` of one large problem with optax.
+
+    For joint problems whose dense normal matrix is too big for LM. Default optimizer:
+    ``optax.lbfgs()`` with its zoom line search. Returns ``(params, final_loss, status, steps)``.
+    """
+    import optax
+
+    opt = optimizer or optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(lambda p: loss(p, args))
+
+    @jax.jit
+    def run(p0):
+        state = opt.init(p0)
+
+        def body(carry):
+            p, st, it, _ = carry
+            v, g = value_and_grad(p, state=st)
+            upd, st = opt.update(g, st, p, value=v, grad=g, value_fn=lambda q: loss(q, args))
+            return optax.apply_updates(p, upd), st, it + 1, optax.tree.norm(g)
+
+        def cond(carry):
+            return (carry[2] < steps) & (carry[3] > tol)
+
+        return jax.lax.while_loop(cond, body, (p0, state, 0, jnp.asarray(jnp.inf, p0.dtype)))
+
+    p, _, it, gnorm = run(jnp.asarray(params0))
+    v = loss(p, args)
+    status = jnp.where(~jnp.isfinite(v), Status.DIVERGED, jnp.where(gnorm <= tol, Status.CONVERGED, Status.MAX_STEPS))
+    return p, v, status, it
