@@ -32,7 +32,8 @@ class Status:
     CONVERGED = 0  #: relative cost decrease or step below tolerance
     MAX_STEPS = 1  #: iteration budget exhausted
     DIVERGED = 2  #: non-finite residuals/parameters or damping blew up
-    NAMES = {0: "converged", 1: "max_steps", 2: "diverged"}
+    FAILED = 3  #: solver stopped but the fit is poor (e.g. residual rms far above the noise)
+    NAMES = {0: "converged", 1: "max_steps", 2: "diverged", 3: "failed"}
 
     @staticmethod
     def name(code) -> str:
@@ -259,7 +260,27 @@ def fit_curve(model: Callable, x, y, p0, *, sigma=None, **kw) -> LSQResult:
     s = jnp.ones_like(y) if sigma is None else jnp.asarray(sigma)
     ok = jnp.isfinite(y) & jnp.isfinite(x if x.ndim == 1 else x[..., 0]) & (s > 0)
     args = (x[None], jnp.where(ok, y, 0.0)[None], jnp.where(ok, s, 1.0)[None], ok[None])
-    return least_squares(partial(_curve_residual, model), jnp.asarray(p0, y.dtype)[None], args, **kw)
+    return least_squares(curve_residual(model), jnp.asarray(p0, y.dtype)[None], args, **kw)
+
+
+def fit_curves(model: Callable, x, y, p0, *, sigma=None, **kw) -> LSQResult:
+    """Batched :func:`fit_curve`: x, y (B, m) (NaN in y = missing), p0 (B, n)."""
+    x = jnp.asarray(x)
+    y = jnp.asarray(y)
+    s = jnp.ones_like(y) if sigma is None else jnp.broadcast_to(jnp.asarray(sigma), y.shape)
+    ok = jnp.isfinite(y) & (s > 0)
+    args = (x, jnp.where(ok, y, 0.0), jnp.where(ok, s, 1.0), ok)
+    return least_squares(curve_residual(model), jnp.asarray(p0, y.dtype), args, **kw)
+
+
+_CURVE_CACHE: dict = {}
+
+
+def curve_residual(model: Callable):
+    """The (cached, hence jit-cache friendly) residual function ``(model(x, p) - y) / sigma``."""
+    if model not in _CURVE_CACHE:
+        _CURVE_CACHE[model] = partial(_curve_residual, model)
+    return _CURVE_CACHE[model]
 
 
 def _curve_residual(model, p, args):

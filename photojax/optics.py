@@ -15,8 +15,7 @@ from .stress import principal_difference_sq
 
 def cos_sqrt(x):
     """``cos(sqrt(x))`` for ``x >= 0``, smooth at 0 (Taylor branch below x = 1e-2, double-where)."""
-    x = jnp.maximum(x, 0.0)
-    small = x < 1e-2
+    small = x < 1e-2  # x >= 0 by construction; tiny negative round-off also takes the series
     xs = jnp.where(small, x, 0.0)
     series = 1.0 - xs / 2.0 * (1.0 - xs / 12.0 * (1.0 - xs / 30.0 * (1.0 - xs / 56.0 * (1.0 - xs / 90.0))))
     xl = jnp.where(small, 1.0, x)

@@ -57,8 +57,11 @@ def stress(points, radius_px, f, alpha, beta, mask, m_per_px, isotropic: bool = 
     return sxx, syy, sxy
 
 
-stress_batched = jax.vmap(stress, (0, 0, 0, 0, 0, 0, None, None))
-"""``stress`` over disks: points (N, P, 2), radius (N,), f/alpha/beta/mask (N, K)."""
+def stress_batched(points, radius_px, f, alpha, beta, mask, m_per_px, isotropic: bool = False):
+    """:func:`stress` over disks: points (N, P, 2), radius (N,), f/alpha/beta/mask (N, K) ->
+    three (N, P) arrays."""
+    one = lambda p, r, f_, a_, b_, m_: stress(p, r, f_, a_, b_, m_, m_per_px, isotropic)
+    return jax.vmap(one)(points, radius_px, f, alpha, beta, mask)
 
 
 def principal_difference_sq(sxx, syy, sxy):

@@ -1,6 +1,8 @@
 """Synthetic scenes for tests, benchmarks, examples and the demo (host side, numpy)."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from .scene import WALL, Contacts, Disks, Forces, nullspace_basis, pad_contacts
@@ -93,3 +95,390 @@ def grid_of_disks(rng: np.random.Generator, n: int, *, radius: float = 40.0, kmi
     forces = Forces(np.concatenate([f.f for f in fs]), np.concatenate([f.alpha for f in fs]))
     shape = (int(np.ceil(rows * pitch)), int(np.ceil(cols * pitch)))
     return shape, Disks(centers, np.full(n, float(radius))), contacts, forces
+
+
+# --------------------------------------------------------------------------- dense packings
+
+
+def _packing_energy(x, radii, box, k_wall=1.0):
+    """Harmonic soft-disk energy (relative overlaps) in a walled box; x (N,2)."""
+    import jax.numpy as jnp
+
+    d = x[:, None, :] - x[None, :, :]
+    r2 = jnp.sum(d * d, -1)
+    n = x.shape[0]
+    eye = jnp.eye(n, dtype=bool)
+    dist = jnp.sqrt(jnp.where(eye, 1.0, r2))
+    s = radii[:, None] + radii[None, :]
+    ov = jnp.where(eye, 0.0, jnp.maximum(0.0, 1.0 - dist / s))
+    e = 0.25 * jnp.sum(ov * ov)
+    lo = jnp.maximum(0.0, (radii - x[:, 0]) / (2 * radii)) ** 2 + jnp.maximum(0.0, (radii - x[:, 1]) / (2 * radii)) ** 2
+    hi = (jnp.maximum(0.0, (x[:, 0] + radii - box[0]) / (2 * radii)) ** 2
+          + jnp.maximum(0.0, (x[:, 1] + radii - box[1]) / (2 * radii)) ** 2)
+    return e + 0.5 * k_wall * jnp.sum(lo + hi)
+
+
+def soft_disk_packing(rng: np.random.Generator, radii, box, *, max_iter: int = 3000):
+    """Energy-minimised soft-disk packing of ``radii`` in the walled box ``(Lx, Ly)`` (px),
+    from random positions (scipy L-BFGS on the harmonic energy, JAX gradients).
+    Returns centres (N, 2) with ``0 <= x <= Lx``, ``0 <= y <= Ly``."""
+    import jax
+    import jax.numpy as jnp
+    from scipy.optimize import minimize
+
+    radii = np.asarray(radii, float)
+    box = np.asarray(box, float)
+    n = len(radii)
+    x0 = np.stack([rng.uniform(radii, box[0] - radii), rng.uniform(radii, box[1] - radii)], -1)
+    f = jax.jit(jax.value_and_grad(lambda q: _packing_energy(q.reshape(n, 2), jnp.asarray(radii), jnp.asarray(box))))
+
+    def fun(q):
+        v, g = f(jnp.asarray(q))
+        return float(v), np.asarray(g, float)
+
+    res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B",
+                   options=dict(maxiter=max_iter, ftol=1e-16, gtol=1e-12, maxcor=30))
+    return res.x.reshape(n, 2)
+
+
+def packing_contacts(centers, radii, box, *, tol: float = 0.0):
+    """Overlapping pairs and wall contacts of a packing in the box ``(Lx, Ly)``.
+
+    Disks with fewer than 2 contacts lose them (iteratively): they cannot be balanced.
+    Returns ``pairs`` (C, 2) int (``j = WALL`` for walls) and ``normals`` (C, 2), the unit
+    vector from disk ``i`` towards its contact.
+    """
+    from scipy.spatial import cKDTree
+
+    c = np.asarray(centers, float)
+    r = np.asarray(radii, float)
+    tree = cKDTree(c)
+    pairs = np.array(sorted(tree.query_pairs(2 * r.max() + tol)), int).reshape(-1, 2)
+    d = np.linalg.norm(c[pairs[:, 1]] - c[pairs[:, 0]], axis=1) if len(pairs) else np.zeros(0)
+    keep = d < r[pairs[:, 0]] + r[pairs[:, 1]] + tol if len(pairs) else np.zeros(0, bool)
+    pairs = pairs[keep]
+    nrm = (c[pairs[:, 1]] - c[pairs[:, 0]]) / d[keep, None] if len(pairs) else np.zeros((0, 2))
+    wp, wn = [], []
+    for i in range(len(r)):
+        for ax, side in ((0, -1), (1, -1), (0, 1), (1, 1)):
+            pos = c[i, ax] - r[i] if side < 0 else c[i, ax] + r[i] - box[ax]
+            if (pos < tol) if side < 0 else (pos > -tol):
+                v = np.zeros(2)
+                v[ax] = side
+                wp.append((i, WALL))
+                wn.append(v)
+    pairs = np.concatenate([pairs, np.array(wp, int).reshape(-1, 2)])
+    nrm = np.concatenate([nrm, np.array(wn, float).reshape(-1, 2)])
+    while True:  # disks with < 2 contacts cannot carry balanced forces
+        cnt = np.bincount(pairs[:, 0], minlength=len(r)) + np.bincount(pairs[pairs[:, 1] >= 0, 1], minlength=len(r))
+        bad = cnt < 2
+        drop = bad[pairs[:, 0]] | ((pairs[:, 1] >= 0) & bad[np.maximum(pairs[:, 1], 0)])
+        if not drop.any():
+            break
+        pairs, nrm = pairs[~drop], nrm[~drop]
+    return pairs, nrm
+
+
+def network_forces(rng: np.random.Generator, pairs, normals, n_disks: int, *, scale: float = 1.0, mu: float = 0.5,
+                   fmin: float = 0.3, fmax: float = 2.5, draws: int = 4):
+    """Contact forces of a whole network obeying Newton's third law, exact force and torque
+    balance on every disk, ``fmin * scale <= fn <= fmax * scale`` and ``|ft| <= mu fn``: the
+    mean of ``draws`` random vertices of that polytope (linear programming, scipy HiGHS).
+
+    Returns ``(fn, ft)`` (C,) in N, in the frame of disk ``pairs[:, 0]`` (Newton's third law
+    gives the same ``fn, ft`` in the partner's frame). Raises RuntimeError if infeasible.
+    """
+    from scipy import sparse
+    from scipy.optimize import linprog
+
+    pairs = np.asarray(pairs, int)
+    nv = np.asarray(normals, float)
+    C = len(pairs)
+    rows, cols, vals = [], [], []
+
+    def add(i, c, nx, ny):  # force on disk i: -(fn n + ft t), t = (ny, -nx)
+        rows.extend([3 * i, 3 * i, 3 * i + 1, 3 * i + 1, 3 * i + 2])
+        cols.extend([c, C + c, c, C + c, C + c])
+        vals.extend([-nx, -ny, -ny, nx, 1.0])
+
+    for c, ((i, j), (nx, ny)) in enumerate(zip(pairs, nv)):
+        add(i, c, nx, ny)
+        if j >= 0:
+            add(j, c, -nx, -ny)
+    A_eq = sparse.csr_matrix((vals, (rows, cols)), shape=(3 * n_disks, 2 * C))
+    I = sparse.identity(C, format="csr")
+    A_ub = sparse.vstack([sparse.hstack([-mu * I, I]), sparse.hstack([-mu * I, -I])]).tocsr()
+    bounds = [(fmin * scale, fmax * scale)] * C + [(None, None)] * C
+    sols = []
+    for _ in range(draws):
+        cost = np.concatenate([rng.normal(size=C), rng.normal(size=C) * 0.3])
+        res = linprog(cost, A_ub=A_ub, b_ub=np.zeros(2 * C), A_eq=A_eq, b_eq=np.zeros(3 * n_disks),
+                      bounds=bounds, method="highs")
+        if res.status != 0:
+            raise RuntimeError(f"no admissible network forces: {res.message}")
+        sols.append(res.x)
+    x = np.mean(sols, 0)
+    return x[:C], x[C:]
+
+
+class PackingFrame(NamedTuple):
+    """A synthetic photograph of a dense packing with its ground truth (0-based pixels).
+
+    Attributes:
+      image: (H, W) fringe image (noise, blur, vignetting applied).
+      disk_image: (H, W) unpolarised disk image (same lighting, blur and noise).
+      disks, contacts, forces: the truth (per-disk padded contacts, partners filled in).
+      pairs: (C, 2) contact list ``(i, j)``, ``j = WALL`` for walls; ``fn, ft``: (C,) N.
+      walls: (xmin, ymin, xmax, ymax) px (may lie outside the image).
+      edge: (N,) PeGS edge codes of disks cut by the image border (0 inside).
+      optics: the optics used; I0, background: (N,) per-disk values before lighting.
+      lighting: (H, W) the vignetting field.
+    """
+
+    image: np.ndarray
+    disk_image: np.ndarray
+    disks: Disks
+    contacts: Contacts
+    forces: Forces
+    pairs: np.ndarray
+    fn: np.ndarray
+    ft: np.ndarray
+    walls: tuple
+    edge: np.ndarray
+    optics: object
+    I0: np.ndarray
+    background: np.ndarray
+    lighting: np.ndarray
+
+
+def _disk_coverage(shape, centers, radii, ss: int = 4):
+    """Anti-aliased disk coverage (H, W) in [0, 1] (ss x ss sub-samples per pixel)."""
+    H, W = shape
+    cov = np.zeros(shape, np.float32)
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    for (x, y), r in zip(np.asarray(centers), np.asarray(radii)):
+        x0, x1 = max(int(np.floor(x - r)) - 1, 0), min(int(np.ceil(x + r)) + 2, W)
+        y0, y1 = max(int(np.floor(y - r)) - 1, 0), min(int(np.ceil(y + r)) + 2, H)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        xx = np.arange(x0, x1)[None, :, None, None] + o[None, None, None, :] - x
+        yy = np.arange(y0, y1)[:, None, None, None] + o[None, None, :, None] - y
+        inside = (xx * xx + yy * yy <= r * r).mean((2, 3))
+        cov[y0:y1, x0:x1] = np.maximum(cov[y0:y1, x0:x1], inside)
+    return cov
+
+
+def packing_frame(rng: np.random.Generator, n: int = 250, *, r_small: float = 28.0, size_ratio: float = 0.74,
+                  frac_small: float = 0.5, aspect: float = 4 / 3, phi: float = 0.86, fringes: float = 1.5,
+                  mu: float = 0.5, f_sigma: float = 140.0, m_per_px: float = 0.007 / 160, noise: float = 0.01,
+                  blur_sigma_px: float = 0.8, vignetting: float = 0.15, cut_px: float | None = None,
+                  margin_px: float = 8.0, I0: float = 0.8, background: float = 0.04, disk_level: float = 0.75,
+                  supersample: int = 2, K: int | None = None, dtype=np.float64) -> PackingFrame:
+    """Render a dense bidisperse packing the way a camera would see it.
+
+    ``n`` disks (``frac_small`` of radius ``r_small``, the rest ``r_small / size_ratio``) are
+    packed by energy minimisation in a walled box at packing fraction ``phi`` (a little above
+    jamming); contacts are the overlapping pairs and wall contacts; forces come from
+    :func:`network_forces` (Newton's third law, exact balance, Coulomb cone, mean ~ ``fringes``
+    fringe forces of a small disk). The box's left and top walls lie ``cut_px`` outside the
+    image (default 0.3 r_small), so the disks along them are cut by the image border.
+    Lighting: a radial vignetting ``1 - vignetting * rho^2`` multiplies both images; Gaussian
+    blur and noise (``noise`` std) are applied after.
+    """
+    import jax.numpy as jnp
+
+    from .render import gaussian_blur, render
+    from .scene import Optics
+
+    r_large = r_small / size_ratio
+    ns = int(round(frac_small * n))
+    radii = np.concatenate([np.full(ns, r_small), np.full(n - ns, r_large)])
+    rng.shuffle(radii)
+    area = np.sum(np.pi * radii ** 2) / phi
+    Ly = np.sqrt(area / aspect)
+    box = (aspect * Ly, Ly)
+    cen = soft_disk_packing(rng, radii, box)
+    pairs, nrm = packing_contacts(cen, radii, box)
+    scale = fringes * fringe_force(r_small, f_sigma, m_per_px)
+    fn, ft = network_forces(rng, pairs, nrm, n, scale=scale, mu=mu)
+    cut = 0.3 * r_small if cut_px is None else cut_px
+    centers = cen - cut
+    walls = (-cut, -cut, box[0] - cut, box[1] - cut)
+    W = int(np.ceil(box[0] - cut + margin_px))
+    H = int(np.ceil(box[1] - cut + margin_px))
+    # per-disk contact lists
+    betas = [[] for _ in range(n)]
+    partners = [[] for _ in range(n)]
+    fl = [[] for _ in range(n)]
+    for c, ((i, j), v) in enumerate(zip(pairs, nrm)):
+        f = np.hypot(fn[c], ft[c])
+        a = np.arctan2(ft[c], fn[c])
+        betas[i].append(np.arctan2(v[1], v[0]))
+        partners[i].append(j)
+        fl[i].append((f, a))
+        if j >= 0:
+            betas[j].append(np.arctan2(-v[1], -v[0]))
+            partners[j].append(i)
+            fl[j].append((f, a))
+    contacts, forces = pad_contacts(betas, partners, fl, K=K, dtype=dtype)
+    disks = Disks(centers.astype(dtype), radii.astype(dtype))
+    I0s = I0 * (1 + 0.05 * rng.standard_normal(n))
+    bgs = background * (1 + 0.2 * rng.standard_normal(n)).clip(0.2)
+    optics = Optics(f_sigma=f_sigma, m_per_px=m_per_px, I0=I0, background=background * 0.5, blur_sigma_px=0.0)
+    img = np.asarray(render((H, W), disks, contacts, forces, optics, I0=jnp.asarray(I0s), background=jnp.asarray(bgs),
+                            supersample=supersample, dtype=jnp.float64 if dtype == np.float64 else jnp.float32))
+    yy, xx = np.mgrid[0:H, 0:W]
+    rho2 = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+    light = 1.0 - vignetting * rho2
+    cov = _disk_coverage((H, W), centers, radii)
+    dimg = 0.1 + (disk_level - 0.1) * cov
+    out = []
+    for a in (img, dimg):
+        a = a * light
+        if blur_sigma_px > 0:
+            a = np.asarray(gaussian_blur(jnp.asarray(a), float(blur_sigma_px)))
+        out.append((a + noise * rng.standard_normal(a.shape)).astype(np.float32))
+    edge = np.zeros(n, int)
+    x, y, r = centers[:, 0], centers[:, 1], radii
+    pen = np.stack([r - x, x + r - (W - 1), r - y, y + r - (H - 1)], -1)
+    codes = np.array([-1, 1, -2, 2])
+    k = np.argmax(pen, 1)
+    edge = np.where(pen.max(1) > 0, codes[k], 0)
+    return PackingFrame(out[0], out[1], disks, contacts, forces, pairs, fn, ft, walls, edge, optics._replace(
+        blur_sigma_px=blur_sigma_px), I0s, bgs, light.astype(np.float32))
+
+
+# --------------------------------------------------------------------------- solver test scenes
+
+
+def rim_fringes_to_scale(fringes: float, depth: float = 0.1) -> float:
+    """Mean force, in :func:`fringe_force` units, whose Flamant field alone shows ``fringes``
+    fringe orders at ``depth * R`` from the contact (along its normal): ``2 f / (pi d) =
+    N f_sigma`` with ``d = depth R`` gives ``f / F1 = N depth / 2``."""
+    return fringes * depth / 2.0
+
+
+def sample_balanced(rng: np.random.Generator, beta, mask, *, mu: float = 0.85, tries: int = 2000,
+                    accept=None):
+    """One disk's balanced, compressive, Coulomb-admissible forces (fn, ft) with mean |f| = 1,
+    or None. ``accept(fn, ft) -> bool`` adds a condition (e.g. a weak contact)."""
+    beta = np.asarray(beta, float).reshape(1, -1)
+    mask = np.asarray(mask, bool).reshape(1, -1)
+    K = beta.shape[1]
+    B, free = nullspace_basis(beta, mask)
+    Bi = B[0][:, free[0]]
+    m = mask[0]
+    if m.sum() < 2:
+        return np.zeros(K), np.zeros(K)
+    for _ in range(tries):
+        x = Bi @ rng.normal(size=Bi.shape[1])
+        a, t = x[:K], x[K:]
+        if a[m].sum() < 0:
+            a, t = -a, -t
+        if np.all(a[m] > 0) and np.all(np.abs(t[m]) <= mu * a[m]):
+            s = 1.0 / np.hypot(a, t)[m].mean()
+            a, t = np.where(m, a * s, 0.0), np.where(m, t * s, 0.0)
+            if accept is None or accept(a[m], t[m]):
+                return a, t
+    return None
+
+
+def friction_limit_forces(rng: np.random.Generator, beta, mask, *, mu: float = 0.85, tries: int = 200):
+    """Balanced forces with one contact exactly on the Coulomb cone ``|ft| = mu fn`` (the
+    others inside), mean |f| = 1: an interior admissible point pushed along a random
+    null-space direction to the first cone boundary. Returns (fn, ft, k_limit) or None."""
+    beta = np.asarray(beta, float).reshape(1, -1)
+    mask = np.asarray(mask, bool).reshape(1, -1)
+    K = beta.shape[1]
+    m = mask[0]
+    B, free = nullspace_basis(beta, mask)
+    Bi = B[0][:, free[0]]
+    for _ in range(tries):
+        x0 = sample_balanced(rng, beta, mask, mu=0.5 * mu)
+        if x0 is None:
+            return None
+        x0 = np.concatenate(x0)
+        d = Bi @ rng.normal(size=Bi.shape[1])
+        # largest s with all |ft| <= mu fn along x0 + s d (scan then bisect)
+        ok = lambda s: np.all(mu * (x0[:K] + s * d[:K])[m] - np.abs(x0[K:] + s * d[K:])[m] >= 0)
+        hi = 1e-3
+        while ok(hi) and hi < 1e3:
+            hi *= 2
+        if hi >= 1e3:
+            continue
+        lo = 0.0
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        x = x0 + lo * d
+        fn, ft = x[:K], x[K:]
+        g = mu * fn - np.abs(ft)
+        k = int(np.argmin(np.where(m, g, np.inf)))
+        s = 1.0 / np.hypot(fn, ft)[m].mean()
+        return np.where(m, fn * s, 0.0), np.where(m, ft * s, 0.0), k
+    return None
+
+
+def _two_contact_betas(rng):
+    b0 = rng.uniform(-np.pi, np.pi)
+    return np.array([b0, b0 + np.pi + rng.uniform(-0.6, 0.6)])
+
+
+def random_frame(rng: np.random.Generator, n: int, *, radii=(30.0, 60.0), k=(2, 6), fringes=(1.0, 4.0),
+                 mu: float = 0.85, min_sep: float = 0.5, K: int | None = None, gap: float = 4.0, accept=None,
+                 betas_fn=None, forces_fn=None, pitch: float | None = None):
+    """``n`` independent balanced disks (radii uniform in ``radii`` px, contact counts in
+    ``k``, mean force uniform in ``fringes`` x :func:`fringe_force`) on a square grid,
+    re-drawing contact angles until admissible forces exist (compressive, inside the cone).
+
+    ``betas_fn(rng, k) -> angles`` and ``forces_fn(rng, beta, mask) -> (fn, ft) | None``
+    customise the draw (defaults: :func:`random_betas` with ``min_sep``, two contacts nearly
+    diametral, and :func:`sample_balanced`). Returns ``(shape, Disks, Contacts, Forces)``
+    with partners ``WALL``.
+    """
+    from .scene import from_fnft
+
+    rlo, rhi = (radii, radii) if np.isscalar(radii) else radii
+    kk = (k, k) if np.isscalar(k) else k
+    Kw = K or kk[1]
+    cols = int(np.ceil(np.sqrt(n)))
+    rows_ = int(np.ceil(n / cols))
+    pitch = pitch or 2 * rhi + gap
+    ij = np.stack(np.unravel_index(np.arange(n), (rows_, cols)), -1)
+    centers = (ij[:, ::-1] + 0.5) * pitch + rng.uniform(-0.5, 0.5, (n, 2))
+    R = rng.uniform(rlo, rhi, n)
+    beta = np.zeros((n, Kw))
+    mask = np.zeros((n, Kw), bool)
+    fn = np.zeros((n, Kw))
+    ft = np.zeros((n, Kw))
+    for i in range(n):
+        ki = int(rng.integers(kk[0], kk[1] + 1))
+        for _ in range(1000):
+            if betas_fn is not None:
+                b = np.asarray(betas_fn(rng, ki), float)
+            elif ki == 2:
+                b = _two_contact_betas(rng)
+            else:
+                b = random_betas(rng, ki, min_sep)
+            b = np.angle(np.exp(1j * b))
+            bb = np.zeros(Kw)
+            mm = np.zeros(Kw, bool)
+            bb[:ki], mm[:ki] = b, True
+            if ki == 0:
+                out = (np.zeros(Kw), np.zeros(Kw))
+            else:
+                out = (forces_fn or (lambda r, be, ma: sample_balanced(r, be, ma, mu=mu, tries=300, accept=accept)))(
+                    rng, bb, mm)
+            if out is not None:
+                break
+        else:
+            raise RuntimeError(f"could not draw admissible forces for disk {i}")
+        scale = rng.uniform(*fringes) * fringe_force(R[i], 140.0, 0.007 / 160) if not np.isscalar(fringes) else \
+            fringes * fringe_force(R[i], 140.0, 0.007 / 160)
+        beta[i], mask[i] = bb, mm
+        fn[i], ft[i] = out[0][:Kw] * scale, out[1][:Kw] * scale
+    forces = from_fnft(fn, ft)
+    forces = Forces(np.asarray(forces.f), np.where(mask, np.asarray(forces.alpha), 0.0))
+    partner = np.where(mask, WALL, -2).astype(np.int32)
+    shape = (int(np.ceil(rows_ * pitch)), int(np.ceil(cols * pitch)))
+    return shape, Disks(centers, R), Contacts(beta, mask, partner), forces

@@ -1,0 +1,677 @@
+"""Image -> disks and contacts.
+
+Disks: OpenCV Hough circles (one pass per size class, on a downscaled copy) refined to
+sub-pixel precision by fitting a circle to the rim: along rays from the centre the radial
+intensity profile of the disk image is sampled (bilinear), the rim is where it crosses
+half-way between the disk's inside and outside levels, rays that never reach the
+background (a touching neighbour) or leave the image are discarded, and a geometric circle
+fit with outlier rejection gives ``x, y, r``. Duplicates / overlapping detections are
+resolved by the rim-fit score; disks cut by the image border are kept and get PeGS edge
+codes (-1/+1 left/right, -2/+2 top/bottom).
+
+Contacts (the paper's supplement): candidates are pairs whose centre distance is within
+``(r1 + r2)(1 +- tol)`` (walls: rim within ``tol * r`` of a wall); each is validated by the
+photoelastic signal ``G^2 = |grad I|^2`` averaged in a small patch just inside both rims.
+The threshold comes from the image itself (the G^2 of the background, i.e. noise, and the
+G^2 of the disk's own rim away from contacts) and from the forward model (the G^2 a
+contact of a given force produces, rendered through :func:`photojax.render.render`);
+the same model calibration gives initial force guesses. After the force fit, the
+pipeline drops contacts whose force is zero within its standard error
+(:func:`significant_contacts`).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import pandas as pd
+
+from .scene import NONE, WALL, Contacts, Disks, Optics, pad_contacts
+
+EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def to_uint8(image, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    a = np.asarray(image, np.float32)
+    if lo is None or hi is None:
+        lo, hi = np.percentile(a, [0.5, 99.5])
+    return np.clip((a - lo) / max(hi - lo, 1e-12) * 255.0, 0, 255).astype(np.uint8)
+
+
+def sample_bilinear(image, x, y) -> np.ndarray:
+    """Bilinear samples of image at (x, y) (any equal shapes), NaN outside the image."""
+    import cv2
+
+    a = np.ascontiguousarray(image, np.float32)
+    shp = np.shape(x)
+    mx = np.asarray(x, np.float32).reshape(-1, 1)
+    my = np.asarray(y, np.float32).reshape(-1, 1)
+    out = np.empty(mx.shape, np.float32)
+    step = 1 << 20  # cv2.remap needs rows < 2^15 per call when 2-D; chunk a (M, 1) map
+    for s in range(0, mx.shape[0], step):
+        m1 = mx[s:s + step].reshape(-1, 1)
+        m2 = my[s:s + step].reshape(-1, 1)
+        n = m1.shape[0]
+        w = 1024
+        h = -(-n // w)
+        pad = h * w - n
+        M1 = np.pad(m1[:, 0], (0, pad)).reshape(h, w)
+        M2 = np.pad(m2[:, 0], (0, pad)).reshape(h, w)
+        v = cv2.remap(a, M1, M2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+        out[s:s + step, 0] = v.reshape(-1)[:n]
+    H, W = a.shape
+    out = out.reshape(shp)
+    xx = np.asarray(x).reshape(shp)
+    yy = np.asarray(y).reshape(shp)
+    bad = (xx < 0) | (xx > W - 1) | (yy < 0) | (yy > H - 1)
+    out[bad] = np.nan
+    return out
+
+
+def image_levels(image) -> tuple[float, float]:
+    """(background, foreground) levels of a disk image: the means of the two Otsu classes."""
+    import cv2
+
+    a = np.asarray(image, np.float32)
+    lo, hi = np.percentile(a, [0.5, 99.5])
+    u8 = to_uint8(a, lo, hi)
+    t, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    thr = lo + (t + 0.5) / 255.0 * (hi - lo)
+    dark = a[a <= thr]
+    bright = a[a > thr]
+    return float(np.median(dark)) if dark.size else float(lo), float(np.median(bright)) if bright.size else float(hi)
+
+
+# --------------------------------------------------------------------------- Hough
+
+
+def hough_circles(image, radius_range: tuple[float, float], *, scale: float | None = None, sensitivity: float = 0.8,
+                  min_dist: float | None = None, method: str = "alt") -> np.ndarray:
+    """Hough circle candidates ``(M, 3)`` = ``x, y, r`` (px, full resolution) for radii in
+    ``radius_range``. The image is padded (so disks cut by the border can be found) and
+    downscaled so that the smallest radius is ~16 px (speed)."""
+    import cv2
+
+    rmin, rmax = float(radius_range[0]), float(radius_range[1])
+    if not (0 < rmin <= rmax):
+        raise ValueError(f"radius range must satisfy 0 < rmin <= rmax, got {radius_range}")
+    s = scale if scale is not None else min(1.0, 16.0 / rmin)
+    bg, fg = image_levels(image)
+    u8 = to_uint8(image, bg - 0.1 * (fg - bg), fg + 0.3 * (fg - bg))
+    pad = int(math.ceil(rmax * 0.6)) + 2
+    u8 = cv2.copyMakeBorder(u8, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=int(to_uint8(
+        np.array([bg]), bg - 0.1 * (fg - bg), fg + 0.3 * (fg - bg))[0]))
+    if s != 1.0:
+        u8 = cv2.resize(u8, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    md = (min_dist if min_dist is not None else 1.4 * rmin) * s
+    lo_r = max(int(math.floor(rmin * s * 0.93)), 3)
+    hi_r = int(math.ceil(rmax * s * 1.07)) + 1
+    if method == "alt":
+        c = cv2.HoughCircles(cv2.GaussianBlur(u8, (0, 0), 1.0), cv2.HOUGH_GRADIENT_ALT, dp=1.5, minDist=md,
+                             param1=120, param2=sensitivity, minRadius=lo_r, maxRadius=hi_r)
+    else:
+        c = cv2.HoughCircles(cv2.GaussianBlur(u8, (0, 0), 1.5), cv2.HOUGH_GRADIENT, dp=1.0, minDist=md,
+                             param1=100, param2=max(10.0, sensitivity), minRadius=lo_r, maxRadius=hi_r)
+    if c is None:
+        return np.zeros((0, 3))
+    c = np.asarray(c, float).reshape(-1, 3) / s
+    c[:, :2] -= pad
+    return c
+
+
+# --------------------------------------------------------------------------- sub-pixel rim fit
+
+
+def _fit_circles(px, py, w, x0, y0, r0, iters: int = 6):
+    """Weighted geometric circle fits, vectorised over disks. px, py, w: (N, M)."""
+    x, y, r = x0.copy(), y0.copy(), r0.copy()
+    for _ in range(iters):
+        dx = px - x[:, None]
+        dy = py - y[:, None]
+        d = np.sqrt(dx * dx + dy * dy) + 1e-12
+        res = d - r[:, None]
+        J = np.stack([-dx / d, -dy / d, -np.ones_like(d)], -1)  # d res / d(x, y, r)
+        Jw = J * w[..., None]
+        A = np.einsum("nmi,nmj->nij", Jw, J) + 1e-9 * np.eye(3)
+        b = np.einsum("nmi,nm->ni", Jw, res)
+        step = -np.linalg.solve(A, b[..., None])[..., 0]
+        step = np.where(np.isfinite(step), step, 0.0)
+        x, y, r = x + step[:, 0], y + step[:, 1], r + step[:, 2]
+    dx = px - x[:, None]
+    dy = py - y[:, None]
+    res = np.sqrt(dx * dx + dy * dy) - r[:, None]
+    return x, y, r, res
+
+
+class RimFit(NamedTuple):
+    x: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+    rms: np.ndarray  #: rms rim residual, px
+    n_valid: np.ndarray  #: rays used
+    n_inside: np.ndarray  #: rays whose rim lies inside the image
+    contrast: np.ndarray  #: (inside - outside) level / image contrast
+
+
+def refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
+                   passes: int = 2) -> RimFit:
+    """Sub-pixel refinement of circle candidates ``(M, 3)`` on a disk image (bright disks
+    on a darker background)."""
+    a = np.asarray(image, np.float32)
+    c = np.asarray(circles, float).reshape(-1, 3)
+    M = len(c)
+    if M == 0:
+        z = np.zeros(0)
+        return RimFit(z, z, z, z, z.astype(int), z.astype(int), z)
+    bg, fg = levels if levels is not None else image_levels(a)
+    x, y, r = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
+    nr = n_rays or int(np.clip(2 * np.pi * np.median(r) / 2.5, 48, 180))
+    th = np.linspace(0, 2 * np.pi, nr, endpoint=False)
+    ct, st = np.cos(th), np.sin(th)
+    H, W = a.shape
+    for it in range(passes):
+        w = width if width is not None else (max(5.0, 0.15 * float(np.median(r))) if it == 0 else 4.0)
+        rho = np.arange(-w, w + 1e-9, 0.5)  # (S,)
+        R = r[:, None, None] + rho[None, None, :]
+        sx = x[:, None, None] + R * ct[None, :, None]
+        sy = y[:, None, None] + R * st[None, :, None]
+        prof = sample_bilinear(a, sx, sy)  # (M, nr, S)
+        inner = prof[..., : len(rho) // 4]
+        outer = prof[..., -len(rho) // 4:]
+        I_in = np.nanmedian(inner.reshape(M, -1), 1)
+        q_out = np.nanpercentile(outer.reshape(M, -1), 10, axis=1)
+        I_out = np.where(np.isfinite(q_out), np.minimum(q_out, bg + 0.5 * (fg - bg)), bg)
+        I_out = np.where(q_out < I_in, I_out, bg)
+        thr = 0.5 * (I_in + I_out)
+        above = prof > thr[:, None, None]
+        below = prof < thr[:, None, None]
+        # first sample below the threshold after the inner part, going outward
+        started = np.cumsum(above, -1) > 0
+        cand = below & started
+        idx = np.argmax(cand, -1)  # (M, nr)
+        has = cand.any(-1) & (idx > 0)
+        i1 = np.clip(idx, 1, len(rho) - 1)
+        p0 = np.take_along_axis(prof, (i1 - 1)[..., None], -1)[..., 0]
+        p1 = np.take_along_axis(prof, i1[..., None], -1)[..., 0]
+        frac = np.clip((p0 - thr[:, None]) / np.where(p0 - p1 != 0, p0 - p1, 1.0), 0, 1)
+        rc = rho[i1 - 1] + 0.5 * frac  # crossing, relative to r
+        # the profile must reach (close to) the background beyond the crossing: a real gap
+        j = np.arange(len(rho))[None, None, :]
+        beyond = (j >= i1[..., None]) & (j <= i1[..., None] + 8)
+        pmin = np.nanmin(np.where(beyond, prof, np.inf), -1)
+        gap = pmin < (I_out + 0.3 * (I_in - I_out))[:, None]
+        finite = np.all(np.isfinite(prof), -1)
+        ok = has & gap & finite & np.isfinite(p0) & np.isfinite(p1)
+        # rays whose rim point is inside the image
+        ex = x[:, None] + r[:, None] * ct[None]
+        ey = y[:, None] + r[:, None] * st[None]
+        n_inside = ((ex >= 0) & (ex <= W - 1) & (ey >= 0) & (ey <= H - 1)).sum(1)
+        R0 = r[:, None] + np.where(ok, rc, 0.0)
+        px = x[:, None] + R0 * ct[None]
+        py = y[:, None] + R0 * st[None]
+        wgt = ok.astype(float)
+        x1, y1, r1 = x.copy(), y.copy(), r.copy()
+        for _ in range(3):  # robust refits
+            fit_ok = wgt.sum(1) >= 6
+            xf, yf, rf, res = _fit_circles(px, py, wgt, x1, y1, r1)
+            mad = np.sqrt(np.sum(wgt * res ** 2, 1) / np.maximum(wgt.sum(1), 1))
+            wgt = (ok & (np.abs(res) < np.maximum(3.0 * mad, 0.35)[:, None])).astype(float)
+            x1 = np.where(fit_ok, xf, x1)
+            y1 = np.where(fit_ok, yf, y1)
+            r1 = np.where(fit_ok, rf, r1)
+        shift = np.hypot(x1 - x, y1 - y) + np.abs(r1 - r)
+        sane = shift < max(6.0, 0.3 * float(np.median(r)))
+        x, y, r = np.where(sane, x1, x), np.where(sane, y1, y), np.where(sane, r1, r)
+    rms = np.sqrt(np.sum(wgt * res ** 2, 1) / np.maximum(wgt.sum(1), 1))
+    contrast = (I_in - I_out) / max(fg - bg, 1e-12)
+    return RimFit(x, y, r, rms, wgt.sum(1).astype(int), n_inside, contrast)
+
+
+# --------------------------------------------------------------------------- disks
+
+
+def edge_codes(x, y, r, bounds, tol: float = 1.0) -> np.ndarray:
+    """PeGS edge codes: -1/+1 left/right, -2/+2 top/bottom for disks within ``tol`` px of
+    (or cut by) the bounds ``(xmin, ymin, xmax, ymax)``; the largest penetration wins."""
+    x, y, r = (np.asarray(v, float) for v in (x, y, r))
+    xmin, ymin, xmax, ymax = bounds
+    pen = np.stack([xmin - (x - r), (x + r) - xmax, ymin - (y - r), (y + r) - ymax], -1)
+    codes = np.array([EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM])
+    if pen.size == 0:
+        return np.zeros(0, int)
+    k = np.argmax(pen, 1)
+    return np.where(pen.max(1) > -tol, codes[k], 0).astype(int)
+
+
+def resolve_overlaps(x, y, r, score, max_overlap: float = 0.15) -> np.ndarray:
+    """Indices kept after removing duplicates: of two circles overlapping by more than
+    ``max_overlap`` of the smaller diameter, the one with the lower score goes."""
+    from scipy.spatial import cKDTree
+
+    n = len(x)
+    if n == 0:
+        return np.zeros(0, int)
+    c = np.stack([x, y], -1)
+    order = np.argsort(-np.asarray(score), kind="stable")
+    tree = cKDTree(c)
+    keep = np.ones(n, bool)
+    rmax = float(np.max(r))
+    for i in order:
+        if not keep[i]:
+            continue
+        for j in tree.query_ball_point(c[i], r[i] + rmax):
+            if j == i or not keep[j]:
+                continue
+            d = np.hypot(*(c[i] - c[j]))
+            ov = r[i] + r[j] - d
+            if ov > max_overlap * 2 * min(r[i], r[j]):
+                keep[j] = False
+    return np.flatnonzero(keep)
+
+
+def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitivity: float = 10.0,
+               method: str = "std",
+               bounds=None, edge_tol: float = 2.0, min_valid_fraction: float = 0.25, max_overlap: float = 0.15,
+               refine: bool = True, second_pass: bool = True) -> pd.DataFrame:
+    """Detect disks: Hough per size class, sub-pixel rim fit, duplicates resolved.
+
+    Args:
+      disk_image: (H, W) float, bright disks on a darker background.
+      radius_ranges: list of ``(rmin, rmax)`` px, one per size class (bidisperse: two).
+      bounds: ``(xmin, ymin, xmax, ymax)`` for edge codes (default the image frame).
+    Returns:
+      DataFrame ``x, y, r, edge, rim_rms, rim_rays, score`` sorted by (y, x), index = id.
+    """
+    a = np.asarray(disk_image, np.float32)
+    if a.ndim != 2:
+        raise ValueError(f"disk image must be 2-D (one channel), got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError("disk image is empty")
+    ranges = [tuple(map(float, rr)) for rr in radius_ranges]
+    if not ranges:
+        raise ValueError("radius_ranges must hold at least one (rmin, rmax) pair")
+    levels = image_levels(a)
+    cand = [hough_circles(a, rr, sensitivity=sensitivity, method=method) for rr in ranges]
+    cand = np.concatenate(cand) if cand else np.zeros((0, 3))
+    H, W = a.shape
+    if len(cand) == 0:
+        return _empty_disks()
+    if refine:
+        fit = refine_circles(a, cand, levels=levels)
+        x, y, r = fit.x, fit.y, fit.r
+        frac = fit.n_valid / np.maximum(fit.n_inside, 1)
+        lo = min(rr[0] for rr in ranges) * 0.85
+        hi = max(rr[1] for rr in ranges) * 1.15
+        good = (frac >= min_valid_fraction) & (fit.contrast > 0.3) & (r >= lo) & (r <= hi)
+        score = frac * fit.contrast / (1.0 + fit.rms)
+        rms, rays = fit.rms, fit.n_valid
+    else:
+        x, y, r = cand.T
+        good = np.ones(len(x), bool)
+        score = np.ones(len(x))
+        rms, rays = np.zeros(len(x)), np.zeros(len(x), int)
+    # centre inside the image (disks may be cut by the border)
+    good &= (x >= -0.5 * r) & (x <= W - 1 + 0.5 * r) & (y >= -0.5 * r) & (y <= H - 1 + 0.5 * r)
+    idx = np.flatnonzero(good)
+    keep = idx[resolve_overlaps(x[idx], y[idx], r[idx], score[idx], max_overlap)]
+    if refine and second_pass:
+        # disks Hough missed: uncovered foreground blobs, seeded at their distance-transform maxima
+        seeds = _uncovered_seeds(a, levels, x[keep], y[keep], r[keep], lo, hi)
+        if len(seeds):
+            f2 = refine_circles(a, seeds, levels=levels)
+            frac2 = f2.n_valid / np.maximum(f2.n_inside, 1)
+            good2 = (frac2 >= min_valid_fraction) & (f2.contrast > 0.3) & (f2.r >= lo) & (f2.r <= hi)
+            good2 &= (f2.x >= -0.5 * f2.r) & (f2.x <= W - 1 + 0.5 * f2.r) & (f2.y >= -0.5 * f2.r) & (f2.y <= H - 1 + 0.5 * f2.r)
+            x = np.concatenate([x[keep], f2.x[good2]])
+            y = np.concatenate([y[keep], f2.y[good2]])
+            r = np.concatenate([r[keep], f2.r[good2]])
+            score = np.concatenate([score[keep] + 1.0, (frac2 * f2.contrast / (1.0 + f2.rms))[good2]])
+            rms = np.concatenate([rms[keep], f2.rms[good2]])
+            rays = np.concatenate([rays[keep], f2.n_valid[good2]])
+            keep = resolve_overlaps(x, y, r, score, max_overlap)
+    b = bounds if bounds is not None else (0.0, 0.0, W - 1.0, H - 1.0)
+    df = pd.DataFrame({"x": x[keep], "y": y[keep], "r": r[keep]})
+    df["edge"] = edge_codes(df.x, df.y, df.r, b, edge_tol)
+    df["rim_rms"] = rms[keep]
+    df["rim_rays"] = rays[keep]
+    df["score"] = score[keep]
+    return sort_disks(df)
+
+
+def _uncovered_seeds(a, levels, x, y, r, rmin, rmax):
+    """Circle seeds (M, 3) for bright blobs not covered by the disks found so far."""
+    import cv2
+
+    bg, fg = levels
+    fgm = (a > 0.5 * (bg + fg)).astype(np.uint8)
+    cover = np.zeros_like(fgm)
+    for xi, yi, ri in zip(x, y, r):
+        cv2.circle(cover, (int(round(xi * 16)), int(round(yi * 16))), int(round((ri + 1.5) * 16)), 1, -1,
+                   lineType=cv2.LINE_8, shift=4)
+    rest = fgm & (1 - cover)
+    rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    rest = cv2.copyMakeBorder(rest, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1)  # border-cut disks
+    dt = cv2.distanceTransform(rest, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(rest[1:-1, 1:-1], connectivity=8)
+    out = []
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] < 0.25 * np.pi * rmin ** 2:
+            continue
+        m = lab == k
+        d = np.where(m, dt, 0)
+        while True:  # several disks in one blob: peel off one DT maximum at a time
+            iy, ix = np.unravel_index(np.argmax(d), d.shape)
+            v = float(d[iy, ix])
+            if v < 0.6 * rmin:
+                break
+            rr = float(np.clip(v + 1.0, rmin, rmax))
+            out.append((ix, iy, rr))
+            yy, xx = np.ogrid[:d.shape[0], :d.shape[1]]
+            d[(xx - ix) ** 2 + (yy - iy) ** 2 <= (1.2 * rr) ** 2] = 0
+    return np.asarray(out, float).reshape(-1, 3)
+
+
+def _empty_disks():
+    return pd.DataFrame({k: pd.Series(dtype=t) for k, t in
+                         (("x", float), ("y", float), ("r", float), ("edge", int), ("rim_rms", float),
+                          ("rim_rays", int), ("score", float))})
+
+
+def sort_disks(df: pd.DataFrame) -> pd.DataFrame:
+    """Stable reading order (rows of disks top to bottom, then left to right)."""
+    if df.empty:
+        return df.reset_index(drop=True)
+    band = np.floor(df["y"].to_numpy() / max(float(df["r"].median()), 1.0))
+    order = np.lexsort((df["x"].to_numpy(), band))
+    return df.iloc[order].reset_index(drop=True)
+
+
+def user_disks(centers: pd.DataFrame, disk_image=None, *, refine: bool = False, bounds=None, shape=None,
+               edge_tol: float = 2.0) -> pd.DataFrame:
+    """Disks from a user table ``x, y, r`` (0-based px), optionally refined on the image."""
+    df = centers[["x", "y", "r"]].astype(float).reset_index(drop=True)
+    if refine and disk_image is not None and len(df):
+        fit = refine_circles(disk_image, df.to_numpy())
+        ok = fit.n_valid >= 6
+        df.loc[ok, "x"], df.loc[ok, "y"], df.loc[ok, "r"] = fit.x[ok], fit.y[ok], fit.r[ok]
+    if bounds is None and shape is not None:
+        bounds = (0.0, 0.0, shape[1] - 1.0, shape[0] - 1.0)
+    df["edge"] = edge_codes(df.x, df.y, df.r, bounds, edge_tol) if bounds is not None else \
+        (centers["edge"].astype(int).to_numpy() if "edge" in centers else 0)
+    return df
+
+
+def walls_from_disks(df: pd.DataFrame, margin: float = 0.0) -> tuple[float, float, float, float]:
+    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``."""
+    x, y, r = df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy()
+    return (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
+            float((y + r).max() + margin))
+
+
+# --------------------------------------------------------------------------- contacts
+
+
+def g2_image(image) -> np.ndarray:
+    """``G^2 = |grad I|^2`` with central differences (PeGS's G^2 is the same up to a factor)."""
+    a = np.asarray(image, np.float32)
+    gx = np.zeros_like(a)
+    gy = np.zeros_like(a)
+    gx[:, 1:-1] = 0.5 * (a[:, 2:] - a[:, :-2])
+    gy[1:-1, :] = 0.5 * (a[2:, :] - a[:-2, :])
+    return gx * gx + gy * gy
+
+
+class Candidates(NamedTuple):
+    """Contact candidates: ``i`` (C,), ``j`` (C,) (``WALL`` for walls), ``beta_i`` (C,) the
+    contact angle on disk ``i``, ``gap`` (C,) px (negative = overlap), ``wall`` (C,) int
+    wall side (0 left, 1 top, 2 right, 3 bottom; -1 for disk pairs)."""
+
+    i: np.ndarray
+    j: np.ndarray
+    beta: np.ndarray
+    gap: np.ndarray
+    wall: np.ndarray
+
+
+def contact_candidates(x, y, r, *, tol: float = 0.1, walls=None, wall_tol: float | None = None) -> Candidates:
+    """Pairs with ``(r1 + r2)(1 - tol) <= d <= (r1 + r2)(1 + tol)`` and disks whose rim is
+    within ``wall_tol`` (default ``tol * r``) of a wall ``(xmin, ymin, xmax, ymax)``."""
+    from scipy.spatial import cKDTree
+
+    x, y, r = (np.asarray(v, float) for v in (x, y, r))
+    c = np.stack([x, y], -1)
+    I, J, B, G, S = [], [], [], [], []
+    if len(x) > 1:
+        pairs = np.array(sorted(cKDTree(c).query_pairs(2 * r.max() * (1 + tol))), int).reshape(-1, 2)
+        if len(pairs):
+            i, j = pairs.T
+            d = np.linalg.norm(c[j] - c[i], axis=1)
+            s = r[i] + r[j]
+            ok = (d >= s * (1 - tol)) & (d <= s * (1 + tol))
+            i, j, d, s = i[ok], j[ok], d[ok], s[ok]
+            I.append(i), J.append(j), B.append(np.arctan2(y[j] - y[i], x[j] - x[i])), G.append(d - s)
+            S.append(np.full(len(i), -1))
+    if walls is not None and len(x):
+        xmin, ymin, xmax, ymax = walls
+        wt = tol * r if wall_tol is None else np.full(len(x), float(wall_tol))
+        for side, (dist, beta) in enumerate(((x - r - xmin, np.pi), (y - r - ymin, -np.pi / 2),
+                                             (xmax - x - r, 0.0), (ymax - y - r, np.pi / 2))):
+            ok = np.abs(dist) <= wt
+            k = np.flatnonzero(ok)
+            I.append(k), J.append(np.full(len(k), WALL)), B.append(np.full(len(k), beta)), G.append(dist[k])
+            S.append(np.full(len(k), side))
+    if not I:
+        z = np.zeros(0)
+        return Candidates(z.astype(int), z.astype(int), z, z, z.astype(int))
+    cat = lambda L, t: np.concatenate(L).astype(t) if L else np.zeros(0, t)
+    return Candidates(cat(I, int), cat(J, int), cat(B, float), cat(G, float), cat(S, int))
+
+
+def patch_g2(g2, x, y, r, beta, *, depth: float = 0.2, radius: float = 0.12):
+    """Mean G^2 in a circular patch of radius ``radius * r`` centred ``depth * r`` inside
+    the rim at angle ``beta``: (C,) arrays in, (C,) out (NaN where the patch is outside the
+    image)."""
+    x, y, r, beta = np.broadcast_arrays(*(np.asarray(v, float) for v in (x, y, r, beta)))
+    n = 9
+    o = np.linspace(-1, 1, n)
+    ox, oy = np.meshgrid(o, o)
+    inc = ox ** 2 + oy ** 2 <= 1
+    ox, oy = ox[inc], oy[inc]
+    px = x + (1 - depth) * r * np.cos(beta)
+    py = y + (1 - depth) * r * np.sin(beta)
+    sx = px[:, None] + radius * r[:, None] * ox[None]
+    sy = py[:, None] + radius * r[:, None] * oy[None]
+    v = sample_bilinear(g2, sx, sy)
+    with np.errstate(all="ignore"):
+        frac = np.mean(np.isfinite(v), 1)
+        m = np.nanmean(v, 1)
+    return np.where(frac > 0.5, m, np.nan)
+
+
+def model_patch_g2(radius_px: float, forces, optics: Optics, *, depth: float = 0.2, radius: float = 0.12,
+                   I0: float = 1.0, background: float = 0.0) -> np.ndarray:
+    """Forward-model calibration of :func:`patch_g2`: the patch G^2 next to one contact of a
+    diametrally loaded disk of radius ``radius_px`` for each force in ``forces`` (N),
+    rendered (with the optics' blur) by :func:`photojax.render.render`."""
+    import jax.numpy as jnp
+
+    from .render import render
+    from .scene import Forces
+
+    fs = np.atleast_1d(np.asarray(forces, float))
+    h = int(math.ceil(radius_px)) + 6
+    shape = (2 * h + 1, 2 * h + 1)
+    disks = Disks(np.array([[h, h]], float), np.array([radius_px], float))
+    cts, _ = pad_contacts([[0.0, np.pi]], [[WALL, WALL]])
+    out = []
+    for f in fs:
+        img = np.asarray(render(shape, disks, cts, Forces(np.array([[f, f]]), np.zeros((1, 2))),
+                                optics._replace(I0=I0, background=background), supersample=2,
+                                dtype=jnp.float32))
+        out.append(float(patch_g2(g2_image(img), h, h, radius_px, 0.0, depth=depth, radius=radius)[0]))
+    return np.asarray(out)
+
+
+class ContactSignal(NamedTuple):
+    """Photoelastic validation of candidates."""
+
+    g2_i: np.ndarray  #: patch G^2 inside disk i
+    g2_j: np.ndarray  #: patch G^2 inside disk j (NaN for walls)
+    threshold_i: np.ndarray
+    threshold_j: np.ndarray
+    valid: np.ndarray  #: bool
+    noise_g2: float  #: patch-mean G^2 of pure noise (background statistics)
+    f_init: np.ndarray  #: initial force guess from the model calibration (N)
+
+
+def noise_g2_stats(g2, mask_background, radius_px: float) -> tuple[float, float]:
+    """Mean and std of the patch-averaged G^2 in background pixels (no disks): the noise
+    floor of :func:`patch_g2`, measured on the image itself."""
+    import cv2
+
+    g = np.asarray(g2, np.float32)
+    m = np.asarray(mask_background, np.float32)
+    k = max(int(round(0.12 * radius_px)), 1)
+    ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)).astype(np.float32)
+    ker /= ker.sum()
+    num = cv2.filter2D(g * m, -1, ker)
+    den = cv2.filter2D(m, -1, ker)
+    full = den > 0.999
+    if full.sum() < 50:
+        vals = g[m > 0]
+        if vals.size < 50:
+            return float(np.median(g)), float(np.median(g))
+        return float(np.mean(vals)), float(np.std(vals) / max(np.sqrt(ker.size), 1))
+    vals = (num / np.maximum(den, 1e-6))[full]
+    return float(np.median(vals)), float(1.4826 * np.median(np.abs(vals - np.median(vals))))
+
+
+def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: Optics, *, background_mask=None,
+                      k_sigma: float = 5.0, rim_quantile: float = 0.5, depth: float = 0.2, radius: float = 0.12,
+                      I0: float | None = None) -> ContactSignal:
+    """Validate contact candidates by the photoelastic signal just inside both rims.
+
+    The threshold for a patch on disk ``i`` is the larger of (a) the noise floor
+    ``mean + k_sigma * std`` of the patch-mean G^2 measured on background pixels and (b)
+    the disk's own rim level: the ``rim_quantile`` of the patch G^2 at rim positions at
+    least one patch away from every candidate of that disk (fringes from the other
+    contacts), scaled by the forward model's ratio between a contact patch and the rim
+    between contacts. Both disks must pass (a wall contact: disk ``i`` only).
+    Initial forces: the model calibration ``patch G^2(f)`` inverted at the observed G^2.
+    """
+    g2 = g2_image(fringe)
+    H, W = g2.shape
+    x, y, r = (disks_df[k].to_numpy(float) for k in ("x", "y", "r"))
+    C = len(cand.i)
+    if background_mask is None:
+        background_mask = np.ones((H, W), bool)
+        yy, xx = np.mgrid[0:H, 0:W]
+        for xi, yi, ri in zip(x, y, r):
+            x0, x1 = max(int(xi - ri - 3), 0), min(int(xi + ri + 4), W)
+            y0, y1 = max(int(yi - ri - 3), 0), min(int(yi + ri + 4), H)
+            if x0 < x1 and y0 < y1:
+                sub = (xx[y0:y1, x0:x1] - xi) ** 2 + (yy[y0:y1, x0:x1] - yi) ** 2 <= (ri + 3) ** 2
+                background_mask[y0:y1, x0:x1] &= ~sub
+    rmed = float(np.median(r)) if len(r) else 30.0
+    nmean, nstd = noise_g2_stats(g2, background_mask, rmed)
+    noise_thr = nmean + k_sigma * max(nstd, 1e-12)
+    # disk i / disk j sides
+    gi = patch_g2(g2, x[cand.i], y[cand.i], r[cand.i], cand.beta, depth=depth, radius=radius) if C else np.zeros(0)
+    jj = np.maximum(cand.j, 0)
+    gj = np.where(cand.j >= 0, patch_g2(g2, x[jj], y[jj], r[jj], cand.beta + np.pi, depth=depth, radius=radius)
+                  if C else np.zeros(0), np.nan)
+    # rim level of each disk away from its candidates
+    n = len(x)
+    nb = 24
+    tb = np.linspace(-np.pi, np.pi, nb, endpoint=False)
+    rim = patch_g2(g2, np.repeat(x, nb), np.repeat(y, nb), np.repeat(r, nb), np.tile(tb, n), depth=depth,
+                   radius=radius).reshape(n, nb)
+    away = np.ones((n, nb), bool)
+    sep = 2.5 * radius / (1 - depth)  # angular half-width of a patch, with margin
+    for side, idx, b in ((0, cand.i, cand.beta), (1, cand.j, cand.beta + np.pi)):
+        for k in range(C):
+            d = idx[k]
+            if d < 0:
+                continue
+            dang = np.abs(np.angle(np.exp(1j * (tb - b[k]))))
+            away[d] &= dang > max(sep, 2 * np.pi / nb)
+    with np.errstate(all="ignore"):
+        rim_level = np.array([np.nanquantile(np.where(away[i], rim[i], np.nan), rim_quantile)
+                              if np.isfinite(np.where(away[i], rim[i], np.nan)).any() else 0.0 for i in range(n)])
+    rim_level = np.nan_to_num(rim_level)
+    thr_disk = np.maximum(noise_thr, rim_level)
+    ti = thr_disk[cand.i] if C else np.zeros(0)
+    tj = np.where(cand.j >= 0, thr_disk[jj] if C else np.zeros(0), np.nan)
+    ok_i = np.where(np.isfinite(gi), gi > ti, True)  # patch outside the image: geometry decides
+    ok_j = np.where(cand.j >= 0, np.where(np.isfinite(gj), gj > tj, True), True)
+    valid = ok_i & ok_j & (np.isfinite(gi) | np.isfinite(gj))
+    # geometric cut: overlap or a gap smaller than the rim-fit precision
+    # initial guesses from the forward-model calibration
+    f_init = initial_force_guess(np.nanmean(np.stack([gi, gj]), 0) if C else np.zeros(0),
+                                 r[cand.i] if C else np.zeros(0), optics, I0=I0, depth=depth, radius=radius)
+    return ContactSignal(gi, gj, ti, tj, valid, nmean, f_init)
+
+
+_G2_CAL = {}
+
+
+def g2_calibration(radius_px: float, optics: Optics, *, I0: float = 1.0, depth: float = 0.2, radius: float = 0.12,
+                   n: int = 12):
+    """Forward-model curve ``f -> patch G^2`` (cached) from 0.02 to 3 fringe forces."""
+    from .synthetic import fringe_force
+
+    key = (round(float(radius_px), 0), float(optics.f_sigma), float(optics.m_per_px), float(optics.blur_sigma_px),
+           optics.polariscope, round(float(I0), 2), depth, radius)
+    if key not in _G2_CAL:
+        F1 = fringe_force(key[0], optics.f_sigma, optics.m_per_px)
+        fs = F1 * np.geomspace(0.02, 3.0, n)
+        _G2_CAL[key] = (fs, model_patch_g2(key[0], fs, optics, depth=depth, radius=radius, I0=I0))
+    return _G2_CAL[key]
+
+
+def initial_force_guess(g2, radius_px, optics: Optics, *, I0: float | None = None, depth: float = 0.2,
+                        radius: float = 0.12) -> np.ndarray:
+    """Invert the forward-model calibration ``patch G^2(f)`` (monotone part) at observed G^2."""
+    g2 = np.asarray(g2, float)
+    rr = np.asarray(radius_px, float)
+    out = np.zeros(g2.shape)
+    if g2.size == 0:
+        return out
+    I0 = 1.0 if I0 is None else float(I0)
+    for rv in np.unique(np.round(rr)):
+        sel = np.round(rr) == rv
+        fs, gs = g2_calibration(rv, optics, I0=I0, depth=depth, radius=radius)
+        gm = np.maximum.accumulate(gs)
+        out[sel] = np.interp(np.nan_to_num(g2[sel], nan=gm[0]), gm, fs)
+    return out
+
+
+def significant_contacts(f, stderr, *, z: float = 3.0, f_floor: float = 0.0) -> np.ndarray:
+    """Model-based check after a fit: True where the force is distinguishable from zero
+    (``f > z * stderr`` and ``f > f_floor``)."""
+    f = np.asarray(f, float)
+    s = np.asarray(stderr, float)
+    return (f > z * np.nan_to_num(s, nan=np.inf)) & (f > f_floor)
+
+
+def build_contacts(n: int, i, j, beta, *, K: int | None = None, dtype=np.float64):
+    """Per-disk padded :class:`Contacts` from a contact list; returns ``(Contacts, slots)``
+    where ``slots`` (C, 2) gives each contact's (row, column) in disk i and in disk j
+    (-1 for walls)."""
+    betas = [[] for _ in range(n)]
+    partners = [[] for _ in range(n)]
+    slots = np.full((len(i), 2), -1, int)
+    for c, (a, b, be) in enumerate(zip(i, j, beta)):
+        slots[c, 0] = len(betas[a])
+        betas[a].append(be)
+        partners[a].append(b)
+        if b >= 0:
+            slots[c, 1] = len(betas[b])
+            betas[b].append(be + np.pi if be <= 0 else be - np.pi)
+            partners[b].append(a)
+    contacts, _ = pad_contacts(betas, partners, K=K, dtype=dtype)
+    return contacts, slots

@@ -1,0 +1,410 @@
+"""Image and table I/O: photographs, channels, flat fields, PeGS files, atomic writes.
+
+Images are returned as numpy arrays in RGB order (OpenCV's BGR is converted), values
+normalised to [0, 1] as float32/float64. Coordinates follow DESIGN.md: 0-based pixel
+centres, ``x`` = column, ``y`` = row. PeGS/PeGS2 (MATLAB) files are 1-based: the readers
+here subtract 1 from coordinates and ids, the writers add 1 back.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp")
+CHANNELS = {"red": 0, "r": 0, "green": 1, "g": 1, "blue": 2, "b": 2}
+
+
+# --------------------------------------------------------------------------- atomic writes
+
+
+@contextlib.contextmanager
+def atomic_path(path, suffix: str | None = None):
+    """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically
+    (``os.replace``), on an exception it is removed, so ``path`` is never half-written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix if suffix is None else suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp" + suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_text_atomic(path, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(text)
+    return Path(path)
+
+
+def write_json_atomic(path, obj) -> Path:
+    return write_text_atomic(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def write_csv_atomic(path, df: pd.DataFrame, **kw) -> Path:
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, index=False, **kw)
+    return Path(path)
+
+
+def write_image_atomic(path, image) -> Path:
+    """Write an image (float in [0, 1] -> 8 bit, or integer arrays as is; RGB order)."""
+    import cv2
+
+    a = np.asarray(image)
+    if a.dtype.kind == "f":
+        a = np.clip(np.nan_to_num(a) * 255 + 0.5, 0, 255).astype(np.uint8)
+    if a.ndim == 3 and a.shape[2] >= 3:
+        a = a[..., [2, 1, 0] + list(range(3, a.shape[2]))]
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), a):
+            raise OSError(f"could not write image {path}")
+    return Path(path)
+
+
+# --------------------------------------------------------------------------- images
+
+
+def read_image(path) -> np.ndarray:
+    """Read a grayscale or colour image file as stored (uint8/uint16/float), RGB order.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for an unreadable
+    or empty one.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"image file not found: {path}")
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder, not an image file")
+    if path.stat().st_size == 0:
+        raise ValueError(f"image file is empty (0 bytes): {path}")
+    img = None
+    if path.suffix.lower() in (".tif", ".tiff"):
+        try:
+            import tifffile
+
+            img = tifffile.imread(str(path))
+        except Exception:  # fall back to OpenCV
+            img = None
+    if img is None:
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError(f"could not read image {path}: not a readable PNG/TIFF/JPEG file")
+        if img.ndim == 3 and img.shape[2] in (3, 4):
+            img = img[..., [2, 1, 0] + ([3] if img.shape[2] == 4 else [])]
+    img = np.asarray(img)
+    if img.ndim == 3 and img.shape[0] in (3, 4) and img.shape[2] not in (1, 3, 4):
+        img = np.moveaxis(img, 0, -1)  # planar TIFF
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    if img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 2:
+        raise ValueError(f"image {path} is empty or has an unsupported shape {img.shape}")
+    return img
+
+
+def normalise(img, mode: str = "dtype") -> np.ndarray:
+    """Integer images -> float in [0, 1] by their dtype's range (``mode='dtype'``), or
+    stretch the 0.1..99.9 percentiles to [0, 1] (``mode='percentile'``)."""
+    a = np.asarray(img)
+    if mode == "dtype":
+        if a.dtype == np.uint8:
+            return a.astype(np.float32) / 255.0
+        if a.dtype == np.uint16:
+            return a.astype(np.float32) / 65535.0
+        if a.dtype.kind in "iu":
+            return a.astype(np.float32) / float(np.iinfo(a.dtype).max)
+        a = a.astype(np.float32 if a.dtype != np.float64 else np.float64)
+        mx = np.nanmax(a) if a.size else 1.0
+        return a / mx if mx > 1.0 else a
+    if mode == "percentile":
+        a = a.astype(np.float32)
+        lo, hi = np.percentile(a, [0.1, 99.9])
+        return np.clip((a - lo) / max(hi - lo, 1e-12), 0, 1)
+    raise ValueError(f"normalise mode must be 'dtype' or 'percentile', got {mode!r}")
+
+
+_TERM = re.compile(r"\s*([+-]?)\s*(\d*\.?\d*(?:[eE][+-]?\d+)?)\s*\*?\s*([a-z]+)\s*")
+
+
+def channel_weights(spec) -> np.ndarray | None:
+    """Parse a channel spec into RGB weights (3,), or None for 'gray' on a 1-channel image.
+
+    Accepted: ``"red" | "green" | "blue" | "gray"``, an index ``0..2``, a list of three
+    weights, or a linear combination such as ``"green - 0.5*red"`` (PeGS's fringe image).
+    """
+    if isinstance(spec, (int, np.integer)):
+        if not 0 <= int(spec) <= 2:
+            raise ValueError(f"channel index must be 0, 1 or 2, got {spec}")
+        w = np.zeros(3)
+        w[int(spec)] = 1.0
+        return w
+    if isinstance(spec, (list, tuple, np.ndarray)):
+        w = np.asarray(spec, float)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"channel weights must be three finite numbers (r, g, b), got {spec!r}")
+        return w
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"bad channel spec {spec!r}: use red, green, blue, gray or e.g. 'green - 0.5*red'")
+    s = spec.strip().lower()
+    if s in ("gray", "grey", "mean"):
+        return None
+    w = np.zeros(3)
+    pos = 0
+    while pos < len(s):
+        m = _TERM.match(s, pos)
+        if not m or m.end() == pos:
+            raise ValueError(f"bad channel spec {spec!r}: use red, green, blue, gray or e.g. 'green - 0.5*red'")
+        sign, num, name = m.groups()
+        if name not in CHANNELS:
+            raise ValueError(f"bad channel name {name!r} in {spec!r}: use red, green or blue")
+        c = float(num) if num not in ("", ".") else 1.0
+        w[CHANNELS[name]] += -c if sign == "-" else c
+        pos = m.end()
+    return w
+
+
+def select_channel(img, spec) -> np.ndarray:
+    """Apply a channel spec to an (H, W) or (H, W, C) float image -> (H, W)."""
+    a = np.asarray(img)
+    w = channel_weights(spec)
+    if a.ndim == 2:
+        if w is None or np.count_nonzero(w) == 1 and w.sum() == 1.0:
+            return a  # any single channel of a grayscale image is the image
+        raise ValueError(f"channel spec {spec!r} combines colours but the image has one channel; use 'gray'")
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f"expected a grayscale or RGB(A) image, got shape {a.shape} "
+                         f"({a.shape[2] if a.ndim == 3 else a.ndim} channels)")
+    if w is None:
+        return a[..., :3].mean(-1)
+    return np.tensordot(a[..., :3], w.astype(a.dtype), axes=([2], [0]))
+
+
+def estimate_lighting(disk_image, mask=None, sigma: float | None = None) -> np.ndarray:
+    """Smooth lighting field from an (unpolarised) disk image: normalised convolution of
+    the pixels in ``mask`` (default: brighter than the Otsu threshold) with a wide Gaussian,
+    scaled to mean 1 over the mask."""
+    import cv2
+
+    a = np.asarray(disk_image, np.float32)
+    if mask is None:
+        u8 = np.clip(a / max(float(a.max()), 1e-12) * 255, 0, 255).astype(np.uint8)
+        t, _ = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+        mask = u8 > t
+    m = np.asarray(mask, np.float32)
+    sigma = sigma or max(a.shape) / 12.0
+    num = cv2.GaussianBlur(a * m, (0, 0), sigma)
+    den = cv2.GaussianBlur(m, (0, 0), sigma)
+    L = num / np.maximum(den, 1e-6)
+    L = np.where(den > 1e-3, L, np.nan)
+    fill = np.nanmean(L) if np.isfinite(L).any() else 1.0
+    L = np.nan_to_num(L, nan=fill)
+    return L / max(float(L[m > 0].mean()) if m.any() else float(L.mean()), 1e-12)
+
+
+def flat_field_correct(image, flat, dark=None) -> np.ndarray:
+    """``(image - dark) / (flat / mean(flat))`` for a flat-field image or lighting field."""
+    f = np.asarray(flat, np.float32)
+    if f.shape != np.asarray(image).shape[:2]:
+        raise ValueError(f"flat field shape {f.shape} differs from the image's {np.asarray(image).shape[:2]}")
+    f = f / max(float(f.mean()), 1e-12)
+    d = 0.0 if dark is None else np.asarray(dark, np.float32)
+    return (np.asarray(image, np.float32) - d) / np.maximum(f, 1e-3)
+
+
+class Frame(NamedTuple):
+    """One loaded photograph.
+
+    Attributes:
+      disk_image: (H, W) float in [0, 1], the image used to find disks (red channel, or
+        the separate unpolarised image).
+      fringe_image: (H, W) float, the photoelastic image the forces are fitted to.
+      raw: the image as read (RGB order), for overlays.
+      path: source path or None.
+      lighting: (H, W) lighting field used for the correction, or None.
+    """
+
+    disk_image: np.ndarray
+    fringe_image: np.ndarray
+    raw: np.ndarray
+    path: str | None = None
+    lighting: np.ndarray | None = None
+
+
+def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", centers_image=None,
+               centers_channel=None, flat_field=None, normalise_mode: str = "dtype") -> Frame:
+    """Load a photograph (path or array) into disk and fringe images.
+
+    Args:
+      image: path or array (H, W) / (H, W, 3) RGB.
+      disk_channel, fringe_channel: channel specs (see :func:`channel_weights`). For a
+        grayscale image both fall back to the single channel when given as a plain colour.
+      centers_image: optional separate unpolarised image (path/array) for disk detection.
+      flat_field: None, ``"auto"`` (lighting estimated from the disk image and divided out
+        of both images), a flat-field image path or an array.
+    """
+    path = None
+    if isinstance(image, (str, os.PathLike)):
+        path = str(image)
+        raw = read_image(image)
+    else:
+        raw = np.asarray(image)
+        if raw.size == 0 or raw.ndim not in (2, 3):
+            raise ValueError(f"image is empty or has an unsupported shape {raw.shape}")
+    a = normalise(raw, normalise_mode)
+    if a.ndim == 3 and a.shape[2] not in (3, 4):
+        raise ValueError(f"expected a grayscale or RGB(A) image, got {a.shape[2]} channels (shape {a.shape})")
+    fringe = select_channel(a, fringe_channel)
+    if centers_image is not None:
+        c = read_image(centers_image) if isinstance(centers_image, (str, os.PathLike)) else np.asarray(centers_image)
+        c = normalise(c, normalise_mode)
+        disk = select_channel(c, centers_channel or (disk_channel if c.ndim == 3 else "gray"))
+        if disk.shape != fringe.shape:
+            raise ValueError(f"centres image shape {disk.shape} differs from the image's {fringe.shape}")
+    else:
+        disk = select_channel(a, disk_channel)
+    if not np.all(np.isfinite(fringe)) or not np.all(np.isfinite(disk)):
+        raise ValueError(f"image {path or ''} contains non-finite values")
+    L = None
+    if flat_field is not None:
+        if isinstance(flat_field, str) and flat_field == "auto":
+            L = estimate_lighting(disk)
+        else:
+            ff = read_image(flat_field) if isinstance(flat_field, (str, os.PathLike)) else np.asarray(flat_field)
+            ff = normalise(ff)
+            L = ff.mean(-1) if ff.ndim == 3 else ff
+        disk = flat_field_correct(disk, L)
+        fringe = flat_field_correct(fringe, L)
+    return Frame(np.ascontiguousarray(disk, np.float32), np.ascontiguousarray(fringe, np.float32), raw, path, L)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _read_numeric_table(path, ncols_ok) -> tuple[np.ndarray, list[str] | None]:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"file not found: {path}")
+    text = path.read_text().strip()
+    if not text:
+        raise ValueError(f"{path} is empty")
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    header = None
+    first = re.split(r"[,\s;]+", lines[0].strip())
+    try:
+        [float(v) for v in first]
+    except ValueError:
+        header = [h.strip().strip("'\"").lower() for h in first]
+        lines = lines[1:]
+    rows = [[float(v) for v in re.split(r"[,\s;]+", ln.strip()) if v != ""] for ln in lines]
+    if not rows:
+        raise ValueError(f"{path} has no data rows")
+    n = {len(r) for r in rows}
+    if len(n) != 1 or n.pop() not in ncols_ok:
+        raise ValueError(f"{path}: expected rows of {ncols_ok} numbers, got lengths {sorted({len(r) for r in rows})}")
+    return np.asarray(rows, float), header
+
+
+def read_centers(path, *, one_based: bool | None = None, frame: int | None = None) -> pd.DataFrame:
+    """Read disk centres: PeGS ``x, y, r, edge`` files, tracked ``frame, id, x, y, r, edge``
+    files (PeGS2 particle_positions / centers_tracked), or a user CSV ``x, y, r`` (with or
+    without a header).
+
+    ``one_based``: subtract 1 from x, y (MATLAB). Default: True for PeGS files (4 or 6
+    columns) and False for a 3-column user CSV. ``frame``: pick one frame of a tracked file.
+    Returns a DataFrame with columns ``x, y, r, edge`` (+ ``frame, id`` for tracked files;
+    ids converted to 0-based).
+    """
+    a, header = _read_numeric_table(path, (3, 4, 6))
+    if a.shape[1] == 6:
+        df = pd.DataFrame(a, columns=["frame", "id", "x", "y", "r", "edge"])
+        df["frame"] = df["frame"].astype(int)
+        df["id"] = df["id"].astype(int) - 1
+        if frame is not None:
+            df = df[df.frame == int(frame)].reset_index(drop=True)
+            if df.empty:
+                raise ValueError(f"{path} has no rows for frame {frame}")
+        ob = True if one_based is None else one_based
+    elif a.shape[1] == 4:
+        df = pd.DataFrame(a, columns=["x", "y", "r", "edge"])
+        ob = True if one_based is None else one_based
+    else:
+        cols = header if header and set(header) >= {"x", "y", "r"} else ["x", "y", "r"]
+        df = pd.DataFrame(a, columns=cols)[["x", "y", "r"]]
+        df["edge"] = 0
+        ob = False if one_based is None else one_based
+    if ob:
+        df["x"] -= 1.0
+        df["y"] -= 1.0
+    df["edge"] = df["edge"].astype(int)
+    if (df["r"] <= 0).any() or not np.isfinite(df[["x", "y", "r"]].to_numpy()).all():
+        raise ValueError(f"{path}: radii must be > 0 and coordinates finite")
+    return df
+
+
+def write_centers(path, df: pd.DataFrame) -> Path:
+    """Write a PeGS-style ``x, y, r, edge`` file (1-based coordinates), atomically."""
+    out = pd.DataFrame({"x": df["x"] + 1.0, "y": df["y"] + 1.0, "r": df["r"],
+                        "edge": df["edge"] if "edge" in df else 0})
+    return write_csv_atomic(path, out, header=False)
+
+
+def read_adjacency(path) -> pd.DataFrame:
+    """PeGS2 adjacency list ``frame, id1, id2, Ft, Fn`` -> DataFrame ``frame, id1, id2,
+    ft, fn`` with 0-based ids (walls stay -1)."""
+    a, _ = _read_numeric_table(path, (5,))
+    df = pd.DataFrame(a, columns=["frame", "id1", "id2", "ft", "fn"])
+    for k in ("frame", "id1", "id2"):
+        df[k] = df[k].astype(int)
+    for k in ("id1", "id2"):
+        df[k] = np.where(df[k] > 0, df[k] - 1, df[k])
+    return df
+
+
+def write_adjacency(path, contacts: pd.DataFrame, frame: int | None = None) -> Path:
+    """Write a PeGS2-style adjacency file ``frame, id1, id2, Ft, Fn`` (1-based ids, walls
+    -1; no header) from a contacts table with 0-based ``id1, id2, ft, fn``, atomically."""
+    fr = contacts["frame"].to_numpy() if frame is None and "frame" in contacts else np.full(len(contacts), frame or 1)
+    id1 = contacts["id1"].to_numpy().astype(int)
+    id2 = contacts["id2"].to_numpy().astype(int)
+    out = pd.DataFrame({"frame": np.asarray(fr, int), "id1": np.where(id1 >= 0, id1 + 1, id1),
+                        "id2": np.where(id2 >= 0, id2 + 1, id2), "Ft": contacts["ft"].to_numpy(),
+                        "Fn": contacts["fn"].to_numpy()})
+    return write_csv_atomic(path, out, header=False, float_format="%.10g")
+
+
+def find_images(paths) -> list[Path]:
+    """Expand files and folders (sorted image files inside) into a list of image paths."""
+    out = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            out += sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+        else:
+            out.append(p)
+    return out

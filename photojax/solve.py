@@ -1,0 +1,870 @@
+"""Force inversion: fit the contact forces of every disk of a frame at once.
+
+Model (per disk, see REFERENCE.md section 1): the image inside a disk is
+``I = I0 * sin^2(phi / 2) + background`` (dark field; ``cos^2`` bright field) with the
+photoelastic phase ``phi = 2 pi (sigma1 - sigma2) / f_sigma`` of the Flamant sum. The
+stress is *linear* in the contact forces, so for each disk we precompute, once, the two
+phase components ``(2 pi (sxx - syy) / f_sigma, 4 pi sxy / f_sigma)`` per unit parameter
+at every pixel (a (P, 2, M) basis). A residual evaluation is then one small matrix product
+plus a cosine, and the exact Jacobian (``jacfwd``) costs ~M such products.
+
+Parameters (per disk): ``theta`` (M,), the coordinates of ``x = [fn_1..fn_K, ft_1..ft_K]``
+in an orthonormal basis ``B`` (2K, M) of the null space of the disk's 3 x 2K balance
+matrix (:func:`photojax.scene.nullspace_basis`), in units of
+``F1 = synthetic.fringe_force(R, f_sigma, m_per_px)`` (one fringe at the centre of a
+Brazilian disk), so ``x = F1 B theta`` balances exactly; plus ``I0`` and ``background``.
+
+Pixels used: the disk's in-image pixels, minus a rim band, minus an exclusion patch around
+every contact (the point-load model is invalid there), optionally subsampled. Saturated
+pixels (``>= saturation``) are modelled as clipped (censored residual ``min(model, s) - s``).
+With ``optics.blur_sigma_px > 0`` each disk is modelled on a square crop that is blurred
+with :func:`photojax.render.gaussian_blur` before the residuals are taken.
+
+Initial guess: the image's mean ``G^2 = |grad I|^2`` (central differences, noise floor
+removed, normalised by a robust ``I0`` estimate) matched to the forward model's own
+``G^2`` of the disk's contact geometry at trial magnitudes (computed analytically from the
+phase basis with the same central-difference response), split among contacts by the local
+``G^2`` near each contact, projected on the null space. Multi-start: for each disk the cost
+(``I0``/``background`` eliminated linearly, variable projection) is evaluated on a grid of
+scale factors for several splits in one vectorised pass, and Levenberg-Marquardt
+(:func:`photojax.fit.least_squares`) starts from the best few; the lowest cost wins. Every
+disk is an independent problem: its answer does not depend on the rest of the batch.
+
+Newton's third law mode (``newton3=True``): every disk-disk contact carries one Cartesian
+force shared (equal and opposite) by both disks, walls are one-sided, and the whole frame
+is fitted jointly by a blocked Levenberg-Marquardt (per-disk Jacobian blocks assembled into
+the frame's normal matrix); balance is exact through a frame-level null space (scipy) when
+the frame has at most ``newton3_exact_max`` force unknowns, else enforced by penalty
+residuals. It starts from the independent fit.
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import fit as _fit
+from .fit import Status
+from .optics import cos_sqrt
+from .render import disk_pixels, gaussian_blur
+from .scene import NONE, WALL, Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
+from .scene import validate_contacts, validate_disks, validate_optics
+
+__all__ = ["FitResult", "fit_forces", "contact_table", "fringe_scale"]
+
+
+class FitResult(NamedTuple):
+    """Result of :func:`fit_forces` (host numpy arrays; N disks, K contacts).
+
+    Attributes:
+      forces: :class:`Forces` (N, K) magnitude (N) and alpha (rad); 0 on masked contacts.
+      fn, ft: (N, K) normal and tangential force, N.
+      stderr_fn, stderr_ft: (N, K) one-sigma uncertainties, N (from the parameter covariance).
+      status: (N,) int, :class:`photojax.fit.Status` (``FAILED`` = rms far above the noise).
+      rms: (N,) root-mean-square intensity residual over the pixels used.
+      noise: (N,) noise estimate from the image (or the user's ``noise``).
+      I0, background: (N,) fitted (or fixed) brightness and background.
+      iterations: (N,) LM iterations of the winning start.
+      cost: (N,) ``1/2 sum r^2`` (penalty residuals included).
+      n_pixels: (N,) number of pixels in each disk's residual.
+      balance: (N, 3) net force (N, N) and torque / R (N) of the fitted forces.
+      pairs: (Q, 4) int ``(i, k, j, l)``: each shared disk-disk contact once (i < j) in
+        ``newton3`` mode, empty otherwise.
+      mode: ``"independent"`` or ``"newton3-exact"`` / ``"newton3-penalty"``.
+    """
+
+    forces: Forces
+    fn: np.ndarray
+    ft: np.ndarray
+    stderr_fn: np.ndarray
+    stderr_ft: np.ndarray
+    status: np.ndarray
+    rms: np.ndarray
+    noise: np.ndarray
+    I0: np.ndarray
+    background: np.ndarray
+    iterations: np.ndarray
+    cost: np.ndarray
+    n_pixels: np.ndarray
+    balance: np.ndarray
+    pairs: np.ndarray
+    mode: str
+
+
+def fringe_scale(radius_px, optics: Optics):
+    """Force unit of the fit per disk: ``pi D f_sigma m_per_px / 8`` (N), one fringe at the
+    centre of a diametrally loaded disk (``synthetic.fringe_force``)."""
+    return np.pi * 2.0 * np.asarray(radius_px, float) * optics.m_per_px * optics.f_sigma / 8.0
+
+
+# --------------------------------------------------------------------------- device kernels
+
+
+def _phase_basis(points, R, beta, mask, B):
+    """(P, 2, M) phase components per unit theta (theta in fringe-force units).
+
+    For a force F (N) at contact k the Flamant field gives (2-D, N/m)
+    ``sigma = -(2 / pi) (d . F) d d^T / (|d|^4 m)``; with ``f = theta F1`` and
+    ``F1 / (f_sigma m) = pi R / 4`` the phase components ``2 pi (sxx - syy) / f_sigma`` and
+    ``4 pi sxy / f_sigma`` are ``-pi R (d . c) (dx^2 - dy^2, 2 dx dy) / |d|^4`` for a unit
+    direction c.
+    """
+    cb, sb = jnp.cos(beta), jnp.sin(beta)
+    pk = R * jnp.stack([cb, sb], -1)  # (K,2)
+    d = points[:, None, :] - pk[None]  # (P,K,2)
+    dx, dy = d[..., 0], d[..., 1]
+    r2 = dx * dx + dy * dy
+    ok = (r2 > (1e-6 * R) ** 2) & mask[None, :]
+    inv_r4 = jnp.where(ok, 1.0 / jnp.where(ok, r2, 1.0) ** 2, 0.0)
+    # unit fn: c = -n = -(cb, sb); unit ft: c = -t = -(sb, -cb)
+    dcn = -(dx * cb + dy * sb)
+    dct = -(dx * sb - dy * cb)
+    g = -jnp.pi * R * inv_r4
+    D = dx * dx - dy * dy
+    E = 2.0 * dx * dy
+    G = jnp.stack([jnp.concatenate([g * dcn * D, g * dct * D], -1),
+                   jnp.concatenate([g * dcn * E, g * dct * E], -1)], 1)  # (P,2,2K)
+    return G @ B  # (P,2,M)
+
+
+def _s2(u, dark: bool):
+    c = cos_sqrt(u)
+    return 0.5 * (1.0 - c) if dark else 0.5 * (1.0 + c)
+
+
+def _model(cfg, params, args):
+    """Model intensity at the residual pixels of one disk."""
+    dark, blur, side, censor = cfg[0], cfg[1], cfg[2], cfg[3]
+    S = args["S"]
+    M = S.shape[-1]
+    th, I0, bg = params[:M], params[M], params[M + 1]
+    ph = S @ th
+    u = ph[:, 0] ** 2 + ph[:, 1] ** 2
+    m = I0 * _s2(u, dark) + bg
+    if blur > 0:
+        m = jnp.where(args["inside"], m, bg)
+        m = gaussian_blur(m.reshape(side, side), blur).reshape(-1)
+    if censor:
+        sat = args["sat"]
+        m = jnp.where(args["y"] >= sat, jnp.minimum(m, sat), m)
+    return m
+
+
+def _residual(cfg, params, args):
+    dark, blur, side, censor, bounds, mu, penalty_balance = cfg
+    y, w = args["y"], args["w"]
+    r = jnp.where(w, _model(cfg[:4], params, args) - y, 0.0)
+    out, valid = [r], [w]
+    if bounds or penalty_balance:
+        M = args["S"].shape[-1]
+        x = args["B"] @ params[:M]
+        K = x.shape[0] // 2
+        fn, ft = x[:K], x[K:]
+        km = args["kmask"]
+        pw = args["pw"]
+        if bounds:
+            out += [pw * jnp.where(km, jax.nn.relu(-fn), 0.0),
+                    pw * jnp.where(km, jax.nn.relu(jnp.abs(ft) - mu * fn), 0.0)]
+            valid += [km, km]
+        if penalty_balance:
+            out.append(args["bw"] * (args["A"] @ x))
+            valid.append(jnp.ones((3,), bool))
+    if len(out) == 1:
+        return r, w
+    return jnp.concatenate(out), jnp.concatenate(valid)
+
+
+def _vp_cost(s2, y, w, I0f, bgf, fix_I0, fix_bg):
+    """Cost with I0 / background eliminated by linear least squares (variable projection).
+
+    s2 (C, P); returns cost (C,), I0 (C,), bg (C,)."""
+    wf = w.astype(s2.dtype)
+    n = jnp.maximum(wf.sum(), 1.0)
+    if fix_I0 and fix_bg:
+        I0 = jnp.full(s2.shape[:1], I0f)
+        bg = jnp.full(s2.shape[:1], bgf)
+    elif fix_I0:
+        I0 = jnp.full(s2.shape[:1], I0f)
+        bg = ((y - I0[:, None] * s2) * wf).sum(-1) / n
+    elif fix_bg:
+        bg = jnp.full(s2.shape[:1], bgf)
+        I0 = ((y - bgf) * s2 * wf).sum(-1) / jnp.maximum((s2 * s2 * wf).sum(-1), 1e-12)
+    else:
+        ms = (s2 * wf).sum(-1) / n
+        my = (y * wf).sum() / n
+        cov = (((s2 - ms[:, None]) * (y - my)) * wf).sum(-1)
+        var = (((s2 - ms[:, None]) ** 2) * wf).sum(-1)
+        I0 = cov / jnp.maximum(var, 1e-12)
+        bg = my - I0 * ms
+    r = (I0[:, None] * s2 + bg[:, None] - y) * wf
+    return 0.5 * (r * r).sum(-1), I0, bg
+
+
+@partial(jax.jit, static_argnames=("dark", "blur", "side", "n_scales", "span", "n_starts", "fix_I0", "fix_bg",
+                                   "use_init"))
+def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, *, dark, blur,
+            side, n_scales, span, n_starts, fix_I0, fix_bg, use_init):
+    """Phase basis, G^2 guess and multi-start selection for a chunk of disks."""
+
+    def one(a):
+        pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init = a
+        S = _phase_basis(pts, R, beta, km, B)  # (P,2,M)
+        tx = jnp.zeros_like(pts).at[:, 0].set(1.0)
+        ty = jnp.zeros_like(pts).at[:, 1].set(1.0)
+        Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (tx,))[1]
+        Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (ty,))[1]
+        K = beta.shape[0]
+        M = B.shape[-1]
+        dt = S.dtype
+        nk = jnp.maximum(km.sum(), 1)
+        # local G^2 near each contact
+        pk = R * jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
+        dist = jnp.sqrt(jnp.sum((pts[:, None, :] - pk[None]) ** 2, -1))  # (P,K)
+        near = gm[:, None] & (dist < 0.45 * R) & (dist > ex) & km[None, :]
+        cnt = near.sum(0)
+        loc = jnp.where(cnt > 0, (g2d[:, None] * near).sum(0) / jnp.maximum(cnt, 1), jnp.nan)
+        locmean = jnp.nanmean(jnp.where(km, loc, jnp.nan))
+        locmean = jnp.where(jnp.isfinite(locmean), locmean, 1.0)
+        loc = jnp.where(km & jnp.isfinite(loc), jnp.maximum(loc, 0.0), locmean)
+        loc = jnp.maximum(loc, 1e-3 * jnp.maximum(locmean, 1e-12))
+        splits = jnp.stack([jnp.sqrt(loc), jnp.ones_like(loc), loc, loc ** 0.25])  # (Ps,K)
+        splits = jnp.where(km[None], splits, 0.0)
+        splits = splits / jnp.maximum(splits.sum(-1, keepdims=True) / nk, 1e-30)
+        xs = jnp.concatenate([splits, jnp.zeros_like(splits)], -1)  # (Ps,2K)
+        thp = xs @ B  # (Ps,M)  (B orthonormal)
+        xp = thp @ B.T
+        fmean = jnp.sum(jnp.hypot(xp[:, :K], xp[:, K:]) * km[None], -1) / nk
+        thp = thp / jnp.maximum(fmean, 1e-12)[:, None]
+        if use_init:
+            thp = jnp.concatenate([th_init[None], thp[:-1]], 0)
+        # model G^2 (central-difference response) on a trial grid of scales
+        a = S @ thp.T  # (P,2,Ps)
+        ax = Sx @ thp.T
+        ay = Sy @ thp.T
+        amag = jnp.sqrt(jnp.sum(a * a, 1) + 1e-30)  # (P,Ps)
+        dax = jnp.sum(a * ax, 1) / amag
+        day = jnp.sum(a * ay, 1) / amag
+        trial = jnp.asarray(np.geomspace(0.03, 40.0, 56), dt)  # fringe units
+        gmf = gm.astype(dt)
+        ng = jnp.maximum(gmf.sum(), 1.0)
+
+        def g2m(s):
+            v = 0.25 * jnp.sin(s * amag) ** 2 * (jnp.sin(s * dax) ** 2 + jnp.sin(s * day) ** 2)
+            return (v * gmf[:, None]).sum(0) / ng  # (Ps,)
+
+        G2 = jax.vmap(g2m)(trial)  # (T,Ps)
+        target = (g2d * gmf).sum() / ng / jnp.maximum(I0e, 1e-6) ** 2
+        above = G2 >= target
+        first = jnp.argmax(above, 0)
+        anyab = above.any(0)
+        idx = jnp.where(anyab, first, jnp.argmax(G2, 0))
+        lo = jnp.clip(idx - 1, 0, trial.shape[0] - 1)
+        g_lo, g_hi = G2[lo, jnp.arange(G2.shape[1])], G2[idx, jnp.arange(G2.shape[1])]
+        tl, th_ = jnp.log(trial[lo]), jnp.log(trial[idx])
+        frac = jnp.clip((target - g_lo) / jnp.maximum(g_hi - g_lo, 1e-30), 0.0, 1.0)
+        sg = jnp.exp(tl + frac * (th_ - tl))
+        sg = jnp.where(idx == 0, trial[0], sg)
+        if use_init:
+            sg = sg.at[0].set(1.0)
+        # candidates: scale factors around each split's G^2 magnitude
+        fac = jnp.asarray(np.geomspace(1.0 / span, span, n_scales), dt)
+        cand = (sg[:, None, None] * fac[None, :, None] * thp[:, None, :]).reshape(-1, M)  # (C,M)
+        ph = jnp.einsum("pcm,nm->npc", S, cand)
+        s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark)  # (C,P)
+        if blur > 0:
+            # model = I0 * blur(s2 * inside) + bg (the blur of a constant is the constant)
+            s2b = jnp.where(ins[None], s2, 0.0)
+            s2 = gaussian_blur(s2b.reshape(-1, side, side), blur).reshape(s2.shape[0], -1)
+        cost, I0c, bgc = _vp_cost(s2, y, w, i0f, bgf, fix_I0, fix_bg)
+        cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+        order = jnp.argsort(cost)[:n_starts]
+        p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
+        p0 = jnp.where(jnp.isfinite(p0), p0, 0.0)
+        p0 = p0.at[:, :M].multiply(free[None].astype(dt))
+        return S, p0, jnp.concatenate([sg, target[None]])
+
+    return jax.lax.map(one, (pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th),
+                       batch_size=8)
+
+
+# --------------------------------------------------------------------------- host helpers
+
+
+def _validate_image(image):
+    a = np.asarray(image)
+    if a.dtype == bool or not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"image must be a real numeric (H, W) array, got dtype {a.dtype}")
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 2:
+        raise ValueError(f"image must be a single-channel (H, W) array, got shape {a.shape}; "
+                         "pass the photoelastic channel (e.g. green - 0.5 red)")
+    if a.shape[0] < 3 or a.shape[1] < 3:
+        raise ValueError(f"image is too small: {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("image contains non-finite values (NaN or inf); fix or mask them first")
+    return a
+
+
+def _noise_map(img):
+    """Per-pixel ``I - mean(4 neighbours)``; for white noise its std is ``sqrt(1.25) sigma``."""
+    p = np.pad(img, 1, mode="edge")
+    return (img - 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])) / math.sqrt(1.25)
+
+
+def _g2_map(img):
+    p = np.pad(img, 1, mode="edge")
+    gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
+    gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+    return gx * gx + gy * gy
+
+
+def _masked_median(v, m):
+    v = np.where(m, v, np.nan)
+    with np.errstate(all="ignore"):
+        out = np.nanmedian(v, axis=1)
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def _masked_pct(v, m, q):
+    v = np.where(m, v, np.nan)
+    with np.errstate(all="ignore"):
+        out = np.nanpercentile(v, q, axis=1)
+    return np.where(np.isfinite(out), out, 0.0)
+
+
+def _bucket(n: int) -> int:
+    """Round a size up to a few steps per octave (fewer distinct compiled shapes)."""
+    if n <= 64:
+        return 64
+    b = 2 ** int(math.floor(math.log2(n)))
+    for f in (1.0, 1.25, 1.5, 1.75, 2.0):
+        if n <= int(b * f):
+            return int(b * f)
+    return 2 * b
+
+
+def _subsample_mask(rows, cols, q: int):
+    if q <= 1:
+        return np.ones(rows.shape, bool)
+    if q == 2:
+        return (rows + cols) % 2 == 0
+    if q == 4:
+        return (rows % 2 == 0) & (cols % 2 == 0)
+    k = int(math.ceil(math.sqrt(q)))
+    while math.gcd(k, q) != 1:
+        k += 1
+    return (rows + k * cols) % q == 0
+
+
+# --------------------------------------------------------------------------- main API
+
+
+def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init: Forces | None = None,
+               fit_I0: bool = True, fit_background: bool = True, I0=None, background=None,
+               exclusion_px=None, rim_px: float = 1.0, subsample: int = 1, saturation="auto",
+               balance: str = "exact", balance_weight: float = 1.0, bounds: bool = False, mu: float = 0.85,
+               bound_weight: float = 1.0, n_scales: int = 16, span: float = 3.0, n_starts: int = 3,
+               max_steps: int = 40, tol: float | None = None, engine: str | None = None,
+               noise: float | None = None, fail_factor: float = 2.5, batch_size: int = 128,
+               newton3: bool = False, newton3_exact_max: int = 6000, newton3_steps: int = 30,
+               dtype=None) -> FitResult:
+    """Fit the contact forces of every disk in ``image``.
+
+    Args:
+      image: (H, W) photoelastic intensity (float or integer; the dtype of the fit follows
+        ``dtype`` or the image's float dtype or JAX's default float).
+      disks, contacts: geometry (px) and contacts padded to K (``partner``: disk index,
+        ``WALL`` or ``NONE``).
+      optics: ``f_sigma``, ``m_per_px``, polariscope and ``blur_sigma_px`` are used;
+        ``I0`` / ``background`` are the starting (or fixed) values when given.
+      init: optional starting Forces (N, K); projected onto the balanced subspace and used
+        as the first start (the multi-start grid is still searched).
+      fit_I0, fit_background: fit the per-disk brightness / background (else fixed at
+        ``I0`` / ``background`` or the optics' values).
+      exclusion_px: radius of the patch excluded around each contact (default
+        ``max(3, 0.12 R)`` px; blur adds ``2 sigma``); scalar or (N,).
+      rim_px: width of the rim band excluded (px).
+      subsample: use every q-th pixel (2 = checkerboard, 4 = every other row and column).
+      saturation: clip level: pixels ``>= saturation`` are fitted as clipped. ``"auto"``:
+        the image maximum when more than 0.1 % of the disks' pixels sit exactly there;
+        ``None``: no clipping model.
+      balance: ``"exact"`` (null-space parametrisation) or ``"penalty"`` (all 2K components
+        free, residuals ``balance_weight * sqrt(n_pixels) * A x`` in fringe-force units).
+      bounds: add penalty residuals for ``fn >= 0`` and ``|ft| <= mu fn`` (weight
+        ``bound_weight * sqrt(n_pixels)`` per fringe-force unit of violation).
+      n_scales, span: multi-start grid: ``n_scales`` factors in ``[1/span, span]`` around
+        each split's G^2 magnitude, for 4 splits.
+      n_starts: LM starts per disk (best candidates of the grid).
+      max_steps, tol, engine: passed to :func:`photojax.fit.least_squares` (default tol:
+        1e-8 in float64, 1e-5 in float32).
+      noise: image noise sigma (default: estimated per disk from the image).
+      fail_factor: status ``FAILED`` when ``rms > fail_factor * noise``.
+      batch_size: disks per compiled chunk (memory ~ batch * pixels * 2 * M).
+      newton3: fit shared disk-disk contacts as one force each, jointly over the frame.
+      newton3_exact_max: largest number of frame force unknowns for the exact frame null
+        space; above it balance is a penalty.
+      newton3_steps: iterations of the joint blocked LM.
+      dtype: computation dtype.
+
+    Returns:
+      :class:`FitResult`.
+    """
+    img = _validate_image(image)
+    validate_disks(disks)
+    n = int(np.asarray(disks.radii).shape[0])
+    validate_contacts(contacts, n)
+    validate_optics(optics)
+    if balance not in ("exact", "penalty"):
+        raise ValueError(f"balance must be 'exact' or 'penalty', got {balance!r}")
+    if int(subsample) < 1:
+        raise ValueError(f"subsample must be an integer >= 1, got {subsample}")
+    if n_starts < 1 or n_scales < 1 or span < 1:
+        raise ValueError("n_starts and n_scales must be >= 1 and span >= 1")
+    if dtype is None:
+        dtype = img.dtype if img.dtype in (np.float32, np.float64) and (
+            img.dtype == np.float32 or jnp.asarray(0.0).dtype == jnp.float64) else jnp.asarray(0.0).dtype
+    dtype = jnp.dtype(dtype)
+    if tol is None:
+        tol = 1e-8 if dtype == jnp.float64 else 1e-5
+    beta = np.asarray(contacts.beta, float)
+    kmask = np.asarray(contacts.mask, bool)
+    partner = np.asarray(contacts.partner)
+    K = beta.shape[1]
+    if init is not None:
+        if np.asarray(init.f).shape != beta.shape or np.asarray(init.alpha).shape != beta.shape:
+            raise ValueError(f"init forces must have shape {beta.shape}")
+        if not (np.all(np.isfinite(init.f)) and np.all(np.isfinite(init.alpha))):
+            raise ValueError("init forces contain non-finite values")
+    if newton3:
+        _check_partners(partner, kmask, n)
+    H, W = img.shape
+    imgf = img.astype(np.float64)
+    R = np.asarray(disks.radii, float)
+    C = np.asarray(disks.centers, float)
+    F1 = fringe_scale(R, optics)
+    blur = float(optics.blur_sigma_px)
+    dark = optics.polariscope == "dark"
+    excl = np.broadcast_to(np.maximum(3.0, 0.12 * R) if exclusion_px is None else np.asarray(exclusion_px, float),
+                           (n,)).astype(float)
+    if blur > 0:
+        excl = excl + 2.0 * blur
+    rim = float(rim_px) + (2.0 * blur if blur > 0 else 0.0)
+    I0_opt = np.broadcast_to(np.asarray(optics.I0 if I0 is None else I0, float), (n,))
+    bg_opt = np.broadcast_to(np.asarray(optics.background if background is None else background, float), (n,))
+
+    # ---- pixel sets
+    if blur > 0:
+        margin = int(math.ceil(3 * blur))
+        pix = disk_pixels(disks, (H, W), layout="crop", margin=margin)
+        side = pix.side
+    else:
+        pix = disk_pixels(disks, (H, W), layout="list")
+        side = 0
+    rows, cols = pix.rows.astype(np.int64), pix.cols.astype(np.int64)
+    inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
+    rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
+    px = cols - C[:, None, 0]
+    py = rows - C[:, None, 1]
+    rr = np.hypot(px, py)
+    inside = rr < R[:, None]
+    use = inimg & (rr <= R[:, None] - rim)
+    if blur > 0:
+        bm = int(math.ceil(2 * blur))
+        use &= (rows >= bm) & (rows < H - bm) & (cols >= bm) & (cols < W - bm)
+    pkx = R[:, None] * np.cos(beta)
+    pky = R[:, None] * np.sin(beta)
+    dmin = np.full(rows.shape, np.inf)
+    for k in range(K):
+        dk = np.hypot(px - pkx[:, k:k + 1], py - pky[:, k:k + 1])
+        dmin = np.where(kmask[:, k:k + 1], np.minimum(dmin, dk), dmin)
+    use &= dmin > excl[:, None]
+    yv = imgf[rc, cc]
+    # saturation
+    if isinstance(saturation, str):
+        if saturation != "auto":
+            raise ValueError(f"saturation must be a number, 'auto' or None, got {saturation!r}")
+        vals = yv[use]
+        top = float(vals.max()) if vals.size else 0.0
+        sat = top if vals.size and np.sum(vals >= top) > max(10, 1e-3 * vals.size) else None
+    else:
+        sat = None if saturation is None else float(saturation)
+    censor = sat is not None and bool(np.any(yv[use] >= sat))
+    sub = _subsample_mask(rows, cols, int(subsample))
+    w_fit = use & sub
+    # G^2 / noise pixels: interior, away from contacts, not saturated
+    gmask = use & (rr <= R[:, None] - rim - 1.5) & (dmin > excl[:, None] + 1.0)
+    if censor:
+        gmask &= yv < sat
+    g2 = _g2_map(imgf)[rc, cc]
+    nz = _noise_map(imgf)[rc, cc]
+    if noise is None:
+        sig = 1.4826 * _masked_median(np.abs(nz), gmask)
+    else:
+        sig = np.full(n, float(noise))
+    g2c = g2 - sig[:, None] ** 2  # remove the noise floor of central differences
+    lo = _masked_pct(yv, gmask, 1.0)
+    hi = _masked_pct(yv, gmask, 99.0)
+    I0est = np.maximum(hi - lo - 2 * sig, 1e-3 * max(np.abs(imgf).max(), 1e-12))
+    if not fit_I0:
+        I0est = I0_opt.copy()
+
+    # compact (list layout) to the pixels actually used, bucketed size
+    if blur <= 0:
+        keep = w_fit | gmask
+        Pn = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :Pn]
+        if order.shape[1] < Pn:
+            order = np.concatenate([order, np.repeat(order[:, -1:], Pn - order.shape[1], 1)], 1)
+        tk = lambda a: np.take_along_axis(a, order, 1)
+        valid_slot = tk(keep)
+        if keep.shape[1] < Pn:
+            valid_slot[:, keep.shape[1]:] = False
+        # duplicated padding slots must not count
+        slot_ok = np.ones_like(valid_slot)
+        if order.shape[1] > keep.shape[1]:
+            slot_ok[:, keep.shape[1]:] = False
+        px, py, yv, g2c = tk(px), tk(py), tk(yv), tk(g2c)
+        w_fit = tk(w_fit) & slot_ok
+        gmask = tk(gmask) & slot_ok
+        inside = tk(inside)
+    P = px.shape[1]
+
+    # ---- null space
+    if balance == "exact":
+        Bm, free = nullspace_basis(beta, kmask)
+    else:
+        Bm = np.broadcast_to(np.eye(2 * K), (n, 2 * K, 2 * K)).copy()
+        free = np.concatenate([kmask, kmask], -1)
+        Bm = Bm * free[:, None, :]
+    M = Bm.shape[-1]
+    th_init = np.zeros((n, M))
+    if init is not None:
+        fi = np.asarray(init.f, float)
+        ai = np.asarray(init.alpha, float)
+        x0 = np.concatenate([fi * np.cos(ai), fi * np.sin(ai)], -1) / F1[:, None]
+        x0 = np.where(np.concatenate([kmask, kmask], -1), x0, 0.0)
+        th_init = np.einsum("nkm,nk->nm", Bm, x0)
+    A = balance_matrix(beta, kmask)
+    npix = w_fit.sum(1)
+
+    # ---- chunks
+    bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
+    nchunks = max(1, int(math.ceil(n / bs)))
+    cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
+    fn = partial(_residual, cfg)
+    res_params = np.zeros((n, M + 2))
+    res_cov = np.zeros((n, M + 2, M + 2))
+    res_cost = np.zeros(n)
+    res_status = np.zeros(n, np.int64)
+    res_it = np.zeros(n, np.int64)
+    for c in range(nchunks):
+        idx = np.arange(c * bs, min((c + 1) * bs, n))
+        pad = np.concatenate([idx, np.full(bs - len(idx), idx[-1] if len(idx) else 0)])
+        J = lambda a: jnp.asarray(np.asarray(a)[pad])
+        Jd = lambda a: jnp.asarray(np.asarray(a, float)[pad], dtype)
+        pts = jnp.stack([Jd(px), Jd(py)], -1)
+        S, p0, _info = _starts(pts, Jd(R), Jd(beta), J(kmask), Jd(Bm), J(free), Jd(yv), J(w_fit), J(gmask),
+                               J(inside), Jd(g2c), Jd(I0est), Jd(excl), Jd(I0_opt), Jd(bg_opt), Jd(th_init),
+                               dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span),
+                               n_starts=int(n_starts), fix_I0=not fit_I0, fix_bg=not fit_background,
+                               use_init=init is not None)
+        ns = int(n_starts)
+        rep = lambda a: jnp.repeat(a, ns, axis=0)
+        sw = np.sqrt(np.maximum(npix[pad], 1.0))
+        args = {"S": rep(S), "y": rep(Jd(yv)), "w": rep(J(w_fit)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
+                "pw": rep(jnp.asarray(bound_weight * sw, dtype)), "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
+                "A": rep(Jd(A)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
+                "inside": rep(J(inside))}
+        pm = np.concatenate([np.asarray(free)[pad], np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)], -1)
+        out = _fit.least_squares(fn, p0.reshape(bs * ns, M + 2), args, param_mask=rep(jnp.asarray(pm)),
+                                 engine=engine, max_steps=max_steps, tol=tol)
+        cost = np.asarray(out.cost, float).reshape(bs, ns)
+        st = np.asarray(out.status).reshape(bs, ns)
+        cost_sel = np.where(np.isfinite(cost) & (st != Status.DIVERGED), cost, np.inf)
+        best = np.argmin(cost_sel, 1)
+        # all starts diverged: keep the first start's answer as diverged
+        take = lambda a: np.asarray(a).reshape((bs, ns) + np.asarray(a).shape[1:])[np.arange(bs), best]
+        m = len(idx)
+        res_params[idx] = take(out.params)[:m]
+        res_cov[idx] = take(out.covariance)[:m]
+        res_cost[idx] = take(out.cost)[:m]
+        res_status[idx] = take(out.status)[:m]
+        res_it[idx] = take(out.iterations)[:m]
+
+    theta = res_params[:, :M]
+    x = np.einsum("nkm,nm->nk", Bm, theta) * F1[:, None]
+    covx = np.einsum("nkm,nml,njl->nkj", Bm, res_cov[:, :M, :M], Bm) * (F1 ** 2)[:, None, None]
+    se = np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0))
+    fnv, ftv = x[:, :K], x[:, K:]
+    I0f, bgf = res_params[:, M], res_params[:, M + 1]
+    mode = "independent"
+    pairs = np.zeros((0, 4), np.int64)
+    if newton3:
+        fnv, ftv, I0f, bgf, res_cost, res_status, res_it, se, pairs, mode = _newton3(
+            np.stack([px, py], -1), R, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fnv, ftv, I0f, bgf, res_status,
+            cfg, fit_I0, fit_background, sat if censor else np.inf, newton3_exact_max, newton3_steps, dtype,
+            npix, res_it)
+    # zero-contact (K <= 1 active) disks have no free force parameter
+    nact = kmask.sum(1)
+    fnv = np.where(kmask, fnv, 0.0)
+    ftv = np.where(kmask, ftv, 0.0)
+    se_fn = np.where(kmask, se[:, :K], 0.0)
+    se_ft = np.where(kmask, se[:, K:], 0.0)
+    # data residual rms over the fitted pixels (penalties excluded)
+    rms = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
+    status = res_status.copy()
+    bad = ~(np.all(np.isfinite(fnv), 1) & np.all(np.isfinite(ftv), 1) & np.isfinite(rms))
+    fnv, ftv = np.nan_to_num(fnv), np.nan_to_num(ftv)
+    se_fn, se_ft = np.nan_to_num(se_fn, nan=np.inf), np.nan_to_num(se_ft, nan=np.inf)
+    status[bad] = Status.DIVERGED
+    rms = np.nan_to_num(rms, nan=np.inf)
+    failed = (rms > fail_factor * np.maximum(sig, 1e-12)) & (status != Status.DIVERGED)
+    status[failed] = Status.FAILED
+    status[npix == 0] = np.where(nact[npix == 0] <= 1, Status.CONVERGED, Status.FAILED)
+    forces = from_fnft(fnv, ftv)
+    forces = Forces(np.asarray(forces.f), np.where(kmask, np.asarray(forces.alpha), 0.0))
+    bal = np.einsum("nij,nj->ni", A, np.concatenate([fnv, ftv], -1))
+    return FitResult(forces, fnv, ftv, se_fn, se_ft, status, rms, sig, np.nan_to_num(I0f), np.nan_to_num(bgf),
+                     res_it, res_cost, npix, bal, pairs, mode)
+
+
+# --------------------------------------------------------------------------- Newton's third law
+
+
+def _check_partners(partner, kmask, n):
+    """Every disk-disk contact must be listed on both sides with matching partners."""
+    for i, k in zip(*np.nonzero(kmask & (partner >= 0))):
+        j = int(partner[i, k])
+        if j >= n or j == i:
+            raise ValueError(f"Contacts.partner[{i}, {k}] = {j} is not a valid other disk index")
+        if not np.any(kmask[j] & (partner[j] == i)):
+            raise ValueError(f"disk {i} lists disk {j} as a partner but disk {j} does not list disk {i}; "
+                             "list every disk-disk contact on both sides (newton3=True)")
+
+
+def _pair_contacts(partner, kmask, beta):
+    """Match both sides of each disk-disk contact: list of (i, k, j, l), i < j."""
+    pairs = []
+    used = set()
+    for i, k in zip(*np.nonzero(kmask & (partner >= 0))):
+        j = int(partner[i, k])
+        if j < i or (i, k) in used:
+            continue
+        cand = [l for l in np.nonzero(kmask[j] & (partner[j] == i))[0] if (j, l) not in used]
+        if not cand:
+            continue
+        # several contacts between the same two disks: closest to beta_i + pi
+        l = min(cand, key=lambda l: abs(np.angle(np.exp(1j * (beta[j, l] - beta[i, k] - np.pi)))))
+        used.add((i, k))
+        used.add((j, l))
+        pairs.append((int(i), int(k), j, int(l)))
+    return np.asarray(pairs, np.int64).reshape(-1, 4)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _n3_blocks(params, S, y, w, inside, sat, cfg):
+    """Per-disk residual, J^T J and J^T r w.r.t. (x [2K, fringe units], I0, bg)."""
+
+    def one(p, S, y, w, ins, s):
+        args = {"S": S, "y": y, "w": w, "inside": ins, "sat": s}
+        f = lambda q: jnp.where(w, _model(cfg, q, args) - y, 0.0)
+        r = f(p)
+        Jm = jax.jacfwd(f)(p)
+        return 0.5 * jnp.sum(r * r), Jm.T @ Jm, Jm.T @ r
+
+    return jax.vmap(one)(params, S, y, w, inside, sat)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _n3_cost(params, S, y, w, inside, sat, cfg):
+    def one(p, S, y, w, ins, s):
+        args = {"S": S, "y": y, "w": w, "inside": ins, "sat": s}
+        r = jnp.where(w, _model(cfg, p, args) - y, 0.0)
+        return 0.5 * jnp.sum(r * r)
+
+    return jax.vmap(one)(params, S, y, w, inside, sat)
+
+
+def _newton3(pts, R, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fn0, ft0, I00, bg0, st0, cfg,
+             fit_I0, fit_bg, sat, exact_max, steps, dtype, npix, it0):
+    import scipy.linalg
+
+    pairs = _pair_contacts(partner, kmask, beta)
+    # per-disk phase basis in full x = [fn, ft] coordinates (fringe units of each disk);
+    # balance is imposed at frame level
+    eye = np.broadcast_to(np.eye(2 * K), (n, 2 * K, 2 * K))
+    Sx = _full_basis_dev(jnp.asarray(pts, dtype), jnp.asarray(R, dtype), jnp.asarray(beta, dtype),
+                         jnp.asarray(kmask), jnp.asarray(eye, dtype))
+    # unknowns z: for each pair a Cartesian force (Fx, Fy) on disk i (N); for each other
+    # active contact (walls, unmatched) its (fn, ft) (N)
+    nb, tb = np.stack([np.cos(beta), np.sin(beta)], -1), np.stack([np.sin(beta), -np.cos(beta)], -1)
+    Lrows = []  # list of (i, row, col, value)
+    z0 = []
+    nz = 0
+    paired = np.zeros_like(kmask)
+    for (i, k, j, l) in pairs:
+        # F_i = (Fx, Fy); fn_i = -F_i . n_i, ft_i = -F_i . t_i ; F_j = -F_i
+        for comp in range(2):
+            col = nz + comp
+            Lrows += [(i, k, col, -nb[i, k, comp]), (i, K + k, col, -tb[i, k, comp]),
+                      (j, l, col, nb[j, l, comp]), (j, K + l, col, tb[j, l, comp])]
+        Fi = -(fn0[i, k] * nb[i, k] + ft0[i, k] * tb[i, k])
+        Fj = -(fn0[j, l] * nb[j, l] + ft0[j, l] * tb[j, l])
+        wi = 1.0 if st0[i] == Status.CONVERGED else 0.1
+        wj = 1.0 if st0[j] == Status.CONVERGED else 0.1
+        z0 += list((wi * Fi - wj * Fj) / (wi + wj))
+        nz += 2
+        paired[i, k] = paired[j, l] = True
+    for i, k in zip(*np.nonzero(kmask & ~paired)):
+        Lrows += [(i, k, nz, 1.0), (i, K + k, nz + 1, 1.0)]
+        z0 += [fn0[i, k], ft0[i, k]]
+        nz += 2
+    Lmat = np.zeros((n, 2 * K, nz))
+    for (i, r, c, v) in Lrows:
+        Lmat[i, r, c] += v / F1[i]  # x in fringe units of disk i
+    z0 = np.asarray(z0, float)
+    Fs = np.full(nz, np.median(F1) if n else 1.0)  # scale unknowns to O(1)
+    Lmat = Lmat * Fs[None, None, :]
+    u0 = z0 / Fs
+    A = balance_matrix(beta, kmask)  # (n,3,2K)
+    Cb = np.einsum("nij,njz->niz", A, Lmat).reshape(3 * n, nz)
+    exact = nz <= exact_max
+    if exact:
+        Nb = scipy.linalg.null_space(Cb, rcond=1e-10) if nz else np.zeros((0, 0))
+        mode = "newton3-exact"
+    else:
+        Nb = np.eye(nz)
+        mode = "newton3-penalty"
+    q = Nb.shape[1]
+    # full parameter vector v = [eta (q), I0 (n), bg (n)]; z = Nb eta
+    eta = Nb.T @ u0
+    I0, bg = I00.copy(), bg0.copy()
+    LN = np.einsum("nkz,zq->nkq", Lmat, Nb)  # (n,2K,q)
+    cfg4 = cfg[:4]
+    dev = lambda a: jnp.asarray(a, dtype)
+    Sd, yd, wd, ind = Sx, dev(yv), jnp.asarray(w_fit), jnp.asarray(inside)
+    satd = dev(np.full(n, sat))
+    sw_bal = 1.0 * np.sqrt(np.maximum(npix, 1.0))
+
+    def params_of(eta, I0, bg):
+        x = np.einsum("nkq,q->nk", LN, eta)
+        return np.concatenate([x, I0[:, None], bg[:, None]], -1)
+
+    def total(eta, I0, bg):
+        c = np.asarray(_n3_cost(dev(params_of(eta, I0, bg)), Sd, yd, wd, ind, satd, cfg4), float)
+        if not exact:
+            rb = np.einsum("nij,nj->ni", A, np.einsum("nkq,q->nk", LN, eta)) * sw_bal[:, None]
+            c = c + 0.5 * np.sum(rb * rb, 1)
+        return c
+
+    lam = 1e-3
+    cost_d = total(eta, I0, bg)
+    c = cost_d.sum()
+    it = 0
+    status = Status.MAX_STEPS
+    for it in range(1, steps + 1):
+        cd, JTJ, JTr = _n3_blocks(dev(params_of(eta, I0, bg)), Sd, yd, wd, ind, satd, cfg4)
+        JTJ, JTr = np.asarray(JTJ, float), np.asarray(JTr, float)
+        # assemble in v = [eta, I0, bg]: d p_i / d v = [LN_i, e_I0_i, e_bg_i]
+        Hee = np.einsum("nkq,nkl,nlr->qr", LN, JTJ[:, :2 * K, :2 * K], LN)
+        ge = np.einsum("nkq,nk->q", LN, JTr[:, :2 * K])
+        HeI = np.einsum("nkq,nk->qn", LN, JTJ[:, :2 * K, 2 * K])
+        Heb = np.einsum("nkq,nk->qn", LN, JTJ[:, :2 * K, 2 * K + 1])
+        if not exact:
+            Ab = np.einsum("nij,njq->niq", A, LN) * sw_bal[:, None, None]
+            rb = np.einsum("niq,q->ni", Ab, eta)
+            Hee = Hee + np.einsum("niq,nir->qr", Ab, Ab)
+            ge = ge + np.einsum("niq,ni->q", Ab, rb)
+        HII, Hbb, HIb = JTJ[:, 2 * K, 2 * K], JTJ[:, 2 * K + 1, 2 * K + 1], JTJ[:, 2 * K, 2 * K + 1]
+        Hm = np.zeros((q + 2 * n, q + 2 * n))
+        Hm[:q, :q] = Hee
+        Hm[:q, q:q + n] = HeI
+        Hm[:q, q + n:] = Heb
+        Hm[q:q + n, :q] = HeI.T
+        Hm[q + n:, :q] = Heb.T
+        ii = np.arange(n)
+        Hm[q + ii, q + ii] = HII
+        Hm[q + n + ii, q + n + ii] = Hbb
+        Hm[q + ii, q + n + ii] = HIb
+        Hm[q + n + ii, q + ii] = HIb
+        g = np.concatenate([ge, JTr[:, 2 * K], JTr[:, 2 * K + 1]])
+        act = np.concatenate([np.ones(q, bool), np.full(n, fit_I0), np.full(n, fit_bg)])
+        d = np.maximum(np.diag(Hm), 1e-12 * max(np.diag(Hm).max(), 1e-300))
+        improved = False
+        for _ in range(12):
+            Aa = Hm + lam * np.diag(d)
+            Aa[~act, :] = 0.0
+            Aa[:, ~act] = 0.0
+            Aa[~act, ~act] = 1.0
+            step = -scipy.linalg.solve(Aa, np.where(act, g, 0.0), assume_a="sym")
+            en, In, bn = eta + step[:q], I0 + step[q:q + n], bg + step[q + n:]
+            cn_d = total(en, In, bn)
+            cn = cn_d.sum()
+            if np.isfinite(cn) and cn < c:
+                dec = c - cn
+                eta, I0, bg, cost_d = en, In, bn, cn_d
+                lam = max(lam / 3.0, 1e-9)
+                improved = True
+                break
+            lam *= 4.0
+        if not improved:
+            status = Status.CONVERGED
+            break
+        if dec <= 1e-9 * c:
+            c = cn
+            status = Status.CONVERGED
+            break
+        c = cn
+    # covariance of eta from the frame's normal matrix, scaled by the residual variance
+    cd, JTJ, JTr = _n3_blocks(dev(params_of(eta, I0, bg)), Sd, yd, wd, ind, satd, cfg4)
+    JTJ = np.asarray(JTJ, float)
+    Hee = np.einsum("nkq,nkl,nlr->qr", LN, JTJ[:, :2 * K, :2 * K], LN)
+    dof = max(int(npix.sum()) - q - 2 * n, 1)
+    s2 = 2.0 * cost_d.sum() / dof
+    cov_eta = np.linalg.pinv(Hee, rcond=1e-12) * s2
+    xfr = np.einsum("nkq,q->nk", LN, eta)  # fringe units of each disk
+    covx = np.einsum("nkq,qr,nlr->nkl", LN, cov_eta, LN)
+    x = xfr * F1[:, None]
+    se = np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0)) * F1[:, None]
+    st = np.full(n, status, np.int64)
+    st = np.where(st0 == Status.DIVERGED, Status.MAX_STEPS, st)
+    return (x[:, :K], x[:, K:], I0, bg, cost_d, st, np.full(n, it, np.int64) + it0, se, pairs, mode)
+
+
+@jax.jit
+def _full_basis_dev(pts, R, beta, mask, eye):
+    return jax.vmap(_phase_basis)(pts, R, beta, mask, eye)
+
+
+def contact_table(result: FitResult, contacts: Contacts):
+    """One row per physical contact (pandas DataFrame).
+
+    Columns ``id1, k1, id2, k2, fn, ft, f, alpha, stderr_fn, stderr_ft`` as seen from
+    ``id1`` (the lower index for shared contacts). In ``newton3`` mode a shared contact
+    appears once; in independent mode each side's fit is its own row (``id2`` = partner).
+    """
+    import pandas as pd
+
+    mask = np.asarray(contacts.mask, bool)
+    partner = np.asarray(contacts.partner)
+    rows = []
+    shared = set()
+    for i, k, j, l in result.pairs:
+        shared.add((int(j), int(l)))
+    for i, k in zip(*np.nonzero(mask)):
+        if (int(i), int(k)) in shared:
+            continue
+        j = int(partner[i, k])
+        k2 = -1
+        for p in result.pairs:
+            if p[0] == i and p[1] == k:
+                k2 = int(p[3])
+        rows.append(dict(id1=int(i), k1=int(k), id2=j, k2=k2, fn=result.fn[i, k], ft=result.ft[i, k],
+                         f=result.forces.f[i, k], alpha=result.forces.alpha[i, k],
+                         stderr_fn=result.stderr_fn[i, k], stderr_ft=result.stderr_ft[i, k]))
+    return pd.DataFrame(rows)
