@@ -475,7 +475,7 @@ def patch_g2(g2, x, y, r, beta, *, depth: float = 0.2, radius: float = 0.12):
     """Mean G^2 in a circular patch of radius ``radius * r`` centred ``depth * r`` inside
     the rim at angle ``beta``: (C,) arrays in, (C,) out (NaN where the patch is outside the
     image)."""
-    x, y, r, beta = np.broadcast_arrays(*(np.asarray(v, float) for v in (x, y, r, beta)))
+    x, y, r, beta = (np.atleast_1d(v) for v in np.broadcast_arrays(*(np.asarray(v, float) for v in (x, y, r, beta))))
     n = 9
     o = np.linspace(-1, 1, n)
     ox, oy = np.meshgrid(o, o)
@@ -486,7 +486,10 @@ def patch_g2(g2, x, y, r, beta, *, depth: float = 0.2, radius: float = 0.12):
     sx = px[:, None] + radius * r[:, None] * ox[None]
     sy = py[:, None] + radius * r[:, None] * oy[None]
     v = sample_bilinear(g2, sx, sy)
-    with np.errstate(all="ignore"):
+    import warnings
+
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         frac = np.mean(np.isfinite(v), 1)
         m = np.nanmean(v, 1)
     return np.where(frac > 0.5, m, np.nan)
@@ -611,7 +614,9 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     valid = ok_i & ok_j & (np.isfinite(gi) | np.isfinite(gj))
     # geometric cut: overlap or a gap smaller than the rim-fit precision
     # initial guesses from the forward-model calibration
-    f_init = initial_force_guess(np.nanmean(np.stack([gi, gj]), 0) if C else np.zeros(0),
+    with np.errstate(all="ignore"):
+        gmean = np.nanmean(np.stack([gi, gj]), 0) if C else np.zeros(0)
+    f_init = initial_force_guess(gmean,
                                  r[cand.i] if C else np.zeros(0), optics, I0=I0, depth=depth, radius=radius)
     return ContactSignal(gi, gj, ti, tj, valid, nmean, f_init)
 

@@ -182,11 +182,12 @@ def _compiled(n: int, alpha: float, periodic: bool, cutoff: float, dr_threshold:
     """Build (once per shape/physics key) the jax-md space, neighbour list, energy and the jitted
     FIRE loop. Seeds and phi steps of the same N share these compiled functions.
 
-    The pair energy is ``jax_md.energy.soft_sphere`` evaluated on a Dense neighbour list; the
-    force is its analytic derivative summed over each disk's neighbours (no scatter), which
-    the tests check against ``-grad`` of ``jax_md.energy.soft_sphere_pair``.
+    The pair energy is ``jax_md.energy.soft_sphere_neighbor_list`` (the neighbour-list form
+    of ``soft_sphere_pair``) on an OrderedSparse list, per-particle diameters passed as the
+    dynamic ``sigma`` (pair value ``(d_i + d_j) / 2``); forces by autodiff. (A hand-written
+    Dense force kernel was measured 2-4x slower on this CPU.)
     """
-    from jax_md import energy, minimize, partition, space
+    from jax_md import energy, minimize, partition, quantity, space
 
     dtype = jnp.dtype(dtype_name)
     L = float(math.sqrt(n))
@@ -195,35 +196,18 @@ def _compiled(n: int, alpha: float, periodic: bool, cutoff: float, dr_threshold:
     else:
         displacement, shift = space.free()
     neighbor_fn = partition.neighbor_list(displacement, jnp.asarray(L, dtype), cutoff, dr_threshold,
-                                          capacity_multiplier=1.3, format=partition.Dense)
-    dmap = space.map_neighbor(displacement)
-
-    def pair_geometry(R, neighbor, sigma):
-        idx = neighbor.idx  # (N, M), padding index N
-        valid = idx < n
-        j = jnp.where(valid, idx, 0)
-        dR = dmap(R, R[j])  # R_i - R_j
-        r2 = jnp.sum(dR * dR, -1)
-        sig = 0.5 * (sigma[:, None] + sigma[j])
-        touch = valid & (r2 < sig * sig)
-        r = jnp.sqrt(jnp.where(touch, r2, 1.0))
-        return dR, r, sig, touch
+                                          capacity_multiplier=1.3, format=partition.OrderedSparse)
+    _, nl_energy = energy.soft_sphere_neighbor_list(displacement, jnp.asarray(L, dtype), sigma=jnp.ones((n,), dtype),
+                                                    alpha=jnp.asarray(alpha, dtype), dr_threshold=dr_threshold,
+                                                    format=partition.OrderedSparse)
 
     def total_energy(R, neighbor, sigma):
-        _, r, sig, touch = pair_geometry(R, neighbor, sigma)
-        e = 0.5 * jnp.sum(jnp.where(touch, energy.soft_sphere(r, sigma=sig, alpha=jnp.asarray(alpha, r.dtype)), 0.0))
+        e = nl_energy(R, neighbor=neighbor, sigma=sigma)
         if not periodic:
             e = e + wall_energy(R, sigma, L, alpha)
         return e
 
-    def total_force(R, neighbor, sigma):
-        dR, r, sig, touch = pair_geometry(R, neighbor, sigma)
-        x = jnp.where(touch, 1.0 - r / sig, 0.0)
-        f = jnp.where(touch, x ** (alpha - 1.0) / sig, 0.0)  # eps = 1
-        F = jnp.sum((f / r)[..., None] * dR, 1)
-        if not periodic:
-            F = F - jax.grad(wall_energy)(R, sigma, L, alpha)
-        return F
+    total_force = quantity.force(total_energy)
 
     def scaled_force(R, neighbor, sigma):
         return FORCE_SCALE * total_force(R, neighbor, sigma)
@@ -375,7 +359,7 @@ class JammingSystem:
         return make_state(np.asarray(R) / self._scale(phi), self.diameters(phi) / 2 / self._scale(phi),
                           np.array([self.L, self.L]) / self._scale(phi), periodic=self.periodic,
                           potential=self.potential, steps=steps, max_force=fmax * self._scale(phi),
-                          energy=energy, status=status, seed=self.seed)
+                          energy=energy, status=status, seed=self.seed, min_force=100 * self.ftol * self._scale(phi))
 
     def _scale(self, phi):
         return math.sqrt(4 * phi * self.L ** 2 / (math.pi * self.n * self._m2))
@@ -411,9 +395,18 @@ def _pairs_periodic(pos, radii, box, periodic):
     return pairs[keep], dr[keep], r[keep]
 
 
+def _force_law(delta, sig, a, epsilon=1.0):
+    return epsilon / sig * (np.maximum(delta, 0.0) / sig) ** (a - 1)
+
+
 def make_state(positions, radii, box, *, periodic=True, potential="harmonic", epsilon=1.0, steps=0,
-               max_force=float("nan"), energy=float("nan"), status=RelaxStatus.CONVERGED, seed=0) -> JammingState:
-    """Contacts, forces, stress and the photojax pytrees of a packing (host, numpy)."""
+               max_force=float("nan"), energy=float("nan"), status=RelaxStatus.CONVERGED, seed=0,
+               min_force: float = 0.0) -> JammingState:
+    """Contacts, forces, stress and the photojax pytrees of a packing (host, numpy).
+
+    Contacts are overlapping pairs (and disk-wall overlaps) whose force exceeds ``min_force``
+    (a state relaxed to a net-force tolerance ``ftol`` cannot resolve smaller forces:
+    :class:`JammingSystem` uses ``min_force = 100 ftol``)."""
     pos = np.asarray(positions, float)
     radii = np.asarray(radii, float)
     box = np.asarray(box, float).reshape(2)
@@ -422,7 +415,9 @@ def make_state(positions, radii, box, *, periodic=True, potential="harmonic", ep
     pairs, dr, r = _pairs_periodic(pos, radii, box, periodic)
     sig = radii[pairs[:, 0]] + radii[pairs[:, 1]]
     delta = sig - r
-    f = epsilon / sig * (delta / sig) ** (a - 1)
+    f = _force_law(delta, sig, a, epsilon)
+    keep = f > min_force
+    pairs, dr, r, sig, delta, f = pairs[keep], dr[keep], r[keep], sig[keep], delta[keep], f[keep]
     nrm = dr / r[:, None]
     # lens chord: distance from centre i (and j) to the contact point; a_i + a_j = r
     li = (r * r + radii[pairs[:, 0]] ** 2 - radii[pairs[:, 1]] ** 2) / (2 * r)
@@ -446,7 +441,9 @@ def make_state(positions, radii, box, *, periodic=True, potential="harmonic", ep
         wn = np.concatenate(wn)
         wd = np.concatenate(wd)
         wl = np.concatenate(wl)
-        wf = epsilon / d[wi] * (wd / d[wi]) ** (a - 1)
+        wf = _force_law(wd, d[wi], a, epsilon)
+        keep = wf > min_force
+        wi, wn, wd, wl, wf = wi[keep], wn[keep], wd[keep], wl[keep], wf[keep]
     else:
         wi = np.zeros(0, np.int64)
         wn = np.zeros((0, 2))
@@ -492,3 +489,221 @@ def make_state(positions, radii, box, *, periodic=True, potential="harmonic", ep
         normals=np.concatenate([nrm, wn]), normal_force=np.concatenate([f, wf]),
         disks=Disks(pos, radii), contacts=Contacts(beta, mask, partner), forces=Forces(fk, np.zeros_like(fk)),
         lever=lever, seed=int(seed))
+
+
+# --------------------------------------------------------------------------- protocols
+
+
+class Sweep(NamedTuple):
+    """One sample's protocol run.
+
+    Attributes:
+      states: JammingStates in the order visited (the path; rejected bisection trials are
+        not on the path and not kept).
+      tags: per state ``"quench"``, ``"coarse"``, ``"fine"``, ``"bisect"`` or ``"below"``.
+      phi_c: the sample's jamming point (centre of the final bisection bracket).
+      bracket: ``(phi_unjammed, phi_jammed)`` around phi_c.
+      seed, protocol: as run.
+      seconds: wall time; ``steps``: FIRE steps (all minimisations, trials included).
+      n_minimisations: minimisations run (trials included).
+    """
+
+    states: list
+    tags: list
+    phi_c: float
+    bracket: tuple
+    seed: int
+    protocol: str
+    seconds: float
+    steps: int
+    n_minimisations: int
+
+
+def _extrapolate_jamming(states, alpha):
+    """phi where P -> 0 from the last two jammed states, linear in ``P^(1/(alpha-1))``
+    (``P ~ (phi - phi_c)^(alpha - 1)`` near jamming)."""
+    js = [s for s in states if s.pressure > 0][-2:]
+    if len(js) < 2:
+        return None
+    g = [s.pressure ** (1.0 / (alpha - 1.0)) for s in js]
+    if js[0].phi == js[1].phi or g[0] == g[1]:
+        return None
+    slope = (g[0] - g[1]) / (js[0].phi - js[1].phi)
+    if slope <= 0:
+        return None
+    return js[1].phi - g[1] / slope
+
+
+def default_offsets(n_fine: int = 20, lo: float = 2e-5, hi: float = 1e-2) -> np.ndarray:
+    """Log-spaced ``phi - phi_c`` targets of the fine part of a sweep (descending)."""
+    return np.geomspace(hi, lo, int(n_fine))
+
+
+def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float = 0.92, phi_min: float = 0.80,
+          coarse_step: float = 0.01, offsets=None, below=(1e-4, 1e-3, 3e-3, 1e-2), phi_tol: float = 1e-5,
+          max_trials: int = 40, progress=None) -> Sweep:
+    """Run one sample through a protocol and find its jamming point by bisection.
+
+    ``"decompress"`` (default, the paper's): quench a random configuration at ``phi_max``, then
+    decompress in ``coarse_step`` steps, then to ``phi_c* + offsets`` (``phi_c*`` re-estimated
+    after every state by extrapolating ``P^(1/(alpha-1))`` to 0), each step starting from the
+    last minimum (affine rescaling). At the first unjammed state an O'Hern-style bisection
+    between the last jammed and that unjammed phi (every trial from the last jammed minimum)
+    narrows phi_c to ``phi_tol``; jammed trials are on the path and kept (tag ``"bisect"``).
+    Finally states at ``phi_c - below`` (unjammed).
+
+    ``"compress"``: from a dilute random state at ``phi_min``, compress in ``coarse_step``
+    steps until jammed, bisect between the last unjammed and the first jammed (trials from the
+    last unjammed minimum), then compress the marginal state to ``phi_c + offsets`` (ascending)
+    and in coarse steps to ``phi_max``.
+
+    ``progress``: optional callable ``progress(state, tag)`` (e.g. a tqdm update).
+    """
+    if protocol not in ("decompress", "compress"):
+        raise ValueError(f"protocol must be 'decompress' or 'compress', got {protocol!r}")
+    if not (0 < phi_min < phi_max <= PHI_CAP):
+        raise ValueError(f"need 0 < phi_min < phi_max <= {PHI_CAP}, got {phi_min}, {phi_max}")
+    offsets = default_offsets() if offsets is None else np.sort(np.asarray(offsets, float))[::-1]
+    t0 = time.perf_counter()
+    states, tags = [], []
+    counters = {"steps": 0, "n": 0}
+
+    def run(R, phi):
+        R2, st = system.minimize(R, phi)
+        counters["steps"] += st.steps
+        counters["n"] += 1
+        if st.status != RelaxStatus.CONVERGED:
+            warnings.warn(f"jamming: seed {system.seed} phi={phi:.6f} not converged "
+                          f"({RelaxStatus.name(st.status)}, max force {st.max_force:.2e} > ftol {system.ftol:.1e})",
+                          stacklevel=3)
+        return R2, st
+
+    def keep(st, tag):
+        states.append(st)
+        tags.append(tag)
+        if progress is not None:
+            progress(st, tag)
+
+    def bisect(Ra, pa, Rb, pb, jammed_side_start):
+        """pa jammed, pb unjammed. Trials start from the jammed (decompress) or the unjammed
+        (compress) minimum; returns the final (Ra, pa, Rb, pb)."""
+        for _ in range(max_trials):
+            if abs(pa - pb) <= phi_tol:
+                break
+            mid = 0.5 * (pa + pb)
+            Rm, st = run(Ra if jammed_side_start else Rb, mid)
+            if system.jammed(st):
+                Ra, pa = Rm, mid
+                if jammed_side_start:
+                    keep(st, "bisect")
+            else:
+                Rb, pb = Rm, mid
+                if not jammed_side_start:
+                    keep(st, "bisect")
+        return Ra, pa, Rb, pb
+
+    a = system.alpha
+    if protocol == "decompress":
+        R, st = run(system.random_positions(phi_max), phi_max)
+        if not system.jammed(st):
+            raise ValueError(f"phi_max={phi_max} is not jammed for this sample (P={st.pressure:.2e}); raise phi_max")
+        keep(st, "quench")
+        Rj, pj = R, phi_max
+        phi = phi_max
+        unj = None
+        # coarse decompression while comfortably above the largest fine offset
+        while True:
+            est = _extrapolate_jamming(states, a)
+            nxt = phi - coarse_step
+            if est is not None and nxt - est < offsets[0] * 1.5:
+                break
+            if nxt <= phi_min:
+                break
+            R, st = run(Rj, nxt)
+            phi = nxt
+            if system.jammed(st):
+                keep(st, "coarse")
+                Rj, pj = R, phi
+            else:
+                unj = (R, phi, st)
+                break
+        if unj is None:
+            for d in offsets:
+                est = _extrapolate_jamming(states, a)
+                if est is None:
+                    break
+                target = est + d
+                if target >= pj - 0.25 * d or target <= est:
+                    continue
+                R, st = run(Rj, target)
+                if system.jammed(st):
+                    keep(st, "fine")
+                    Rj, pj = R, target
+                else:
+                    unj = (R, target, st)
+                    break
+        if unj is None:  # step down until unjammed
+            dstep = offsets[-1]
+            for _ in range(max_trials):
+                R, st = run(Rj, pj - dstep)
+                if system.jammed(st):
+                    keep(st, "fine")
+                    Rj, pj = R, pj - dstep
+                    dstep *= 2
+                else:
+                    unj = (R, pj - dstep, st)
+                    break
+        if unj is None:
+            raise RuntimeError("jamming: could not unjam the sample; lower phi_min")
+        Rb, pb = unj[0], unj[1]
+        Rj, pj, Rb, pb = bisect(Rj, pj, Rb, pb, True)
+        phi_c = 0.5 * (pj + pb)
+        for d in sorted(below):
+            R, st = run(Rj, phi_c - d)
+            keep(st, "below")
+        bracket = (pb, pj)
+    else:
+        R, st = run(system.random_positions(phi_min), phi_min)
+        if system.jammed(st):
+            raise ValueError(f"phi_min={phi_min} is jammed for this sample; lower phi_min")
+        keep(st, "below")
+        Ru, pu = R, phi_min
+        jam = None
+        phi = phi_min
+        while phi + coarse_step <= phi_max:
+            R, st = run(Ru, phi + coarse_step)
+            phi += coarse_step
+            if system.jammed(st):
+                jam = (R, phi)
+                break
+            keep(st, "below")
+            Ru, pu = R, phi
+        if jam is None:
+            raise RuntimeError("jamming: the sample did not jam below phi_max; raise phi_max")
+        Rj, pj, Ru, pu = bisect(jam[0], jam[1], Ru, pu, False)
+        phi_c = 0.5 * (pj + pu)
+        R, p = Rj, pj
+        for d in offsets[::-1]:
+            if phi_c + d <= p:
+                continue
+            R, st = run(R, phi_c + d)
+            p = phi_c + d
+            keep(st, "fine")
+        p = p + coarse_step
+        while p <= phi_max + 1e-12:
+            R, st = run(R, p)
+            keep(st, "coarse")
+            p += coarse_step
+        bracket = (pu, pj)
+    return Sweep(states, tags, float(phi_c), tuple(map(float, bracket)), system.seed, protocol,
+                 time.perf_counter() - t0, counters["steps"], counters["n"])
+
+
+def find_jamming(system: JammingSystem, *, protocol: str = "decompress", **kw) -> tuple[float, JammingState]:
+    """The sample's jamming point by the O'Hern-style bisection of :func:`sweep` with a
+    coarse path only; returns ``(phi_c, the jammed state closest above it)``."""
+    kw.setdefault("offsets", [2e-3, 5e-4])
+    kw.setdefault("below", ())
+    sw = sweep(system, protocol=protocol, **kw)
+    jammed = [s for s in sw.states if s.pressure > system.p_jam]
+    return sw.phi_c, min(jammed, key=lambda s: s.phi)

@@ -8,9 +8,29 @@ order are finite at ``sigma1 = sigma2``, unlike a naive ``sqrt``.
 """
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 
 from .stress import principal_difference_sq
+
+
+_COS_TAYLOR = [(-1) ** n / math.factorial(2 * n) for n in range(12)]
+
+
+def fast_cos(t):
+    """``cos(t)``: range reduction to [-pi/2, pi/2] + a degree-22 Taylor polynomial
+    (|error| < 1e-16 on the reduced range). Vectorises on CPU, where XLA's ``cos`` costs
+    ~18 ns per element; exact derivative ``-sin`` up to the same error."""
+    r = t - (2 * math.pi) * jnp.round(t * (1 / (2 * math.pi)))
+    a = jnp.abs(r)
+    flip = a > math.pi / 2
+    y = jnp.where(flip, math.pi - a, r)
+    y2 = y * y
+    p = _COS_TAYLOR[-1]
+    for c in _COS_TAYLOR[-2::-1]:
+        p = p * y2 + c
+    return jnp.where(flip, -p, p)
 
 
 def cos_sqrt(x):
@@ -19,7 +39,7 @@ def cos_sqrt(x):
     xs = jnp.where(small, x, 0.0)
     series = 1.0 - xs / 2.0 * (1.0 - xs / 12.0 * (1.0 - xs / 30.0 * (1.0 - xs / 56.0 * (1.0 - xs / 90.0))))
     xl = jnp.where(small, 1.0, x)
-    return jnp.where(small, series, jnp.cos(jnp.sqrt(xl)))
+    return jnp.where(small, series, fast_cos(jnp.sqrt(xl)))
 
 
 def fringe_phase_cos(u, f_sigma):

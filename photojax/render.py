@@ -1,7 +1,7 @@
 """Forward model: contact forces -> photoelastic image.
 
-Layout: each disk owns a fixed-size padded list of the pixels it covers (``PixelSet``),
-built once on the host from the geometry. All disks and all contacts are evaluated in one
+Layout: all disks share one template of integer pixel offsets (a disk of the largest
+radius) around their rounded centres; pixels outside each disk are masked. All disks and all contacts are evaluated in one
 vectorised call over (N, P, K); masked contacts and padded pixels contribute nothing. A
 square per-disk crop (``layout="crop"``) is used where a local blur must be applied.
 Compared with square crops the pixel list evaluates ``pi/4`` of the work for one size
@@ -38,43 +38,53 @@ class PixelSet(NamedTuple):
     side: int = 0
 
 
+def pixel_template(rmax: float, pad: float = 0.0, margin: int = 0) -> np.ndarray:
+    """Integer offsets (P, 2) as (dx, dy) covering every pixel whose centre can lie within
+    ``rmax + pad`` of a centre rounded to the nearest pixel (a disk of offsets of radius
+    ``rmax + pad + 0.71``); with ``margin > 0`` the full square crop of half-side
+    ``ceil(rmax + pad) + 1 + margin`` in row-major order."""
+    half = int(math.ceil(rmax + max(pad, 0.0))) + 1 + margin
+    off = np.arange(-half, half + 1)
+    dy, dx = np.meshgrid(off, off, indexing="ij")
+    t = np.stack([dx.ravel(), dy.ravel()], -1)
+    if margin > 0:
+        return t
+    keep = (t**2).sum(1) <= (rmax + max(pad, 0.0) + 0.7072) ** 2
+    return t[keep]
+
+
 def disk_pixels(disks: Disks, shape: tuple[int, int], pad: float = 0.0, layout: str = "list",
                 margin: int = 0) -> PixelSet:
     """Host-side pixel sets of every disk.
 
+    All disks share one template of integer offsets around their rounded centres
+    (:func:`pixel_template`), so building the sets is pure broadcasting.
+
     Args:
       disks: geometry (px).
       shape: image (H, W).
-      pad: include pixels whose centre is within ``r + pad`` px (negative shrinks).
-      layout: ``"list"`` (compact, padded to the largest disk) or ``"crop"`` (square).
+      pad: valid pixels have their centre within ``r + pad`` px (negative shrinks).
+      layout: ``"list"`` (template disk, padded to the largest radius) or ``"crop"``
+        (square, row-major, side ``S``; every in-image pixel of the crop is valid).
       margin: extra crop border (px) for ``layout="crop"`` (e.g. for blur).
     """
+    if layout not in ("list", "crop"):
+        raise ValueError(f"layout must be 'list' or 'crop', got {layout!r}")
     c = np.asarray(disks.centers, float)
     r = np.asarray(disks.radii, float)
     H, W = shape
-    n = len(r)
-    half = int(math.ceil((r.max() if n else 1.0) + max(pad, 0.0))) + 1 + margin
-    S = 2 * half + 1
-    off = np.arange(-half, half + 1)
+    rmax = float(r.max()) if len(r) else 1.0
+    t = pixel_template(rmax, pad, max(margin, 1) if layout == "crop" else 0)
     ci = np.rint(c).astype(np.int64)
-    rows = ci[:, 1, None, None] + off[None, :, None]  # (n,S,1)
-    cols = ci[:, 0, None, None] + off[None, None, :]  # (n,1,S)
-    rows, cols = np.broadcast_arrays(rows, cols)
-    dx = cols - c[:, 0, None, None]
-    dy = rows - c[:, 1, None, None]
-    inside = dx * dx + dy * dy <= (r[:, None, None] + pad) ** 2
+    cols = ci[:, None, 0] + t[None, :, 0]
+    rows = ci[:, None, 1] + t[None, :, 1]
     inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
     if layout == "crop":
-        valid = inimg & (inside | (margin > 0))
-        return PixelSet(rows.reshape(n, -1).astype(np.int32), cols.reshape(n, -1).astype(np.int32),
-                        valid.reshape(n, -1), S)
-    if layout != "list":
-        raise ValueError(f"layout must be 'list' or 'crop', got {layout!r}")
-    keep = (inside & inimg).reshape(n, -1)
-    P = max(int(keep.sum(1).max()) if n else 1, 1)
-    order = np.argsort(~keep, axis=1, kind="stable")[:, :P]
-    take = lambda a: np.take_along_axis(a.reshape(n, -1), order, 1)
-    return PixelSet(take(rows).astype(np.int32), take(cols).astype(np.int32), take(keep), 0)
+        S = int(round(math.sqrt(t.shape[0])))
+        return PixelSet(rows.astype(np.int32), cols.astype(np.int32), inimg, S)
+    d2 = (cols - c[:, None, 0]) ** 2 + (rows - c[:, None, 1]) ** 2
+    valid = inimg & (d2 <= (r[:, None] + pad) ** 2)
+    return PixelSet(rows.astype(np.int32), cols.astype(np.int32), valid, 0)
 
 
 def relative_points(disks: Disks, pix: PixelSet, dtype=None):
@@ -133,17 +143,38 @@ def _per_disk(x, n, dtype):
     return jnp.broadcast_to(x, (n,))
 
 
-@partial(jax.jit, static_argnames=("optics_static", "supersample", "batch_size", "exclusion_px"))
-def _render_values(points, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, *, optics_static,
-                   supersample, batch_size, exclusion_px):
-    pol = optics_static
+@partial(jax.jit, static_argnames=("shape", "half", "polariscope", "supersample", "exclusion_px", "pad"))
+def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, *, shape, half,
+                polariscope, supersample, exclusion_px, pad):
+    """Evaluate each disk on its (S, S) crop, S = 2 half + 1, and paste it into the image
+    (``dynamic_update_slice``) in one loop over disks. Measured on the 1200-disk frame:
+    3x faster than one big vmap followed by pasting (the per-disk working set stays in
+    cache) and ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
+    H, W = shape
+    S = 2 * half + 1
+    off = jnp.arange(-half, half + 1, dtype=centers.dtype)
+    ci = jnp.round(centers)
+    # the image is padded by S on every side; a crop's top-left there is centre - half + S.
+    # Disks centred more than `half` outside the image cover none of its pixels.
+    r0 = ci[:, 1].astype(jnp.int32) + (S - half)
+    c0 = ci[:, 0].astype(jnp.int32) + (S - half)
 
-    def one(args):
-        p, r, f_, a_, b_, m_, i0, b0 = args
-        opt = Optics(f_sigma, m_per_px, pol, i0, b0, 0.0)
-        return disk_intensity(p, r, f_, a_, b_, m_, opt, supersample=supersample, exclusion_px=exclusion_px)
+    def paste(i, im):
+        dx = ci[i, 0] - centers[i, 0] + off
+        dy = ci[i, 1] - centers[i, 1] + off
+        pts = jnp.stack(jnp.broadcast_arrays(dx[None, :], dy[:, None]), -1).reshape(S * S, 2)
+        opt = Optics(f_sigma, m_per_px, polariscope, I0[i], bg[i], 0.0)
+        vals = disk_intensity(pts, radii[i], f[i], alpha[i], beta[i], mask[i], opt, supersample=supersample,
+                              exclusion_px=exclusion_px).reshape(S, S)
+        inside = (jnp.sum(pts * pts, -1) <= (radii[i] + pad) ** 2).reshape(S, S)
+        r = jnp.clip(r0[i], 0, H + S)
+        c = jnp.clip(c0[i], 0, W + S)
+        old = jax.lax.dynamic_slice(im, (r, c), (S, S))
+        return jax.lax.dynamic_update_slice(im, jnp.where(inside, vals, old), (r, c))
 
-    return jax.lax.map(one, (points, radii, f, alpha, beta, mask, I0, bg), batch_size=batch_size)
+    img = jnp.full((H + 2 * S, W + 2 * S), bg_out, centers.dtype)
+    img = jax.lax.fori_loop(0, centers.shape[0], paste, img)
+    return img[S:S + H, S:S + W]
 
 
 def gaussian_kernel1d(sigma_px: float, dtype=jnp.float32):
@@ -171,7 +202,7 @@ def gaussian_blur(image, sigma_px: float):
 
 
 def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics, *, I0=None,
-           background=None, supersample: int = 1, exclusion_px: float = 0.0, batch_size: int = 64,
+           background=None, supersample: int = 1, exclusion_px: float = 0.0,
            dtype=None):
     """Render a full photoelastic image.
 
@@ -183,7 +214,6 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
         ``optics.background``.
       supersample: s x s sub-pixel samples per pixel (anti-aliasing of fine fringes).
       exclusion_px: pixels within this distance of a contact are set to the background.
-      batch_size: disks evaluated per vectorised step (memory vs. speed).
       dtype: computation dtype (default: JAX's default float).
 
     Returns:
@@ -196,17 +226,33 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
         raise ValueError(f"image shape must be positive, got {shape}")
     dtype = dtype or jnp.asarray(0.0).dtype
     n = int(np.asarray(disks.radii).shape[0])
-    img = jnp.full((H, W), optics.background, dtype)
-    if n:
-        pix = disk_pixels(disks, (H, W), pad=0.75 if supersample > 1 else 0.0)
-        pts = relative_points(Disks(jnp.asarray(disks.centers, dtype), disks.radii), pix, dtype)
-        vals = _render_values(
-            pts, jnp.asarray(disks.radii, dtype), jnp.asarray(forces.f, dtype), jnp.asarray(forces.alpha, dtype),
-            jnp.asarray(contacts.beta, dtype), jnp.asarray(contacts.mask), jnp.asarray(optics.f_sigma, dtype),
-            jnp.asarray(optics.m_per_px, dtype), _per_disk(optics.I0 if I0 is None else I0, n, dtype),
-            _per_disk(optics.background if background is None else background, n, dtype),
-            optics_static=optics.polariscope, supersample=int(supersample), batch_size=min(batch_size, n),
-            exclusion_px=float(exclusion_px))
-        rows = np.where(pix.valid, pix.rows, H)  # out of range -> dropped
-        img = img.at[rows, pix.cols].set(vals, mode="drop")
+    if n == 0:
+        return gaussian_blur(jnp.full((H, W), optics.background, dtype), float(optics.blur_sigma_px))
+    pad = 0.75 if supersample > 1 else 0.0
+    half = int(math.ceil(float(np.max(disks.radii)) + pad)) + 1
+    img = _render_jit(
+        jnp.asarray(disks.centers, dtype), jnp.asarray(disks.radii, dtype), jnp.asarray(forces.f, dtype),
+        jnp.asarray(forces.alpha, dtype), jnp.asarray(contacts.beta, dtype), jnp.asarray(contacts.mask),
+        jnp.asarray(optics.f_sigma, dtype), jnp.asarray(optics.m_per_px, dtype),
+        _per_disk(optics.I0 if I0 is None else I0, n, dtype),
+        _per_disk(optics.background if background is None else background, n, dtype),
+        jnp.asarray(optics.background, dtype), shape=(H, W), half=half, polariscope=optics.polariscope,
+        supersample=int(supersample), exclusion_px=float(exclusion_px), pad=pad)
     return gaussian_blur(img, float(optics.blur_sigma_px))
+
+
+class _Hashable:
+    """Wrap a numpy array as a static (hashable) jit argument."""
+
+    def __init__(self, a):
+        self.a = np.ascontiguousarray(a)
+        self._h = hash((self.a.shape, self.a.tobytes()))
+
+    def __array__(self, dtype=None, copy=None):
+        return self.a if dtype is None else self.a.astype(dtype)
+
+    def __hash__(self):
+        return self._h
+
+    def __eq__(self, other):
+        return isinstance(other, _Hashable) and self._h == other._h and np.array_equal(self.a, other.a)

@@ -204,24 +204,45 @@ def _vp_cost(s2, y, w, I0f, bgf, fix_I0, fix_bg):
     return 0.5 * (r * r).sum(-1), I0, bg
 
 
+def _vp_cost_clip(s2, y, w, I0lo, I0hi):
+    """Variable projection with I0 restricted to [I0lo, I0hi] (no flat 'fits')."""
+    wf = w.astype(s2.dtype)
+    n = jnp.maximum(wf.sum(), 1.0)
+    ms = (s2 * wf).sum(-1) / n
+    my = (y * wf).sum() / n
+    cov = (((s2 - ms[..., None]) * (y - my)) * wf).sum(-1)
+    var = (((s2 - ms[..., None]) ** 2) * wf).sum(-1)
+    I0 = jnp.clip(cov / jnp.maximum(var, 1e-12), I0lo, I0hi)
+    bg = my - I0 * ms
+    r = (I0[..., None] * s2 + bg[..., None] - y) * wf
+    return 0.5 * (r * r).sum(-1), I0, bg
+
+
 @partial(jax.jit, static_argnames=("dark", "blur", "side", "n_scales", "span", "n_starts", "fix_I0", "fix_bg",
-                                   "use_init"))
-def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, *, dark, blur,
-            side, n_scales, span, n_starts, fix_I0, fix_bg, use_init):
-    """Phase basis, G^2 guess and multi-start selection for a chunk of disks."""
+                                   "use_init", "want_full", "n_sweeps"))
+def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, near_idx,
+            near_ok, *, dark, blur, side, n_scales, span, n_starts, fix_I0, fix_bg, use_init, want_full,
+            n_sweeps):
+    """Phase basis, initial guesses and multi-start selection for a chunk of disks."""
+    K = beta.shape[-1]
+    M = B.shape[-1]
+    dt = pts.dtype
+    eye = jnp.eye(2 * K, dtype=dt)
+    trial = jnp.asarray(np.geomspace(0.03, 40.0, 56), dt)  # fringe units
+    fgrid = jnp.asarray(np.geomspace(0.05, 30.0, 56), dt)
+    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 13), dt)
 
     def one(a):
-        pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init = a
-        S = _phase_basis(pts, R, beta, km, B)  # (P,2,M)
+        pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init, nidx, nok = a
+        G = _phase_basis(pts, R, beta, km, eye)  # (P,2,2K) full basis
+        S = G @ B  # (P,2,M)
+        nk = jnp.maximum(km.sum(), 1)
+        I0lo, I0hi = (i0f, i0f) if fix_I0 else (0.6 * I0e, 1.6 * I0e + 1e-6)
+        # ---- (2) G^2 splits calibrated by the forward model's own G^2
         tx = jnp.zeros_like(pts).at[:, 0].set(1.0)
         ty = jnp.zeros_like(pts).at[:, 1].set(1.0)
         Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (tx,))[1]
         Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (ty,))[1]
-        K = beta.shape[0]
-        M = B.shape[-1]
-        dt = S.dtype
-        nk = jnp.maximum(km.sum(), 1)
-        # local G^2 near each contact
         pk = R * jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
         dist = jnp.sqrt(jnp.sum((pts[:, None, :] - pk[None]) ** 2, -1))  # (P,K)
         near = gm[:, None] & (dist < 0.45 * R) & (dist > ex) & km[None, :]
@@ -231,7 +252,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         locmean = jnp.where(jnp.isfinite(locmean), locmean, 1.0)
         loc = jnp.where(km & jnp.isfinite(loc), jnp.maximum(loc, 0.0), locmean)
         loc = jnp.maximum(loc, 1e-3 * jnp.maximum(locmean, 1e-12))
-        splits = jnp.stack([jnp.sqrt(loc), jnp.ones_like(loc), loc, loc ** 0.25])  # (Ps,K)
+        splits = jnp.stack([jnp.sqrt(loc), jnp.ones_like(loc)])  # (Ps,K)
         splits = jnp.where(km[None], splits, 0.0)
         splits = splits / jnp.maximum(splits.sum(-1, keepdims=True) / nk, 1e-30)
         xs = jnp.concatenate([splits, jnp.zeros_like(splits)], -1)  # (Ps,2K)
@@ -239,56 +260,108 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         xp = thp @ B.T
         fmean = jnp.sum(jnp.hypot(xp[:, :K], xp[:, K:]) * km[None], -1) / nk
         thp = thp / jnp.maximum(fmean, 1e-12)[:, None]
-        if use_init:
-            thp = jnp.concatenate([th_init[None], thp[:-1]], 0)
-        # model G^2 (central-difference response) on a trial grid of scales
-        a = S @ thp.T  # (P,2,Ps)
+        av = S @ thp.T  # (P,2,Ps)
         ax = Sx @ thp.T
         ay = Sy @ thp.T
-        amag = jnp.sqrt(jnp.sum(a * a, 1) + 1e-30)  # (P,Ps)
-        dax = jnp.sum(a * ax, 1) / amag
-        day = jnp.sum(a * ay, 1) / amag
-        trial = jnp.asarray(np.geomspace(0.03, 40.0, 56), dt)  # fringe units
+        amag = jnp.sqrt(jnp.sum(av * av, 1) + 1e-30)  # (P,Ps)
+        dax = jnp.sum(av * ax, 1) / amag
+        day = jnp.sum(av * ay, 1) / amag
         gmf = gm.astype(dt)
         ng = jnp.maximum(gmf.sum(), 1.0)
 
-        def g2m(s):
+        def g2m(s):  # central-difference response of sin^2(s a / 2) (what the image's G^2 measures)
             v = 0.25 * jnp.sin(s * amag) ** 2 * (jnp.sin(s * dax) ** 2 + jnp.sin(s * day) ** 2)
             return (v * gmf[:, None]).sum(0) / ng  # (Ps,)
 
         G2 = jax.vmap(g2m)(trial)  # (T,Ps)
         target = (g2d * gmf).sum() / ng / jnp.maximum(I0e, 1e-6) ** 2
         above = G2 >= target
-        first = jnp.argmax(above, 0)
-        anyab = above.any(0)
-        idx = jnp.where(anyab, first, jnp.argmax(G2, 0))
+        idx = jnp.where(above.any(0), jnp.argmax(above, 0), jnp.argmax(G2, 0))
         lo = jnp.clip(idx - 1, 0, trial.shape[0] - 1)
-        g_lo, g_hi = G2[lo, jnp.arange(G2.shape[1])], G2[idx, jnp.arange(G2.shape[1])]
+        ar = jnp.arange(G2.shape[1])
+        g_lo, g_hi = G2[lo, ar], G2[idx, ar]
         tl, th_ = jnp.log(trial[lo]), jnp.log(trial[idx])
         frac = jnp.clip((target - g_lo) / jnp.maximum(g_hi - g_lo, 1e-30), 0.0, 1.0)
-        sg = jnp.exp(tl + frac * (th_ - tl))
-        sg = jnp.where(idx == 0, trial[0], sg)
+        sg = jnp.where(idx == 0, trial[0], jnp.exp(tl + frac * (th_ - tl)))
+        # ---- (3) contact-by-contact refinement (Gauss-Seidel over contacts): for contact k a
+        # magnitude x direction grid on its near-field pixels, the other contacts' fields
+        # included, starting from the G^2 guess; the result is projected on the null space
+        Gnear = G[nidx]  # (K,Pn,2,2K)
+        yk = y[nidx]  # (K,Pn)
+        ca, sa = jnp.cos(agrid), jnp.sin(agrid)
+        fine_f = jnp.asarray(np.geomspace(0.8, 1.25, 9), dt)
+        fine_a = jnp.asarray(np.linspace(-0.12, 0.12, 7), dt)
+        kmm = jnp.concatenate([km, km])
+
+        def sweeps(x):
+            for sw in range(n_sweeps + 1):
+                for k in range(K):
+                    xo = x.at[k].set(0.0).at[K + k].set(0.0)
+                    base = Gnear[k] @ xo  # (Pn,2)
+                    if sw < n_sweeps:
+                        fg, ag = fgrid[:, None], agrid[None, :]
+                    else:  # final fine sweep around the current value
+                        f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), fgrid[0])
+                        a0 = jnp.arctan2(x[K + k], jnp.maximum(x[k], 1e-30))
+                        fg, ag = f0 * fine_f[:, None], a0 + fine_a[None, :]
+                    fg, ag = jnp.broadcast_arrays(fg, ag)
+                    cf, sf = fg * jnp.cos(ag), fg * jnp.sin(ag)
+                    ph = (base[None, None] + cf[..., None, None] * Gnear[k, :, :, k][None, None]
+                          + sf[..., None, None] * Gnear[k, :, :, K + k][None, None])  # (F,A,Pn,2)
+                    s2l = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark)
+                    cl, _, _ = _vp_cost_clip(s2l, yk[k], nok[k], I0lo, I0hi)
+                    cl = jnp.where(jnp.isfinite(cl), cl, jnp.inf).reshape(-1)
+                    j = jnp.argmin(cl)
+                    upd = km[k] & nok[k].any()
+                    x = x.at[k].set(jnp.where(upd, cf.reshape(-1)[j], x[k]))
+                    x = x.at[K + k].set(jnp.where(upd, sf.reshape(-1)[j], x[K + k]))
+            return jnp.where(kmm, x, 0.0)
+
+        zk = jnp.zeros((K,), dt)
+        x_st = [jnp.concatenate([sg[0] * splits[0], zk]), jnp.concatenate([0.6 * sg[1] * splits[1], zk])]
         if use_init:
-            sg = sg.at[0].set(1.0)
-        # candidates: scale factors around each split's G^2 magnitude
-        fac = jnp.asarray(np.geomspace(1.0 / span, span, n_scales), dt)
-        cand = (sg[:, None, None] * fac[None, :, None] * thp[:, None, :]).reshape(-1, M)  # (C,M)
+            x_st[1] = th_init @ B.T
+        xl = jax.vmap(sweeps)(jnp.stack(x_st))  # (2,2K)
+        th_loc = xl @ B  # (2,M) projected on the balanced subspace
+        f_loc, a_loc = jnp.hypot(xl[0, :K], xl[0, K:]), jnp.arctan2(xl[0, K:], xl[0, :K])
+        # ---- candidates: scale factors around each guess
+        fac_g = jnp.asarray(np.geomspace(1.0 / span, span, n_scales), dt)
+        fac_l = jnp.asarray(np.geomspace(1.0 / 1.3, 1.3, 2 * (n_scales // 4) + 1), dt)
+        cands = [(sg[:, None, None] * fac_g[None, :, None] * thp[:, None, :]).reshape(-1, M),
+                 (fac_l[None, :, None] * th_loc[:, None, :]).reshape(-1, M)]
+        if use_init:
+            cands.append(fac_l[:, None] * th_init[None])
+        cand = jnp.concatenate(cands, 0)  # (C,M)
         ph = jnp.einsum("pcm,nm->npc", S, cand)
         s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark)  # (C,P)
         if blur > 0:
             # model = I0 * blur(s2 * inside) + bg (the blur of a constant is the constant)
             s2b = jnp.where(ins[None], s2, 0.0)
             s2 = gaussian_blur(s2b.reshape(-1, side, side), blur).reshape(s2.shape[0], -1)
-        cost, I0c, bgc = _vp_cost(s2, y, w, i0f, bgf, fix_I0, fix_bg)
+        if fix_bg:
+            cost, I0c, bgc = _vp_cost(s2, y, w, i0f, bgf, fix_I0, True)
+        else:
+            cost, I0c, bgc = _vp_cost_clip(s2, y, w, I0lo, I0hi)
         cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
         order = jnp.argsort(cost)[:n_starts]
         p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
         p0 = jnp.where(jnp.isfinite(p0), p0, 0.0)
         p0 = p0.at[:, :M].multiply(free[None].astype(dt))
-        return S, p0, jnp.concatenate([sg, target[None]])
+        info = jnp.concatenate([sg, target[None], f_loc, a_loc])
+        return (S, p0, info, G) if want_full else (S, p0, info)
 
-    return jax.lax.map(one, (pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th),
-                       batch_size=8)
+    return jax.lax.map(one, (pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th,
+                             near_idx, near_ok), batch_size=4)
+
+
+_FN_CACHE: dict = {}
+
+
+def _residual_fn(cfg):
+    """One residual callable per configuration (keeps the compiled solver cached)."""
+    if cfg not in _FN_CACHE:
+        _FN_CACHE[cfg] = partial(_residual, cfg)
+    return _FN_CACHE[cfg]
 
 
 # --------------------------------------------------------------------------- host helpers
@@ -310,10 +383,22 @@ def _validate_image(image):
     return a
 
 
+def _quad_residual_kernel():
+    o = np.array([-1.0, 0.0, 1.0])
+    yy, xx = np.meshgrid(o, o, indexing="ij")
+    x, y = xx.ravel(), yy.ravel()
+    X = np.stack([np.ones(9), x, y, x * x, y * y, x * y], -1)
+    Hm = X @ np.linalg.pinv(X)
+    k = (np.eye(9) - Hm)[4]
+    return (k / np.sqrt(np.sum(k * k))).reshape(3, 3)
+
+
 def _noise_map(img):
-    """Per-pixel ``I - mean(4 neighbours)``; for white noise its std is ``sqrt(1.25) sigma``."""
-    p = np.pad(img, 1, mode="edge")
-    return (img - 0.25 * (p[:-2, 1:-1] + p[2:, 1:-1] + p[1:-1, :-2] + p[1:-1, 2:])) / math.sqrt(1.25)
+    """Per-pixel residual of a local 3x3 quadratic fit, normalised so its std is sigma for
+    white noise (smooth fringes up to second order do not leak in)."""
+    from scipy.ndimage import correlate
+
+    return correlate(img, _quad_residual_kernel(), mode="nearest")
 
 
 def _g2_map(img):
@@ -368,7 +453,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                fit_I0: bool = True, fit_background: bool = True, I0=None, background=None,
                exclusion_px=None, rim_px: float = 1.0, subsample: int = 1, saturation="auto",
                balance: str = "exact", balance_weight: float = 1.0, bounds: bool = False, mu: float = 0.85,
-               bound_weight: float = 1.0, n_scales: int = 16, span: float = 3.0, n_starts: int = 3,
+               bound_weight: float = 1.0, n_sweeps: int = 3, rescue: int = 1, n_scales: int = 16, span: float = 3.0, n_starts: int = 3,
                max_steps: int = 40, tol: float | None = None, engine: str | None = None,
                noise: float | None = None, fail_factor: float = 2.5, batch_size: int = 128,
                newton3: bool = False, newton3_exact_max: int = 6000, newton3_steps: int = 30,
@@ -533,6 +618,20 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         gmask = tk(gmask) & slot_ok
         inside = tk(inside)
     P = px.shape[1]
+    # per-contact near-field pixel lists (local Flamant match): up to Pn pixels per contact
+    Pn = 192
+    near_idx = np.zeros((n, K, Pn), np.int64)
+    near_ok = np.zeros((n, K, Pn), bool)
+    for k in range(K):
+        dk = np.hypot(px - pkx[:, k:k + 1], py - pky[:, k:k + 1])
+        cand = gmask & (dk > excl[:, None]) & (dk < np.maximum(0.35 * R, excl + 6.0)[:, None]) & kmask[:, k:k + 1]
+        cnt = cand.sum(1)
+        order = np.argsort(~cand, axis=1, kind="stable")
+        # evenly strided choice among the candidates
+        pick = (np.arange(Pn)[None, :] * np.maximum(cnt, 1)[:, None] / Pn).astype(np.int64)
+        pick = np.minimum(pick, np.maximum(cnt - 1, 0)[:, None])
+        near_idx[:, k] = np.take_along_axis(order, pick, 1)
+        near_ok[:, k] = (cnt > 0)[:, None] & ((np.arange(Pn)[None, :] < cnt[:, None]) | (cnt[:, None] >= Pn))
 
     # ---- null space
     if balance == "exact":
@@ -554,47 +653,67 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
 
     # ---- chunks
     bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
-    nchunks = max(1, int(math.ceil(n / bs)))
     cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
-    fn = partial(_residual, cfg)
+    fn = _residual_fn(cfg)
+    G_keep = np.zeros((n, P, 2, 2 * K)) if newton3 else None
     res_params = np.zeros((n, M + 2))
     res_cov = np.zeros((n, M + 2, M + 2))
     res_cost = np.zeros(n)
     res_status = np.zeros(n, np.int64)
     res_it = np.zeros(n, np.int64)
-    for c in range(nchunks):
-        idx = np.arange(c * bs, min((c + 1) * bs, n))
-        pad = np.concatenate([idx, np.full(bs - len(idx), idx[-1] if len(idx) else 0)])
-        J = lambda a: jnp.asarray(np.asarray(a)[pad])
-        Jd = lambda a: jnp.asarray(np.asarray(a, float)[pad], dtype)
-        pts = jnp.stack([Jd(px), Jd(py)], -1)
-        S, p0, _info = _starts(pts, Jd(R), Jd(beta), J(kmask), Jd(Bm), J(free), Jd(yv), J(w_fit), J(gmask),
-                               J(inside), Jd(g2c), Jd(I0est), Jd(excl), Jd(I0_opt), Jd(bg_opt), Jd(th_init),
-                               dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span),
-                               n_starts=int(n_starts), fix_I0=not fit_I0, fix_bg=not fit_background,
-                               use_init=init is not None)
-        ns = int(n_starts)
-        rep = lambda a: jnp.repeat(a, ns, axis=0)
-        sw = np.sqrt(np.maximum(npix[pad], 1.0))
-        args = {"S": rep(S), "y": rep(Jd(yv)), "w": rep(J(w_fit)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
-                "pw": rep(jnp.asarray(bound_weight * sw, dtype)), "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
-                "A": rep(Jd(A)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
-                "inside": rep(J(inside))}
-        pm = np.concatenate([np.asarray(free)[pad], np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)], -1)
-        out = _fit.least_squares(fn, p0.reshape(bs * ns, M + 2), args, param_mask=rep(jnp.asarray(pm)),
-                                 engine=engine, max_steps=max_steps, tol=tol)
-        cost = np.asarray(out.cost, float).reshape(bs, ns)
-        st = np.asarray(out.status).reshape(bs, ns)
-        cost_sel = np.where(np.isfinite(cost) & (st != Status.DIVERGED), cost, np.inf)
-        best = np.argmin(cost_sel, 1)
-        # all starts diverged: keep the first start's answer as diverged
-        take = lambda a: np.asarray(a).reshape((bs, ns) + np.asarray(a).shape[1:])[np.arange(bs), best]
-        m = len(idx)
-        res_params[idx] = take(out.params)[:m]
-        res_cov[idx] = take(out.covariance)[:m]
-        res_cost[idx] = take(out.cost)[:m]
-        res_status[idx] = take(out.status)[:m]
-        res_it[idx] = take(out.iterations)[:m]
+    def run_pass(sel, th0, use_init):
+        nsel = len(sel)
+        for c in range(max(1, int(math.ceil(nsel / bs)))):
+            idx = sel[c * bs:(c + 1) * bs]
+            if len(idx) == 0:
+                continue
+            pad = np.concatenate([idx, np.full(bs - len(idx), idx[-1])])
+            J = lambda a: jnp.asarray(np.asarray(a)[pad])
+            Jd = lambda a: jnp.asarray(np.asarray(a, float)[pad], dtype)
+            pts = jnp.stack([Jd(px), Jd(py)], -1)
+            outs = _starts(pts, Jd(R), Jd(beta), J(kmask), Jd(Bm), J(free), Jd(yv), J(w_fit), J(gmask),
+                           J(inside), Jd(g2c), Jd(I0est), Jd(excl), Jd(I0_opt), Jd(bg_opt), Jd(th0), J(near_idx),
+                           J(near_ok), dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span),
+                           n_starts=int(n_starts), fix_I0=not fit_I0, fix_bg=not fit_background,
+                           use_init=bool(use_init), want_full=bool(newton3), n_sweeps=int(n_sweeps))
+            S, p0 = outs[:2]
+            if newton3:
+                G_keep[idx] = np.asarray(outs[3])[:len(idx)]
+            ns = int(n_starts)
+            rep = lambda a: jnp.repeat(a, ns, axis=0)
+            sw = np.sqrt(np.maximum(npix[pad], 1.0))
+            args = {"S": rep(S), "y": rep(Jd(yv)), "w": rep(J(w_fit)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
+                    "pw": rep(jnp.asarray(bound_weight * sw, dtype)),
+                    "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
+                    "A": rep(Jd(A)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
+                    "inside": rep(J(inside))}
+            pm = np.concatenate([np.asarray(free)[pad], np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)],
+                                -1)
+            out = _fit.least_squares(fn, p0.reshape(bs * ns, M + 2), args, param_mask=rep(jnp.asarray(pm)),
+                                     engine=engine, max_steps=max_steps, tol=tol)
+            cost = np.asarray(out.cost, float).reshape(bs, ns)
+            st = np.asarray(out.status).reshape(bs, ns)
+            cost_sel = np.where(np.isfinite(cost) & (st != Status.DIVERGED), cost, np.inf)
+            best = np.argmin(cost_sel, 1)
+            take = lambda a: np.asarray(a).reshape((bs, ns) + np.asarray(a).shape[1:])[np.arange(bs), best]
+            m = len(idx)
+            newc = take(out.cost)[:m]
+            better = ~(newc >= res_cost[idx])  # first pass: res_cost = inf
+            ii = idx[better]
+            res_params[ii] = take(out.params)[:m][better]
+            res_cov[ii] = take(out.covariance)[:m][better]
+            res_cost[ii] = newc[better]
+            res_status[ii] = take(out.status)[:m][better]
+            res_it[ii] = take(out.iterations)[:m][better]
+
+    res_cost[:] = np.inf
+    run_pass(np.arange(n), th_init, init is not None)
+    for _ in range(int(rescue)):
+        rms_ = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
+        bad = np.nonzero(~(rms_ <= fail_factor * np.maximum(sig, 1e-12)) & (kmask.sum(1) >= 2))[0]
+        if len(bad) == 0:
+            break
+        run_pass(bad, res_params[:, :M], True)
 
     theta = res_params[:, :M]
     x = np.einsum("nkm,nm->nk", Bm, theta) * F1[:, None]
@@ -606,7 +725,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     pairs = np.zeros((0, 4), np.int64)
     if newton3:
         fnv, ftv, I0f, bgf, res_cost, res_status, res_it, se, pairs, mode = _newton3(
-            np.stack([px, py], -1), R, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fnv, ftv, I0f, bgf, res_status,
+            G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fnv, ftv, I0f, bgf, res_status,
             cfg, fit_I0, fit_background, sat if censor else np.inf, newton3_exact_max, newton3_steps, dtype,
             npix, res_it)
     # zero-contact (K <= 1 active) disks have no free force parameter
@@ -690,16 +809,14 @@ def _n3_cost(params, S, y, w, inside, sat, cfg):
     return jax.vmap(one)(params, S, y, w, inside, sat)
 
 
-def _newton3(pts, R, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fn0, ft0, I00, bg0, st0, cfg,
+def _newton3(G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fn0, ft0, I00, bg0, st0, cfg,
              fit_I0, fit_bg, sat, exact_max, steps, dtype, npix, it0):
     import scipy.linalg
 
     pairs = _pair_contacts(partner, kmask, beta)
     # per-disk phase basis in full x = [fn, ft] coordinates (fringe units of each disk);
     # balance is imposed at frame level
-    eye = np.broadcast_to(np.eye(2 * K), (n, 2 * K, 2 * K))
-    Sx = _full_basis_dev(jnp.asarray(pts, dtype), jnp.asarray(R, dtype), jnp.asarray(beta, dtype),
-                         jnp.asarray(kmask), jnp.asarray(eye, dtype))
+    Sx = jnp.asarray(G_keep, dtype)
     # unknowns z: for each pair a Cartesian force (Fx, Fy) on disk i (N); for each other
     # active contact (walls, unmatched) its (fn, ft) (N)
     nb, tb = np.stack([np.cos(beta), np.sin(beta)], -1), np.stack([np.sin(beta), -np.cos(beta)], -1)
@@ -834,11 +951,6 @@ def _newton3(pts, R, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, f
     st = np.full(n, status, np.int64)
     st = np.where(st0 == Status.DIVERGED, Status.MAX_STEPS, st)
     return (x[:, :K], x[:, K:], I0, bg, cost_d, st, np.full(n, it, np.int64) + it0, se, pairs, mode)
-
-
-@jax.jit
-def _full_basis_dev(pts, R, beta, mask, eye):
-    return jax.vmap(_phase_basis)(pts, R, beta, mask, eye)
 
 
 def contact_table(result: FitResult, contacts: Contacts):

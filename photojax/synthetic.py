@@ -14,49 +14,93 @@ def fringe_force(radius_px: float, f_sigma: float, m_per_px: float) -> float:
     return np.pi * (2 * radius_px * m_per_px) * f_sigma / 8.0
 
 
-def random_betas(rng: np.random.Generator, k: int, min_sep: float = 0.5) -> np.ndarray:
-    """k contact angles on the rim, pairwise at least ``min_sep`` rad apart."""
+def random_betas(rng: np.random.Generator, k: int, min_sep: float = 0.5, max_gap: float = 0.9 * np.pi) -> np.ndarray:
+    """k contact angles on the rim, pairwise at least ``min_sep`` rad apart.
+
+    For k >= 3 no gap between neighbours exceeds ``max_gap`` (< pi), so strictly compressive
+    balanced forces exist; for k = 2 the contacts are diametral within +- 0.3 rad.
+    """
+    if k == 2:
+        b0 = rng.uniform(-np.pi, np.pi)
+        return np.sort(np.angle(np.exp(1j * np.array([b0, b0 + np.pi + rng.uniform(-0.3, 0.3)]))))
     for _ in range(10000):
         b = np.sort(rng.uniform(-np.pi, np.pi, k))
         gaps = np.diff(np.concatenate([b, b[:1] + 2 * np.pi]))
-        if k < 2 or gaps.min() >= min_sep:
+        if k < 2 or (gaps.min() >= min_sep and gaps.max() <= max_gap):
             return b
     raise RuntimeError(f"could not place {k} contacts {min_sep} rad apart")
 
 
+def _interior_point(beta, mu):
+    """A strictly feasible balanced force vector x = [fn, ft] (LP: maximise the margin)."""
+    from scipy.optimize import linprog
+
+    k = len(beta)
+    A = np.zeros((3, 2 * k + 1))
+    A[:, :2 * k] = np.asarray(__import__("photojax.scene", fromlist=["balance_matrix"]).balance_matrix(
+        beta[None], np.ones((1, k), bool))[0])
+    # variables [fn, ft, t]; constraints fn >= t, |ft| <= mu fn - t, sum fn = k
+    G = []
+    for i in range(k):
+        g = np.zeros(2 * k + 1); g[i] = -1; g[-1] = 1; G.append(g)
+        g = np.zeros(2 * k + 1); g[k + i] = 1; g[i] = -mu; g[-1] = 1; G.append(g)
+        g = np.zeros(2 * k + 1); g[k + i] = -1; g[i] = -mu; g[-1] = 1; G.append(g)
+    Aeq = np.vstack([A, np.r_[np.ones(k), np.zeros(k), 0]])
+    beq = np.r_[np.zeros(3), k]
+    c = np.zeros(2 * k + 1); c[-1] = -1
+    res = linprog(c, A_ub=np.array(G), b_ub=np.zeros(len(G)), A_eq=Aeq, b_eq=beq,
+                  bounds=[(None, None)] * (2 * k + 1), method="highs")
+    if not res.success or res.x[-1] <= 1e-9:
+        return None
+    return res.x[:2 * k]
+
+
 def random_balanced_forces(rng: np.random.Generator, beta, mask, *, scale: float = 1.0, mu: float = 0.85,
-                           min_fraction: float = 0.0, max_tries: int = 20000) -> Forces:
+                           min_fraction: float = 0.0, steps: int = 4, max_tries: int = 200) -> Forces:
     """Random forces that balance exactly (net force and torque 0), compressive
     (``fn > 0``) and inside the Coulomb cone ``|ft| <= mu fn``; mean ``f`` = ``scale``.
 
-    Rejection-samples the null space of each disk's balance matrix. ``min_fraction``
-    rejects draws where some force is below that fraction of the disk's mean force.
+    Hit-and-run sampling of the feasible polytope inside each disk's balance null space,
+    started from its most interior point (a small LP). ``min_fraction`` rejects draws
+    where a force is below that fraction of the disk's mean force. Raises ``ValueError``
+    for a contact geometry that admits no such forces (e.g. all contacts on one half).
     """
     beta = np.atleast_2d(np.asarray(beta, float))
     mask = np.atleast_2d(np.asarray(mask, bool))
     n, K = beta.shape
-    B, free = nullspace_basis(beta, mask)
     fn = np.zeros((n, K))
     ft = np.zeros((n, K))
     for i in range(n):
         m = mask[i]
-        if m.sum() < 2:
+        k = int(m.sum())
+        if k < 2:
             continue
-        Bi = B[i][:, free[i]]
+        b = beta[i, m]
+        x0 = _interior_point(b, mu)
+        if x0 is None:
+            raise ValueError(f"disk {i}: contacts at {np.round(b, 3)} admit no compressive balanced forces within mu={mu}")
+        Bi, free = nullspace_basis(b[None], np.ones((1, k), bool))
+        Bi = Bi[0][:, free[0]]
+        # constraints G x <= 0: -fn, ft - mu fn, -ft - mu fn
+        G = np.concatenate([np.c_[-np.eye(k), np.zeros((k, k))], np.c_[-mu * np.eye(k), np.eye(k)],
+                            np.c_[-mu * np.eye(k), -np.eye(k)]])
         for _ in range(max_tries):
-            x = Bi @ rng.normal(size=Bi.shape[1])
-            a, t = x[:K], x[K:]
-            if a[m].sum() < 0:
-                a, t = -a, -t
-            ok = np.all(a[m] > 0) and np.all(np.abs(t[m]) <= mu * a[m])
-            if ok:
-                f = np.hypot(a, t)[m]
-                if f.min() >= min_fraction * f.mean():
-                    break
+            x = x0.copy()
+            for _ in range(steps):
+                d = Bi @ rng.normal(size=Bi.shape[1])
+                gd, gx = G @ d, G @ x
+                with np.errstate(divide="ignore"):
+                    lim = -gx / gd
+                hi = np.min(lim[gd > 0]) if np.any(gd > 0) else 1.0
+                lo = np.max(lim[gd < 0]) if np.any(gd < 0) else -1.0
+                x = x + rng.uniform(0.02, 0.98) * (hi - lo) * d + lo * d
+            f = np.hypot(x[:k], x[k:])
+            if f.min() >= min_fraction * f.mean():
+                break
         else:
-            raise RuntimeError(f"no admissible balanced forces for disk {i} after {max_tries} draws")
-        s = scale / np.hypot(a, t)[m].mean()
-        fn[i], ft[i] = np.where(m, a * s, 0), np.where(m, t * s, 0)
+            raise ValueError(f"disk {i}: no draw with min force >= {min_fraction} x mean in {max_tries} tries")
+        s = scale / f.mean()
+        fn[i, m], ft[i, m] = x[:k] * s, x[k:] * s
     f = np.hypot(fn, ft)
     alpha = np.arctan2(ft, np.where(f > 0, fn, 1.0))
     return Forces(f, np.where(mask, alpha, 0.0))
