@@ -349,26 +349,27 @@ def _safe_pow(x, p):
 
 
 def _zlaw_res(p, args):
-    """Z = Zc + a (phi - phi_c)^beta, params (Zc, a, beta, phi_c)."""
-    phi, y, w, valid = args
+    """Z = Zc + a max(phi - phi_c, 0)^beta, params (Zc, a, beta, phi_c). Points below phi_c
+    count (as Zc) only when ``flat`` (phi_c fitted: keeps the cost continuous in phi_c)."""
+    phi, y, w, valid, flat = args
     zc, a, b, pc = p
     model = zc + a * _safe_pow(phi - pc, b)
-    ok = valid & (phi > pc)
+    ok = valid & ((phi > pc) | flat)
     return jnp.where(ok, (model - y) * w, 0.0), ok
 
 
 def _plaw_res(p, args):
     """P = P0 + b (phi - phi_c)^psi (linear), params (b, psi, phi_c, P0)."""
-    phi, y, w, valid = args
+    phi, y, w, valid, flat = args
     b, s, pc, p0 = p
     model = p0 + b * _safe_pow(phi - pc, s)
-    ok = valid & (phi > pc)
+    ok = valid & ((phi > pc) | flat)
     return jnp.where(ok, (model - y) * w, 0.0), ok
 
 
 def _plaw_log_res(p, args):
     """log10 P = log10 b + psi log10(phi - phi_c), params (log10 b, psi, phi_c, unused)."""
-    phi, y, w, valid = args
+    phi, y, w, valid, _ = args
     lb, s, pc, _ = p
     x = phi - pc
     ok = valid & (x > 0) & (y > 0)
@@ -439,7 +440,7 @@ def fit_contact_number(phi, Z, *, phi_c=None, phi_c0=None, Zc0=None, beta0=0.5, 
     a0 = float((np.max(y[above]) - zc0) / max(np.max(x), 1e-12) ** beta0)
     p0 = np.array([[zc0, a0, beta0, pc]])
     pm = np.array([[True, True, True, not fixed_pc]])
-    args = tuple(np.asarray(v)[None] for v in (phi, y, w, valid))
+    args = tuple(np.asarray(v)[None] for v in (phi, y, w, valid)) + (np.asarray([False]),)
     res = least_squares(_zlaw_res, p0, args, param_mask=pm, max_steps=max_steps)
     row = _row(res)
     n_used = int(np.sum(valid & (phi > float(row.params[3]))))
@@ -483,11 +484,12 @@ def fit_pressure(phi, P, *, phi_c=None, phi_c0=None, psi0=1.0, log=True, backgro
         p0 = np.array([[b0, psi0, pc, p00]])
         pm = np.array([[True, True, not fixed_pc, fitbg]])
         fn = _plaw_res
-    args = tuple(np.asarray(v)[None] for v in (phi, y, w, valid))
+    flat = (not log) and (not fixed_pc) and background == "fit"  # a fitted background: P0 below phi_c
+    args = tuple(np.asarray(v)[None] for v in (phi, y, w, valid)) + (np.asarray([flat]),)
     res = least_squares(fn, p0, args, param_mask=pm, max_steps=max_steps)
     row = _row(res)
     pcf = float(row.params[2])
-    n_used = int(np.sum(valid & (phi > pcf) & ((y > 0) if log else True)))
+    n_used = int(np.sum(valid & ((phi > pcf) | flat) & ((y > 0) if log else True)))
     lo, hi = float(np.min(phi[valid])), float(np.max(phi[valid]))
     names = ["log10_b" if log else "b", "psi", "phi_c", "P0"]
     fixed = [False, False, fixed_pc, bool(pm[0, 3] == False)]  # noqa: E712
@@ -553,7 +555,7 @@ def phi_c_scan(phi, Z_without, Z_with=None, phi_cs=None, *, level=0.95, beta0=0.
             a0 = float((np.max(y[ab]) - zc0) / max(np.max(ph[ab] - pc), 1e-12) ** beta0)
             p0.append([zc0, a0, beta0, pc])
         pm = np.tile([True, True, True, False], (B, 1))
-        args = tuple(np.broadcast_to(np.asarray(v), (B, len(ph))) for v in (ph, y, w, valid))
+        args = tuple(np.broadcast_to(np.asarray(v), (B, len(ph))) for v in (ph, y, w, valid)) + (np.zeros(B, bool),)
         res = least_squares(_zlaw_res, np.array(p0), args, param_mask=pm, max_steps=max_steps)
         P = np.asarray(res.params)
         se = np.asarray(res.stderr)
@@ -561,7 +563,7 @@ def phi_c_scan(phi, Z_without, Z_with=None, phi_cs=None, *, level=0.95, beta0=0.
         t = stats.t.ppf(0.5 + level / 2, np.maximum(n_used - 3, 1))
         rmse = np.sqrt(2 * np.asarray(res.cost) / np.maximum(n_used, 1))
         ok = (np.asarray(res.status) == Status.CONVERGED) & np.all(np.isfinite(se[:, :3]), 1) & (n_used >= 4) \
-            & (P[:, 2] > 0) & (P[:, 2] < 3)
+            & (P[:, 2] > 0) & (P[:, 2] < 3) & (P[:, 1] > 0) & (t * se[:, 2] < P[:, 2])
         out.update({f"Zc_{tag}": P[:, 0], f"Zc_{tag}_pm": t * se[:, 0], f"beta_{tag}": P[:, 2],
                     f"beta_{tag}_pm": t * se[:, 2], f"rmse_{tag}": rmse, f"n_{tag}": n_used, f"ok_{tag}": ok})
     return pd.DataFrame(out)
@@ -574,9 +576,15 @@ def table_markdown(df) -> str:
     sep = "|---" * (4 + 3 * has_r) + "|"
     rows = []
     for _, r in df.iterrows():
-        s = f"| {r.phi_c:.5f} | {r.Zc_nr:.3f} ± {r.Zc_nr_pm:.3f} | {r.beta_nr:.3f} ± {r.beta_nr_pm:.3f} | {r.rmse_nr:.3f} |"
+        if bool(r.ok_nr):
+            s = f"| {r.phi_c:.5f} | {r.Zc_nr:.3f} ± {r.Zc_nr_pm:.3f} | {r.beta_nr:.3f} ± {r.beta_nr_pm:.3f} | {r.rmse_nr:.3f} |"
+        else:
+            s = f"| {r.phi_c:.5f} | fit failed | fit failed | {r.rmse_nr:.3f} |"
         if has_r:
-            s += f" {r.Zc_r:.3f} ± {r.Zc_r_pm:.3f} | {r.beta_r:.3f} ± {r.beta_r_pm:.3f} | {r.rmse_r:.3f} |"
+            if bool(r.ok_r):
+                s += f" {r.Zc_r:.3f} ± {r.Zc_r_pm:.3f} | {r.beta_r:.3f} ± {r.beta_r_pm:.3f} | {r.rmse_r:.3f} |"
+            else:
+                s += f" fit failed | fit failed | {r.rmse_r:.3f} |"
         rows.append(s)
     return "\n".join([head, sep] + rows)
 
@@ -712,7 +720,7 @@ def bulk_modulus(phi, P, report: FitReport | None = None) -> np.ndarray:
     if report is not None:
         p = report.params
         x = phi - p["phi_c"]
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(x > 0, phi * p["b"] * p["psi"] * np.abs(x) ** (p["psi"] - 1), np.nan)
     P = np.asarray(P, float).ravel()
     o = np.argsort(phi)

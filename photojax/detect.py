@@ -12,10 +12,12 @@ codes (-1/+1 left/right, -2/+2 top/bottom).
 Contacts (the paper's supplement): candidates are pairs whose centre distance is within
 ``(r1 + r2)(1 +- tol)`` (walls: rim within ``tol * r`` of a wall); each is validated by the
 photoelastic signal ``G^2 = |grad I|^2`` averaged in a small patch just inside both rims.
-The threshold comes from the image itself (the G^2 of the background, i.e. noise, and the
-G^2 of the disk's own rim away from contacts) and from the forward model (the G^2 a
-contact of a given force produces, rendered through :func:`photojax.render.render`);
-the same model calibration gives initial force guesses. After the force fit, the
+The threshold comes from the image itself (the patch-mean G^2 of the background, i.e. the
+noise floor, median + k sigma) and from the forward model (the patch G^2 that a contact of
+the smallest force considered produces, rendered through :func:`photojax.render.render` for
+the disk's radius, blur and measured brightness); the same model calibration converts the
+threshold into a detectable force and gives initial force guesses.
+After the force fit, the
 pipeline drops contacts whose force is zero within its standard error
 (:func:`significant_contacts`).
 """
@@ -27,7 +29,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
-from .scene import NONE, WALL, Contacts, Disks, Optics, pad_contacts
+from .scene import WALL, Disks, Optics, pad_contacts
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -86,11 +88,18 @@ def image_levels(image) -> tuple[float, float]:
     return float(np.median(dark)) if dark.size else float(lo), float(np.median(bright)) if bright.size else float(hi)
 
 
+def image_noise(image) -> float:
+    """Robust pixel-noise sigma: MAD of horizontal neighbour differences / sqrt(2)."""
+    a = np.asarray(image, np.float32)
+    d = (a[:, 1:] - a[:, :-1]).ravel()
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / np.sqrt(2.0))
+
+
 # --------------------------------------------------------------------------- Hough
 
 
-def hough_circles(image, radius_range: tuple[float, float], *, scale: float | None = None, sensitivity: float = 0.8,
-                  min_dist: float | None = None, method: str = "alt") -> np.ndarray:
+def hough_circles(image, radius_range: tuple[float, float], *, scale: float | None = None, sensitivity: float = 10.0,
+                  min_dist: float | None = None, method: str = "std") -> np.ndarray:
     """Hough circle candidates ``(M, 3)`` = ``x, y, r`` (px, full resolution) for radii in
     ``radius_range``. The image is padded (so disks cut by the border can be found) and
     downscaled so that the smallest radius is ~16 px (speed)."""
@@ -276,13 +285,18 @@ def resolve_overlaps(x, y, r, score, max_overlap: float = 0.15) -> np.ndarray:
 def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitivity: float = 10.0,
                method: str = "std",
                bounds=None, edge_tol: float = 2.0, min_valid_fraction: float = 0.25, max_overlap: float = 0.15,
-               refine: bool = True, second_pass: bool = True) -> pd.DataFrame:
+               refine: bool = True, second_pass: bool = True, hough_px: float = 24.0,
+               min_contrast: float = 0.3) -> pd.DataFrame:
     """Detect disks: Hough per size class, sub-pixel rim fit, duplicates resolved.
 
     Args:
       disk_image: (H, W) float, bright disks on a darker background.
       radius_ranges: list of ``(rmin, rmax)`` px, one per size class (bidisperse: two).
       bounds: ``(xmin, ymin, xmax, ymax)`` for edge codes (default the image frame).
+      hough_px: the Hough transform runs on a copy downscaled so that the smallest radius
+        is about this many pixels (speed); larger is slower and finds more.
+      min_contrast: a disk's inside-outside level difference must exceed this fraction of
+        the image's contrast (and 8 noise sigmas).
     Returns:
       DataFrame ``x, y, r, edge, rim_rms, rim_rays, score`` sorted by (y, x), index = id.
     """
@@ -295,7 +309,10 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
     if not ranges:
         raise ValueError("radius_ranges must hold at least one (rmin, rmax) pair")
     levels = image_levels(a)
-    cand = [hough_circles(a, rr, sensitivity=sensitivity, method=method) for rr in ranges]
+    noise = image_noise(a)
+    min_contrast = max(min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12))
+    cand = [hough_circles(a, rr, sensitivity=sensitivity, method=method, scale=min(1.0, hough_px / rr[0]))
+            for rr in ranges]
     cand = np.concatenate(cand) if cand else np.zeros((0, 3))
     H, W = a.shape
     if len(cand) == 0:
@@ -306,7 +323,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
         frac = fit.n_valid / np.maximum(fit.n_inside, 1)
         lo = min(rr[0] for rr in ranges) * 0.85
         hi = max(rr[1] for rr in ranges) * 1.15
-        good = (frac >= min_valid_fraction) & (fit.contrast > 0.3) & (r >= lo) & (r <= hi)
+        good = (frac >= min_valid_fraction) & (fit.contrast > min_contrast) & (r >= lo) & (r <= hi)
         score = frac * fit.contrast / (1.0 + fit.rms)
         rms, rays = fit.rms, fit.n_valid
     else:
@@ -324,7 +341,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
         if len(seeds):
             f2 = refine_circles(a, seeds, levels=levels)
             frac2 = f2.n_valid / np.maximum(f2.n_inside, 1)
-            good2 = (frac2 >= min_valid_fraction) & (f2.contrast > 0.3) & (f2.r >= lo) & (f2.r <= hi)
+            good2 = (frac2 >= min_valid_fraction) & (f2.contrast > min_contrast) & (f2.r >= lo) & (f2.r <= hi)
             good2 &= (f2.x >= -0.5 * f2.r) & (f2.x <= W - 1 + 0.5 * f2.r) & (f2.y >= -0.5 * f2.r) & (f2.y <= H - 1 + 0.5 * f2.r)
             x = np.concatenate([x[keep], f2.x[good2]])
             y = np.concatenate([y[keep], f2.y[good2]])
@@ -520,25 +537,26 @@ def model_patch_g2(radius_px: float, forces, optics: Optics, *, depth: float = 0
 
 
 class ContactSignal(NamedTuple):
-    """Photoelastic validation of candidates."""
+    """Photoelastic validation of candidates (C,) arrays."""
 
     g2_i: np.ndarray  #: patch G^2 inside disk i
     g2_j: np.ndarray  #: patch G^2 inside disk j (NaN for walls)
-    threshold_i: np.ndarray
+    threshold_i: np.ndarray  #: G^2 threshold on disk i's side
     threshold_j: np.ndarray
     valid: np.ndarray  #: bool
-    noise_g2: float  #: patch-mean G^2 of pure noise (background statistics)
+    noise_g2: float  #: median patch-mean G^2 of the background (noise floor)
+    f_threshold: float  #: median force (N) equivalent to the threshold (forward model)
     f_init: np.ndarray  #: initial force guess from the model calibration (N)
 
 
-def noise_g2_stats(g2, mask_background, radius_px: float) -> tuple[float, float]:
-    """Mean and std of the patch-averaged G^2 in background pixels (no disks): the noise
-    floor of :func:`patch_g2`, measured on the image itself."""
+def noise_g2_stats(g2, mask_background, radius_px: float, radius: float = 0.12) -> tuple[float, float]:
+    """Median and robust std of the patch-averaged G^2 over background pixels (no disks):
+    the noise floor of :func:`patch_g2`, measured on the image itself."""
     import cv2
 
     g = np.asarray(g2, np.float32)
     m = np.asarray(mask_background, np.float32)
-    k = max(int(round(0.12 * radius_px)), 1)
+    k = max(int(round(radius * radius_px)), 1)
     ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)).astype(np.float32)
     ker /= ker.sum()
     num = cv2.filter2D(g * m, -1, ker)
@@ -547,78 +565,96 @@ def noise_g2_stats(g2, mask_background, radius_px: float) -> tuple[float, float]
     if full.sum() < 50:
         vals = g[m > 0]
         if vals.size < 50:
-            return float(np.median(g)), float(np.median(g))
-        return float(np.mean(vals)), float(np.std(vals) / max(np.sqrt(ker.size), 1))
+            v = float(np.median(g))
+            return v, v
+        return float(np.median(vals)), float(np.std(vals) / max(np.sqrt(ker.size), 1))
     vals = (num / np.maximum(den, 1e-6))[full]
-    return float(np.median(vals)), float(1.4826 * np.median(np.abs(vals - np.median(vals))))
+    med = float(np.median(vals))
+    return med, float(1.4826 * np.median(np.abs(vals - med)))
+
+
+def disk_brightness(fringe, disks_df: pd.DataFrame) -> np.ndarray:
+    """Robust fringe brightness I0 per disk: 99th - 1st percentile of its pixels."""
+    from .render import disk_pixels
+
+    a = np.asarray(fringe, np.float32)
+    d = Disks(disks_df[["x", "y"]].to_numpy(float), disks_df["r"].to_numpy(float))
+    pix = disk_pixels(d, a.shape, pad=-2.0)
+    v = np.where(pix.valid, a[np.clip(pix.rows, 0, a.shape[0] - 1), np.clip(pix.cols, 0, a.shape[1] - 1)], np.nan)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            q = np.nanpercentile(v, [1, 99], axis=1)
+    out = np.nan_to_num(q[1] - q[0], nan=float(np.nanmedian(q[1] - q[0])) if np.isfinite(q).any() else 1.0)
+    return np.maximum(out, 1e-6)
 
 
 def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: Optics, *, background_mask=None,
-                      k_sigma: float = 5.0, rim_quantile: float = 0.5, depth: float = 0.2, radius: float = 0.12,
-                      I0: float | None = None) -> ContactSignal:
+                      k_sigma: float = 5.0, min_force_fringes: float = 0.01, depth: float = 0.2,
+                      radius: float = 0.12) -> ContactSignal:
     """Validate contact candidates by the photoelastic signal just inside both rims.
 
-    The threshold for a patch on disk ``i`` is the larger of (a) the noise floor
-    ``mean + k_sigma * std`` of the patch-mean G^2 measured on background pixels and (b)
-    the disk's own rim level: the ``rim_quantile`` of the patch G^2 at rim positions at
-    least one patch away from every candidate of that disk (fringes from the other
-    contacts), scaled by the forward model's ratio between a contact patch and the rim
-    between contacts. Both disks must pass (a wall contact: disk ``i`` only).
-    Initial forces: the model calibration ``patch G^2(f)`` inverted at the observed G^2.
+    The G^2 threshold of a patch on a disk is the larger of
+    (a) the image's noise floor, ``median + k_sigma * std`` of the patch-mean G^2 measured
+        on background pixels, and
+    (b) the forward model's patch G^2 for the smallest force considered,
+        ``min_force_fringes`` fringe forces, rendered for that disk's radius, the optics'
+        blur and the disk's measured brightness ``I0`` (G^2 scales as I0^2).
+    Both disks must pass (a wall contact: its disk); a patch outside the image defers to
+    the other side / geometry. Initial forces: the model curve ``patch G^2(f)`` inverted
+    at the observed G^2.
     """
+    from .synthetic import fringe_force
+
     g2 = g2_image(fringe)
     H, W = g2.shape
     x, y, r = (disks_df[k].to_numpy(float) for k in ("x", "y", "r"))
     C = len(cand.i)
-    if background_mask is None:
-        background_mask = np.ones((H, W), bool)
-        yy, xx = np.mgrid[0:H, 0:W]
-        for xi, yi, ri in zip(x, y, r):
-            x0, x1 = max(int(xi - ri - 3), 0), min(int(xi + ri + 4), W)
-            y0, y1 = max(int(yi - ri - 3), 0), min(int(yi + ri + 4), H)
-            if x0 < x1 and y0 < y1:
-                sub = (xx[y0:y1, x0:x1] - xi) ** 2 + (yy[y0:y1, x0:x1] - yi) ** 2 <= (ri + 3) ** 2
-                background_mask[y0:y1, x0:x1] &= ~sub
-    rmed = float(np.median(r)) if len(r) else 30.0
-    nmean, nstd = noise_g2_stats(g2, background_mask, rmed)
-    noise_thr = nmean + k_sigma * max(nstd, 1e-12)
-    # disk i / disk j sides
-    gi = patch_g2(g2, x[cand.i], y[cand.i], r[cand.i], cand.beta, depth=depth, radius=radius) if C else np.zeros(0)
-    jj = np.maximum(cand.j, 0)
-    gj = np.where(cand.j >= 0, patch_g2(g2, x[jj], y[jj], r[jj], cand.beta + np.pi, depth=depth, radius=radius)
-                  if C else np.zeros(0), np.nan)
-    # rim level of each disk away from its candidates
     n = len(x)
-    nb = 24
-    tb = np.linspace(-np.pi, np.pi, nb, endpoint=False)
-    rim = patch_g2(g2, np.repeat(x, nb), np.repeat(y, nb), np.repeat(r, nb), np.tile(tb, n), depth=depth,
-                   radius=radius).reshape(n, nb)
-    away = np.ones((n, nb), bool)
-    sep = 2.5 * radius / (1 - depth)  # angular half-width of a patch, with margin
-    for side, idx, b in ((0, cand.i, cand.beta), (1, cand.j, cand.beta + np.pi)):
-        for k in range(C):
-            d = idx[k]
-            if d < 0:
-                continue
-            dang = np.abs(np.angle(np.exp(1j * (tb - b[k]))))
-            away[d] &= dang > max(sep, 2 * np.pi / nb)
+    if background_mask is None:
+        import cv2
+
+        cover = np.zeros((H, W), np.uint8)
+        for xi, yi, ri in zip(x, y, r):
+            cv2.circle(cover, (int(round(xi * 16)), int(round(yi * 16))), int(round((ri + 3) * 16)), 1, -1, shift=4)
+        background_mask = cover == 0
+    rmed = float(np.median(r)) if n else 30.0
+    nmed, nstd = noise_g2_stats(g2, background_mask, rmed, radius)
+    noise_thr = nmed + k_sigma * max(nstd, 1e-12)
+    I0 = disk_brightness(fringe, disks_df) if n else np.zeros(0)
+    # model threshold per disk
+    thr_model = np.zeros(n)
+    for rv in np.unique(np.round(r)):
+        sel = np.round(r) == rv
+        fs, gs = g2_calibration(rv, optics, depth=depth, radius=radius)
+        f_min = min_force_fringes * fringe_force(rv, optics.f_sigma, optics.m_per_px)
+        thr_model[sel] = np.interp(f_min, fs, np.maximum.accumulate(gs)) * I0[sel] ** 2
+    thr_disk = np.maximum(noise_thr, thr_model)
+    jj = np.maximum(cand.j, 0)
+    if C:
+        gi = patch_g2(g2, x[cand.i], y[cand.i], r[cand.i], cand.beta, depth=depth, radius=radius)
+        gj = np.where(cand.j >= 0, patch_g2(g2, x[jj], y[jj], r[jj], cand.beta + np.pi, depth=depth, radius=radius),
+                      np.nan)
+        ti = thr_disk[cand.i]
+        tj = np.where(cand.j >= 0, thr_disk[jj], np.nan)
+    else:
+        gi = gj = ti = tj = np.zeros(0)
+    ok_i = np.where(np.isfinite(gi), gi > ti, True)  # patch outside the image: the other side decides
+    ok_j = np.where(np.isfinite(gj), gj > tj, True)
+    valid = ok_i & ok_j
     with np.errstate(all="ignore"):
-        rim_level = np.array([np.nanquantile(np.where(away[i], rim[i], np.nan), rim_quantile)
-                              if np.isfinite(np.where(away[i], rim[i], np.nan)).any() else 0.0 for i in range(n)])
-    rim_level = np.nan_to_num(rim_level)
-    thr_disk = np.maximum(noise_thr, rim_level)
-    ti = thr_disk[cand.i] if C else np.zeros(0)
-    tj = np.where(cand.j >= 0, thr_disk[jj] if C else np.zeros(0), np.nan)
-    ok_i = np.where(np.isfinite(gi), gi > ti, True)  # patch outside the image: geometry decides
-    ok_j = np.where(cand.j >= 0, np.where(np.isfinite(gj), gj > tj, True), True)
-    valid = ok_i & ok_j & (np.isfinite(gi) | np.isfinite(gj))
-    # geometric cut: overlap or a gap smaller than the rim-fit precision
-    # initial guesses from the forward-model calibration
-    with np.errstate(all="ignore"):
-        gmean = np.nanmean(np.stack([gi, gj]), 0) if C else np.zeros(0)
-    f_init = initial_force_guess(gmean,
-                                 r[cand.i] if C else np.zeros(0), optics, I0=I0, depth=depth, radius=radius)
-    return ContactSignal(gi, gj, ti, tj, valid, nmean, f_init)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            gmean = np.nanmean(np.stack([gi / np.maximum(I0[cand.i], 1e-6) ** 2,
+                                         gj / np.maximum(I0[jj], 1e-6) ** 2]), 0) if C else np.zeros(0)
+    f_init = initial_force_guess(gmean, r[cand.i] if C else np.zeros(0), optics, depth=depth, radius=radius)
+    f_thr = initial_force_guess(np.array([np.median(thr_disk / np.maximum(I0, 1e-6) ** 2)]) if n else np.zeros(1),
+                                np.array([rmed]), optics, depth=depth, radius=radius)
+    return ContactSignal(gi, gj, ti, tj, valid, nmed, float(f_thr[0]), f_init)
 
 
 _G2_CAL = {}

@@ -5,8 +5,8 @@ Model (O'Hern et al. 2003 conventions, as in ``jax_md.energy.soft_sphere``)::
     U_ij = eps / a * (1 - r_ij / s_ij)^a   for r_ij < s_ij = (d_i + d_j) / 2
 
 with ``a = 2`` (``"harmonic"``: linear force law) or ``a = 5/2`` (``"hertz"``). The normal
-force is ``f = eps / s (delta / s)^(a - 1)``, ``delta = s - r`` the overlap. Walls (``walls=True``)
-are an external potential of the same form on each disk, ``U = eps / a (delta_w / d_i)^a`` with
+force is ``f = eps / s (delta / s)^(a - 1)``, ``delta = s - r`` the overlap. Walls (``periodic=False``:
+a square box ``[0, L]^2``) are an external potential of the same form on each disk, ``U = eps / a (delta_w / d_i)^a`` with
 ``delta_w`` the disk's overlap with the wall.
 
 Units of every returned :class:`JammingState`: lengths in units of the distribution's mean
@@ -18,8 +18,10 @@ diameters: this *is* the affine rescaling of positions of the decompression prot
 the unit of length), and it keeps every shape and every compiled function identical across
 phi steps and across seeds of the same N.
 
-Minimisation: ``jax_md.minimize.fire_descent`` inside one ``lax.while_loop`` (neighbour-list
-updates inside the loop, overflow checked afterwards and the list reallocated), stopped when
+Minimisation: ``jax_md.minimize.fire_descent`` inside one jitted ``lax.while_loop`` (neighbour-list
+updates inside the loop, overflow checked afterwards and the list reallocated and the state
+rerun), run on ``(FORCE_SCALE F, FORCE_SCALE m)`` (identical dynamics; it keeps jax-md's
+``+1e-6`` regularisation of ``|F|`` negligible at tiny forces), stopped when
 the largest net force on a disk is below ``ftol`` (absolute, ``eps / d``), or when the energy
 per disk is below ``e_floor`` (an unjammed state: no force-bearing network). States that hit
 ``max_steps`` or diverge are returned with ``converged = False`` and a :class:`RelaxStatus`
@@ -167,6 +169,7 @@ class _Compiled(NamedTuple):
     box: float
     cutoff: float
     force: object  # jitted (R, nbrs, diam) -> (N, 2)
+    relax_batch: object  # jitted, leading batch axis on R, nbrs, diam (+ active mask)
 
 
 def _dtype():
@@ -178,7 +181,7 @@ FORCE_SCALE = 1e8  #: FIRE runs on (c F, c m): same dynamics, keeps jax-md's |F|
 
 @functools.lru_cache(maxsize=32)
 def _compiled(n: int, alpha: float, periodic: bool, cutoff: float, dr_threshold: float, dtype_name: str,
-              dt_start: float, dt_max: float, fmt: str = "dense") -> _Compiled:
+              dt_start: float, dt_max: float) -> _Compiled:
     """Build (once per shape/physics key) the jax-md space, neighbour list, energy and the jitted
     FIRE loop. Seeds and phi steps of the same N share these compiled functions.
 
@@ -237,8 +240,51 @@ def _compiled(n: int, alpha: float, periodic: bool, cutoff: float, dr_threshold:
         F = total_force(st.position, nb, diam)
         return st.position, nb, i, jnp.sqrt(jnp.max(jnp.sum(F * F, -1))), total_energy(st.position, nb, diam)
 
+    threshold_sq = (dr_threshold / 2.0) ** 2
+
+    def relax_batch(R, nbrs, diam, active, max_steps, ftol, e_floor):
+        """B samples at once (leading axis); per-sample convergence, frozen once done. The
+        neighbour lists are rebuilt (all of them, inside one scalar ``cond``) only on the
+        steps where some sample moved more than ``dr_threshold / 2``."""
+        init_fn, apply_fn = minimize.fire_descent(scaled_force, shift, dt_start=dt_start, dt_max=dt_max)
+        st = jax.vmap(lambda r, nb, d: init_fn(r, mass=jnp.asarray(FORCE_SCALE, R.dtype), neighbor=nb, sigma=d))(
+            R, nbrs, diam)
+        dmetric = jax.vmap(displacement)
+
+        def fmax_b(F):
+            return jnp.sqrt(jnp.max(jnp.sum(F * F, -1), -1)) / FORCE_SCALE
+
+        def overflow_b(nb):
+            return jnp.asarray(jax.vmap(lambda x: x.did_buffer_overflow)(nb), bool)
+
+        def act_of(fm, e, nb, i):
+            return active & jnp.isfinite(fm) & ~overflow_b(nb) & (fm > ftol) & (e > e_floor * n) & (i < max_steps)
+
+        def cond(c):
+            st, nb, i, fm, e, k = c
+            return jnp.any(act_of(fm, e, nb, i))
+
+        def body(c):
+            st, nb, i, fm, e, k = c
+            act = act_of(fm, e, nb, i)
+            new = jax.vmap(lambda x, b, d: apply_fn(x, neighbor=b, sigma=d))(st, nb, diam)
+            st = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(act.reshape(act.shape + (1,) * (a.ndim - 1)), a, b), new, st)
+            moved = jax.vmap(lambda p, q: jnp.max(jnp.sum(dmetric(p, q) ** 2, -1)))(st.position, nb.reference_position)
+            nb = jax.lax.cond(jnp.any(moved > threshold_sq),
+                              lambda: jax.vmap(lambda p, b: b.update(p))(st.position, nb), lambda: nb)
+            e = jax.lax.cond(i % 64 == 63, lambda: jax.vmap(total_energy)(st.position, nb, diam), lambda: e)
+            return st, nb, i + 1, fmax_b(st.force), e, k + act.astype(k.dtype)
+
+        B = R.shape[0]
+        c = (st, nbrs, jnp.asarray(0), fmax_b(st.force), jnp.full((B,), jnp.inf, R.dtype), jnp.zeros((B,), jnp.int32))
+        st, nb, i, _, _, k = jax.lax.while_loop(cond, body, c)
+        F = jax.vmap(total_force)(st.position, nb, diam)
+        return (st.position, nb, k, jnp.sqrt(jnp.max(jnp.sum(F * F, -1), -1)),
+                jax.vmap(total_energy)(st.position, nb, diam))
+
     return _Compiled(neighbor_fn, jax.jit(relax), jax.jit(total_energy), L, cutoff,
-                     jax.jit(total_force))
+                     jax.jit(total_force), jax.jit(relax_batch))
 
 
 def wall_energy(R, diam, L, alpha, epsilon=1.0):
@@ -268,7 +314,7 @@ class JammingSystem:
 
     def __init__(self, n: int, dist: str = "poly", potential: str = "harmonic", seed: int = 0, *,
                  periodic: bool = True, ftol: float | None = None, e_floor: float | None = None,
-                 max_steps: int = 200_000, poly_width: float = 0.2, p_jam: float | None = None,
+                 max_steps: int = 50_000, poly_width: float = 0.2, p_jam: float | None = None,
                  dr_threshold: float = 0.15, dt_max: float | None = None):
         if potential not in POTENTIALS:
             raise ValueError(f"potential must be one of {sorted(POTENTIALS)}, got {potential!r}")
@@ -285,7 +331,7 @@ class JammingSystem:
             warnings.warn("photojax.jamming: float64 is off (jax_enable_x64); tolerances are relaxed to "
                           "float32 precision. Enable x64 for jamming-point studies.", stacklevel=2)
         hertz = potential == "hertz"
-        self.ftol = float(ftol if ftol is not None else ((1e-14 if hertz else 1e-13) if x64 else 1e-5))
+        self.ftol = float(ftol if ftol is not None else ((1e-13 if hertz else 1e-12) if x64 else 1e-5))
         self.e_floor = float(e_floor if e_floor is not None else (1e-30 if x64 else 1e-14))
         self.p_jam = float(p_jam if p_jam is not None else ((1e-11 if hertz else 1e-9) if x64 else 1e-4))
         self.max_steps = int(max_steps)
@@ -297,7 +343,7 @@ class JammingSystem:
         # seeds of one N share one compiled system
         self.cutoff = float(round(dmax * math.sqrt(4 * PHI_CAP / (math.pi * min(self._m2, 0.95))) * 1.0001, 4))
         self.dtype = _dtype()
-        dtm = dt_max if dt_max is not None else 0.2
+        dtm = dt_max if dt_max is not None else 0.5
         self.c = _compiled(self.n, self.alpha, self.periodic, self.cutoff, float(dr_threshold),
                            jnp.dtype(self.dtype).name, 0.05, float(dtm))
         self.L = self.c.box
@@ -491,6 +537,68 @@ def make_state(positions, radii, box, *, periodic=True, potential="harmonic", ep
         lever=lever, seed=int(seed))
 
 
+# --------------------------------------------------------------------------- batched minimisation
+
+
+def _pad_neighbors(nb, occ, cap, n, ref):
+    """Give a neighbour list the common capacity and static metadata of the batch (padding
+    entries hold the sentinel index n; the cell-list functions of lists built for the same
+    box and cutoff are interchangeable)."""
+    import dataclasses as dc
+
+    idx = nb.idx
+    if idx.shape[-1] < occ:
+        pad = jnp.full(idx.shape[:-1] + (occ - idx.shape[-1],), n, idx.dtype)
+        idx = jnp.concatenate([idx, pad], -1)
+    return dc.replace(nb, idx=idx, max_occupancy=int(occ), cell_list_capacity=cap, cell_list_fn=ref.cell_list_fn,
+                      cell_size=ref.cell_size)
+
+
+def _minimize_batch(systems, reqs, B):
+    """Minimise ``reqs[i] = (R, phi)`` of ``systems[i]`` together (padded to B samples so one
+    compiled function serves every call); returns ``[(R, JammingState)]``."""
+    s0 = systems[0]
+    k = len(systems)
+    Rs, ds = [], []
+    for sysm, (R, phi) in zip(systems, reqs):
+        diam = jnp.asarray(sysm.diameters(phi), sysm.dtype)
+        R = jnp.asarray(R, sysm.dtype)
+        R = jnp.mod(R, sysm.L) if sysm.periodic else jnp.clip(R, diam[:, None] / 4, sysm.L - diam[:, None] / 4)
+        if sysm._nbrs is None:
+            sysm._nbrs = sysm.c.neighbor_fn.allocate(R)
+        else:
+            nb = sysm._nbrs.update(R)
+            sysm._nbrs = sysm.c.neighbor_fn.allocate(R) if bool(nb.did_buffer_overflow) else nb
+        Rs.append(R)
+        ds.append(diam)
+    nbs = [s._nbrs for s in systems]
+    occ = max(int(nb.idx.shape[-1]) for nb in nbs)
+    caps = [nb.cell_list_capacity for nb in nbs]
+    cap = None if any(c is None for c in caps) else max(caps)
+    nbs = [_pad_neighbors(nb, occ, cap, s0.n, nbs[0]) for nb in nbs]
+    order = list(range(k)) + [0] * (B - k)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[xs[i] for i in order])
+    active = jnp.asarray([True] * k + [False] * (B - k))
+    Rn, nb, steps, fmax, e = s0.c.relax_batch(stack(Rs), stack(nbs), stack(ds), active, s0.max_steps, s0.ftol,
+                                              s0.e_floor)
+    out = []
+    for i, (sysm, (R0, phi)) in enumerate(zip(systems, reqs)):
+        nbi = jax.tree_util.tree_map(lambda a: a[i], nb)
+        if bool(nbi.did_buffer_overflow):  # rare: redo this one alone (it reallocates)
+            sysm._nbrs = sysm.c.neighbor_fn.allocate(Rs[i], extra_capacity=16)
+            out.append(sysm.minimize(R0, phi))
+            continue
+        sysm._nbrs = nbi
+        fm, ee, Ri = float(fmax[i]), float(e[i]), np.asarray(Rn[i])
+        if not (np.isfinite(fm) and np.isfinite(ee) and np.all(np.isfinite(Ri))):
+            status, Ri = RelaxStatus.DIVERGED, np.asarray(Rs[i])
+        else:
+            ok = fm <= sysm.ftol or ee <= sysm.e_floor * sysm.n
+            status = RelaxStatus.CONVERGED if ok else RelaxStatus.MAX_STEPS
+        out.append((Ri, sysm.state(Ri, phi, steps=int(steps[i]), fmax=fm, energy=ee, status=status)))
+    return out
+
+
 # --------------------------------------------------------------------------- protocols
 
 
@@ -501,7 +609,8 @@ class Sweep(NamedTuple):
       states: JammingStates in the order visited (the path; rejected bisection trials are
         not on the path and not kept).
       tags: per state ``"quench"``, ``"coarse"``, ``"fine"``, ``"bisect"`` or ``"below"``.
-      phi_c: the sample's jamming point (centre of the final bisection bracket).
+      phi_c: the sample's jamming point: inside the final bisection bracket, refined by
+        extrapolating ``P^(1/(alpha-1))`` of the two jammed states closest above it to 0.
       bracket: ``(phi_unjammed, phi_jammed)`` around phi_c.
       seed, protocol: as run.
       seconds: wall time; ``steps``: FIRE steps (all minimisations, trials included).
@@ -534,14 +643,23 @@ def _extrapolate_jamming(states, alpha):
     return js[1].phi - g[1] / slope
 
 
+def _refine(states, alpha, lo, hi):
+    """phi_c inside the final bisection bracket ``(lo, hi)``: the extrapolation of the jammed
+    states closest above it (``P^(1/(alpha-1))`` linear), clipped to the bracket; the bracket
+    centre when that fails."""
+    js = sorted([s for s in states if s.pressure > 0 and s.phi >= hi - 1e-12], key=lambda s: s.phi)[:2]
+    est = _extrapolate_jamming(js[::-1], alpha) if len(js) == 2 else None
+    if est is None or not np.isfinite(est):
+        return 0.5 * (lo + hi)
+    return float(min(max(est, lo), hi))
+
+
 def default_offsets(n_fine: int = 20, lo: float = 2e-5, hi: float = 1e-2) -> np.ndarray:
     """Log-spaced ``phi - phi_c`` targets of the fine part of a sweep (descending)."""
     return np.geomspace(hi, lo, int(n_fine))
 
 
-def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float = 0.92, phi_min: float = 0.80,
-          coarse_step: float = 0.01, offsets=None, below=(1e-4, 1e-3, 3e-3, 1e-2), phi_tol: float = 1e-5,
-          max_trials: int = 40, progress=None) -> Sweep:
+def sweep(system: JammingSystem, **kw) -> Sweep:
     """Run one sample through a protocol and find its jamming point by bisection.
 
     ``"decompress"`` (default, the paper's): quench a random configuration at ``phi_max``, then
@@ -557,8 +675,56 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
     last unjammed minimum), then compress the marginal state to ``phi_c + offsets`` (ascending)
     and in coarse steps to ``phi_max``.
 
-    ``progress``: optional callable ``progress(state, tag)`` (e.g. a tqdm update).
+    Keywords: ``protocol="decompress", phi_max=0.86, phi_min=0.80, coarse_step=0.01,
+    offsets=default_offsets(), below=(1e-4, 1e-3, 3e-3, 1e-2), phi_tol=1e-5, max_trials=40,
+    progress=None`` (``progress(state, tag)`` is called for every kept state).
     """
+    gen = _sweep_gen(system, **kw)
+    try:
+        req = next(gen)
+        while True:
+            req = gen.send(system.minimize(*req))
+    except StopIteration as stop:
+        return stop.value
+
+
+def sweep_batch(systems, **kw) -> list:
+    """:func:`sweep` for several samples of the same N and potential in lockstep: at every
+    protocol step the pending minimisations of all samples run as one batched FIRE loop
+    (``vmap`` over samples; per-step cost on a CPU is dominated by fixed overheads, so B
+    samples cost far less than B sequential runs). Results are identical in kind to
+    :func:`sweep` (each sample follows its own protocol path)."""
+    systems = list(systems)
+    if len(systems) == 1:
+        return [sweep(systems[0], **kw)]
+    key = {(s.n, s.alpha, s.periodic, s.cutoff, s.ftol, s.c) for s in systems}
+    if len(key) != 1:
+        raise ValueError("sweep_batch needs systems with the same n, potential, box type and tolerances")
+    progress = kw.pop("progress", None)
+    gens, reqs, results = [], [], [None] * len(systems)
+    for i, s in enumerate(systems):
+        cb = (lambda st, tag, _i=i: progress(_i, st, tag)) if progress is not None else None
+        gens.append(_sweep_gen(s, progress=cb, **kw))
+        reqs.append(next(gens[i]))
+    active = list(range(len(systems)))
+    while active:
+        outs = _minimize_batch([systems[i] for i in active], [reqs[i] for i in active], len(systems))
+        still = []
+        for i, out in zip(active, outs):
+            try:
+                reqs[i] = gens[i].send(out)
+                still.append(i)
+            except StopIteration as stop:
+                results[i] = stop.value
+        active = still
+    return results
+
+
+def _sweep_gen(system: JammingSystem, *, protocol: str = "decompress", phi_max: float = 0.86, phi_min: float = 0.80,
+          coarse_step: float = 0.01, offsets=None, below=(1e-4, 1e-3, 3e-3, 1e-2), phi_tol: float = 1e-5,
+          max_trials: int = 40, progress=None) -> Sweep:
+    """Generator form of :func:`sweep`: yields ``(R, phi)`` minimisation requests and
+    receives ``(R, JammingState)``; returns the :class:`Sweep`."""
     if protocol not in ("decompress", "compress"):
         raise ValueError(f"protocol must be 'decompress' or 'compress', got {protocol!r}")
     if not (0 < phi_min < phi_max <= PHI_CAP):
@@ -569,7 +735,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
     counters = {"steps": 0, "n": 0}
 
     def run(R, phi):
-        R2, st = system.minimize(R, phi)
+        R2, st = yield (R, phi)  # the driver minimises (alone or in lockstep with other seeds)
         counters["steps"] += st.steps
         counters["n"] += 1
         if st.status != RelaxStatus.CONVERGED:
@@ -591,7 +757,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
             if abs(pa - pb) <= phi_tol:
                 break
             mid = 0.5 * (pa + pb)
-            Rm, st = run(Ra if jammed_side_start else Rb, mid)
+            Rm, st = yield from run(Ra if jammed_side_start else Rb, mid)
             if system.jammed(st):
                 Ra, pa = Rm, mid
                 if jammed_side_start:
@@ -604,7 +770,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
 
     a = system.alpha
     if protocol == "decompress":
-        R, st = run(system.random_positions(phi_max), phi_max)
+        R, st = yield from run(system.random_positions(phi_max), phi_max)
         if not system.jammed(st):
             raise ValueError(f"phi_max={phi_max} is not jammed for this sample (P={st.pressure:.2e}); raise phi_max")
         keep(st, "quench")
@@ -619,7 +785,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
                 break
             if nxt <= phi_min:
                 break
-            R, st = run(Rj, nxt)
+            R, st = yield from run(Rj, nxt)
             phi = nxt
             if system.jammed(st):
                 keep(st, "coarse")
@@ -635,7 +801,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
                 target = est + d
                 if target >= pj - 0.25 * d or target <= est:
                     continue
-                R, st = run(Rj, target)
+                R, st = yield from run(Rj, target)
                 if system.jammed(st):
                     keep(st, "fine")
                     Rj, pj = R, target
@@ -645,7 +811,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
         if unj is None:  # step down until unjammed
             dstep = offsets[-1]
             for _ in range(max_trials):
-                R, st = run(Rj, pj - dstep)
+                R, st = yield from run(Rj, pj - dstep)
                 if system.jammed(st):
                     keep(st, "fine")
                     Rj, pj = R, pj - dstep
@@ -656,14 +822,14 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
         if unj is None:
             raise RuntimeError("jamming: could not unjam the sample; lower phi_min")
         Rb, pb = unj[0], unj[1]
-        Rj, pj, Rb, pb = bisect(Rj, pj, Rb, pb, True)
-        phi_c = 0.5 * (pj + pb)
+        Rj, pj, Rb, pb = yield from bisect(Rj, pj, Rb, pb, True)
+        phi_c = _refine(states, a, pb, pj)
         for d in sorted(below):
-            R, st = run(Rj, phi_c - d)
+            R, st = yield from run(Rj, phi_c - d)
             keep(st, "below")
         bracket = (pb, pj)
     else:
-        R, st = run(system.random_positions(phi_min), phi_min)
+        R, st = yield from run(system.random_positions(phi_min), phi_min)
         if system.jammed(st):
             raise ValueError(f"phi_min={phi_min} is jammed for this sample; lower phi_min")
         keep(st, "below")
@@ -671,7 +837,7 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
         jam = None
         phi = phi_min
         while phi + coarse_step <= phi_max:
-            R, st = run(Ru, phi + coarse_step)
+            R, st = yield from run(Ru, phi + coarse_step)
             phi += coarse_step
             if system.jammed(st):
                 jam = (R, phi)
@@ -680,18 +846,18 @@ def sweep(system: JammingSystem, *, protocol: str = "decompress", phi_max: float
             Ru, pu = R, phi
         if jam is None:
             raise RuntimeError("jamming: the sample did not jam below phi_max; raise phi_max")
-        Rj, pj, Ru, pu = bisect(jam[0], jam[1], Ru, pu, False)
-        phi_c = 0.5 * (pj + pu)
+        Rj, pj, Ru, pu = yield from bisect(jam[0], jam[1], Ru, pu, False)
+        phi_c = _refine(states + [system.state(Rj, pj)], a, pu, pj)
         R, p = Rj, pj
         for d in offsets[::-1]:
             if phi_c + d <= p:
                 continue
-            R, st = run(R, phi_c + d)
+            R, st = yield from run(R, phi_c + d)
             p = phi_c + d
             keep(st, "fine")
         p = p + coarse_step
         while p <= phi_max + 1e-12:
-            R, st = run(R, p)
+            R, st = yield from run(R, p)
             keep(st, "coarse")
             p += coarse_step
         bracket = (pu, pj)
@@ -707,3 +873,325 @@ def find_jamming(system: JammingSystem, *, protocol: str = "decompress", **kw) -
     sw = sweep(system, protocol=protocol, **kw)
     jammed = [s for s in sw.states if s.pressure > system.p_jam]
     return sw.phi_c, min(jammed, key=lambda s: s.phi)
+
+
+# --------------------------------------------------------------------------- observables
+
+
+def observables(state: JammingState, *, min_contacts: int = 3, cauchy: bool = True) -> dict:
+    """Per-state observables with :mod:`photojax.analysis` (the same code as for experiments).
+
+    Keys: ``phi, Z`` (all disks), ``Z_nr`` (rattlers removed iteratively, ``< min_contacts``),
+    ``rattler_fraction, P`` (virial), ``P_cauchy`` (area-weighted per-disk Cauchy stress with
+    Voronoi areas; equals the virial pressure), ``P_cauchy_disk`` (the paper's plain mean over
+    disks), ``P_wall`` (walls only), ``shear`` ((s1 - s2)/2 of the virial stress), ``fabric_anisotropy``,
+    ``overlap`` (per particle, / mean radius), ``overlap_contact``, ``energy, max_force, converged,
+    status, steps``.
+    """
+    from . import analysis as an
+
+    c, f = state.contacts, state.forces
+    n = len(state.radii)
+    rat = an.rattlers(c, min_contacts)
+    d = {
+        "phi": state.phi, "seed": state.seed, "n": n,
+        "Z": an.coordination(c), "Z_nr": an.coordination(c, exclude_rattlers=True, min_contacts=min_contacts),
+        "rattler_fraction": float(rat.mean()), "P": state.pressure, "P_wall": state.wall_pressure,
+        "shear": an.shear_stress(state.stress),
+        "fabric_anisotropy": an.anisotropy(an.fabric_tensor(c, select=~rat)) if (~rat).any() else float("nan"),
+        "overlap": an.mean_overlap(state.overlaps[state.pairs[:, 1] >= 0] if len(state.pairs) else [], state.radii, n),
+        "overlap_contact": an.mean_overlap(state.overlaps, state.radii, per="contact"),
+        "energy": state.energy, "max_force": state.max_force, "converged": state.converged,
+        "status": state.status, "steps": state.steps,
+    }
+    if cauchy:
+        if state.periodic:
+            A = an.voronoi_areas(state.positions, box=state.box)
+        else:
+            A = an.voronoi_areas(state.positions, bounds=(0, 0, state.box[0], state.box[1]))
+        s = an.disk_stress(state.disks, c, f, A, lever=state.lever)
+        d["P_cauchy"] = an.mean_pressure(s, A)
+        d["P_cauchy_disk"] = an.mean_pressure(s)
+    return d
+
+
+def observables_table(sweeps, **kw):
+    """pandas DataFrame of :func:`observables` for every state of every sweep, with the
+    sample's ``phi_c``, ``dphi = phi - phi_c`` and the protocol ``tag``."""
+    import pandas as pd
+
+    rows = []
+    for sw in sweeps:
+        for st, tag in zip(sw.states, sw.tags):
+            r = observables(st, **kw)
+            r.update(phi_c=sw.phi_c, dphi=st.phi - sw.phi_c, tag=tag, protocol=sw.protocol)
+            rows.append(r)
+    return pd.DataFrame(rows)
+
+
+def fit_summary(df, *, dphi_max: float = 0.1, dphi_min: float = 0.0, level: float = 0.95) -> dict:
+    """Fits of a sweep table (seeds pooled, each with its own phi_c, i.e. in ``dphi``):
+    ``Z - Zc = a dphi^beta`` with and without rattlers, ``P = b dphi^psi`` (log fit), rattler
+    decay, Henkes-Chakraborty; and per-seed fits with phi_c free. Returns a JSON-able dict."""
+    from . import analysis as an
+    from scipy import stats
+
+    above = (df.dphi > dphi_min) & (df.dphi <= dphi_max) & df.converged
+    x = df.dphi[above].to_numpy()
+    out = {}
+
+    def rep(r: "an.FitReport"):
+        return {"params": r.params, "ci95": {k: list(v) for k, v in r.ci.items()}, "rmse": r.rmse, "n": r.n,
+                "ok": r.ok, "message": r.message, **({"extra": r.extra} if r.extra else {})}
+
+    fz_nr = an.fit_contact_number(x, df.Z_nr[above], phi_c=0.0, level=level)
+    fz_r = an.fit_contact_number(x, df.Z[above], phi_c=0.0, level=level)
+    fp = an.fit_pressure(x, df.P[above], phi_c=0.0, level=level)
+    out["Z_without_rattlers"] = rep(fz_nr)
+    # Zc fixed at the isostatic value 4 (fit a, beta only)
+    sel4 = above & (df.Z_nr > 4.0)
+    r4 = rep(an.fit_pressure(df.dphi[sel4].to_numpy(), df.Z_nr[sel4] - 4.0, phi_c=0.0, level=level))
+    ren = {"b": "a", "psi": "beta", "log10_b": "log10_a"}
+    for k in ("params", "ci95"):
+        r4[k] = {ren.get(kk, kk): v for kk, v in r4[k].items() if kk != "P0"}
+    r4["model"] = "log10(Z_nr - 4) = log10 a + beta log10(phi - phi_c)"
+    out["Z_without_rattlers_Zc4"] = r4
+    out["Z_with_rattlers"] = rep(fz_r)
+    out["P"] = rep(fp)
+    if "P_cauchy" in df:
+        out["P_cauchy"] = rep(an.fit_pressure(x, df.P_cauchy[above], phi_c=0.0, level=level))
+    out["rattler_decay"] = rep(an.fit_rattler_decay(x, df.rattler_fraction[above], 0.0, level=level))
+    hc = an.fit_henkes_chakraborty(df.Z_nr[above], df.P[above], level=level)
+    out["henkes_chakraborty"] = rep(hc)
+    # per seed, phi_c fitted
+    per = []
+    for seed, g in df.groupby("seed"):
+        sel = g.converged & (g.dphi <= dphi_max)
+        fz = an.fit_contact_number(g.phi[sel], g.Z_nr[sel], phi_c0=float(g.phi_c.iloc[0]) - 1e-5, level=level)
+        fpp = an.fit_pressure(g.phi[sel], g.P[sel], phi_c0=float(g.phi_c.iloc[0]) - 1e-5, level=level)
+        per.append({"seed": int(seed), "phi_c_bisection": float(g.phi_c.iloc[0]),
+                    "Z_fit_phi_c": fz.params.get("phi_c"), "Zc": fz.params.get("Zc"), "beta": fz.params.get("beta"),
+                    "P_fit_phi_c": fpp.params.get("phi_c"), "psi": fpp.params.get("psi"), "ok": fz.ok and fpp.ok})
+    out["per_seed_phi_c_free"] = per
+    pcs = np.array(sorted({float(v) for v in df.phi_c}))
+    m = float(pcs.mean())
+    half = float(stats.t.ppf(0.5 + level / 2, len(pcs) - 1) * pcs.std(ddof=1) / np.sqrt(len(pcs))) if len(pcs) > 1 else float("nan")
+    out["phi_c"] = {"per_seed": pcs.tolist(), "mean": m, "ci95": [m - half, m + half],
+                    "std": float(pcs.std(ddof=1)) if len(pcs) > 1 else float("nan")}
+    out["not_converged"] = int((~df.converged).sum())
+    return out
+
+
+# --------------------------------------------------------------------------- ensembles
+
+
+def run_ensemble(n: int, *, dist: str = "poly", potential: str = "harmonic", seeds=(0, 1, 2),
+                 protocol: str = "decompress", periodic: bool = True, progress: bool = True, system_kw=None,
+                 batch: bool = False, **sweep_kw) -> list[Sweep]:
+    """:func:`sweep` for every seed (systems of one N share their compiled functions), with a
+    tqdm progress bar (one tick per kept state). ``batch=True`` runs the seeds in lockstep
+    (:func:`sweep_batch`); ``batch=False`` one after the other."""
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(desc=f"jamming N={n} {dist} {potential}", unit="state")
+    out = []
+    seeds = [int(s) for s in seeds]
+    try:
+        systems = [JammingSystem(n, dist, potential, seed=s, periodic=periodic, **(system_kw or {})) for s in seeds]
+        if batch and len(systems) > 1:
+            def cbb(i, st, tag):
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(seed=seeds[i], phi=f"{st.phi:.5f}", P=f"{st.pressure:.1e}", tag=tag)
+
+            out = sweep_batch(systems, protocol=protocol, progress=cbb, **sweep_kw)
+        else:
+            for s, sysm in zip(seeds, systems):
+                def cb(st, tag, _s=s):
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(seed=_s, phi=f"{st.phi:.5f}", P=f"{st.pressure:.1e}", tag=tag)
+
+                out.append(sweep(sysm, protocol=protocol, progress=cb, **sweep_kw))
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
+def save_state(path, state: JammingState) -> None:
+    """One state as a compressed npz (arrays and scalars; the pytrees as their arrays)."""
+    d = {}
+    for k, v in state._asdict().items():
+        if k in ("disks", "contacts", "forces"):
+            for kk, vv in v._asdict().items():
+                d[f"{k}.{kk}"] = np.asarray(vv)
+        else:
+            d[k] = np.asarray(v)
+    np.savez_compressed(path, **d)
+
+
+def load_state(path) -> JammingState:
+    """Inverse of :func:`save_state`."""
+    z = np.load(path, allow_pickle=False)
+    scal = {"phi": float, "periodic": bool, "potential": str, "energy": float, "pressure": float,
+            "wall_pressure": float, "max_force": float, "converged": bool, "status": int, "steps": int, "seed": int}
+    kw = {}
+    for k in JammingState._fields:
+        if k == "disks":
+            kw[k] = Disks(z["disks.centers"], z["disks.radii"])
+        elif k == "contacts":
+            kw[k] = Contacts(z["contacts.beta"], z["contacts.mask"], z["contacts.partner"])
+        elif k == "forces":
+            kw[k] = Forces(z["forces.f"], z["forces.alpha"])
+        elif k in scal:
+            kw[k] = scal[k](z[k][()])
+        else:
+            kw[k] = z[k]
+    return JammingState(**kw)
+
+
+# --------------------------------------------------------------------------- synthetic photographs
+
+
+def render_state(state: JammingState, *, radius_px: float = 30.0, fringes: float = 3.0, quantile: float = 0.99,
+                 optics=None, margin_px: int = 4, supersample: int = 1, diameter_m: float = 0.008,
+                 render: bool = True, **render_kw) -> dict:
+    """Render a simulated state as a photoelastic (dark-field) image with :func:`photojax.render`.
+
+    Scales: ``px_per_unit = 2 radius_px / (2 mean radius)`` so the mean disk radius is
+    ``radius_px``; one length unit (the mean diameter) is ``diameter_m`` metres (the paper's
+    disks are 0.74-0.86 cm), giving ``m_per_px``. Forces are scaled so that the ``quantile``
+    of the per-disk load (half the sum of its contact forces, a diametral-load equivalent)
+    puts ``fringes`` fringes at the disk centre (Brazilian disk, ``8F/(pi D) = fringes f_sigma``),
+    i.e. a few fringes in the most loaded disks as in the paper's images.
+
+    Returns a dict: ``image`` (H, W) (or None with ``render=False``), ``disks`` (px), ``contacts``,
+    ``forces`` (N), ``optics``, ``px_per_unit``, ``newton_per_unit`` (N per simulation force
+    unit), ``shape``, ``offset_px`` (image position of the box origin).
+    """
+    from .render import render as _render  # (photojax.render the module is shadowed by the function)
+    from .scene import Optics
+    from .synthetic import fringe_force
+
+    R = np.asarray(state.radii, float)
+    ppu = float(radius_px) / float(R.mean())
+    m_per_px = diameter_m / ppu  # one unit = diameter_m
+    opt = optics or Optics(m_per_px=m_per_px)
+    if optics is not None and not np.isclose(optics.m_per_px, m_per_px):
+        m_per_px = float(optics.m_per_px)
+    centers = np.asarray(state.positions, float) * ppu + margin_px
+    rpx = R * ppu
+    H = int(np.ceil(state.box[1] * ppu)) + 2 * margin_px
+    W = int(np.ceil(state.box[0] * ppu)) + 2 * margin_px
+    f = np.asarray(state.forces.f, float)
+    load = 0.5 * np.where(np.asarray(state.contacts.mask), f, 0.0).sum(1)
+    ref = float(np.quantile(load, quantile)) if load.size else 0.0
+    if ref > 0:
+        target = fringes * fringe_force(float(np.quantile(rpx, 0.5)), opt.f_sigma, m_per_px)
+        npu = target / ref
+    else:
+        npu = 1.0
+    disks = Disks(centers, rpx)
+    forces = Forces(f * npu, np.zeros_like(f))
+    img = None
+    if render:
+        img = _render((H, W), disks, state.contacts, forces, opt, supersample=supersample, **render_kw)
+    return {"image": img, "disks": disks, "contacts": state.contacts, "forces": forces, "optics": opt,
+            "px_per_unit": ppu, "newton_per_unit": npu, "shape": (H, W), "offset_px": margin_px,
+            "m_per_px": m_per_px}
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def cli_arguments_jamming(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n", type=int, default=256, help="number of disks (default 256)")
+    p.add_argument("--dist", choices=DISTRIBUTIONS, default="poly",
+                   help="size distribution: exp (paper's 80/20, 0.74/0.86), bidisperse (50:50, 1.4), poly (uniform)")
+    p.add_argument("--poly-width", type=float, default=0.2, help="poly: diameters uniform in [1-w, 1+w]")
+    p.add_argument("--potential", choices=sorted(POTENTIALS), default="harmonic")
+    p.add_argument("--seeds", type=int, default=3, help="number of samples (seeds 0..S-1)")
+    p.add_argument("--out", type=Path, default=Path("jamming_out"), help="output directory")
+    p.add_argument("--nphi", type=int, default=20, help="fine phi values (log-spaced in phi - phi_c)")
+    p.add_argument("--protocol", choices=("decompress", "compress"), default="decompress")
+    p.add_argument("--walls", action="store_true", help="box with walls instead of periodic")
+    p.add_argument("--phi-max", type=float, default=0.86,
+                   help="decompress: quench phi of the random start (phi_c depends on it: 0.86 -> ~0.841, 0.92 -> ~0.845)")
+    p.add_argument("--phi-tol", type=float, default=1e-5, help="bisection tolerance on phi_c")
+    p.add_argument("--ftol", type=float, default=None, help="FIRE force tolerance (eps/d)")
+    p.add_argument("--min-contacts", type=int, default=3, help="rattler threshold (3 frictionless, 2 paper)")
+    p.add_argument("--no-states", action="store_true", help="do not write the npz states")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def cli_jamming(args) -> int:
+    jax.config.update("jax_enable_x64", True)
+    if args.n < 16:
+        raise ValueError(f"--n must be >= 16, got {args.n}")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    sweeps = run_ensemble(args.n, dist=args.dist, potential=args.potential, seeds=range(args.seeds),
+                          protocol=args.protocol, periodic=not args.walls, progress=not args.quiet,
+                          system_kw={"poly_width": args.poly_width, "ftol": args.ftol},
+                          offsets=default_offsets(args.nphi), phi_max=args.phi_max, phi_tol=args.phi_tol)
+    t_sim = time.perf_counter() - t0
+    if not args.no_states:
+        sd = out / "states"
+        sd.mkdir(exist_ok=True)
+        for sw in sweeps:
+            for i, st in enumerate(sw.states):
+                save_state(sd / f"seed{sw.seed}_{i:03d}_phi{st.phi:.6f}.npz", st)
+    df = observables_table(sweeps, min_contacts=args.min_contacts)
+    df.to_csv(out / "observables.csv", index=False)
+    summary = fit_summary(df)
+    from . import analysis as an
+
+    scan = an.phi_c_scan(df.dphi[df.converged] + summary["phi_c"]["mean"], df.Z_nr[df.converged], df.Z[df.converged],
+                         summary["phi_c"]["mean"] + np.linspace(-4e-4, 4e-4, 9))
+    scan.to_csv(out / "table_S1.csv", index=False)
+    (out / "table_S1.md").write_text(an.table_markdown(scan) + "\n")
+    n_states = int(sum(len(s.states) for s in sweeps))
+    summary.update({
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if not k.startswith("_")},
+        "timings": {"simulation_s": t_sim, "total_s": time.perf_counter() - t0, "states": n_states,
+                    "per_state_s": t_sim / max(n_states, 1),
+                    "minimisations": int(sum(s.n_minimisations for s in sweeps)),
+                    "fire_steps": int(sum(s.steps for s in sweeps))},
+    })
+    if not args.no_figures:
+        from .plot import jamming_figures
+
+        summary["figures"] = [str(p) for p in jamming_figures(df, summary, out)]
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    pcs = summary["phi_c"]
+    print(f"phi_c = {pcs['mean']:.5f} (seeds {', '.join(f'{v:.5f}' for v in pcs['per_seed'])}); "
+          f"Zc(no rattlers) = {summary['Z_without_rattlers']['params'].get('Zc', float('nan')):.3f}, "
+          f"beta = {summary['Z_without_rattlers']['params'].get('beta', float('nan')):.3f}, "
+          f"psi = {summary['P']['params'].get('psi', float('nan')):.3f}; {n_states} states in {t_sim:.1f} s -> {out}")
+    if summary["not_converged"]:
+        print(f"warning: {summary['not_converged']} states did not reach the force tolerance (see observables.csv)")
+    return 0
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x

@@ -20,11 +20,13 @@ pixels (``>= saturation``) are modelled as clipped (censored residual ``min(mode
 With ``optics.blur_sigma_px > 0`` each disk is modelled on a square crop that is blurred
 with :func:`photojax.render.gaussian_blur` before the residuals are taken.
 
-Initial guess: the image's mean ``G^2 = |grad I|^2`` (central differences, noise floor
+Initial guess (all vectorised over disks): the image's mean ``G^2 = |grad I|^2`` (central differences, noise floor
 removed, normalised by a robust ``I0`` estimate) matched to the forward model's own
 ``G^2`` of the disk's contact geometry at trial magnitudes (computed analytically from the
 phase basis with the same central-difference response), split among contacts by the local
-``G^2`` near each contact, projected on the null space. Multi-start: for each disk the cost
+``G^2`` near each contact; then Gauss-Seidel sweeps over the contacts, each contact's
+magnitude and direction chosen on a grid against its near-field pixels with the other
+contacts' fields included; projected on the null space. Multi-start: for each disk the cost
 (``I0``/``background`` eliminated linearly, variable projection) is evaluated on a grid of
 scale factors for several splits in one vectorised pass, and Levenberg-Marquardt
 (:func:`photojax.fit.least_squares`) starts from the best few; the lowest cost wins. Every
@@ -131,8 +133,8 @@ def _phase_basis(points, R, beta, mask, B):
     return G @ B  # (P,2,M)
 
 
-def _s2(u, dark: bool):
-    c = cos_sqrt(u)
+def _s2(u, dark: bool, fast: bool = False):
+    c = jnp.cos(jnp.sqrt(jnp.maximum(u, 0.0))) if fast else cos_sqrt(u)
     return 0.5 * (1.0 - c) if dark else 0.5 * (1.0 + c)
 
 
@@ -228,9 +230,9 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
     M = B.shape[-1]
     dt = pts.dtype
     eye = jnp.eye(2 * K, dtype=dt)
-    trial = jnp.asarray(np.geomspace(0.03, 40.0, 56), dt)  # fringe units
-    fgrid = jnp.asarray(np.geomspace(0.05, 30.0, 56), dt)
-    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 13), dt)
+    trial = jnp.asarray(np.geomspace(0.03, 40.0, 32), dt)  # fringe units
+    fgrid = jnp.asarray(np.geomspace(0.1, 4.0, 36), dt)  # x the disk's G^2 mean force
+    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 9), dt)
 
     def one(a):
         pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init, nidx, nok = a
@@ -241,8 +243,9 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         # ---- (2) G^2 splits calibrated by the forward model's own G^2
         tx = jnp.zeros_like(pts).at[:, 0].set(1.0)
         ty = jnp.zeros_like(pts).at[:, 1].set(1.0)
-        Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (tx,))[1]
-        Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (ty,))[1]
+        st_ = 2  # fixed strides: a disk's answer must not depend on the batch's pixel padding
+        Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (tx[::st_],))[1]
+        Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (ty[::st_],))[1]
         pk = R * jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
         dist = jnp.sqrt(jnp.sum((pts[:, None, :] - pk[None]) ** 2, -1))  # (P,K)
         near = gm[:, None] & (dist < 0.45 * R) & (dist > ex) & km[None, :]
@@ -260,13 +263,14 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         xp = thp @ B.T
         fmean = jnp.sum(jnp.hypot(xp[:, :K], xp[:, K:]) * km[None], -1) / nk
         thp = thp / jnp.maximum(fmean, 1e-12)[:, None]
-        av = S @ thp.T  # (P,2,Ps)
+        # G^2 calibration on a strided pixel subset
+        av = S[::st_] @ thp.T  # (P',2,Ps)
         ax = Sx @ thp.T
         ay = Sy @ thp.T
         amag = jnp.sqrt(jnp.sum(av * av, 1) + 1e-30)  # (P,Ps)
         dax = jnp.sum(av * ax, 1) / amag
         day = jnp.sum(av * ay, 1) / amag
-        gmf = gm.astype(dt)
+        gmf = gm[::st_].astype(dt)
         ng = jnp.maximum(gmf.sum(), 1.0)
 
         def g2m(s):  # central-difference response of sin^2(s a / 2) (what the image's G^2 measures)
@@ -274,7 +278,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
             return (v * gmf[:, None]).sum(0) / ng  # (Ps,)
 
         G2 = jax.vmap(g2m)(trial)  # (T,Ps)
-        target = (g2d * gmf).sum() / ng / jnp.maximum(I0e, 1e-6) ** 2
+        target = (g2d[::st_] * gmf).sum() / ng / jnp.maximum(I0e, 1e-6) ** 2
         above = G2 >= target
         idx = jnp.where(above.any(0), jnp.argmax(above, 0), jnp.argmax(G2, 0))
         lo = jnp.clip(idx - 1, 0, trial.shape[0] - 1)
@@ -289,32 +293,36 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         Gnear = G[nidx]  # (K,Pn,2,2K)
         yk = y[nidx]  # (K,Pn)
         ca, sa = jnp.cos(agrid), jnp.sin(agrid)
-        fine_f = jnp.asarray(np.geomspace(0.8, 1.25, 9), dt)
-        fine_a = jnp.asarray(np.linspace(-0.12, 0.12, 7), dt)
+        fine_f = jnp.asarray(np.geomspace(0.85, 1.18, 7), dt)
+        fine_a = jnp.asarray(np.linspace(-0.12, 0.12, 5), dt)
         kmm = jnp.concatenate([km, km])
 
+        def sweep_k(k, x, fine):
+            xo = x.at[k].set(0.0).at[K + k].set(0.0)
+            Gk = Gnear[k]  # (Pn,2,2K)
+            base = Gk @ xo  # (Pn,2)
+            gn = jnp.take(Gk, k, axis=2)
+            gt = jnp.take(Gk, K + k, axis=2)
+            if fine:  # fine sweep around the current value
+                f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), 0.02 * sg[0])
+                a0 = jnp.arctan2(x[K + k], jnp.maximum(x[k], 1e-30))
+                fg, ag = f0 * fine_f[:, None], a0 + fine_a[None, :]
+            else:  # magnitudes within a factor of the G^2 estimate (no aliased giants)
+                fg, ag = sg[0] * fgrid[:, None], agrid[None, :]
+            fg, ag = jnp.broadcast_arrays(fg, ag)
+            cf, sf = (fg * jnp.cos(ag)).reshape(-1), (fg * jnp.sin(ag)).reshape(-1)
+            ph = base[None] + cf[:, None, None] * gn[None] + sf[:, None, None] * gt[None]  # (C,Pn,2)
+            s2l = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True)
+            cl, _, _ = _vp_cost_clip(s2l, yk[k], nok[k], I0lo, I0hi)
+            cl = jnp.where(jnp.isfinite(cl), cl, jnp.inf)
+            j = jnp.argmin(cl)
+            upd = km[k] & nok[k].any()
+            x = x.at[k].set(jnp.where(upd, cf[j], x[k]))
+            return x.at[K + k].set(jnp.where(upd, sf[j], x[K + k]))
+
         def sweeps(x):
-            for sw in range(n_sweeps + 1):
-                for k in range(K):
-                    xo = x.at[k].set(0.0).at[K + k].set(0.0)
-                    base = Gnear[k] @ xo  # (Pn,2)
-                    if sw < n_sweeps:
-                        fg, ag = fgrid[:, None], agrid[None, :]
-                    else:  # final fine sweep around the current value
-                        f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), fgrid[0])
-                        a0 = jnp.arctan2(x[K + k], jnp.maximum(x[k], 1e-30))
-                        fg, ag = f0 * fine_f[:, None], a0 + fine_a[None, :]
-                    fg, ag = jnp.broadcast_arrays(fg, ag)
-                    cf, sf = fg * jnp.cos(ag), fg * jnp.sin(ag)
-                    ph = (base[None, None] + cf[..., None, None] * Gnear[k, :, :, k][None, None]
-                          + sf[..., None, None] * Gnear[k, :, :, K + k][None, None])  # (F,A,Pn,2)
-                    s2l = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark)
-                    cl, _, _ = _vp_cost_clip(s2l, yk[k], nok[k], I0lo, I0hi)
-                    cl = jnp.where(jnp.isfinite(cl), cl, jnp.inf).reshape(-1)
-                    j = jnp.argmin(cl)
-                    upd = km[k] & nok[k].any()
-                    x = x.at[k].set(jnp.where(upd, cf.reshape(-1)[j], x[k]))
-                    x = x.at[K + k].set(jnp.where(upd, sf.reshape(-1)[j], x[K + k]))
+            x = jax.lax.fori_loop(0, n_sweeps * K, lambda i, x: sweep_k(i % K, x, False), x)
+            x = jax.lax.fori_loop(0, K, lambda k, x: sweep_k(k, x, True), x)
             return jnp.where(kmm, x, 0.0)
 
         zk = jnp.zeros((K,), dt)
@@ -332,16 +340,18 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         if use_init:
             cands.append(fac_l[:, None] * th_init[None])
         cand = jnp.concatenate(cands, 0)  # (C,M)
-        ph = jnp.einsum("pcm,nm->npc", S, cand)
-        s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark)  # (C,P)
+        cst = 1 if blur > 0 else 2  # candidate costs on a fixed pixel subset
+        ph = jnp.einsum("pcm,nm->npc", S[::cst], cand)
+        s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True)  # (C,P')
+        yc, wc = y[::cst], w[::cst]
         if blur > 0:
             # model = I0 * blur(s2 * inside) + bg (the blur of a constant is the constant)
             s2b = jnp.where(ins[None], s2, 0.0)
             s2 = gaussian_blur(s2b.reshape(-1, side, side), blur).reshape(s2.shape[0], -1)
         if fix_bg:
-            cost, I0c, bgc = _vp_cost(s2, y, w, i0f, bgf, fix_I0, True)
+            cost, I0c, bgc = _vp_cost(s2, yc, wc, i0f, bgf, fix_I0, True)
         else:
-            cost, I0c, bgc = _vp_cost_clip(s2, y, w, I0lo, I0hi)
+            cost, I0c, bgc = _vp_cost_clip(s2, yc, wc, I0lo, I0hi)
         cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
         order = jnp.argsort(cost)[:n_starts]
         p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
@@ -351,10 +361,11 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         return (S, p0, info, G) if want_full else (S, p0, info)
 
     return jax.lax.map(one, (pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th,
-                             near_idx, near_ok), batch_size=4)
+                             near_idx, near_ok), batch_size=8)
 
 
 _FN_CACHE: dict = {}
+_DEBUG: list = []  # per chunk (indices, guess info, starts) of the last call, for diagnostics
 
 
 def _residual_fn(cfg):
@@ -453,9 +464,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                fit_I0: bool = True, fit_background: bool = True, I0=None, background=None,
                exclusion_px=None, rim_px: float = 1.0, subsample: int = 1, saturation="auto",
                balance: str = "exact", balance_weight: float = 1.0, bounds: bool = False, mu: float = 0.85,
-               bound_weight: float = 1.0, n_sweeps: int = 3, rescue: int = 1, n_scales: int = 16, span: float = 3.0, n_starts: int = 3,
-               max_steps: int = 40, tol: float | None = None, engine: str | None = None,
-               noise: float | None = None, fail_factor: float = 2.5, batch_size: int = 128,
+               bound_weight: float = 1.0, n_sweeps: int = 2, rescue: int = 1, n_scales: int = 12, span: float = 3.0, n_starts: int = 2,
+               max_steps: int = 30, tol: float | None = None, engine: str | None = None,
+               max_fringe_density: float = 0.4, stage1_steps: int = 0, noise: float | None = None, fail_factor: float = 2.5, batch_size: int = 128,
                newton3: bool = False, newton3_exact_max: int = 6000, newton3_steps: int = 30,
                dtype=None) -> FitResult:
     """Fit the contact forces of every disk in ``image``.
@@ -474,6 +485,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
       exclusion_px: radius of the patch excluded around each contact (default
         ``max(3, 0.12 R)`` px; blur adds ``2 sigma``); scalar or (N,).
       rim_px: width of the rim band excluded (px).
+      max_fringe_density: after the initial guess, pixels nearer a contact than where its
+        estimated Flamant fringe density reaches this value (fringes / px) are excluded too.
       subsample: use every q-th pixel (2 = checkerboard, 4 = every other row and column).
       saturation: clip level: pixels ``>= saturation`` are fitted as clipped. ``"auto"``:
         the image maximum when more than 0.1 % of the disks' pixels sit exactly there;
@@ -482,9 +495,18 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         free, residuals ``balance_weight * sqrt(n_pixels) * A x`` in fringe-force units).
       bounds: add penalty residuals for ``fn >= 0`` and ``|ft| <= mu fn`` (weight
         ``bound_weight * sqrt(n_pixels)`` per fringe-force unit of violation).
+      n_sweeps: contact-by-contact refinement sweeps of the guess (each contact's magnitude x
+        direction on a grid over its near-field pixels, the other contacts' fields included),
+        run from two G^2-based starts, then projected on the balanced subspace.
+      rescue: extra rounds for disks whose rms stays above ``fail_factor * noise`` (the
+        refinement restarts from their current answer; the lower cost is kept).
       n_scales, span: multi-start grid: ``n_scales`` factors in ``[1/span, span]`` around
-        each split's G^2 magnitude, for 4 splits.
+        the two G^2 splits' magnitudes, plus ``2 (n_scales // 4) + 1`` factors in
+        ``[1/1.3, 1.3]`` around each refined guess; all scored in one vectorised pass with
+        ``I0`` / background eliminated linearly.
       n_starts: LM starts per disk (best candidates of the grid).
+      stage1_steps: optional LM steps with ``I0`` held at the image estimate before the
+        full fit (0 = off).
       max_steps, tol, engine: passed to :func:`photojax.fit.least_squares` (default tol:
         1e-8 in float64, 1e-5 in float32).
       noise: image noise sigma (default: estimated per disk from the image).
@@ -619,12 +641,13 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         inside = tk(inside)
     P = px.shape[1]
     # per-contact near-field pixel lists (local Flamant match): up to Pn pixels per contact
-    Pn = 192
+    Pn = 96
     near_idx = np.zeros((n, K, Pn), np.int64)
     near_ok = np.zeros((n, K, Pn), bool)
     for k in range(K):
         dk = np.hypot(px - pkx[:, k:k + 1], py - pky[:, k:k + 1])
-        cand = gmask & (dk > excl[:, None]) & (dk < np.maximum(0.35 * R, excl + 6.0)[:, None]) & kmask[:, k:k + 1]
+        inner = np.maximum(excl, 0.2 * R)[:, None]
+        cand = gmask & (dk > inner) & (dk < inner + 0.3 * R[:, None]) & kmask[:, k:k + 1]
         cnt = cand.sum(1)
         order = np.argsort(~cand, axis=1, kind="stable")
         # evenly strided choice among the candidates
@@ -649,7 +672,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         x0 = np.where(np.concatenate([kmask, kmask], -1), x0, 0.0)
         th_init = np.einsum("nkm,nk->nm", Bm, x0)
     A = balance_matrix(beta, kmask)
-    npix = w_fit.sum(1)
+    npix = w_fit.sum(1).astype(float)
 
     # ---- chunks
     bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
@@ -661,7 +684,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     res_cost = np.zeros(n)
     res_status = np.zeros(n, np.int64)
     res_it = np.zeros(n, np.int64)
-    def run_pass(sel, th0, use_init):
+    def run_pass(sel, th0, use_init, bs=bs):
         nsel = len(sel)
         for c in range(max(1, int(math.ceil(nsel / bs)))):
             idx = sel[c * bs:(c + 1) * bs]
@@ -677,19 +700,43 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                            n_starts=int(n_starts), fix_I0=not fit_I0, fix_bg=not fit_background,
                            use_init=bool(use_init), want_full=bool(newton3), n_sweeps=int(n_sweeps))
             S, p0 = outs[:2]
+            _DEBUG.append((idx, np.asarray(outs[2]), np.asarray(p0)))
+            # adaptive exclusion: drop pixels where the best start's Flamant fringe density
+            # exceeds max_fringe_density (aliased fringes make the landscape rough there):
+            # dN/dr = theta R / (2 r^2) per px  ->  r_k >= sqrt(theta_k R / (2 rho))
+            thb = np.asarray(p0)[:, 0, :M]
+            x0 = np.einsum("nkm,nm->nk", Bm[pad], thb)
+            fk = np.hypot(x0[:, :K], x0[:, K:])
+            rk = np.sqrt(np.maximum(fk, 0.0) * R[pad, None] / (2.0 * max_fringe_density))
+            rk = np.minimum(rk, 0.45 * R[pad, None])
+            wv = np.asarray(w_fit)[pad].copy()
+            for k in range(K):
+                dk = np.hypot(px[pad] - pkx[pad, k:k + 1], py[pad] - pky[pad, k:k + 1])
+                wv &= ~((dk < rk[:, k:k + 1]) & kmask[pad, k:k + 1])
             if newton3:
                 G_keep[idx] = np.asarray(outs[3])[:len(idx)]
             ns = int(n_starts)
             rep = lambda a: jnp.repeat(a, ns, axis=0)
-            sw = np.sqrt(np.maximum(npix[pad], 1.0))
-            args = {"S": rep(S), "y": rep(Jd(yv)), "w": rep(J(w_fit)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
+            npx = np.maximum(wv.sum(1), 1.0)
+            sw = np.sqrt(npx)
+            args = {"S": rep(S), "y": rep(Jd(yv)), "w": rep(jnp.asarray(wv)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
                     "pw": rep(jnp.asarray(bound_weight * sw, dtype)),
                     "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
                     "A": rep(Jd(A)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
                     "inside": rep(J(inside))}
             pm = np.concatenate([np.asarray(free)[pad], np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)],
                                 -1)
-            out = _fit.least_squares(fn, p0.reshape(bs * ns, M + 2), args, param_mask=rep(jnp.asarray(pm)),
+            p0f = p0.reshape(bs * ns, M + 2)
+            if fit_I0 and stage1_steps > 0:
+                # stage 1: brightness held at the image's estimate so that a poor start cannot
+                # collapse into a flat, fringe-free model (I0 -> 0); stage 2 frees it
+                p0f = p0f.at[:, M].set(rep(Jd(I0est)))
+                pm1 = pm.copy()
+                pm1[:, M] = False
+                o1 = _fit.least_squares(fn, p0f, args, param_mask=rep(jnp.asarray(pm1)), engine=engine,
+                                        max_steps=int(stage1_steps), tol=tol, covariance=False)
+                p0f = o1.params
+            out = _fit.least_squares(fn, p0f, args, param_mask=rep(jnp.asarray(pm)),
                                      engine=engine, max_steps=max_steps, tol=tol)
             cost = np.asarray(out.cost, float).reshape(bs, ns)
             st = np.asarray(out.status).reshape(bs, ns)
@@ -705,15 +752,17 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             res_cost[ii] = newc[better]
             res_status[ii] = take(out.status)[:m][better]
             res_it[ii] = take(out.iterations)[:m][better]
+            npix[ii] = npx[:m][better]
 
     res_cost[:] = np.inf
+    _DEBUG.clear()
     run_pass(np.arange(n), th_init, init is not None)
     for _ in range(int(rescue)):
         rms_ = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
         bad = np.nonzero(~(rms_ <= fail_factor * np.maximum(sig, 1e-12)) & (kmask.sum(1) >= 2))[0]
         if len(bad) == 0:
             break
-        run_pass(bad, res_params[:, :M], True)
+        run_pass(bad, res_params[:, :M], True, bs=int(min(bs, max(8, 2 ** int(math.ceil(math.log2(len(bad))))))))
 
     theta = res_params[:, :M]
     x = np.einsum("nkm,nm->nk", Bm, theta) * F1[:, None]

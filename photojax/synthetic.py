@@ -144,45 +144,65 @@ def grid_of_disks(rng: np.random.Generator, n: int, *, radius: float = 40.0, kmi
 # --------------------------------------------------------------------------- dense packings
 
 
-def _packing_energy(x, radii, box, k_wall=1.0):
-    """Harmonic soft-disk energy (relative overlaps) in a walled box; x (N,2)."""
-    import jax.numpy as jnp
+def _pair_energy_grad(q, radii, box, pi, pj):
+    """Harmonic soft-disk energy on a fixed pair list + walls, and its gradient (numpy)."""
+    n = len(radii)
+    x = q.reshape(n, 2)
+    d = x[pj] - x[pi]
+    dist = np.sqrt(np.sum(d * d, 1)) + 1e-12
+    s = radii[pi] + radii[pj]
+    ov = np.maximum(0.0, 1.0 - dist / s)
+    e = 0.5 * np.sum(ov * ov)
+    # dE/d dist = -ov / s ; d dist / d x_j = d / dist
+    g_pair = (-ov / s / dist)[:, None] * d
+    g = np.zeros((n, 2))
+    np.add.at(g, pj, g_pair)
+    np.add.at(g, pi, -g_pair)
+    w2 = 2 * radii
+    for ax in (0, 1):
+        lo = np.maximum(0.0, (radii - x[:, ax]) / w2)
+        hi = np.maximum(0.0, (x[:, ax] + radii - box[ax]) / w2)
+        e += 0.5 * np.sum(lo * lo + hi * hi)
+        g[:, ax] += -lo / w2 + hi / w2
+    return e, g.ravel()
 
-    d = x[:, None, :] - x[None, :, :]
-    r2 = jnp.sum(d * d, -1)
-    n = x.shape[0]
-    eye = jnp.eye(n, dtype=bool)
-    dist = jnp.sqrt(jnp.where(eye, 1.0, r2))
-    s = radii[:, None] + radii[None, :]
-    ov = jnp.where(eye, 0.0, jnp.maximum(0.0, 1.0 - dist / s))
-    e = 0.25 * jnp.sum(ov * ov)
-    lo = jnp.maximum(0.0, (radii - x[:, 0]) / (2 * radii)) ** 2 + jnp.maximum(0.0, (radii - x[:, 1]) / (2 * radii)) ** 2
-    hi = (jnp.maximum(0.0, (x[:, 0] + radii - box[0]) / (2 * radii)) ** 2
-          + jnp.maximum(0.0, (x[:, 1] + radii - box[1]) / (2 * radii)) ** 2)
-    return e + 0.5 * k_wall * jnp.sum(lo + hi)
 
-
-def soft_disk_packing(rng: np.random.Generator, radii, box, *, max_iter: int = 3000):
+def soft_disk_packing(rng: np.random.Generator, radii, box, *, max_rounds: int = 400, steps: int = 40):
     """Energy-minimised soft-disk packing of ``radii`` in the walled box ``(Lx, Ly)`` (px),
-    from random positions (scipy L-BFGS on the harmonic energy, JAX gradients).
-    Returns centres (N, 2) with ``0 <= x <= Lx``, ``0 <= y <= Ly``."""
-    import jax
-    import jax.numpy as jnp
+    from random positions: scipy L-BFGS on the harmonic energy (relative overlaps) with a
+    neighbour list (Verlet skin) rebuilt whenever a disk has moved by half the skin.
+    Returns centres (N, 2)."""
     from scipy.optimize import minimize
+    from scipy.spatial import cKDTree
 
     radii = np.asarray(radii, float)
     box = np.asarray(box, float)
     n = len(radii)
-    x0 = np.stack([rng.uniform(radii, box[0] - radii), rng.uniform(radii, box[1] - radii)], -1)
-    f = jax.jit(jax.value_and_grad(lambda q: _packing_energy(q.reshape(n, 2), jnp.asarray(radii), jnp.asarray(box))))
+    x = np.stack([rng.uniform(radii, box[0] - radii), rng.uniform(radii, box[1] - radii)], -1)
+    skin = 0.6 * radii.min()
+    e_old = np.inf
+    for _ in range(max_rounds):
+        pairs = np.array(sorted(cKDTree(x).query_pairs(2 * radii.max() + skin)), int).reshape(-1, 2)
+        pi, pj = pairs[:, 0], pairs[:, 1]
+        ref = x.copy()
 
-    def fun(q):
-        v, g = f(jnp.asarray(q))
-        return float(v), np.asarray(g, float)
+        def fun(q):
+            # keep each step inside the skin: penalise nothing, just clip via the list rebuild
+            return _pair_energy_grad(q, radii, box, pi, pj)
 
-    res = minimize(fun, x0.ravel(), jac=True, method="L-BFGS-B",
-                   options=dict(maxiter=max_iter, ftol=1e-16, gtol=1e-12, maxcor=30))
-    return res.x.reshape(n, 2)
+        res = minimize(fun, x.ravel(), jac=True, method="L-BFGS-B",
+                       options=dict(maxiter=steps, ftol=1e-16, gtol=1e-13, maxcor=20))
+        xn = res.x.reshape(n, 2)
+        moved = np.max(np.linalg.norm(xn - ref, axis=1))
+        if moved > 0.5 * skin:  # list may be stale: take a damped step and rebuild
+            s = 0.5 * skin / moved
+            xn = ref + s * (xn - ref)
+        x = xn
+        e = float(res.fun)
+        if moved <= 0.5 * skin and (res.success or abs(e_old - e) <= 1e-12 * max(e, 1e-30)):
+            break
+        e_old = e
+    return x
 
 
 def packing_contacts(centers, radii, box, *, tol: float = 0.0):
@@ -398,8 +418,9 @@ def packing_frame(rng: np.random.Generator, n: int = 250, *, r_small: float = 28
 def rim_fringes_to_scale(fringes: float, depth: float = 0.1) -> float:
     """Mean force, in :func:`fringe_force` units, whose Flamant field alone shows ``fringes``
     fringe orders at ``depth * R`` from the contact (along its normal): ``2 f / (pi d) =
-    N f_sigma`` with ``d = depth R`` gives ``f / F1 = N depth / 2``."""
-    return fringes * depth / 2.0
+    N f_sigma`` with ``d = depth R`` and ``F1 = pi R f_sigma / 4`` gives ``f / F1 = 2 N depth``
+    (checked against the forward model in tests/test_forward.py)."""
+    return 2.0 * fringes * depth
 
 
 def sample_balanced(rng: np.random.Generator, beta, mask, *, mu: float = 0.85, tries: int = 2000,
@@ -526,3 +547,89 @@ def random_frame(rng: np.random.Generator, n: int, *, radii=(30.0, 60.0), k=(2, 
     partner = np.where(mask, WALL, -2).astype(np.int32)
     shape = (int(np.ceil(rows_ * pitch)), int(np.ceil(cols * pitch)))
     return shape, Disks(centers, R), Contacts(beta, mask, partner), forces
+
+
+def lattice_frame(rng: np.random.Generator, rows: int = 4, cols: int = 4, *, radius: float = 32.0,
+                  fringes: float = 0.6, mu: float = 0.85, spread: float = 0.6, margin: float = 4.0):
+    """Square lattice of touching disks in a walled box with Newton-3 forces: each disk-disk
+    contact carries one force (listed on both sides with matching partners, betas differing
+    by pi, so fn and ft are equal on both sides), walls are one-sided, every disk balances
+    exactly, forces are compressive and inside the Coulomb cone. Forces: uniform compression
+    plus a random frame-null-space perturbation (``spread`` of the admissible range); mean
+    ``fringes`` x :func:`fringe_force`. Returns ``(shape, Disks, Contacts, Forces)``, K = 4."""
+    import scipy.linalg
+
+    from .scene import from_fnft
+
+    n = rows * cols
+    idx = lambda r, c: r * cols + c
+    centers = np.array([[margin + (2 * c + 1) * radius, margin + (2 * r + 1) * radius]
+                        for r in range(rows) for c in range(cols)], float)
+    beta = np.tile(np.array([0.0, np.pi / 2, np.pi, -np.pi / 2]), (n, 1))
+    partner = np.full((n, 4), WALL, np.int32)
+    for r in range(rows):
+        for c in range(cols):
+            i = idx(r, c)
+            if c + 1 < cols:
+                partner[i, 0] = idx(r, c + 1)
+            if r + 1 < rows:
+                partner[i, 1] = idx(r + 1, c)
+            if c > 0:
+                partner[i, 2] = idx(r, c - 1)
+            if r > 0:
+                partner[i, 3] = idx(r - 1, c)
+    # physical contacts: unknowns (fn, ft) each
+    opp = {0: 2, 1: 3, 2: 0, 3: 1}
+    cid = -np.ones((n, 4), int)
+    nc = 0
+    for i in range(n):
+        for k in range(4):
+            if cid[i, k] >= 0:
+                continue
+            cid[i, k] = nc
+            j = partner[i, k]
+            if j >= 0:
+                cid[j, opp[k]] = nc
+            nc += 1
+    mask = np.ones((n, 4), bool)
+    A = balance_matrix_np(beta, mask)  # (n,3,8)
+    L = np.zeros((n, 8, 2 * nc))
+    for i in range(n):
+        for k in range(4):
+            L[i, k, 2 * cid[i, k]] = 1.0
+            L[i, 4 + k, 2 * cid[i, k] + 1] = 1.0
+    C = np.einsum("nij,njz->niz", A, L).reshape(3 * n, 2 * nc)
+    N = scipy.linalg.null_space(C)
+    z0 = np.zeros(2 * nc)
+    z0[0::2] = 1.0
+    for _ in range(200):
+        d = N @ rng.normal(size=N.shape[1])
+        d /= np.abs(d).max()
+
+        def ok(e):
+            z = z0 + e * d
+            fn, ft = z[0::2], z[1::2]
+            return np.all(fn >= 0.25) and np.all(np.abs(ft) <= mu * fn)
+
+        lo, hi = 0.0, 4.0
+        for _ in range(50):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+        if lo > 0.05:
+            break
+    z = z0 + spread * lo * d
+    zfn, zft = z[0::2], z[1::2]
+    F1 = fringe_force(radius, 140.0, 0.007 / 160)
+    s = fringes * F1 / np.hypot(zfn, zft).mean()
+    fn = zfn[cid] * s
+    ft = zft[cid] * s
+    forces = from_fnft(fn, ft)
+    shape = (int(np.ceil(2 * margin + 2 * rows * radius)), int(np.ceil(2 * margin + 2 * cols * radius)))
+    return shape, Disks(centers, np.full(n, float(radius))), Contacts(beta, mask, partner), \
+        Forces(np.asarray(forces.f), np.asarray(forces.alpha))
+
+
+def balance_matrix_np(beta, mask):
+    from .scene import balance_matrix
+
+    return balance_matrix(beta, mask)

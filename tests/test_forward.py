@@ -343,3 +343,13 @@ def test_bad_input_raises_value_error(case):
         msg = "shape"
     with pytest.raises(ValueError, match=msg):
         pj.render(shape, disks, contacts, forces, optics)
+
+
+def test_rim_fringe_scale_matches_forward_model():
+    from photojax.synthetic import fringe_force, rim_fringes_to_scale
+
+    R = 40.0
+    F1 = fringe_force(R, FS, MPP)
+    f = rim_fringes_to_scale(10.0, 0.1) * F1
+    s = stress(jnp.array([[0.9 * R, 0.0]]), R, jnp.array([f]), jnp.array([0.0]), jnp.array([0.0]), jnp.array([True]), MPP)
+    np.testing.assert_allclose(float(pj.principal_difference(*s)[0]) / FS, 10.0, rtol=1e-12)

@@ -1,0 +1,319 @@
+"""Calibration: the material fringe value from a known load, and force laws.
+
+Only ``f / (f_sigma * m_per_px)`` is visible in an image, so absolute forces need a
+calibration. :func:`calibrate` fits ``f_sigma`` (and ``I0``, ``background`` and the blur
+width) to an image of one or more disks under known loads, through the same forward model
+and the shared least squares (:func:`photojax.fit.least_squares`), with intervals. The
+``photojax calibrate`` subcommand writes the result into a config file ``photojax solve``
+reads.
+
+Force laws (the supplement's Fig. S1): :func:`fit_power_law` (``F = a delta^b``) and
+:func:`fit_linear_law` (``F = c (delta - delta0)``), with intervals, via
+:func:`photojax.fit.fit_curve`.
+"""
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .fit import confidence_interval, fit_curve, least_squares
+from .optics import photoelastic_intensity
+from .scene import Contacts, Disks, Forces, Optics, validate_scene
+from .stress import stress
+
+PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px")
+_BLUR_RADIUS = 10  # px: kernel half-width of the differentiable blur (sigma <= ~3 px)
+
+
+class Calibration(NamedTuple):
+    """Result of :func:`calibrate`.
+
+    Attributes:
+      values: dict name -> fitted value (``f_sigma`` N/m, ``I0``, ``background``,
+        ``blur_sigma_px``); fixed parameters keep their input values.
+      stderr: dict name -> one-sigma standard error (0 for fixed ones).
+      interval: dict name -> (lo, hi) at ``level``.
+      level: confidence level of the intervals.
+      rms: rms intensity residual; n_pixels: pixels fitted; status: fit status code.
+      optics: the input optics with the fitted ``f_sigma`` and ``blur_sigma_px``.
+    """
+
+    values: dict
+    stderr: dict
+    interval: dict
+    level: float
+    rms: float
+    n_pixels: int
+    status: int
+    optics: Optics
+
+
+def _blur_kernel(sigma, dtype):
+    x = jnp.arange(-_BLUR_RADIUS, _BLUR_RADIUS + 1, dtype=dtype)
+    s = jnp.maximum(sigma, 0.05)
+    k = jnp.exp(-0.5 * (x / s) ** 2)
+    return k / k.sum()
+
+
+def _blur(img, sigma):
+    k = _blur_kernel(sigma, img.dtype)
+    p = _BLUR_RADIUS
+    x = jnp.pad(img, ((p, p), (p, p)), mode="edge")
+    x = jax.vmap(lambda row: jnp.convolve(row, k, mode="valid"))(x)
+    x = jax.vmap(lambda col: jnp.convolve(col, k, mode="valid"), in_axes=1, out_axes=1)(x)
+    return x
+
+
+def _model_image(theta, args, cfg):
+    """theta = [log f_sigma, I0, background, blur]; model of the crop (h, w)."""
+    polariscope, use_blur, m_per_px = cfg
+    pts, R, f, alpha, beta, mask, owner, shape = (args["pts"], args["R"], args["f"], args["alpha"], args["beta"],
+                                                  args["mask"], args["owner"], args["shape"])
+    fs = jnp.exp(theta[0])
+    I0, bg = theta[1], theta[2]
+
+    def one(p, r, f_, a_, b_, m_):
+        sxx, syy, sxy = stress(p, r, f_, a_, b_, m_, m_per_px)
+        return photoelastic_intensity(sxx, syy, sxy, fs, 1.0, 0.0, polariscope)
+
+    s2 = jax.vmap(one)(pts, R, f, alpha, beta, mask)  # (N, P) for every disk at every crop pixel
+    inside = owner >= 0
+    img = jnp.where(inside, jnp.take_along_axis(s2, jnp.maximum(owner, 0)[None], 0)[0], 0.0)
+    img = I0 * img + bg
+    img = img.reshape(shape.shape)
+    if use_blur:
+        img = _blur(img, theta[3])
+    return img.reshape(-1)
+
+
+def _residual(cfg, theta, args):
+    m = _model_image(theta, args, cfg)
+    return jnp.where(args["use"], m - args["y"], 0.0), args["use"]
+
+
+def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics | None = None, *,
+              fit=("f_sigma", "I0", "background", "blur_sigma_px"), exclusion_px: float | None = None,
+              level: float = 0.95, max_steps: int = 100, grid: int = 41, span: float = 6.0) -> Calibration:
+    """Fit ``f_sigma`` (and ``I0``, ``background``, blur) to disks under known loads.
+
+    Args:
+      image: (H, W) photoelastic intensity.
+      disks, contacts, forces: the loaded disks and their known contact forces (N).
+      optics: starting values (``f_sigma`` is also the centre of the start grid),
+        ``m_per_px`` and polariscope.
+      fit: parameters to fit, a subset of ``f_sigma, I0, background, blur_sigma_px``.
+      exclusion_px: radius excluded around each contact (default ``max(3, 0.12 R)``).
+      grid, span: the start for ``f_sigma`` is the best of ``grid`` values in
+        ``[f_sigma / span, f_sigma * span]`` (I0 and background solved linearly).
+    """
+    optics = optics or Optics()
+    validate_scene(disks, contacts, forces, optics)
+    bad = set(fit) - set(PARAMS)
+    if bad:
+        raise ValueError(f"unknown calibration parameters {sorted(bad)}; choose from {PARAMS}")
+    img = np.asarray(image, np.float64)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"image must be a non-empty 2-D array, got shape {img.shape}")
+    c = np.asarray(disks.centers, float)
+    R = np.asarray(disks.radii, float)
+    H, W = img.shape
+    pad = _BLUR_RADIUS + 2
+    x0 = max(int(np.floor((c[:, 0] - R).min())) - pad, 0)
+    x1 = min(int(np.ceil((c[:, 0] + R).max())) + pad + 1, W)
+    y0 = max(int(np.floor((c[:, 1] - R).min())) - pad, 0)
+    y1 = min(int(np.ceil((c[:, 1] + R).max())) + pad + 1, H)
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError("the disks lie outside the image")
+    crop = img[y0:y1, x0:x1]
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    xx, yy = xx.ravel().astype(float), yy.ravel().astype(float)
+    n = len(R)
+    dx = xx[None] - c[:, 0, None]
+    dy = yy[None] - c[:, 1, None]
+    rr = np.hypot(dx, dy)
+    ins = rr < R[:, None]
+    owner = np.where(ins.any(0), np.argmax(ins, 0), -1)
+    beta = np.asarray(contacts.beta, float)
+    mask = np.asarray(contacts.mask, bool)
+    ex = np.maximum(3.0, 0.12 * R) if exclusion_px is None else np.full(n, float(exclusion_px))
+    near = np.zeros(xx.shape, bool)
+    for i in range(n):
+        for k in np.flatnonzero(mask[i]):
+            px = c[i, 0] + R[i] * np.cos(beta[i, k])
+            py = c[i, 1] + R[i] * np.sin(beta[i, k])
+            near |= np.hypot(xx - px, yy - py) < ex[i] + 2.0
+    # fit pixels: inside a disk away from its rim and contacts, plus a background ring
+    rim_ok = np.min(np.abs(rr - R[:, None]), 0) > 2.0
+    use = rim_ok & ~near & (owner >= 0)
+    use |= (owner < 0) & (np.min(rr - R[:, None], 0) < 8.0) & rim_ok
+    dt = jnp.float64 if jnp.asarray(0.0).dtype == jnp.float64 else jnp.float32
+    args = {"pts": jnp.asarray(np.stack([dx, dy], -1), dt), "R": jnp.asarray(R, dt),
+            "f": jnp.asarray(forces.f, dt), "alpha": jnp.asarray(forces.alpha, dt), "beta": jnp.asarray(beta, dt),
+            "mask": jnp.asarray(mask), "owner": jnp.asarray(owner), "shape": jnp.zeros(crop.shape, dt),
+            "y": jnp.asarray(crop.ravel(), dt), "use": jnp.asarray(use)}
+    use_blur = "blur_sigma_px" in fit or optics.blur_sigma_px > 0
+    cfg = (optics.polariscope, bool(use_blur), float(optics.m_per_px))
+    # ---- start: grid over f_sigma with I0 / background linear
+    fs_grid = optics.f_sigma * np.geomspace(1 / span, span, grid)
+    y = crop.ravel()
+    best = (np.inf, optics.f_sigma, 1.0, 0.0)
+    blur0 = max(optics.blur_sigma_px, 0.5) if use_blur else 0.0
+    model_fn = jax.jit(partial(_model_image, cfg=cfg))
+    for fs in fs_grid:
+        s2 = np.asarray(model_fn(jnp.asarray([math.log(fs), 1.0, 0.0, blur0], dt), args))
+        A = np.stack([s2[use], np.ones(use.sum())], -1)
+        sol, *_ = np.linalg.lstsq(A, y[use], rcond=None)
+        cost = float(np.sum((A @ sol - y[use]) ** 2))
+        if cost < best[0] and sol[0] > 0:
+            best = (cost, fs, float(sol[0]), float(sol[1]))
+    theta0 = np.array([math.log(best[1]), best[2] if "I0" in fit else optics.I0,
+                       best[3] if "background" in fit else optics.background, blur0])
+    pm = np.array(["f_sigma" in fit, "I0" in fit, "background" in fit, "blur_sigma_px" in fit and use_blur])
+    res = least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
+                        jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
+                        max_steps=max_steps)
+    p = np.asarray(res.params[0], float)
+    se = np.asarray(res.stderr[0], float)
+    lo, hi = confidence_interval(res, level)
+    lo, hi = np.asarray(lo[0], float), np.asarray(hi[0], float)
+    vals = {"f_sigma": math.exp(p[0]), "I0": p[1], "background": p[2], "blur_sigma_px": abs(p[3]) if use_blur else 0.0}
+    stderr = {"f_sigma": math.exp(p[0]) * se[0], "I0": se[1], "background": se[2], "blur_sigma_px": se[3]}
+    interval = {"f_sigma": (math.exp(lo[0]), math.exp(hi[0])), "I0": (lo[1], hi[1]), "background": (lo[2], hi[2]),
+                "blur_sigma_px": (lo[3], hi[3])}
+    for k, on in zip(PARAMS, pm):
+        if not on:
+            stderr[k] = 0.0
+            interval[k] = (vals[k], vals[k])
+    npx = int(use.sum())
+    rms = float(np.sqrt(2 * float(res.cost[0]) / max(npx, 1)))
+    new = optics._replace(f_sigma=vals["f_sigma"], blur_sigma_px=vals["blur_sigma_px"] if use_blur else
+                          optics.blur_sigma_px)
+    return Calibration(vals, stderr, interval, level, rms, npx, int(res.status[0]), new)
+
+
+def diametral_load(n_disks: int, force, angle: float = np.pi / 2):
+    """Contacts and Forces for a diametral load ``force`` (N, scalar or (N,)) along the
+    axis at ``angle`` (rad, image coordinates; pi/2 = vertical) on every disk."""
+    from .scene import WALL, pad_contacts
+
+    F = np.broadcast_to(np.asarray(force, float), (n_disks,))
+    betas = [[angle, angle + np.pi]] * n_disks
+    contacts, forces = pad_contacts(betas, [[WALL, WALL]] * n_disks, [[(f, 0.0), (f, 0.0)] for f in F])
+    return contacts, forces
+
+
+# --------------------------------------------------------------------------- force laws
+
+
+class LawFit(NamedTuple):
+    """A force-law fit: parameter values, standard errors, intervals, RMSE."""
+
+    names: tuple
+    params: np.ndarray
+    stderr: np.ndarray
+    interval: tuple
+    rmse: float
+    status: int
+
+    def as_dict(self) -> dict:
+        return {n: {"value": float(v), "stderr": float(s), "interval": [float(a), float(b)]}
+                for n, v, s, a, b in zip(self.names, self.params, self.stderr, self.interval[0], self.interval[1])} | {
+            "rmse": self.rmse}
+
+
+def _power(x, p):
+    return p[0] * jnp.power(jnp.maximum(x, 1e-300), p[1])
+
+
+def _linear_offset(x, p):
+    return p[0] * (x - p[1])
+
+
+def _law(model, names, x, y, p0, sigma, level):
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if x.shape != y.shape or x.ndim != 1 or len(x) < len(p0) + 1:
+        raise ValueError(f"need 1-D delta and F of equal length > {len(p0)}, got {x.shape} and {y.shape}")
+    res = fit_curve(model, x, y, np.asarray(p0, float), sigma=sigma, max_steps=200)
+    lo, hi = confidence_interval(res, level)
+    p = np.asarray(res.params[0], float)
+    pred = np.asarray(model(jnp.asarray(x), jnp.asarray(p)))
+    return LawFit(names, p, np.asarray(res.stderr[0], float), (lo[0], hi[0]),
+                  float(np.sqrt(np.mean((pred - y) ** 2))), int(res.status[0]))
+
+
+def fit_power_law(delta, F, *, sigma=None, level: float = 0.95) -> LawFit:
+    """``F = a delta^b`` (delta > 0) with intervals; start from a log-log line fit."""
+    d = np.asarray(delta, float)
+    f = np.asarray(F, float)
+    ok = (d > 0) & (f > 0)
+    if ok.sum() < 3:
+        raise ValueError("fit_power_law needs at least 3 points with delta > 0 and F > 0")
+    b, la = np.polyfit(np.log(d[ok]), np.log(f[ok]), 1)
+    return _law(_power, ("a", "b"), d, f, [math.exp(la), b], sigma, level)
+
+
+def fit_linear_law(delta, F, *, sigma=None, level: float = 0.95) -> LawFit:
+    """``F = c (delta - delta0)`` with intervals."""
+    d = np.asarray(delta, float)
+    f = np.asarray(F, float)
+    c, b = np.polyfit(d, f, 1)
+    return _law(_linear_offset, ("c", "delta0"), d, f, [c, -b / c if c != 0 else 0.0], sigma, level)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def cli_arguments_calibrate(p):
+    p.add_argument("image", help="image of disk(s) under a known diametral load")
+    p.add_argument("--load", type=float, required=True, help="diametral load on each disk, N")
+    p.add_argument("--angle", type=float, default=90.0,
+                   help="load axis in degrees (image coordinates: 0 = horizontal, 90 = vertical; default 90)")
+    p.add_argument("--config", help="config to start from (TOML/YAML); its optics are the starting values")
+    p.add_argument("--out", required=True, help="config file to write (TOML) with the calibrated optics")
+    p.add_argument("--centers", help="disk centres file (x, y, r) instead of detection")
+    p.add_argument("--fix", default="", help="comma-separated parameters to keep fixed (e.g. blur_sigma_px)")
+
+
+def cli_calibrate(args) -> int:
+    from .detect import find_disks, user_disks
+    from .io import load_frame, read_centers, write_text_atomic
+    from .pipeline import DEFAULTS, dump_config, estimate_radius_ranges, load_config, optics_from_config
+
+    cfg = load_config(args.config) if args.config else {k: dict(v) for k, v in DEFAULTS.items()}
+    if not math.isfinite(args.load) or args.load <= 0:
+        raise ValueError(f"--load must be a positive force in N, got {args.load}")
+    fix = {s.strip() for s in args.fix.split(",") if s.strip()}
+    if fix - set(PARAMS):
+        raise ValueError(f"--fix: unknown parameters {sorted(fix - set(PARAMS))}; choose from {PARAMS}")
+    ic = cfg["image"]
+    fr = load_frame(args.image, disk_channel=ic["disk_channel"], fringe_channel=ic["fringe_channel"],
+                    flat_field=ic["flat_field"] or None, normalise_mode=ic["normalise"])
+    if args.centers:
+        df = user_disks(read_centers(args.centers), fr.disk_image, refine=True)
+    else:
+        rr = cfg["detect"]["radius_ranges"]
+        df = find_disks(fr.disk_image, estimate_radius_ranges(fr.disk_image) if rr == "auto" else rr)
+    if len(df) == 0:
+        raise ValueError(f"no disks found in {args.image}")
+    disks = Disks(df[["x", "y"]].to_numpy(float), df["r"].to_numpy(float))
+    contacts, forces = diametral_load(len(df), args.load, math.radians(args.angle))
+    cal = calibrate(fr.fringe_image, disks, contacts, forces, optics_from_config(cfg),
+                    fit=tuple(p for p in PARAMS if p not in fix))
+    for k in PARAMS:
+        lo, hi = cal.interval[k]
+        print(f"{k:>14s} = {cal.values[k]:.6g}  +- {cal.stderr[k]:.3g}  ({int(cal.level * 100)}% [{lo:.6g}, {hi:.6g}])")
+    cfg["optics"]["f_sigma"] = float(cal.values["f_sigma"])
+    cfg["optics"]["blur_sigma_px"] = float(cal.optics.blur_sigma_px)
+    text = (f"# photojax calibrate {args.image} --load {args.load} --angle {args.angle}\n"
+            f"# f_sigma = {cal.values['f_sigma']:.6g} N/m, {int(cal.level * 100)}% interval "
+            f"[{cal.interval['f_sigma'][0]:.6g}, {cal.interval['f_sigma'][1]:.6g}], rms {cal.rms:.3g}\n"
+            + dump_config(cfg))
+    write_text_atomic(args.out, text)
+    print(f"wrote {args.out}")
+    return 0

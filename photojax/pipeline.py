@@ -1,0 +1,767 @@
+"""Photograph -> disks, contacts, forces: :func:`solve_image` and ``photojax solve``.
+
+Stages (timed separately): load (channels, flat field), detect (Hough + sub-pixel rim fit,
+or user centres), contacts (geometric candidates validated by G^2, thresholds from the
+image and the forward model), solve (:func:`photojax.solve.fit_forces`; the model-based
+check drops contacts whose fitted force is zero within its standard error and refits),
+analysis (Z, rattlers, per-disk stress and pressure via :mod:`photojax.analysis`).
+
+Newton's third law mode (default, ``solver.newton3 = true``): the frame is first fitted
+disk by disk (independent mode, whose two-sided disagreement on shared contacts is reported
+in ``summary.json``), then jointly with one force per shared contact.
+
+Output tables (0-based ids, pixels 0-based as in DESIGN.md):
+
+* ``disks``: id, x, y, r, edge, Z, rattler, sxx, syy, sxy (N/m, compressive positive),
+  pressure, rms, I0, background, status;
+* ``contacts``: one row per disk and contact, as seen from ``id1`` (a shared contact
+  appears twice, once from each disk, as in PeGS2's adjacency list): frame, id1, id2
+  (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft.
+
+Configuration: TOML (tomllib) or YAML with the sections of :data:`DEFAULTS`; every key has
+a default, unknown keys and bad values raise ``ValueError`` naming the key.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from .scene import WALL, Contacts, Disks, Forces, Optics
+
+# --------------------------------------------------------------------------- configuration
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "image": {
+        "disk_channel": "red",  # channel spec for disk detection (see io.channel_weights)
+        "fringe_channel": "green - 0.5*red",  # channel spec of the photoelastic image
+        "centers_image": "",  # optional separate unpolarised image for the centres
+        "centers_channel": "",  # its channel (default: disk_channel)
+        "flat_field": "",  # "", "auto" (lighting from the disk image) or a flat-field image
+        "normalise": "dtype",  # "dtype" or "percentile"
+    },
+    "detect": {
+        "radius_ranges": "auto",  # [[rmin, rmax], ...] px per size class, or "auto"
+        "centers": "",  # user centres file (CSV x,y,r 0-based, or a PeGS x,y,r,edge file)
+        "refine_centers": True,  # sub-pixel rim fit of user centres
+        "sensitivity": 10.0,  # Hough accumulator threshold (lower finds more candidates)
+        "walls": "auto",  # "auto" (disk cloud's extent), "none", or [xmin, ymin, xmax, ymax] px
+        "edge_tol": 2.0,  # px: disks this close to a wall / the image border get edge codes
+        "max_overlap": 0.15,  # duplicates: overlap above this fraction of the smaller diameter
+        "hough_px": 24.0,  # Hough runs downscaled so the smallest radius is ~this many px
+        "min_contrast": 0.3,  # disk inside-outside contrast, fraction of the image's contrast
+    },
+    "contacts": {
+        "tol": 0.1,  # candidates: centre distance within (r1 + r2)(1 +- tol)
+        "k_sigma": 5.0,  # G^2 noise threshold: mean + k_sigma std of the background patch G^2
+        "min_force_fringes": 0.01,  # smallest force considered, in fringe forces (forward model)
+        "significance": 3.0,  # model-based check: keep contacts with fn > significance * stderr
+        "recheck": True,  # run the model-based check and refit
+        "walls": True,  # look for wall contacts
+    },
+    "optics": {
+        "f_sigma": 140.0,  # N/m
+        "m_per_px": 0.007 / 160,  # m per px
+        "polariscope": "dark",
+        "blur_sigma_px": 0.0,
+    },
+    "solver": {
+        "newton3": True,  # one force per shared contact (joint fit) after the independent fit
+        "subsample": 2,
+        "n_starts": 1,
+        "n_scales": 8,
+        "max_steps": 40,
+        "bounds": False,
+        "mu": 0.85,
+        "dtype": "float32",
+        "batch_size": 128,
+    },
+    "analysis": {
+        "rattler_min_contacts": 2,  # the paper's frictional definition
+    },
+    "output": {
+        "overlay": True,
+        "adjacency_name": "adjacency.txt",
+    },
+}
+
+_CHOICES = {("image", "normalise"): ("dtype", "percentile"), ("optics", "polariscope"): ("dark", "bright"),
+            ("solver", "dtype"): ("float32", "float64")}
+_POSITIVE = {("detect", "hough_px"), ("detect", "min_contrast"), ("optics", "f_sigma"), ("optics", "m_per_px"), ("detect", "sensitivity"), ("contacts", "k_sigma"),
+             ("solver", "mu")}
+_NONNEG = {("optics", "blur_sigma_px"), ("detect", "edge_tol"), ("contacts", "min_force_fringes"),
+           ("contacts", "significance")}
+_INT_MIN1 = {("solver", "subsample"), ("solver", "n_starts"), ("solver", "n_scales"), ("solver", "max_steps"),
+             ("solver", "batch_size")}
+
+
+def _check_value(sec, key, v):
+    name = f"{sec}.{key}"
+    d = DEFAULTS[sec][key]
+    if isinstance(d, bool):
+        if not isinstance(v, bool):
+            raise ValueError(f"config {name} must be true or false, got {v!r}")
+        return v
+    if (sec, key) in _INT_MIN1:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"config {name} must be an integer >= 1, got {v!r}")
+        return int(v)
+    if key == "rattler_min_contacts":
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"config {name} must be an integer >= 0, got {v!r}")
+        return v
+    if isinstance(d, float):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"config {name} must be a finite number, got {v!r}")
+        v = float(v)
+        if (sec, key) in _POSITIVE and v <= 0:
+            raise ValueError(f"config {name} must be > 0, got {v}")
+        if (sec, key) in _NONNEG and v < 0:
+            raise ValueError(f"config {name} must be >= 0, got {v}")
+        if (sec, key) == ("contacts", "tol") and not 0 < v <= 0.5:
+            raise ValueError(f"config {name} must be in (0, 0.5], got {v}")
+        if (sec, key) == ("detect", "max_overlap") and not 0 < v < 1:
+            raise ValueError(f"config {name} must be in (0, 1), got {v}")
+        return v
+    if (sec, key) == ("detect", "radius_ranges"):
+        if v == "auto":
+            return v
+        try:
+            rr = [tuple(float(a) for a in pair) for pair in v]
+        except (TypeError, ValueError):
+            rr = None
+        if not rr or any(len(p) != 2 or not (0 < p[0] <= p[1]) for p in rr):
+            raise ValueError(f"config {name} must be 'auto' or a list of [rmin, rmax] pairs with "
+                             f"0 < rmin <= rmax, got {v!r}")
+        return [list(p) for p in rr]
+    if (sec, key) == ("detect", "walls"):
+        if v in ("auto", "none", ""):
+            return v or "none"
+        try:
+            w = [float(a) for a in v]
+        except (TypeError, ValueError):
+            w = None
+        if not w or len(w) != 4 or not (w[2] > w[0] and w[3] > w[1]):
+            raise ValueError(f"config {name} must be 'auto', 'none' or [xmin, ymin, xmax, ymax] px, got {v!r}")
+        return w
+    if key in ("disk_channel", "fringe_channel", "centers_channel"):
+        from .io import channel_weights
+
+        if key == "centers_channel" and v == "":
+            return v
+        try:
+            channel_weights(v)
+        except ValueError as e:
+            raise ValueError(f"config {name}: {e}") from None
+        return v
+    if isinstance(d, str):
+        if not isinstance(v, str):
+            raise ValueError(f"config {name} must be a string, got {v!r}")
+        ch = _CHOICES.get((sec, key))
+        if ch and v not in ch:
+            raise ValueError(f"config {name} must be one of {', '.join(ch)}, got {v!r}")
+        return v
+    return v
+
+
+def validate_config(cfg: dict | None) -> dict:
+    """Merge ``cfg`` (nested dict) into :data:`DEFAULTS`, rejecting unknown keys and bad values."""
+    out = copy.deepcopy(DEFAULTS)
+    if cfg is None:
+        return out
+    if not isinstance(cfg, dict):
+        raise ValueError(f"config must be a table of sections, got {type(cfg).__name__}")
+    for sec, vals in cfg.items():
+        if sec not in DEFAULTS:
+            raise ValueError(f"unknown config section [{sec}] (known: {', '.join(DEFAULTS)})")
+        if not isinstance(vals, dict):
+            raise ValueError(f"config section [{sec}] must be a table, got {vals!r}")
+        for key, v in vals.items():
+            if key not in DEFAULTS[sec]:
+                raise ValueError(f"unknown config key {sec}.{key} (known in [{sec}]: {', '.join(DEFAULTS[sec])})")
+            out[sec][key] = _check_value(sec, key, v)
+    return out
+
+
+def load_config(path) -> dict:
+    """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) config and validate it."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"config file not found: {path}")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        else:
+            import tomllib
+
+            data = tomllib.loads(text)
+    except Exception as e:  # parse errors of either format
+        raise ValueError(f"could not parse config {path}: {e}") from None
+    try:
+        return validate_config(data)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(a) for a in v) + "]"
+    raise TypeError(type(v))
+
+
+def dump_config(cfg: dict, *, only_changed: bool = False) -> str:
+    """TOML text of a (validated) config."""
+    lines = []
+    for sec, vals in cfg.items():
+        items = [(k, v) for k, v in vals.items() if not only_changed or DEFAULTS.get(sec, {}).get(k) != v]
+        if not items:
+            continue
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in items]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def optics_from_config(cfg: dict) -> Optics:
+    o = cfg["optics"]
+    return Optics(f_sigma=o["f_sigma"], m_per_px=o["m_per_px"], polariscope=o["polariscope"],
+                  blur_sigma_px=o["blur_sigma_px"])
+
+
+# --------------------------------------------------------------------------- results
+
+
+class FrameResult(NamedTuple):
+    """Everything :func:`solve_image` found in one photograph.
+
+    Attributes:
+      disks, contacts: DataFrames (see the module docstring).
+      fitted: (H, W) the image rendered from the fitted forces (forward model).
+      observed: (H, W) the fringe image the forces were fitted to.
+      summary: dict (counts, Z, P, timings, settings, agreement measures).
+      walls: (xmin, ymin, xmax, ymax) or None.
+      fit: the final :class:`photojax.solve.FitResult`; geometry: ``(Disks, Contacts)``.
+    """
+
+    disks: pd.DataFrame
+    contacts: pd.DataFrame
+    fitted: np.ndarray
+    observed: np.ndarray
+    summary: dict
+    walls: tuple | None
+    fit: Any
+    geometry: tuple
+
+
+def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0) -> list[list[float]]:
+    """Size classes from the image itself: maxima of the distance transform of the bright
+    (disk) pixels, clustered into one or two classes (bidisperse when two clear groups)."""
+    import cv2
+
+    from .detect import image_levels
+
+    a = np.asarray(disk_image, np.float32)
+    bg, fg = image_levels(a)
+    m = (a > 0.5 * (bg + fg)).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    k = max(int(min_radius), 3)
+    mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
+    peaks = dt[(dt >= mx - 1e-6) & (dt >= min_radius)]
+    if peaks.size < 3:
+        raise ValueError("could not estimate disk sizes (no disks found in the disk image); set "
+                         "detect.radius_ranges = [[rmin, rmax], ...] in the config")
+    lo, hi = np.percentile(peaks, [5, 97])
+    v = peaks[(peaks >= lo) & (peaks <= hi)]
+    # two classes if a 2-means split separates them well
+    t = np.median(v)
+    for _ in range(20):
+        a1, a2 = v[v <= t], v[v > t]
+        if len(a1) == 0 or len(a2) == 0:
+            break
+        t = 0.5 * (a1.mean() + a2.mean())
+    a1, a2 = v[v <= t], v[v > t]
+    if len(a1) > 0.1 * len(v) and len(a2) > 0.1 * len(v) and a2.mean() > 1.2 * a1.mean():
+        c = [np.median(a1) + 1.0, np.median(a2) + 1.0]
+    else:
+        c = [np.median(v) + 1.0]
+    return [[0.85 * ci, 1.15 * ci] for ci in c]
+
+
+def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=None, centers=None,
+                disk_image=None, **overrides) -> FrameResult:
+    """Solve one photograph (path or array).
+
+    Args:
+      image: path, or an array (H, W) / (H, W, 3) RGB.
+      config: nested dict (validated against :data:`DEFAULTS`), e.g. from
+        :func:`load_config`.
+      frame: frame number written into the contacts table.
+      progress: optional tqdm bar updated by stage.
+      centers: optional DataFrame ``x, y, r`` (0-based px) of user centres.
+      disk_image: optional separate unpolarised image (path or array) for the centres
+        (overrides ``image.centers_image``).
+      overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
+    """
+    from . import detect as D
+    from .io import load_frame, read_centers
+    from .solve import fit_forces
+
+    cfg = copy.deepcopy(config) if config is not None else {}
+    for k, v in overrides.items():
+        sec, _, key = k.partition("__")
+        cfg.setdefault(sec, {})[key] = v
+    cfg = validate_config(cfg)
+    t0 = time.perf_counter()
+    timings = {}
+    ic = cfg["image"]
+
+    def stage(name, t):
+        timings[name] = time.perf_counter() - t
+        if progress is not None:
+            progress.set_postfix_str(name)
+        return time.perf_counter()
+
+    fr = load_frame(image, disk_channel=ic["disk_channel"], fringe_channel=ic["fringe_channel"],
+                    centers_image=disk_image if disk_image is not None else (ic["centers_image"] or None), centers_channel=ic["centers_channel"] or None,
+                    flat_field=ic["flat_field"] or None, normalise_mode=ic["normalise"])
+    H, W = fr.fringe_image.shape
+    t = stage("load", t0)
+
+    # ---- disks
+    dc = cfg["detect"]
+    if centers is None and dc["centers"]:
+        centers = read_centers(dc["centers"], frame=None)
+    if centers is not None:
+        ddf = D.user_disks(centers, fr.disk_image, refine=dc["refine_centers"], shape=(H, W), edge_tol=dc["edge_tol"])
+        ranges = None
+    else:
+        ranges = dc["radius_ranges"]
+        if ranges == "auto":
+            ranges = estimate_radius_ranges(fr.disk_image)
+        ddf = D.find_disks(fr.disk_image, ranges, sensitivity=dc["sensitivity"], edge_tol=dc["edge_tol"],
+                           max_overlap=dc["max_overlap"], hough_px=dc["hough_px"], min_contrast=dc["min_contrast"])
+    if len(ddf) == 0:
+        raise ValueError(f"no disks found in {fr.path or 'the image'}: check detect.radius_ranges and "
+                         f"image.disk_channel (the disks must be brighter than the background)")
+    walls = None
+    if isinstance(dc["walls"], list):
+        walls = tuple(dc["walls"])
+    elif dc["walls"] == "auto":
+        walls = D.walls_from_disks(ddf)
+    # edge codes: against the walls when given (PeGS), else the image border
+    ddf = ddf.copy()
+    border = D.edge_codes(ddf.x, ddf.y, ddf.r, (0.0, 0.0, W - 1.0, H - 1.0), dc["edge_tol"])
+    ddf["edge"] = D.edge_codes(ddf.x, ddf.y, ddf.r, walls, dc["edge_tol"]) if walls is not None else border
+    ddf["cut"] = border != 0
+    t = stage("detect", t)
+
+    # ---- contacts
+    cc = cfg["contacts"]
+    optics = optics_from_config(cfg)
+    n = len(ddf)
+    cand = D.contact_candidates(ddf.x, ddf.y, ddf.r, tol=cc["tol"], walls=walls if cc["walls"] else None)
+    sig = D.validate_contacts(fr.fringe_image, ddf, cand, optics, k_sigma=cc["k_sigma"],
+                              min_force_fringes=cc["min_force_fringes"])
+    keep = sig.valid
+    ci, cj, cb = cand.i[keep], cand.j[keep], cand.beta[keep]
+    t = stage("contacts", t)
+
+    # ---- solve
+    sc = cfg["solver"]
+    dtype = np.float32 if sc["dtype"] == "float32" else np.float64
+    img = fr.fringe_image.astype(dtype)
+    disks = Disks(ddf[["x", "y"]].to_numpy(dtype), ddf["r"].to_numpy(dtype))
+    kw = dict(subsample=sc["subsample"], n_starts=sc["n_starts"], n_scales=sc["n_scales"],
+              max_steps=sc["max_steps"], bounds=sc["bounds"], mu=sc["mu"], batch_size=sc["batch_size"],
+              dtype=dtype)
+    z = cc["significance"]
+    n_dropped = 0
+
+    def build(ci, cj, cb):
+        # contact slots padded to a multiple of 4 so frames share compiled solver shapes
+        cnt = np.bincount(np.concatenate([ci, cj[cj >= 0]]), minlength=n) if len(ci) else np.zeros(n, int)
+        K = max(4, int(math.ceil(max(int(cnt.max()) if n else 1, 1) / 4.0)) * 4)
+        return D.build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
+
+    def fit(ci, cj, cb, newton3):
+        contacts, slots = build(ci, cj, cb)
+        res = fit_forces(img, disks, contacts, optics, newton3=newton3, **kw)
+        return contacts, slots, res
+
+    contacts, slots, res_ind = fit(ci, cj, cb, False)
+    two_sided = _two_sided(res_ind, slots, ci, cj)
+    if cc["recheck"] and len(ci):
+        keep2 = _check(res_ind, slots, ci, cj, z)
+        n_dropped += int((~keep2).sum())
+        if not keep2.all():
+            # refit only the disks that lost a contact (independent fits do not interact)
+            aff = np.unique(np.concatenate([ci[~keep2], cj[~keep2][cj[~keep2] >= 0]]))
+            ci, cj, cb = ci[keep2], cj[keep2], cb[keep2]
+            contacts, slots = build(ci, cj, cb)
+            sub_c = Contacts(*(np.asarray(a)[aff] for a in contacts))
+            sub_d = Disks(np.asarray(disks.centers)[aff], np.asarray(disks.radii)[aff])
+            res_sub = fit_forces(img, sub_d, sub_c, optics, newton3=False, **kw)
+            res_ind = _merge_fit(res_ind, res_sub, aff, np.asarray(contacts.mask).shape[1])
+    res = res_ind
+    mode = "independent"
+    if sc["newton3"] and len(ci):
+        contacts, slots, res = fit(ci, cj, cb, True)
+        mode = res.mode
+        if cc["recheck"]:
+            keep3 = _check(res, slots, ci, cj, z)
+            if not keep3.all():
+                n_dropped += int((~keep3).sum())
+                ci, cj, cb = ci[keep3], cj[keep3], cb[keep3]
+                contacts, slots, res = fit(ci, cj, cb, True)
+    t = stage("solve", t)
+
+    # ---- analysis and tables
+    from . import analysis as A
+    from .render import render
+
+    forces = res.forces
+    mask = np.asarray(contacts.mask, bool)
+    Z = A.contact_counts(contacts)
+    rat = A.rattlers(contacts, min_contacts=cfg["analysis"]["rattler_min_contacts"])
+    bnd = walls if walls is not None else (0.0, 0.0, W - 1.0, H - 1.0)
+    cen = np.asarray(disks.centers, float)
+    lo = np.array(bnd[:2]) + 1e-6
+    hi = np.array(bnd[2:]) - 1e-6
+    try:
+        areas = A.voronoi_areas(np.clip(cen, lo, hi), bounds=bnd)
+    except Exception:  # degenerate geometry (e.g. one disk): area of the disk
+        areas = np.pi * np.asarray(disks.radii, float) ** 2
+    sigma = A.disk_stress(disks, contacts, forces, areas, optics.m_per_px)
+    P = A.pressure(sigma)
+    ddf_out = pd.DataFrame({
+        "id": np.arange(n), "x": ddf.x.to_numpy(), "y": ddf.y.to_numpy(), "r": ddf.r.to_numpy(),
+        "edge": ddf.edge.to_numpy(int), "cut": ddf.cut.to_numpy(bool), "Z": Z, "rattler": rat,
+        "sxx": sigma[:, 0, 0], "syy": sigma[:, 1, 1], "sxy": sigma[:, 0, 1], "pressure": P,
+        "rms": res.rms, "I0": res.I0, "background": res.background, "status": res.status})
+    ii, kk = np.nonzero(mask)
+    partner = np.asarray(contacts.partner)
+    cdf = pd.DataFrame({
+        "frame": int(frame), "id1": ii, "id2": partner[ii, kk], "beta": np.asarray(contacts.beta)[ii, kk],
+        "fn": res.fn[ii, kk], "ft": res.ft[ii, kk], "f": np.asarray(forces.f)[ii, kk],
+        "alpha": np.asarray(forces.alpha)[ii, kk], "stderr_fn": res.stderr_fn[ii, kk],
+        "stderr_ft": res.stderr_ft[ii, kk]})
+    bg_out = float(np.median(res.background)) if n else 0.0
+    fitted = np.asarray(render((H, W), disks, contacts, forces, optics._replace(background=bg_out),
+                               I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
+    corr = fit_correlation(fr.fringe_image, fitted, disks)
+    t = stage("analysis", t)
+    n_disk_contacts = int((cj >= 0).sum())
+    summary = {
+        "image": fr.path, "frame": int(frame), "shape": [H, W], "n_disks": n,
+        "n_cut_disks": int(ddf.cut.sum()), "n_contacts": int(len(ci)), "n_disk_contacts": n_disk_contacts,
+        "n_wall_contacts": int((cj < 0).sum()), "n_candidates": int(len(cand.i)),
+        "n_rejected_g2": int((~sig.valid).sum()), "n_dropped_model_check": n_dropped,
+        "Z": float(A.coordination(contacts)), "Z_no_rattlers": float(A.coordination(
+            contacts, exclude_rattlers=True, min_contacts=cfg["analysis"]["rattler_min_contacts"])),
+        "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
+        "fit_correlation": corr, "two_sided_disagreement": two_sided, "mode": mode,
+        "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
+        "median_rms": float(np.median(res.rms)) if n else float("nan"),
+        "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
+        "g2_noise": sig.noise_g2, "g2_threshold_force_N": sig.f_threshold,
+        "timings_s": timings, "settings": cfg, "version": _version(),
+    }
+    timings["total"] = time.perf_counter() - t0
+    return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, res, (disks, contacts))
+
+
+def _version():
+    from . import __version__
+
+    return __version__
+
+
+def _merge_fit(old, sub, idx, K):
+    """Independent-mode FitResult ``old`` with the rows ``idx`` replaced by ``sub`` (whose
+    contacts are the new layout, width ``K``); unchanged disks keep their slots."""
+    out = {}
+    for name, a in old._asdict().items():
+        if name in ("pairs", "mode"):
+            out[name] = a
+            continue
+        if name == "forces":
+            out[name] = Forces(*(_merge_rows(x, y, idx, K) for x, y in zip(a, sub.forces)))
+            continue
+        out[name] = _merge_rows(a, getattr(sub, name), idx, K)
+    return type(old)(**out)
+
+
+def _merge_rows(a, b, idx, K):
+    a = np.array(a)
+    b = np.asarray(b)
+    if a.ndim >= 2 and a.shape[1] != b.shape[1] and a.ndim == 2:  # (N, K) per-contact arrays
+        w = np.zeros((a.shape[0], K), a.dtype)
+        m = min(K, a.shape[1])
+        w[:, :m] = a[:, :m]
+        a = w
+    a[idx] = b
+    return a
+
+
+def _per_contact(res, slots, ci, cj):
+    """(2, 4, C): [side i, side j] x [fn, ft, se_fn, se_ft]."""
+    C = len(cj)
+    out = np.full((2, 4, C), np.nan)
+    if C == 0:
+        return out
+    arrs = (res.fn, res.ft, res.stderr_fn, res.stderr_ft)
+    for q, a in enumerate(arrs):
+        a = np.asarray(a, float)
+        out[0, q] = a[ci, slots[:, 0]]
+        ok = cj >= 0
+        out[1, q, ok] = a[cj[ok], slots[ok, 1]]
+    return out
+
+
+def _check(res, slots, ci, cj, z):
+    """Model-based check: keep a contact when its normal force, combined over both sides,
+    is positive beyond ``z`` standard errors."""
+    v = _per_contact(res, slots, ci, cj)
+    fn = np.nanmean(v[:, 0], 0)
+    n_sides = np.sum(np.isfinite(v[:, 0]), 0)
+    se = np.sqrt(np.nansum(v[:, 2] ** 2, 0)) / np.maximum(n_sides, 1)
+    return fn > z * se
+
+
+def _two_sided(res, slots, ci, cj):
+    """Median and 90th percentile of |F_i - F_j| / mean(|F_i|, |F_j|) over shared contacts of
+    the independent fit (both sides' forces in the contact frame; Newton's third law says
+    they are equal)."""
+    v = _per_contact(res, slots, ci, cj)
+    ok = cj >= 0
+    if not ok.any():
+        return {"median": float("nan"), "p90": float("nan"), "n": 0}
+    a = v[0, :2, ok]
+    b = v[1, :2, ok]
+    d = np.linalg.norm(a - b, axis=1) / np.maximum(0.5 * (np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1)),
+                                                    1e-300)
+    return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "n": int(ok.sum())}
+
+
+def fit_correlation(observed, fitted, disks: Disks) -> float:
+    """Pearson correlation of the observed and fitted images over the disks' pixels."""
+    from .render import disk_pixels
+
+    H, W = np.shape(observed)
+    pix = disk_pixels(disks, (H, W), pad=-1.0)
+    rows, cols = pix.rows[pix.valid], pix.cols[pix.valid]
+    a = np.asarray(observed, float)[rows, cols]
+    b = np.asarray(fitted, float)[rows, cols]
+    if a.size < 3 or a.std() == 0 or b.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+# --------------------------------------------------------------------------- outputs and CLI
+
+OUTPUT_FILES = ("contacts.csv", "disks.csv", "summary.json", "overlay.png")
+
+
+def frame_dir(out, image_path) -> Path:
+    """Output folder of one frame: ``OUT/<image stem>``."""
+    return Path(out) / Path(image_path).stem
+
+
+def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_name: str = "adjacency.txt",
+                extra_timings: dict | None = None) -> Path:
+    """Write one frame's outputs into ``folder`` atomically: everything is written into a
+    temporary sibling folder that then replaces ``folder`` in one rename, so a crash never
+    leaves a half-written frame (``summary.json`` present means the frame is complete)."""
+    from .io import write_adjacency, write_csv_atomic, write_json_atomic
+
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", suffix=".tmp", dir=folder.parent))
+    try:
+        write_csv_atomic(tmp / "contacts.csv", result.contacts, float_format="%.10g")
+        write_csv_atomic(tmp / "disks.csv", result.disks, float_format="%.10g")
+        write_adjacency(tmp / adjacency_name, result.contacts)
+        if overlay:
+            from .plot import frame_overlay
+
+            frame_overlay(result.observed, result.fitted, result.disks, result.contacts, tmp / "overlay.png",
+                          title=f"{Path(str(result.summary.get('image') or 'frame')).name}: "
+                                f"{result.summary['n_disks']} disks, {result.summary['n_contacts']} contacts, "
+                                f"Z = {result.summary['Z']:.2f}", walls=result.walls)
+        summary = dict(result.summary)
+        summary["timings_s"] = dict(summary["timings_s"], write=time.perf_counter() - t, **(extra_timings or {}))
+        write_json_atomic(tmp / "summary.json", _jsonable(summary))
+        old = None
+        if folder.exists():
+            old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating, float)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    return o
+
+
+def is_done(folder) -> bool:
+    return (Path(folder) / "summary.json").is_file()
+
+
+def cli_arguments_solve(p):
+    p.add_argument("images", nargs="+", help="image files or folders of frames (PNG/TIFF/JPEG)")
+    p.add_argument("--out", required=True, help="output folder (one sub-folder per frame)")
+    p.add_argument("--config", help="TOML or YAML config (defaults for everything not given)")
+    p.add_argument("--force", action="store_true", help="redo frames already solved")
+    p.add_argument("--centers", help="disk centres file (CSV x,y,r 0-based, or PeGS x,y,r,edge 1-based)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def cli_solve(args) -> int:
+    from tqdm import tqdm
+
+    from .io import find_images, read_centers
+
+    cfg = load_config(args.config) if args.config else validate_config(None)
+    paths = find_images(args.images)
+    if not paths:
+        raise ValueError("no images given (folders contain no PNG/TIFF/JPEG files)")
+    missing = [str(p) for p in paths if not Path(p).is_file()]
+    if missing:
+        raise FileNotFoundError(f"image file(s) not found: {', '.join(missing)}")
+    centers = read_centers(args.centers) if args.centers else None
+    out = Path(args.out)
+    failures = []
+    bar = tqdm(paths, desc="frames", unit="frame", disable=args.quiet, file=sys.stderr)
+    for k, path in enumerate(bar, start=1):
+        folder = frame_dir(out, path)
+        if is_done(folder) and not args.force:
+            bar.write(f"{path}: already solved in {folder} (use --force to redo)")
+            continue
+        try:
+            c = centers
+            if c is not None and "frame" in c:
+                c = c[c.frame == k]
+            res = solve_image(path, cfg, frame=k, progress=bar, centers=c)
+            write_frame(res, folder, overlay=cfg["output"]["overlay"], adjacency_name=cfg["output"]["adjacency_name"])
+            s = res.summary
+            bar.write(f"{path}: {s['n_disks']} disks, {s['n_contacts']} contacts, Z = {s['Z']:.3f}, "
+                      f"P = {s['P']:.4g} N/m, fit correlation {s['fit_correlation']:.3f} -> {folder}")
+        except (ValueError, OSError) as e:
+            failures.append(f"{path}: {e}")
+            bar.write(f"photojax solve: error: {path}: {e}")
+    bar.close()
+    if failures:
+        print(f"photojax solve: {len(failures)} of {len(paths)} frame(s) failed; nothing was written for them",
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+def forces_correlation(observed, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics) -> float:
+    """Correlation with ``observed`` of the image rendered from given forces through the
+    forward model, with each disk's brightness and background fitted linearly (the most
+    favourable I0 / background for those forces): a fair score for comparing force sets
+    (e.g. photojax's against PeGS2's) on the same photograph."""
+    from .render import disk_pixels, render
+
+    H, W = np.shape(observed)
+    unit = np.asarray(render((H, W), disks, contacts, forces, optics._replace(I0=1.0, background=0.0)))
+    pix = disk_pixels(disks, (H, W), pad=-1.0)
+    obs = np.asarray(observed, float)
+    a_all, b_all = [], []
+    for i in range(len(pix.rows)):
+        v = pix.valid[i]
+        r, c = pix.rows[i][v], pix.cols[i][v]
+        s, y = unit[r, c], obs[r, c]
+        A = np.stack([s, np.ones_like(s)], -1)
+        sol, *_ = np.linalg.lstsq(A, y, rcond=None)
+        a_all.append(A @ sol)
+        b_all.append(y)
+    a = np.concatenate(a_all)
+    b = np.concatenate(b_all)
+    return float(np.corrcoef(a, b)[0, 1]) if a.std() > 0 and b.std() > 0 else float("nan")
+
+
+def pegs_forces(adjacency: pd.DataFrame, positions: pd.DataFrame, disks_df: pd.DataFrame, frame: int):
+    """PeGS2 solved forces of one frame mapped onto detected disks: ``(Contacts, Forces,
+    two_sided)``. ``adjacency``: :func:`photojax.io.read_adjacency` (0-based ids);
+    ``positions``: tracked centres (``frame, id, x, y, r, edge``, 0-based) whose ids the
+    adjacency refers to. Wall contacts point to the wall given by the disk's edge code."""
+    from scipy.spatial import cKDTree
+
+    from .scene import pad_contacts
+
+    pos = positions[positions.frame == frame].set_index("id")
+    adj = adjacency[adjacency.frame == frame]
+    tree = cKDTree(disks_df[["x", "y"]].to_numpy(float))
+    _, near = tree.query(pos[["x", "y"]].to_numpy(float))
+    idmap = dict(zip(pos.index.to_numpy(), near))
+    n = len(disks_df)
+    betas = [[] for _ in range(n)]
+    partners = [[] for _ in range(n)]
+    fl = [[] for _ in range(n)]
+    wall_beta = {-1: np.pi, 1: 0.0, -2: -np.pi / 2, 2: np.pi / 2}
+    X = disks_df[["x", "y"]].to_numpy(float)
+    vals = {}
+    for row in adj.itertuples():
+        if row.id1 not in idmap:
+            continue
+        i = idmap[row.id1]
+        if row.id2 >= 0:
+            if row.id2 not in idmap:
+                continue
+            j = idmap[row.id2]
+            b = math.atan2(X[j, 1] - X[i, 1], X[j, 0] - X[i, 0])
+            vals[(int(row.id1), int(row.id2))] = (row.fn, row.ft)
+        else:
+            e = int(pos.loc[row.id1, "edge"])
+            if e not in wall_beta:
+                continue
+            j, b = WALL, wall_beta[e]
+        betas[i].append(b)
+        partners[i].append(j)
+        fl[i].append((math.hypot(row.fn, row.ft), math.atan2(row.ft, row.fn)))
+    contacts, forces = pad_contacts(betas, partners, fl)
+    d = [np.hypot(a[0] - vals[(q, p)][0], a[1] - vals[(q, p)][1]) / max(
+        0.5 * (np.hypot(*a) + np.hypot(*vals[(q, p)])), 1e-300) for (p, q), a in vals.items() if (q, p) in vals and p < q]
+    two = {"median": float(np.median(d)) if d else float("nan"), "n": len(d)}
+    return contacts, forces, two

@@ -1,0 +1,96 @@
+"""Disk and contact detection on a synthetic dense packing rendered by photojax itself
+(>= 200 bidisperse disks, R 20-27 px, noise, blur, vignetting, disks cut by the border)."""
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from photojax import detect as D
+from photojax.io import load_frame
+from photojax.pipeline import estimate_radius_ranges
+from photojax.synthetic import packing_frame
+
+RANGES = [(17.0, 23.0), (23.0, 31.0)]
+
+
+@pytest.fixture(scope="module")
+def frame():
+    pf = packing_frame(np.random.default_rng(7), 200, r_small=20.0, phi=0.845, fringes=0.5, noise=0.01,
+                       blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32)
+    fr = load_frame(pf.image, fringe_channel="gray", centers_image=pf.disk_image, flat_field="auto")
+    disks = D.find_disks(fr.disk_image, RANGES)
+    return pf, fr, disks
+
+
+def _match(pf, disks):
+    c = np.asarray(pf.disks.centers, float)
+    d, k = cKDTree(c).query(disks[["x", "y"]].to_numpy())
+    return d, k
+
+
+def test_every_disk_found_subpixel(frame):
+    pf, fr, disks = frame
+    n = len(pf.disks.radii)
+    assert n >= 200
+    assert (pf.edge != 0).sum() >= 10  # the frame has disks cut by its border
+    d, k = _match(pf, disks)
+    assert len(disks) == n and len(set(k)) == n  # every disk, once
+    assert d.max() < 0.5  # centres within 0.5 px
+    dr = np.abs(disks.r.to_numpy() - np.asarray(pf.disks.radii)[k])
+    assert dr.max() < 0.5  # radii within 0.5 px
+    # disks cut by the image border are kept and flagged with PeGS edge codes
+    np.testing.assert_array_equal(disks.edge.to_numpy() != 0, pf.edge[k] != 0)
+    np.testing.assert_array_equal(disks.edge.to_numpy()[pf.edge[k] != 0], pf.edge[k][pf.edge[k] != 0])
+
+
+def test_radius_classes_from_the_image(frame):
+    pf, fr, _ = frame
+    rr = estimate_radius_ranges(fr.disk_image)
+    assert len(rr) == 2
+    assert rr[0][0] < 20 < rr[0][1] and rr[1][0] < 27 < rr[1][1]
+
+
+def test_contact_candidates_and_photoelastic_validation(frame):
+    pf, fr, disks = frame
+    d, k = _match(pf, disks)
+    cand = D.contact_candidates(disks.x, disks.y, disks.r, tol=0.1, walls=pf.walls)
+    sig = D.validate_contacts(fr.fringe_image, disks, cand, pf.optics)
+    truth = {(min(i, j), max(i, j)) for i, j in pf.pairs if j >= 0}
+    key = [(min(k[a], k[b]), max(k[a], k[b])) for a, b in zip(cand.i, cand.j) if b >= 0]
+    dd = cand.j >= 0
+    assert truth <= set(key)  # the +-10 % window holds every true disk-disk contact
+    valid = {q for q, v in zip(key, sig.valid[dd]) if v}
+    assert len(valid & truth) >= 0.98 * len(truth)  # G^2 validation keeps the real contacts
+    walls_true = sum(1 for i, j in pf.pairs if j < 0)
+    assert abs(int((cand.j < 0).sum()) - walls_true) <= 0.05 * walls_true + 1
+    # thresholds come from the image (noise floor) and the forward model
+    assert sig.noise_g2 > 0 and np.all(sig.threshold_i > sig.noise_g2)
+    assert sig.f_threshold > 0 and np.all(np.isfinite(sig.f_init))
+
+
+def test_g2_model_calibration_rises_with_force(frame):
+    pf, _, _ = frame
+    fs, g = D.g2_calibration(20.0, pf.optics)
+    assert g[0] < g[2] < g[4]  # small loads: G^2 grows with the force
+    f = D.initial_force_guess(np.array([g[3]]), np.array([20.0]), pf.optics)
+    assert f[0] == pytest.approx(fs[3], rel=0.05)
+
+
+def test_model_based_check():
+    keep = D.significant_contacts(np.array([1.0, 1e-4, -1.0]), np.array([0.01, 1e-4, 0.01]), z=3)
+    assert list(keep) == [True, False, False]
+
+
+def test_duplicates_walls_and_empty():
+    x = np.array([100.0, 100.5, 160.0])
+    y = np.array([100.0, 100.2, 100.0])
+    r = np.array([30.0, 30.0, 30.0])
+    keep = D.resolve_overlaps(x, y, r, np.array([0.5, 0.9, 0.7]))
+    assert sorted(keep) == [1, 2]  # the duplicate with the lower score goes, touching disks stay
+    import pandas as pd
+
+    w = D.walls_from_disks(pd.DataFrame({"x": x[1:], "y": y[1:], "r": r[1:]}))
+    assert w == pytest.approx((70.5, 70.0, 190.0, 130.2))
+    codes = D.edge_codes([5.0, 50.0, 95.0, 50.0], [50.0, 4.0, 50.0, 97.0], [6.0] * 4, (0, 0, 99, 99), 1.0)
+    assert list(codes) == [-1, -2, 1, 2]
+    blank = np.full((120, 160), 0.1, np.float32) + 0.01 * np.random.default_rng(0).standard_normal((120, 160))
+    assert len(D.find_disks(blank.astype(np.float32), [(20, 30)])) == 0

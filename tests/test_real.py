@@ -1,0 +1,118 @@
+"""Real PeGS sample images (../shared/data/real; skipped when absent): Step09 (29 disks,
+PeGS2 centres and solved forces), Step06 (JPEG frames) and the hopper (detection only)."""
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from photojax import cli
+from photojax.detect import find_disks
+from photojax.io import load_frame, read_adjacency, read_centers
+from photojax.pipeline import forces_correlation, optics_from_config, pegs_forces, solve_image, validate_config
+
+pytestmark = pytest.mark.real
+S9 = [[45, 56], [68, 80]]
+
+
+def test_step09_disks_match_pegs2(real_data):
+    ref = read_centers(real_data / "step09" / "Step09-0001_centers.txt")
+    pos = read_centers(real_data / "step09" / "particle_positions.txt")
+    for f in range(1, 5):
+        fr = load_frame(real_data / "step09" / f"Step09-000{f}.tif")
+        df = find_disks(fr.disk_image, S9)
+        assert len(df) == 29, f"frame {f}: {len(df)} disks"
+        r = ref if f == 1 else pos[pos.frame == f]
+        d, k = cKDTree(r[["x", "y"]].to_numpy()).query(df[["x", "y"]].to_numpy())
+        assert len(set(k)) == 29
+        print(f"\nStep09 frame {f}: centre distance to PeGS2 median {np.median(d):.2f} px, max {d.max():.2f} px")
+        if f == 1:
+            # PeGS2's own centres scatter by ~0.8 px (integer radii, Hough); the rim fit agrees
+            # within 2 px for all but at most two disks, which are within 2.5 px
+            assert np.median(d) < 1.2 and (d < 2.0).sum() >= 27 and d.max() < 2.5
+        else:
+            assert np.median(d) < 1.5 and d.max() < 4.0
+
+
+@pytest.fixture(scope="module")
+def step09_frame1():
+    from conftest import REAL
+
+    if not REAL.is_dir():
+        pytest.skip("../shared/data/real is absent")
+    path = REAL / "step09" / "Step09-0001.tif"
+    res = {n3: solve_image(path, {"detect": {"radius_ranges": S9}, "solver": {"subsample": 8, "newton3": n3}})
+           for n3 in (False, True)}
+    return path, res
+
+
+def test_step09_fit_beats_pegs2_forces(real_data, step09_frame1):
+    _, res = step09_frame1
+    adj = read_adjacency(real_data / "step09" / "pegs2_reference" / "Adjacency_list.txt")
+    pos = read_centers(real_data / "step09" / "particle_positions.txt")
+    opt = optics_from_config(validate_config(None))  # PeGS2 defaults: 0.007/160 m/px, 140 N/m
+    for n3, fr in res.items():
+        disks, contacts = fr.geometry
+        ours = forces_correlation(fr.observed, disks, contacts, fr.fit.forces, opt)
+        pc, pf, two_pegs = pegs_forces(adj, pos, fr.disks, 1)
+        theirs = forces_correlation(fr.observed, disks, pc, pf, opt)
+        ts = fr.summary["two_sided_disagreement"]
+        print(f"\nStep09 frame 1 ({'newton3' if n3 else 'independent'}): correlation with the fringe image "
+              f"photojax {ours:.3f} vs PeGS2 {theirs:.3f}; {fr.summary['n_contacts']} contacts, "
+              f"Z = {fr.summary['Z']:.2f}; two-sided disagreement photojax (independent) median "
+              f"{ts['median']:.3f} p90 {ts['p90']:.3f}, PeGS2 {two_pegs['median']:.3f}")
+        assert fr.summary["n_disks"] == 29
+        assert ours > theirs
+        assert np.isfinite(ts["median"])
+        if n3:
+            # Newton's third law mode: shared contacts carry one force (zero disagreement)
+            c = fr.contacts[fr.contacts.id2 >= 0]
+            a = c.set_index(["id1", "id2"])[["fn", "ft"]]
+            b = c.set_index(["id2", "id1"])[["fn", "ft"]]
+            b.index.names = ["id1", "id2"]
+            j = a.join(b, rsuffix="_other", how="inner")
+            np.testing.assert_allclose(j.fn, j.fn_other, rtol=1e-5, atol=1e-9)
+            np.testing.assert_allclose(j.ft, j.ft_other, rtol=1e-5, atol=1e-9)
+
+
+def test_step09_and_step06_end_to_end(real_data, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[solver]\nsubsample = 8\nn_scales = 6\nmax_steps = 25\nnewton3 = false\n'
+                   '[output]\noverlay = false\n')
+    s9 = [str(real_data / "step09" / f"Step09-000{f}.tif") for f in (2, 3, 4)]
+    s6 = [str(p) for p in sorted((real_data / "step06").glob("*.jpg"))]
+    out = tmp_path / "out"
+    assert cli.main(["solve", *s9, *s6, "--out", str(out), "--config", str(cfg), "--quiet"]) == 0
+    trk = read_centers(real_data / "step06" / "centers_tracked.txt")
+    for p in s9 + s6:
+        from pathlib import Path
+
+        s = json.loads((out / Path(p).stem / "summary.json").read_text())
+        print(f"\n{Path(p).name}: {s['n_disks']} disks, {s['n_contacts']} contacts, Z {s['Z']:.2f}, "
+              f"fit correlation {s['fit_correlation']:.3f}, radius classes {s['radius_ranges']}, "
+              f"time {s['timings_s']['total']:.1f} s")
+        assert s["fit_correlation"] > 0.6
+        if "Step09" in p:
+            assert s["n_disks"] == 29
+        else:
+            assert 27 <= s["n_disks"] <= 31
+    # Step06: detected centres agree with the tracked centres of the run
+    import pandas as pd
+
+    d = pd.read_csv(out / Path(s6[0]).stem / "disks.csv")
+    f1 = trk[trk.frame == trk.frame.min()]
+    dist, _ = cKDTree(f1[["x", "y"]].to_numpy()).query(d[["x", "y"]].to_numpy())
+    print(f"Step06 first frame vs centers_tracked frame {f1.frame.min()}: median {np.median(dist):.2f} px")
+
+
+def test_hopper_disks(real_data):
+    ref = read_centers(real_data / "hopper" / "hopper_centers.txt")
+    fr = load_frame(real_data / "hopper" / "hopper.jpg", disk_channel="red", fringe_channel="red")
+    # dim disks with bright fringes in one channel: a finer Hough and a lower contrast bar
+    df = find_disks(fr.disk_image, [(105, 140)], hough_px=32, min_contrast=0.15)
+    d, _ = cKDTree(df[["x", "y"]].to_numpy()).query(ref[["x", "y"]].to_numpy())
+    d2, _ = cKDTree(ref[["x", "y"]].to_numpy()).query(df[["x", "y"]].to_numpy())
+    found, extra = int((d < 10).sum()), int((d2 >= 10).sum())
+    print(f"\nhopper: {len(df)} disks detected, {found} of {len(ref)} PeGS2 disks matched within 10 px "
+          f"(median {np.median(d[d < 10]):.2f} px), {extra} not in PeGS2's list")
+    assert found >= 0.9 * len(ref) and extra <= 10

@@ -1,0 +1,309 @@
+"""Force inversion (issue 3): recovery of synthetic forces from the automatic initial guess.
+
+Scenes are rendered with photojax's forward model; noise 0.02 I0 unless stated. Loads are
+counted as in the issue: "N fringes" = fringe order at 0.1 R from the rim produced by the
+disk's mean contact force (Flamant, ``synthetic.rim_fringes_to_scale``), so <= 4 fringes is
+a mean force <= 0.8 fringe-force units and 8-12 fringes is 1.6-2.4 units.
+
+Error metrics: ``|F| error`` = |f_fit - f_true| / f_true per contact; for the weak-force case
+the error is relative to the disk's mean force (a relative error on a near-zero force says
+nothing). Many disks are fitted per call; shapes are shared so jit caches are reused.
+"""
+import numpy as np
+import pytest
+
+from photojax import scene, synthetic
+from photojax.fit import Status
+from photojax.render import render
+from photojax.solve import contact_table, fit_forces
+
+OPT = scene.Optics()
+SIG = 0.02
+RAD = (33.0, 36.0)  # hard cases: one pixel-count bucket -> one compile per configuration
+s_lo, s_hi = synthetic.rim_fringes_to_scale(1.5), synthetic.rim_fringes_to_scale(4.0)  # moderate
+h_lo, h_hi = synthetic.rim_fringes_to_scale(8.0), synthetic.rim_fringes_to_scale(12.0)  # high
+
+
+def _image(rng, shape, disks, contacts, forces, optics=OPT, noise=SIG, I0=None, background=None):
+    img = np.asarray(render(shape, disks, contacts, forces, optics, I0=I0, background=background))
+    return img + rng.normal(0.0, noise, img.shape)
+
+
+def _errors(res, forces, contacts):
+    m = np.asarray(contacts.mask)
+    f = np.asarray(forces.f)
+    rel = np.abs(res.forces.f - f)[m] / f[m]
+    da = np.abs(np.angle(np.exp(1j * (res.forces.alpha - forces.alpha))))[m]
+    mean = np.array([f[i][m[i]].mean() if m[i].any() else 1.0 for i in range(len(f))])
+    vs_mean = (np.abs(res.forces.f - f) / mean[:, None])[m]
+    return rel, da, vs_mean
+
+
+def _no_nan(res):
+    for a in (res.forces.f, res.forces.alpha, res.fn, res.ft, res.stderr_fn, res.stderr_ft, res.rms, res.I0,
+              res.background, res.cost):
+        assert np.all(np.isfinite(a))
+
+
+def _hard(seed, n=8, **kw):
+    rng = np.random.default_rng(seed)
+    kw.setdefault("radii", RAD)
+    kw.setdefault("k", (3, 6))
+    kw.setdefault("fringes", (s_lo, s_hi))
+    shape, disks, contacts, forces = synthetic.random_frame(rng, n, K=6, **kw)
+    return rng, shape, disks, contacts, forces
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+@pytest.fixture(scope="module")
+def moderate():
+    rng = np.random.default_rng(0)
+    shape, disks, contacts, forces = synthetic.random_frame(rng, 64, radii=(30.0, 60.0), k=(2, 6),
+                                                            fringes=(s_lo, s_hi), K=6)
+    img = _image(rng, shape, disks, contacts, forces)
+    return img, disks, contacts, forces, fit_forces(img, disks, contacts, OPT)
+
+
+def test_moderate_loads(moderate):
+    img, disks, contacts, forces, res = moderate
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.median(rel) <= 0.005
+    assert np.percentile(rel, 95) <= 0.02
+    assert np.median(da) <= 0.01
+    assert np.mean(res.status == Status.CONVERGED) >= 0.98
+    # balance is exact by construction
+    assert np.abs(res.balance).max() <= 1e-9 * np.abs(res.fn).max()
+    # uncertainties: finite, positive on real contacts and of the right size
+    m = contacts.mask
+    fn_t, ft_t = scene.to_fnft(forces)
+    z = (res.fn - fn_t)[m] / res.stderr_fn[m]
+    assert np.all(res.stderr_fn[m] > 0)
+    assert 0.3 < np.median(np.abs(z)) / 0.674 < 3.0
+
+
+def test_answer_independent_of_batch(moderate):
+    img, disks, contacts, forces, res = moderate
+    sel = np.array([3, 10, 11, 40])
+    sub = lambda t: type(t)(*[np.asarray(a)[sel] for a in t])
+    r2 = fit_forces(img, sub(disks), sub(contacts), OPT)
+    # identical up to the solver tolerance (the batch only changes padding / summation order)
+    scale = np.abs(res.fn).max()
+    assert np.allclose(r2.fn, res.fn[sel], rtol=1e-4, atol=1e-6 * scale)
+    assert np.allclose(r2.ft, res.ft[sel], rtol=1e-4, atol=1e-6 * scale)
+
+
+def test_high_loads():
+    rng = np.random.default_rng(1)
+    shape, disks, contacts, forces = synthetic.random_frame(rng, 40, radii=(30.0, 45.0), k=(2, 6),
+                                                            fringes=(h_lo, h_hi), K=6)
+    img = _image(rng, shape, disks, contacts, forces)
+    res = fit_forces(img, disks, contacts, OPT)
+    _no_nan(res)
+    rel, da, vs_mean = _errors(res, forces, contacts)
+    assert np.median(rel) <= 0.01
+    ok = res.status == Status.CONVERGED
+    assert ok.mean() >= 0.7
+    # never silently wrong: every disk with a wrong answer is flagged
+    m = np.asarray(contacts.mask)
+    worst = np.array([(np.abs(res.forces.f[i] - forces.f[i]) / forces.f[i][m[i]].mean())[m[i]].max()
+                      for i in range(len(m))])
+    assert np.all(worst[ok] <= 0.05)
+
+
+# --------------------------------------------------------------------------- hard cases
+
+
+def test_two_contacts_only():
+    rng, shape, disks, contacts, forces = _hard(10, k=2)
+    res = fit_forces(_image(rng, shape, disks, contacts, forces), disks, contacts, OPT)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.all(res.status == Status.CONVERGED)
+    assert np.median(rel) <= 0.005 and np.median(da) <= 0.01
+    # K = 2 has one free parameter: the two forces are equal and opposite
+    assert np.allclose(res.forces.f[:, 0], res.forces.f[:, 1], rtol=1e-9)
+
+
+def _close_pair(rng, k):
+    for _ in range(1000):
+        b = synthetic.random_betas(rng, k - 1, 0.6)
+        b = np.concatenate([b, [b[0] + 0.3]])
+        d = np.abs(np.angle(np.exp(1j * (b[:, None] - b[None]))))
+        if np.sort(d[-1])[1] >= 0.3 - 1e-9 and np.sort(d[1:-1, 1:-1], 1)[:, 1].min() >= 0.5:
+            return b
+    raise RuntimeError
+
+
+def test_two_contacts_close_together():
+    rng, shape, disks, contacts, forces = _hard(11, k=(4, 5), betas_fn=_close_pair)
+    res = fit_forces(_image(rng, shape, disks, contacts, forces), disks, contacts, OPT)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(rel) <= 0.01 and np.median(da) <= 0.02
+
+
+def test_weak_contact():
+    weak = lambda fn, ft: np.hypot(fn, ft).min() < 0.1
+    rng, shape, disks, contacts, forces = _hard(12, k=(3, 5), accept=weak)
+    res = fit_forces(_image(rng, shape, disks, contacts, forces), disks, contacts, OPT)
+    _, _, vs_mean = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(vs_mean) <= 0.005 and np.percentile(vs_mean, 95) <= 0.03
+
+
+def test_friction_limit():
+    lim = lambda rng, b, m: (lambda o: None if o is None else o[:2])(synthetic.friction_limit_forces(rng, b, m))
+    rng, shape, disks, contacts, forces = _hard(13, k=(3, 5), forces_fn=lim)
+    img = _image(rng, shape, disks, contacts, forces)
+    fn_t, ft_t = scene.to_fnft(forces)
+    m = contacts.mask
+    assert np.any(np.isclose(np.abs(ft_t[m]), 0.85 * fn_t[m], rtol=1e-6))
+    res = fit_forces(img, disks, contacts, OPT, bounds=True, mu=0.85)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(rel) <= 0.005 and np.median(da) <= 0.01
+    # the cone is respected up to the soft penalty's tolerance
+    assert np.all(np.abs(res.ft[m]) <= 0.85 * res.fn[m] + 0.01 * np.abs(res.fn).max())
+
+
+def test_noise_005():
+    rng, shape, disks, contacts, forces = _hard(14)
+    res = fit_forces(_image(rng, shape, disks, contacts, forces, noise=0.05), disks, contacts, OPT)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(rel) <= 0.01 and np.median(da) <= 0.02
+    assert np.allclose(np.median(res.noise), 0.05, rtol=0.2)
+
+
+def test_blur_1px():
+    rng, shape, disks, contacts, forces = _hard(15)
+    opt = OPT._replace(blur_sigma_px=1.0)
+    res = fit_forces(_image(rng, shape, disks, contacts, forces, optics=opt), disks, contacts, opt)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(rel) <= 0.01 and np.median(da) <= 0.02
+
+
+def test_unknown_I0_and_background():
+    rng, shape, disks, contacts, forces = _hard(16)
+    I0 = rng.uniform(0.6, 1.3, 8)
+    bg = rng.uniform(0.0, 0.3, 8)
+    img = _image(rng, shape, disks, contacts, forces, I0=I0, background=bg)
+    res = fit_forces(img, disks, contacts, OPT)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(rel) <= 0.005 and np.median(da) <= 0.01
+    ok = res.status == Status.CONVERGED
+    assert np.allclose(res.I0[ok], I0[ok], rtol=0.02)
+    assert np.allclose(res.background[ok], bg[ok], atol=0.01)
+
+
+def test_disk_cut_by_image_border():
+    rng, shape, disks, contacts, forces = _hard(17)
+    img = _image(rng, shape, disks, contacts, forces)
+    cut = int(np.max(disks.centers[:, 0]) - 0.5 * RAD[1]) if False else 40
+    # drop the left 40 px: the left column of disks loses a third or more of its area
+    img2 = img[:, cut:]
+    d2 = scene.Disks(disks.centers - np.array([cut, 0.0]), disks.radii)
+    res = fit_forces(img2, d2, contacts, OPT)
+    _no_nan(res)
+    cutd = d2.centers[:, 0] - d2.radii < 0
+    assert cutd.sum() >= 2
+    rel, da, _ = _errors(res, forces, contacts)
+    m = np.asarray(contacts.mask)
+    relc = (np.abs(res.forces.f - forces.f) / np.where(m, forces.f, 1.0))[cutd][m[cutd]]
+    assert np.median(relc) <= 0.01
+    assert np.median(rel) <= 0.005
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+
+
+def test_saturated_pixels():
+    rng, shape, disks, contacts, forces = _hard(18)
+    img = np.minimum(_image(rng, shape, disks, contacts, forces, I0=np.full(8, 1.15)), 1.0)
+    assert np.mean(img >= 1.0) > 0.01
+    res = fit_forces(img, disks, contacts, OPT)
+    rel, da, _ = _errors(res, forces, contacts)
+    _no_nan(res)
+    assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
+    assert np.median(rel) <= 0.01 and np.median(da) <= 0.01
+    assert np.allclose(np.median(res.I0), 1.15, rtol=0.03)
+
+
+def test_zero_contacts():
+    rng, shape, disks, contacts, forces = _hard(19)
+    zero = np.array([1, 5])
+    mask = np.asarray(contacts.mask).copy()
+    mask[zero] = False
+    f = np.where(mask, forces.f, 0.0)
+    c2 = scene.Contacts(contacts.beta, mask, np.where(mask, contacts.partner, scene.NONE))
+    f2 = scene.Forces(f, np.where(mask, forces.alpha, 0.0))
+    res = fit_forces(_image(rng, shape, disks, c2, f2), disks, c2, OPT)
+    _no_nan(res)
+    assert np.all(res.forces.f[zero] == 0.0) and np.all(res.status[zero] == Status.CONVERGED)
+    rel, _, _ = _errors(res, f2, c2)
+    assert np.median(rel) <= 0.005
+
+
+# --------------------------------------------------------------------------- Newton's third law
+
+
+def test_newton3_frame():
+    rng = np.random.default_rng(20)
+    shape, disks, contacts, forces = synthetic.lattice_frame(rng, 4, 4, radius=32.0, fringes=0.6)
+    img = _image(rng, shape, disks, contacts, forces, noise=0.05)
+    ind = fit_forces(img, disks, contacts, OPT)
+    n3 = fit_forces(img, disks, contacts, OPT, newton3=True)
+    _no_nan(n3)
+    assert n3.mode == "newton3-exact"
+    assert len(n3.pairs) == 24  # 4x4 lattice: 2 * 4 * 3 shared contacts, each once
+    assert len(contact_table(n3, contacts)) == 24 + 16
+    p = n3.pairs
+    # shared forces equal and opposite (betas differ by pi: same fn, ft on both sides)
+    assert np.allclose(n3.fn[p[:, 0], p[:, 1]], n3.fn[p[:, 2], p[:, 3]], rtol=1e-9)
+    assert np.allclose(n3.ft[p[:, 0], p[:, 1]], n3.ft[p[:, 2], p[:, 3]], rtol=1e-9, atol=1e-12)
+    assert np.abs(n3.balance).max() <= 1e-8 * np.abs(n3.fn).max()
+    e_ind, _, _ = _errors(ind, forces, contacts)
+    e_n3, _, _ = _errors(n3, forces, contacts)
+    assert np.median(e_n3) <= np.median(e_ind) * 1.05
+    assert np.median(e_n3) <= 0.005
+    assert np.all(n3.status == Status.CONVERGED)
+
+
+# --------------------------------------------------------------------------- API
+
+
+def test_validation_errors():
+    rng, shape, disks, contacts, forces = _hard(21, n=2)
+    img = np.zeros(shape)
+    with pytest.raises(ValueError, match="single-channel"):
+        fit_forces(np.zeros((2,) + shape + (3,)), disks, contacts, OPT)
+    bad = img.copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        fit_forces(bad, disks, contacts, OPT)
+    with pytest.raises(ValueError, match="rows"):
+        fit_forces(img, disks, scene.Contacts(*[np.asarray(a)[:1] for a in contacts]), OPT)
+    with pytest.raises(ValueError, match="dtype"):
+        fit_forces(img.astype(complex), disks, contacts, OPT)
+    with pytest.raises(ValueError, match="partner"):
+        c = scene.Contacts(contacts.beta, contacts.mask, np.where(contacts.mask, 1, scene.NONE))
+        fit_forces(img, disks, c, OPT, newton3=True)
+
+
+def test_float32():
+    rng, shape, disks, contacts, forces = _hard(22)
+    img = _image(rng, shape, disks, contacts, forces).astype(np.float32)
+    res = fit_forces(img, disks, contacts, OPT, dtype=np.float32)
+    _no_nan(res)
+    rel, da, _ = _errors(res, forces, contacts)
+    assert np.mean(np.isin(res.status, [Status.CONVERGED, Status.MAX_STEPS])) >= 7 / 8
+    assert np.median(rel) <= 0.01
