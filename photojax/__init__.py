@@ -4,5 +4,14 @@ from .scene import (NONE, WALL, Contacts, Disks, Forces, Optics, balance_residua
 from .stress import principal_difference, stress, stress_batched
 from .optics import photoelastic_intensity
 from .render import PixelSet, disk_intensity, disk_pixels, gaussian_blur, render
+from .fit import LSQResult, Status, least_squares
+from .solve import FitResult, contact_table, fit_forces
+
+
+def solve_image(*args, **kwargs):
+    """Photograph -> disks, contacts, forces; see :func:`photojax.pipeline.solve_image`."""
+    from .pipeline import solve_image as _solve_image
+
+    return _solve_image(*args, **kwargs)
 
 __version__ = "0.1.0"

@@ -365,7 +365,6 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
 
 
 _FN_CACHE: dict = {}
-_DEBUG: list = []  # per chunk (indices, guess info, starts) of the last call, for diagnostics
 
 
 def _residual_fn(cfg):
@@ -700,7 +699,6 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                            n_starts=int(n_starts), fix_I0=not fit_I0, fix_bg=not fit_background,
                            use_init=bool(use_init), want_full=bool(newton3), n_sweeps=int(n_sweeps))
             S, p0 = outs[:2]
-            _DEBUG.append((idx, np.asarray(outs[2]), np.asarray(p0)))
             # adaptive exclusion: drop pixels where the best start's Flamant fringe density
             # exceeds max_fringe_density (aliased fringes make the landscape rough there):
             # dN/dr = theta R / (2 r^2) per px  ->  r_k >= sqrt(theta_k R / (2 rho))
@@ -755,7 +753,6 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             npix[ii] = npx[:m][better]
 
     res_cost[:] = np.inf
-    _DEBUG.clear()
     run_pass(np.arange(n), th_init, init is not None)
     for _ in range(int(rescue)):
         rms_ = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
