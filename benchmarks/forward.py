@@ -142,7 +142,7 @@ def main():
                                                 "backend": jax.default_backend(),
                                                 "device": str(jax.devices()[0])},
            "peak_flops_assumed": PEAK_FLOPS, "results": rows, "pepe": pepe}
-    tag = "" if jax.default_backend() == "cpu" else f"_{jax.default_backend()}"
+    tag = ("" if jax.default_backend() == "cpu" else f"_{jax.default_backend()}") + ("_quick" if args.quick else "")
     (OUT / f"forward{tag}.json").write_text(json.dumps(res, indent=2))
     print("wrote", OUT / f"forward{tag}.json")
 

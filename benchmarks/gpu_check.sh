@@ -42,11 +42,14 @@ else
   run tests 150 $PY -m pytest -q -x tests/test_forward.py tests/test_fit.py
 fi
 run forward 90 $PY benchmarks/forward.py $QUICK
-[[ -f benchmarks/speed_vs_error.py ]] && run speed_vs_error 180 $PY benchmarks/speed_vs_error.py $QUICK --no-pepe
-[[ -f benchmarks/frame.py ]] && run frame 150 $PY benchmarks/frame.py $QUICK --synthetic-only
-for f in benchmarks/results/forward*.json benchmarks/results/speed_vs_error*.json benchmarks/results/frame*.json; do
-  [[ -f $f ]] && cp "$f" "$DEST/" 2>/dev/null
-done
+if [[ $MODE == cpu ]]; then
+  run speed_vs_error 300 $PY benchmarks/speed_vs_error.py --quick --no-pepe --no-big --out "$DEST/speed_vs_error"
+  run frame 300 $PY benchmarks/frame.py --quick --n 40 --independent --out "$DEST/frame.json"
+else
+  run speed_vs_error 200 $PY benchmarks/speed_vs_error.py --no-pepe --out "$DEST/speed_vs_error"
+  run frame 150 $PY benchmarks/frame.py --subsample 2 --out "$DEST/frame.json"
+fi
+for f in benchmarks/results/forward*.json; do [[ -f $f ]] && cp "$f" "$DEST/"; done
 $PY - "$DEST" "${RC[@]}" <<'PY'
 import json, sys, jax
 dest = sys.argv[1]

@@ -15,3 +15,12 @@ def solve_image(*args, **kwargs):
     return _solve_image(*args, **kwargs)
 
 __version__ = "0.1.0"
+
+
+def calibrate(*args, **kwargs):
+    """Fit f_sigma (and I0, background, blur) from an image under a known load; see
+    :func:`photojax.calibration.calibrate`."""
+    from .calibration import calibrate as _calibrate
+
+    return _calibrate(*args, **kwargs)
+

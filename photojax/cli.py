@@ -12,7 +12,7 @@ SUBCOMMANDS = {
     "demo": ("photojax.demo", "end-to-end demo on built-in synthetic data (the paper's experiment)"),
     "render-example": ("photojax.examples", "render a synthetic photoelastic packing to a PNG"),
     "solve": ("photojax.pipeline", "photographs -> disks, contacts, forces (CSV, JSON, overlays)"),
-    "calibrate": ("photojax.calibrate", "fit f_sigma (and I0, background, blur) from a known load"),
+    "calibrate": ("photojax.calibration", "fit f_sigma (and I0, background, blur) from a known load"),
     "jamming": ("photojax.jamming", "frictionless jamming simulation (jax-md) and analysis"),
 }
 

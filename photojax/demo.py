@@ -23,8 +23,8 @@ import numpy as np
 
 SIZES = {
     # n disks, mean radius px, frames above phi_c, frames below
-    "small": dict(n=100, radius_px=22.0, frames=6, below=1),
-    "large": dict(n=1200, radius_px=40.0, frames=12, below=2),
+    "small": dict(n=80, radius_px=22.0, frames=6, below=1, subsample=4),
+    "large": dict(n=1200, radius_px=40.0, frames=12, below=2, subsample=2),
 }
 
 
@@ -143,7 +143,7 @@ def _select_states(sw, n_above, n_below):
     below = [(s.phi - phi_c, s) for s, _ in st if s.phi < phi_c]
     chosen = []
     if above:
-        targets = np.geomspace(2e-3, max(min(0.05, max(d for d, _ in above)), 3e-3), n_above)
+        targets = np.geomspace(4e-3, max(min(0.035, max(d for d, _ in above)), 3e-3), n_above)
         for tg in targets:
             d, s = min(above, key=lambda x: abs(np.log(x[0] / tg)))
             if all(s is not c for c in chosen):
@@ -181,8 +181,8 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
 
     # 2-4. render, photograph, solve, compare
     # one force scale (N per simulation unit) for every frame, as one material and one camera
-    # would give: the most compressed frame shows ~4 fringes in its most loaded disks
-    ref = jm.render_state(states[-1], radius_px=cfg["radius_px"], fringes=4.0, render=False)
+    # would give: the most compressed frame shows ~6 fringes in its most loaded disks
+    ref = jm.render_state(states[-1], radius_px=cfg["radius_px"], fringes=6.0, render=False)
     npu = ref["newton_per_unit"]
     rows = []
     first = None
@@ -193,8 +193,12 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
         rs["newton_per_unit"] = npu
         fringe, disk_img, optics = _camera(rs, rng)
         tf = time.perf_counter()
-        config = {"image": {"disk_channel": "gray", "fringe_channel": "gray"}, "optics": {"f_sigma": float(optics.f_sigma), "m_per_px": float(rs["m_per_px"]),
-                             "blur_sigma_px": float(optics.blur_sigma_px)}}
+        # the camera's PSF is modelled (known blur); independent per-disk fits (Newton's
+        # third-law coupling is `solver.newton3`, slower on a CPU)
+        config = {"image": {"disk_channel": "gray", "fringe_channel": "gray"},
+                  "optics": {"f_sigma": float(optics.f_sigma), "m_per_px": float(rs["m_per_px"]),
+                             "blur_sigma_px": float(optics.blur_sigma_px)},
+                  "solver": {"newton3": False, "subsample": cfg["subsample"]}}
         res = solve_image(fringe, config, frame=k + 1, disk_image=disk_img)
         dt = time.perf_counter() - tf
         cmp = _compare(rs, res, float(rs["m_per_px"]))

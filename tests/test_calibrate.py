@@ -5,7 +5,7 @@ import pytest
 import tifffile
 
 from photojax import cli
-from photojax.calibrate import calibrate, diametral_load, fit_linear_law, fit_power_law
+from photojax.calibration import calibrate, diametral_load, fit_linear_law, fit_power_law
 from photojax.pipeline import load_config
 from photojax.render import render
 from photojax.scene import Disks, Optics
