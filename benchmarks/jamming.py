@@ -49,7 +49,7 @@ def main(argv=None):
     a.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cpu0 = time.process_time()
-    n, seeds, nf = (512, (0, 1), 14) if a.quick else (1950, (0, 1, 2), 22)
+    n, seeds, nf = (512, (0, 1), 14) if a.quick else (1950, (0, 1, 2), 28)
     sw, df, t_sim, t_an = run(n, "harmonic", seeds, nf, 1e-5, (1e-4, 1e-3, 1e-2), 1e-5, not a.no_progress)
     summ = jm.fit_summary(df, dphi_min=5e-5)
     pcm = summ["phi_c"]["mean"]
