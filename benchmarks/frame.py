@@ -35,6 +35,8 @@ REAL = ROOT.parent / "shared" / "data" / "real"
 def evaluate(pf, fr):
     from scipy.spatial import cKDTree
 
+    from photojax.synthetic import contact_key, truth_contacts
+
     c = np.asarray(pf.disks.centers, float)
     r = np.asarray(pf.disks.radii, float)
     det = fr.disks
@@ -42,23 +44,14 @@ def evaluate(pf, fr):
     out = {"n_true": int(len(c)), "n_found": int(len(det)), "centre_err_max_px": float(d.max()),
            "centre_err_median_px": float(np.median(d)),
            "radius_err_max_px": float(np.abs(det.r.to_numpy() - r[k]).max())}
-    beta = np.asarray(pf.contacts.beta)
-    mask = np.asarray(pf.contacts.mask)
-    part = np.asarray(pf.contacts.partner)
-    f = np.asarray(pf.forces.f)
-    al = np.asarray(pf.forces.alpha)
-    tr = {}
-    for i, kk in zip(*np.nonzero(mask)):
-        j = part[i, kk]
-        key = (i, j) if j >= 0 else (i, -1, int(np.round(beta[i, kk] / (np.pi / 2))) % 4)
-        tr[key] = (f[i, kk] * np.cos(al[i, kk]), f[i, kk] * np.sin(al[i, kk]))
+    tr = truth_contacts(pf)
     found = {}
     for row in fr.contacts.itertuples():
-        key = (k[row.id1], k[row.id2]) if row.id2 >= 0 else (k[row.id1], -1, int(np.round(row.beta / (np.pi / 2))) % 4)
+        key = contact_key(k[row.id1], k[row.id2] if row.id2 >= 0 else -1, row.beta)
         found[key] = (row.fn, row.ft)
     tp = set(found) & set(tr)
     err = np.array([np.hypot(found[q][0] - tr[q][0], found[q][1] - tr[q][1]) / np.hypot(*tr[q]) for q in tp])
-    Zt = mask.sum() / len(c)
+    Zt = np.asarray(pf.contacts.mask).sum() / len(c)
     out.update({"contact_precision": len(tp) / max(len(found), 1), "contact_recall": len(tp) / max(len(tr), 1),
                 "force_err_median": float(np.median(err)) if err.size else None,
                 "force_err_p95": float(np.percentile(err, 95)) if err.size else None,

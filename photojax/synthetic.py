@@ -412,6 +412,22 @@ def packing_frame(rng: np.random.Generator, n: int = 250, *, r_small: float = 28
         blur_sigma_px=blur_sigma_px), I0s, bgs, light.astype(np.float32))
 
 
+def contact_key(i, j, beta):
+    """Key of a contact seen from disk ``i``: ``(i, j)`` for a disk-disk contact, ``(i, -1, side)``
+    for a wall, ``side`` = the nearest quarter turn of ``beta`` (0 right, 1 bottom, 2 left, 3 top)."""
+    return (i, j) if j >= 0 else (i, -1, int(np.round(beta / (np.pi / 2))) % 4)
+
+
+def truth_contacts(frame) -> dict:
+    """``{contact_key: (fn, ft)}`` (N) of a :class:`PackingFrame`'s true contacts, per disk side."""
+    beta = np.asarray(frame.contacts.beta)
+    part = np.asarray(frame.contacts.partner)
+    f = np.asarray(frame.forces.f)
+    al = np.asarray(frame.forces.alpha)
+    return {contact_key(i, part[i, k], beta[i, k]): (f[i, k] * np.cos(al[i, k]), f[i, k] * np.sin(al[i, k]))
+            for i, k in zip(*np.nonzero(np.asarray(frame.contacts.mask)))}
+
+
 # --------------------------------------------------------------------------- solver test scenes
 
 

@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from photojax import cli
 from photojax.pipeline import DEFAULTS, load_config, solve_image, validate_config
-from photojax.synthetic import packing_frame
+from photojax.synthetic import contact_key, packing_frame, truth_contacts
 
 FAST = {"solver": {"subsample": 8}}
 
@@ -28,20 +28,6 @@ def solved():
     return pf, fr
 
 
-def _truth(pf):
-    beta = np.asarray(pf.contacts.beta)
-    mask = np.asarray(pf.contacts.mask)
-    part = np.asarray(pf.contacts.partner)
-    f = np.asarray(pf.forces.f)
-    al = np.asarray(pf.forces.alpha)
-    tr = {}
-    for i, k in zip(*np.nonzero(mask)):
-        j = part[i, k]
-        key = (i, j) if j >= 0 else (i, -1, int(np.round(beta[i, k] / (np.pi / 2))) % 4)
-        tr[key] = (f[i, k] * np.cos(al[i, k]), f[i, k] * np.sin(al[i, k]))
-    return tr
-
-
 def test_synthetic_frame_disks_contacts_forces_Z(solved):
     pf, fr = solved
     n = len(pf.disks.radii)
@@ -51,10 +37,10 @@ def test_synthetic_frame_disks_contacts_forces_Z(solved):
     assert len(fr.disks) == n and len(set(k)) == n and d.max() < 0.5
     assert np.abs(fr.disks.r.to_numpy() - np.asarray(pf.disks.radii)[k]).max() < 0.5
     assert fr.disks.cut.sum() == (pf.edge != 0).sum() > 0
-    tr = _truth(pf)
+    tr = truth_contacts(pf)
     found = {}
     for row in fr.contacts.itertuples():
-        key = (k[row.id1], k[row.id2]) if row.id2 >= 0 else (k[row.id1], -1, int(np.round(row.beta / (np.pi / 2))) % 4)
+        key = contact_key(k[row.id1], k[row.id2] if row.id2 >= 0 else -1, row.beta)
         found[key] = (row.fn, row.ft)
     tp = set(found) & set(tr)
     precision, recall = len(tp) / len(found), len(tp) / len(tr)
