@@ -4,8 +4,8 @@ contacts), float32 and float64, compile time separate from run time.
 Writes ``benchmarks/results/forward.json``. Usage: ``python benchmarks/forward.py [--quick]``.
 
 Pixel-contact evaluations = (in-disk pixels) x (active contacts of that disk), summed over
-disks; padded pixels and masked contacts are not counted (they are computed but cost
-little). FLOPs are counted by hand for what the kernel evaluates (see ``bench_render``).
+disks; the crop's corners outside the disk are computed but not counted; masked (padding)
+contacts are not computed (disks are grouped by contact count). FLOPs are counted by hand for what the kernel evaluates (see ``bench_render``).
 """
 from __future__ import annotations
 
@@ -46,21 +46,16 @@ def bench_render(n, dtype, repeats, supersample=1):
         t0 = time.perf_counter()
         render(shape, disks, contacts, forces, optics, dtype=dtype, supersample=supersample).block_until_ready()
         times.append(time.perf_counter() - t0)
-    # device part only (one compiled kernel: pixel sets, intensities, scatter), no host checks
-    from photojax.render import _render_jit
-    args = (jnp.asarray(disks.centers, dtype), jnp.asarray(disks.radii, dtype), jnp.asarray(forces.f, dtype),
-            jnp.asarray(forces.alpha, dtype), jnp.asarray(contacts.beta, dtype), jnp.asarray(contacts.mask),
-            jnp.asarray(140.0, dtype), jnp.asarray(0.007 / 160, dtype), jnp.ones(n, dtype), jnp.zeros(n, dtype),
-            jnp.asarray(0.0, dtype))
-    kw = dict(shape=tuple(shape), half=41, polariscope="dark", supersample=supersample,
-              exclusion_px=0.0, pad=0.0)
+    # device part only (one compiled kernel: all loops over disks and the paste), no host checks
+    from photojax.render import _render_inputs, _render_jit
+    args, kw = _render_inputs(tuple(shape), disks, contacts, forces, optics, None, None, supersample, 0.0, dtype)
     compiled = _render_jit.lower(*args, **kw).compile()
-    # XLA's cost analysis does not multiply through the loop over disks: count by hand what
-    # is evaluated (the whole (S, S) crop, all K padded contacts): 21 flops per
+    # XLA's cost analysis does not multiply through the loops over disks: count by hand what
+    # is evaluated (the whole (S, S) crop, each disk's active contacts): 21 flops per
     # pixel-contact (difference, |d|^2, reciprocal, dot, weight, 3 products, 3 sums) and ~45
     # per pixel (inside test, principal difference, sqrt, reduced cos polynomial, I0, bg).
-    S = 2 * 41 + 1
-    flops = float(n * S * S * supersample**2 * (21 * contacts.mask.shape[1] + 45))
+    S = 2 * kw["half"] + 1
+    flops = float(np.sum(S * S * supersample**2 * (21 * contacts.mask.sum(1) + 45)))
     kt = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -72,7 +67,7 @@ def bench_render(n, dtype, repeats, supersample=1):
     return {
         "n_disks": n, "dtype": dt, "supersample": supersample, "image_shape": list(shape),
         "pixel_contacts": pc * supersample**2, "pixels_in_disks": int(n_px.sum()),
-        "padded_pixel_contacts": int(pix.valid.size * contacts.mask.shape[1]) * supersample**2,
+        "evaluated_pixel_contacts": int(np.sum((2 * kw["half"] + 1) ** 2 * contacts.mask.sum(1))) * supersample**2,
         "first_call_s": t_first, "compile_s_approx": max(t_first - run, 0.0), "run_s": run, "kernel_s": krun,
         "pixel_contacts_per_s": pc * supersample**2 / run, "kernel_pixel_contacts_per_s": pc * supersample**2 / krun,
         "ns_per_pixel_contact_one_core_equiv": 2 * krun / (pc * supersample**2) * 1e9,

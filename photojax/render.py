@@ -19,7 +19,7 @@ import numpy as np
 
 from .optics import photoelastic_intensity
 from .scene import Contacts, Disks, Forces, Optics, validate_scene
-from .stress import stress
+from .stress import contact_geometry, stress_at
 
 
 class PixelSet(NamedTuple):
@@ -96,15 +96,41 @@ def relative_points(disks: Disks, pix: PixelSet, dtype=None):
 
 def exclusion_mask(points, radius_px, beta, mask, exclusion_px):
     """(P,) bool: True where a point lies within ``exclusion_px`` of an active contact."""
+    pts = jnp.asarray(points)
     pk = radius_px * jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
-    d2 = jnp.sum((points[:, None, :] - pk[None]) ** 2, -1)
-    return jnp.any((d2 < exclusion_px ** 2) & mask[None, :], -1)
+    return _near_contacts(pts[..., 0], pts[..., 1], pk, mask, exclusion_px)
+
+
+def _near_contacts(x, y, pk, mask, exclusion_px):
+    """Broadcast shape of x, y: within ``exclusion_px`` of an active contact point pk (K, 2)."""
+    near = jnp.zeros(jnp.broadcast_shapes(jnp.shape(x), jnp.shape(y)), bool)
+    for k in range(pk.shape[0]):
+        near = near | (((x - pk[k, 0]) ** 2 + (y - pk[k, 1]) ** 2 < exclusion_px ** 2) & mask[k])
+    return near
 
 
 def _subsample_offsets(s: int):
     o = (np.arange(s) + 0.5) / s - 0.5
     ox, oy = np.meshgrid(o, o)
     return np.stack([ox.ravel(), oy.ravel()], -1)  # (s*s, 2)
+
+
+def _intensity_xy(x, y, radius_px, geo, mask, f_sigma, polariscope, I0, bg, supersample, exclusion_px,
+                  clip_rim=True):
+    """Intensity at points ``(x, y)`` (px from the centre; any broadcastable arrays) of one
+    disk with contact geometry ``geo`` (K, 5) (:func:`photojax.stress.contact_geometry`);
+    samples with ``|x| >= R`` get ``bg`` (``clip_rim=False``: the caller masks them)."""
+    acc = 0.0
+    offs = _subsample_offsets(supersample) if supersample > 1 else np.zeros((1, 2))
+    for ox, oy in offs:  # static s x s sub-pixel grid, averaged
+        xs, ys = (x + ox, y + oy) if supersample > 1 else (x, y)
+        sxx, syy, sxy = stress_at(xs, ys, geo, radius_px)
+        I = photoelastic_intensity(sxx, syy, sxy, f_sigma, I0, bg, polariscope)
+        acc = acc + (jnp.where(xs * xs + ys * ys < radius_px ** 2, I, bg) if clip_rim else I)
+    I = acc / len(offs) if supersample > 1 else acc
+    if exclusion_px > 0:
+        I = jnp.where(_near_contacts(x, y, geo[:, :2], mask, exclusion_px), bg, I)
+    return I
 
 
 def disk_intensity(points, radius_px, f, alpha, beta, mask, optics: Optics, I0=None, background=None,
@@ -122,59 +148,65 @@ def disk_intensity(points, radius_px, f, alpha, beta, mask, optics: Optics, I0=N
     I0 = optics.I0 if I0 is None else I0
     bg = optics.background if background is None else background
     pts = jnp.asarray(points)
-    if supersample > 1:
-        off = jnp.asarray(_subsample_offsets(supersample), pts.dtype)
-        sub = (pts[:, None, :] + off[None]).reshape(-1, 2)
-    else:
-        sub = pts
-    sxx, syy, sxy = stress(sub, radius_px, f, alpha, beta, mask, optics.m_per_px)
-    I = photoelastic_intensity(sxx, syy, sxy, optics.f_sigma, I0, bg, optics.polariscope)
-    inside = jnp.sum(sub * sub, -1) < radius_px ** 2
-    I = jnp.where(inside, I, bg)
-    if supersample > 1:
-        I = I.reshape(pts.shape[0], -1).mean(-1)
-    if exclusion_px > 0:
-        I = jnp.where(exclusion_mask(pts, radius_px, beta, mask, exclusion_px), bg, I)
-    return I
+    geo = contact_geometry(radius_px, f, alpha, beta, mask, optics.m_per_px)
+    return _intensity_xy(pts[:, 0], pts[:, 1], radius_px, geo, mask, optics.f_sigma, optics.polariscope, I0, bg,
+                         int(supersample), float(exclusion_px))
 
 
-def _per_disk(x, n, dtype):
-    x = jnp.asarray(x, dtype)
-    return jnp.broadcast_to(x, (n,))
-
-
-@partial(jax.jit, static_argnames=("shape", "half", "polariscope", "supersample", "exclusion_px", "pad"))
-def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, *, shape, half,
-                polariscope, supersample, exclusion_px, pad):
+@partial(jax.jit, static_argnames=("shape", "half", "polariscope", "supersample", "exclusion_px", "pad", "groups"))
+def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, *, shape, half,
+                polariscope, supersample, exclusion_px, pad, groups):
     """Evaluate each disk on its (S, S) crop, S = 2 half + 1, and paste it into the image
-    (``dynamic_update_slice``) in one loop over disks. Measured on the 1200-disk frame:
-    3x faster than one big vmap followed by pasting (the per-disk working set stays in
-    cache) and ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
+    (``dynamic_update_slice``), in one loop over the disks of each contact count.
+
+    Disks are sorted by their number of active contacts, active contacts first
+    (:func:`_group_by_contacts`); ``groups`` (static) lists the counts present and ``bounds``
+    (traced, (len(groups) + 1,)) where each group starts, so a disk with k contacts costs k
+    contact evaluations whatever the padded K, and new frames with the same set of counts
+    reuse the compiled kernel. Measured on the 1200-disk frame (``benchmarks/forward.py``):
+    per-contact constants computed once before the loops and the crop evaluated as a
+    column x row broadcast run 2.2x faster than per-disk point lists; a loop is 3x faster
+    than one big vmap followed by pasting (the per-disk working set stays in cache) and
+    ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
     H, W = shape
     S = 2 * half + 1
     off = jnp.arange(-half, half + 1, dtype=centers.dtype)
     ci = jnp.round(centers)
+    geo = contact_geometry(radii, f, alpha, beta, mask, m_per_px)  # (N, K, 5)
     # the image is padded by S on every side; a crop's top-left there is centre - half + S.
     # Disks centred more than `half` outside the image cover none of its pixels.
-    r0 = ci[:, 1].astype(jnp.int32) + (S - half)
-    c0 = ci[:, 0].astype(jnp.int32) + (S - half)
+    r0 = jnp.clip(ci[:, 1].astype(jnp.int32) + (S - half), 0, H + S)
+    c0 = jnp.clip(ci[:, 0].astype(jnp.int32) + (S - half), 0, W + S)
+    dx = ci[:, 0:1] - centers[:, 0:1] + off  # (N, S) column offsets
+    dy = ci[:, 1:2] - centers[:, 1:2] + off  # (N, S) row offsets
+    single = supersample == 1
 
-    def paste(i, im):
-        dx = ci[i, 0] - centers[i, 0] + off
-        dy = ci[i, 1] - centers[i, 1] + off
-        pts = jnp.stack(jnp.broadcast_arrays(dx[None, :], dy[:, None]), -1).reshape(S * S, 2)
-        opt = Optics(f_sigma, m_per_px, polariscope, I0[i], bg[i], 0.0)
-        vals = disk_intensity(pts, radii[i], f[i], alpha[i], beta[i], mask[i], opt, supersample=supersample,
-                              exclusion_px=exclusion_px).reshape(S, S)
-        inside = (jnp.sum(pts * pts, -1) <= (radii[i] + pad) ** 2).reshape(S, S)
-        r = jnp.clip(r0[i], 0, H + S)
-        c = jnp.clip(c0[i], 0, W + S)
-        old = jax.lax.dynamic_slice(im, (r, c), (S, S))
-        return jax.lax.dynamic_update_slice(im, jnp.where(inside, vals, old), (r, c))
+    def paste(k, i, im):
+        x, y = dx[i][None, :], dy[i][:, None]
+        # one sample per pixel: pixels with |x| >= R keep the background (one test, here)
+        vals = _intensity_xy(x, y, radii[i], geo[i, :k], mask[i, :k], f_sigma, polariscope, I0[i], bg[i],
+                             supersample, exclusion_px, clip_rim=not single)
+        d2 = x * x + y * y
+        inside = d2 < radii[i] ** 2 if single else d2 <= (radii[i] + pad) ** 2
+        old = jax.lax.dynamic_slice(im, (r0[i], c0[i]), (S, S))
+        return jax.lax.dynamic_update_slice(im, jnp.where(inside, vals, old), (r0[i], c0[i]))
 
     img = jnp.full((H + 2 * S, W + 2 * S), bg_out, centers.dtype)
-    img = jax.lax.fori_loop(0, centers.shape[0], paste, img)
+    for g, k in enumerate(groups):
+        img = jax.lax.fori_loop(bounds[g], bounds[g + 1], partial(paste, k), img)
     return img[S:S + H, S:S + W]
+
+
+def _group_by_contacts(mask):
+    """Host-side: disk order sorted by active-contact count (stable), the per-disk contact
+    order with active contacts first, the counts present and the group boundaries."""
+    mask = np.asarray(mask, bool)
+    counts = mask.sum(1)
+    order = np.argsort(counts, kind="stable")
+    slots = np.argsort(~mask[order], axis=1, kind="stable")
+    groups, starts = np.unique(counts[order], return_index=True)
+    bounds = np.append(starts, len(order)).astype(np.int32)
+    return order, slots, tuple(int(k) for k in groups), bounds
 
 
 def gaussian_kernel1d(sigma_px: float, dtype=jnp.float32):
@@ -199,6 +231,26 @@ def gaussian_blur(image, sigma_px: float):
     x = jax.lax.conv_general_dilated(x, k.reshape(1, 1, -1, 1), (1, 1), "VALID", dimension_numbers=dn)
     x = jax.lax.conv_general_dilated(x, k.reshape(1, 1, 1, -1), (1, 1), "VALID", dimension_numbers=dn)
     return x.reshape(lead + x.shape[-2:])
+
+
+def _render_inputs(shape, disks, contacts, forces, optics, I0, background, supersample, exclusion_px, dtype):
+    """Host-side arguments of :func:`_render_jit` (disks grouped by contact count)."""
+    n = int(np.asarray(disks.radii).shape[0])
+    pad = 0.75 if supersample > 1 else 0.0
+    half = int(math.ceil(float(np.max(disks.radii)) + pad)) + 1
+    order, slots, groups, bounds = _group_by_contacts(contacts.mask)
+    dt = np.dtype(dtype)  # numpy inputs go to the compiled kernel without extra dispatches
+    per_contact = lambda x: np.take_along_axis(np.asarray(x)[order], slots, 1).astype(dt)
+    per_disk = lambda x: np.broadcast_to(np.asarray(x, float), (n,))[order].astype(dt)
+    args = (np.asarray(disks.centers)[order].astype(dt), per_disk(disks.radii), per_contact(forces.f),
+            per_contact(forces.alpha), per_contact(contacts.beta),
+            np.take_along_axis(np.asarray(contacts.mask, bool)[order], slots, 1),
+            np.asarray(optics.f_sigma, dt), np.asarray(optics.m_per_px, dt),
+            per_disk(optics.I0 if I0 is None else I0), per_disk(optics.background if background is None else background),
+            np.asarray(optics.background, dt), bounds)
+    kw = dict(shape=tuple(shape), half=half, polariscope=optics.polariscope, supersample=int(supersample),
+              exclusion_px=float(exclusion_px), pad=pad, groups=groups)
+    return args, kw
 
 
 def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics, *, I0=None,
@@ -228,16 +280,9 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
     n = int(np.asarray(disks.radii).shape[0])
     if n == 0:
         return gaussian_blur(jnp.full((H, W), optics.background, dtype), float(optics.blur_sigma_px))
-    pad = 0.75 if supersample > 1 else 0.0
-    half = int(math.ceil(float(np.max(disks.radii)) + pad)) + 1
-    img = _render_jit(
-        jnp.asarray(disks.centers, dtype), jnp.asarray(disks.radii, dtype), jnp.asarray(forces.f, dtype),
-        jnp.asarray(forces.alpha, dtype), jnp.asarray(contacts.beta, dtype), jnp.asarray(contacts.mask),
-        jnp.asarray(optics.f_sigma, dtype), jnp.asarray(optics.m_per_px, dtype),
-        _per_disk(optics.I0 if I0 is None else I0, n, dtype),
-        _per_disk(optics.background if background is None else background, n, dtype),
-        jnp.asarray(optics.background, dtype), shape=(H, W), half=half, polariscope=optics.polariscope,
-        supersample=int(supersample), exclusion_px=float(exclusion_px), pad=pad)
+    args, kw = _render_inputs((H, W), disks, contacts, forces, optics, I0, background, supersample, exclusion_px,
+                              dtype)
+    img = _render_jit(*args, **kw)
     return gaussian_blur(img, float(optics.blur_sigma_px))
 
 

@@ -15,6 +15,57 @@ import jax
 import jax.numpy as jnp
 
 
+def contact_geometry(radius_px, f, alpha, beta, mask, m_per_px):
+    """Per-contact constants of the Flamant sum, (..., K, 5): contact point ``(px, py)`` =
+    ``R (cos beta, sin beta)`` (px), force direction ``(cx, cy) = -(cos(beta - alpha),
+    sin(beta - alpha))`` and weight ``-2 f / (pi m_per_px)`` (N/m px). Masked contacts get
+    weight 0 and angles 0 (double-``where``: their gradients are exactly 0).
+
+    ``radius_px`` broadcasts against ``f[..., 0]``; f, alpha, beta, mask are (..., K).
+    """
+    f = jnp.where(mask, f, 0.0)
+    alpha = jnp.where(mask, alpha, 0.0)
+    beta = jnp.where(mask, beta, 0.0)
+    R = jnp.asarray(radius_px)[..., None]
+    coef = -(2.0 / (jnp.pi * m_per_px)) * f
+    return jnp.stack([R * jnp.cos(beta), R * jnp.sin(beta), -jnp.cos(beta - alpha), -jnp.sin(beta - alpha),
+                      coef * jnp.ones_like(R)], -1)
+
+
+def stress_at(x, y, geometry, radius_px):
+    """Flamant sum at points with coordinates ``x``, ``y`` (px from the centre, any two
+    broadcastable arrays, e.g. a column and a row of a crop) for one disk's ``geometry``
+    (K, 5) from :func:`contact_geometry`. Returns ``(sxx, syy, sxy)`` of the broadcast shape.
+
+    The loop over the (small, static) K contacts is unrolled so every operation is
+    vectorised over the points (~14x faster on CPU than a (P, K) broadcast and a reduction).
+    """
+    g = geometry
+    # |d|^2 is clamped at (1e-6 R)^2: at a contact point d = 0 and the contribution (and its
+    # gradient) is exactly 0; elsewhere the clamp is inactive.
+    tiny = (1e-6 * radius_px) ** 2
+    shape = jnp.broadcast_shapes(jnp.shape(x), jnp.shape(y))
+    sxx = syy = sxy = jnp.zeros(shape, jnp.result_type(x, y, g))
+    for k in range(g.shape[-2]):
+        dx = x - g[k, 0]
+        dy = y - g[k, 1]
+        inv = 1.0 / jnp.maximum(dx * dx + dy * dy, tiny)
+        w = g[k, 4] * (dx * g[k, 2] + dy * g[k, 3]) * (inv * inv)
+        wx = w * dx
+        sxx = sxx + wx * dx
+        syy = syy + w * dy * dy
+        sxy = sxy + wx * dy
+    return sxx, syy, sxy
+
+
+def isotropic_term(radius_px, f, alpha, mask, m_per_px):
+    """``sum_k f_k cos(alpha_k) / (2 pi R)`` (N/m), the isotropic tension that makes the rim of
+    a balanced disk traction-free. f, alpha, mask (..., K)."""
+    f = jnp.where(mask, f, 0.0)
+    alpha = jnp.where(mask, alpha, 0.0)
+    return jnp.sum(f * jnp.cos(alpha), -1) / (2.0 * jnp.pi * radius_px * m_per_px)
+
+
 def stress(points, radius_px, f, alpha, beta, mask, m_per_px, isotropic: bool = False):
     """Stress at points of one disk.
 
@@ -32,32 +83,12 @@ def stress(points, radius_px, f, alpha, beta, mask, m_per_px, isotropic: bool = 
 
     Batch over disks with :func:`stress_batched`.
     """
-    # Geometry in px (well scaled in float32); 1/m_per_px converts px^-1 to m^-1. The loop
-    # over the (small, static) K contacts is unrolled so every operation is vectorised over
-    # the P points: ~14x faster on CPU than a (P, K) broadcast with a reduction over K.
+    # Geometry in px (well scaled in float32); 1/m_per_px converts px^-1 to m^-1.
     x = jnp.asarray(points)
-    R = radius_px
-    f = jnp.where(mask, f, 0.0)
-    alpha = jnp.where(mask, alpha, 0.0)
-    beta = jnp.where(mask, beta, 0.0)
-    px, py = R * jnp.cos(beta), R * jnp.sin(beta)  # contact points (K,)
-    cx, cy = -jnp.cos(beta - alpha), -jnp.sin(beta - alpha)  # force directions (K,)
-    coef = -(2.0 / (jnp.pi * m_per_px)) * f
-    # |d|^2 is clamped at (1e-6 R)^2: at a contact point d = 0 and the contribution (and its
-    # gradient) is exactly 0; elsewhere the clamp is inactive.
-    tiny = (1e-6 * R) ** 2
-    sxx = syy = sxy = jnp.zeros(x.shape[:-1], x.dtype)
-    for k in range(f.shape[-1]):
-        dx = x[..., 0] - px[k]
-        dy = x[..., 1] - py[k]
-        inv = 1.0 / jnp.maximum(dx * dx + dy * dy, tiny)
-        w = coef[k] * (dx * cx[k] + dy * cy[k]) * (inv * inv)
-        wx = w * dx
-        sxx = sxx + wx * dx
-        syy = syy + w * dy * dy
-        sxy = sxy + wx * dy
+    geo = contact_geometry(radius_px, f, alpha, beta, mask, m_per_px)
+    sxx, syy, sxy = stress_at(x[..., 0], x[..., 1], geo, radius_px)
     if isotropic:
-        iso = jnp.sum(f * jnp.cos(alpha)) / (2.0 * jnp.pi * R * m_per_px)
+        iso = isotropic_term(radius_px, f, alpha, mask, m_per_px)
         sxx = sxx + iso
         syy = syy + iso
     return sxx, syy, sxy
