@@ -139,6 +139,14 @@ def pepe_block(n, seed=5):
         res = fit_forces(img, disks, contacts, OPT)
         t_pj = (time.perf_counter() - t) / nn
         rel, da = errors(res, forces, contacts)
+        # photojax at the frame benchmark's fast setting (float32, checkerboard pixels, one start)
+        fast = dict(dtype=np.float32, subsample=2, n_starts=1)
+        img32 = img.astype(np.float32)
+        fit_forces(img32, disks, contacts, OPT, **fast)
+        t = time.perf_counter()
+        res_f = fit_forces(img32, disks, contacts, OPT, **fast)
+        t_fast = (time.perf_counter() - t) / nn
+        rel_f, da_f = errors(res_f, forces, contacts)
         # pepe, its own defaults; guess: each disk's mean force on every contact, alpha = 0,
         # exact contact positions (a generous start: pepe's own G^2 contact detection needs
         # neighbours / a boundary mask)
@@ -169,6 +177,11 @@ def pepe_block(n, seed=5):
                                        p95_err=float(np.percentile(rel, 95)), mean_err=float(np.mean(rel)),
                                        median_alpha_err=float(np.median(da)),
                                        converged=float(np.mean(res.status == Status.CONVERGED))),
+                         photojax_fast=dict(s_per_disk=t_fast, settings={k: str(v) for k, v in fast.items()},
+                                            median_err=float(np.median(rel_f)),
+                                            p95_err=float(np.percentile(rel_f, 95)),
+                                            median_alpha_err=float(np.median(da_f)),
+                                            converged=float(np.mean(res_f.status == Status.CONVERGED))),
                          pepe=dict(s_per_disk=t_pp, median_err=float(np.median(prel)),
                                    p95_err=float(np.percentile(prel, 95)), mean_err=float(np.mean(prel)),
                                    median_alpha_err=float(np.median(pda))))

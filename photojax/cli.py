@@ -37,6 +37,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def enable_compilation_cache() -> str | None:
+    """Persistent XLA compilation cache for the command line (compiled solvers are reused
+    by the next ``photojax`` run: the first frame of a session no longer pays ~10-20 s of
+    compilation). Directory: ``$PHOTOJAX_CACHE_DIR``, default ``~/.cache/photojax/jax``;
+    ``PHOTOJAX_CACHE_DIR=none`` disables it."""
+    import os
+
+    import jax
+
+    path = os.environ.get("PHOTOJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "photojax", "jax"))
+    if path.lower() in ("", "none", "off", "0"):
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    except Exception:  # noqa: BLE001 - a cache is an optimisation, never an error
+        return None
+    return path
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -46,10 +67,11 @@ def main(argv=None) -> int:
     if getattr(args, "_unavailable", None):
         print(f"photojax: {args._unavailable}", file=sys.stderr)
         return 2
-    if args.x64:
-        import jax
+    import jax
 
+    if args.x64:
         jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()
     func = getattr(importlib.import_module(args._module), args._func)
     try:
         return int(func(args) or 0)

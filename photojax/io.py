@@ -218,8 +218,19 @@ def estimate_lighting(disk_image, mask=None, sigma: float | None = None) -> np.n
         mask = u8 > t
     m = np.asarray(mask, np.float32)
     sigma = sigma or max(a.shape) / 12.0
-    num = cv2.GaussianBlur(a * m, (0, 0), sigma)
-    den = cv2.GaussianBlur(m, (0, 0), sigma)
+    # the field is smooth on the scale sigma: blur a copy downscaled so that sigma is ~8 px
+    # there (area averaging), then upscale bilinearly. A direct blur of a 3264 x 2448 frame
+    # with sigma = 272 px costs minutes; this costs ~50 ms.
+    H, W = a.shape
+    q = max(1, int(sigma // 8))
+    small = (max(1, W // q), max(1, H // q))
+    am = cv2.resize(a * m, small, interpolation=cv2.INTER_AREA) if q > 1 else a * m
+    ms = cv2.resize(m, small, interpolation=cv2.INTER_AREA) if q > 1 else m
+    num = cv2.GaussianBlur(am, (0, 0), sigma / q)
+    den = cv2.GaussianBlur(ms, (0, 0), sigma / q)
+    if q > 1:
+        num = cv2.resize(num, (W, H), interpolation=cv2.INTER_LINEAR)
+        den = cv2.resize(den, (W, H), interpolation=cv2.INTER_LINEAR)
     L = num / np.maximum(den, 1e-6)
     L = np.where(den > 1e-3, L, np.nan)
     fill = np.nanmean(L) if np.isfinite(L).any() else 1.0

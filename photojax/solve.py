@@ -17,8 +17,13 @@ Brazilian disk), so ``x = F1 B theta`` balances exactly; plus ``I0`` and ``backg
 Pixels used: the disk's in-image pixels, minus a rim band, minus an exclusion patch around
 every contact (the point-load model is invalid there), optionally subsampled. Saturated
 pixels (``>= saturation``) are modelled as clipped (censored residual ``min(model, s) - s``).
-With ``optics.blur_sigma_px > 0`` each disk is modelled on a square crop that is blurred
-with :func:`photojax.render.gaussian_blur` before the residuals are taken.
+With ``optics.blur_sigma_px > 0`` the default (``blur_model="local"``) treats the fringes as
+locally plane waves: a Gaussian PSF of width s turns ``cos(phi)`` into
+``cos(phi) exp(-s^2 |grad phi|^2 / 2)`` (exact for a phase linear over the PSF), with
+``grad phi`` from the analytic spatial derivative of the phase basis, so blurred images are
+fitted on the same compact pixel lists as sharp ones. ``blur_model="exact"`` models each
+disk on a square crop blurred with :func:`photojax.render.gaussian_blur` (slower; used by the
+Newton's-third-law mode).
 
 Initial guess (all vectorised over disks): the image's mean ``G^2 = |grad I|^2`` (central differences, noise floor
 removed, normalised by a robust ``I0`` estimate) matched to the forward model's own
@@ -51,7 +56,7 @@ import numpy as np
 
 from . import fit as _fit
 from .fit import Status
-from .optics import cos_sqrt
+from .optics import cos_sqrt, fast_cos
 from .render import disk_pixels, gaussian_blur
 from .scene import NONE, WALL, Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
@@ -106,8 +111,9 @@ def fringe_scale(radius_px, optics: Optics):
 # --------------------------------------------------------------------------- device kernels
 
 
-def _phase_basis(points, R, beta, mask, B):
-    """(P, 2, M) phase components per unit theta (theta in fringe-force units).
+def _phase_basis(points, R, beta, mask, B=None):
+    """(P, 2, M) phase components per unit theta (theta in fringe-force units); with
+    ``B=None`` the (P, 2, 2K) components per unit (fn, ft).
 
     For a force F (N) at contact k the Flamant field gives (2-D, N/m)
     ``sigma = -(2 / pi) (d . F) d d^T / (|d|^4 m)``; with ``f = theta F1`` and
@@ -130,11 +136,30 @@ def _phase_basis(points, R, beta, mask, B):
     E = 2.0 * dx * dy
     G = jnp.stack([jnp.concatenate([g * dcn * D, g * dct * D], -1),
                    jnp.concatenate([g * dcn * E, g * dct * E], -1)], 1)  # (P,2,2K)
-    return G @ B  # (P,2,M)
+    return G if B is None else G @ B  # (P,2,M)
 
 
 def _s2(u, dark: bool, fast: bool = False):
-    c = jnp.cos(jnp.sqrt(jnp.maximum(u, 0.0))) if fast else cos_sqrt(u)
+    # fast: plain polynomial cos of the root (no series branch; the caller needs no gradient)
+    c = fast_cos(jnp.sqrt(jnp.maximum(u, 0.0))) if fast else cos_sqrt(u)
+    return 0.5 * (1.0 - c) if dark else 0.5 * (1.0 + c)
+
+
+def _grad_phase_sq(ph, phx, phy):
+    """``|grad phi|^2`` (rad^2 / px^2) of ``phi = |ph|`` from the phase components ph (..., 2)
+    and their x / y derivatives; 0 where ``ph = 0`` (no NaN: the numerator vanishes there
+    quadratically)."""
+    u = ph[..., 0] ** 2 + ph[..., 1] ** 2
+    a = ph[..., 0] * phx[..., 0] + ph[..., 1] * phx[..., 1]
+    b = ph[..., 0] * phy[..., 0] + ph[..., 1] * phy[..., 1]
+    return (a * a + b * b) / (u + 1e-12)
+
+
+def _s2_local_blur(u, g2, sigma, dark: bool, fast: bool = False):
+    """Blurred ``sin^2(phi / 2)`` (dark) / ``cos^2`` (bright) for a locally linear phase:
+    ``(1 -+ cos(phi) exp(-sigma^2 |grad phi|^2 / 2)) / 2``."""
+    c = fast_cos(jnp.sqrt(jnp.maximum(u, 0.0))) if fast else cos_sqrt(u)
+    c = c * jnp.exp(-0.5 * sigma * sigma * g2)
     return 0.5 * (1.0 - c) if dark else 0.5 * (1.0 + c)
 
 
@@ -146,8 +171,11 @@ def _model(cfg, params, args):
     th, I0, bg = params[:M], params[M], params[M + 1]
     ph = S @ th
     u = ph[:, 0] ** 2 + ph[:, 1] ** 2
-    m = I0 * _s2(u, dark) + bg
-    if blur > 0:
+    if blur > 0 and side == 0:  # local plane-wave blur on a pixel list
+        m = I0 * _s2_local_blur(u, _grad_phase_sq(ph, args["Sx"] @ th, args["Sy"] @ th), blur, dark) + bg
+    else:
+        m = I0 * _s2(u, dark) + bg
+    if blur > 0 and side > 0:
         m = jnp.where(args["inside"], m, bg)
         m = gaussian_blur(m.reshape(side, side), blur).reshape(-1)
     if censor:
@@ -232,11 +260,11 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
     eye = jnp.eye(2 * K, dtype=dt)
     trial = jnp.asarray(np.geomspace(0.03, 40.0, 32), dt)  # fringe units
     fgrid = jnp.asarray(np.geomspace(0.1, 4.0, 36), dt)  # x the disk's G^2 mean force
-    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 9), dt)
+    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 7), dt)  # the fine sweep covers half a step
 
     def one(a):
         pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init, nidx, nok = a
-        G = _phase_basis(pts, R, beta, km, eye)  # (P,2,2K) full basis
+        G = _phase_basis(pts, R, beta, km)  # (P,2,2K) full basis
         S = G @ B  # (P,2,M)
         nk = jnp.maximum(km.sum(), 1)
         I0lo, I0hi = (i0f, i0f) if fix_I0 else (0.6 * I0e, 1.6 * I0e + 1e-6)
@@ -244,8 +272,14 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         tx = jnp.zeros_like(pts).at[:, 0].set(1.0)
         ty = jnp.zeros_like(pts).at[:, 1].set(1.0)
         st_ = 2  # fixed strides: a disk's answer must not depend on the batch's pixel padding
-        Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (tx[::st_],))[1]
-        Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (ty[::st_],))[1]
+        local_blur = blur > 0 and side == 0
+        if local_blur:  # spatial derivatives of the basis at every pixel (the blur model needs them)
+            Sx_f = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (tx,))[1]
+            Sy_f = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (ty,))[1]
+            Sx, Sy = Sx_f[::st_], Sy_f[::st_]
+        else:
+            Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (tx[::st_],))[1]
+            Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (ty[::st_],))[1]
         pk = R * jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
         dist = jnp.sqrt(jnp.sum((pts[:, None, :] - pk[None]) ** 2, -1))  # (P,K)
         near = gm[:, None] & (dist < 0.45 * R) & (dist > ex) & km[None, :]
@@ -274,7 +308,9 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         ng = jnp.maximum(gmf.sum(), 1.0)
 
         def g2m(s):  # central-difference response of sin^2(s a / 2) (what the image's G^2 measures)
-            v = 0.25 * jnp.sin(s * amag) ** 2 * (jnp.sin(s * dax) ** 2 + jnp.sin(s * day) ** 2)
+            # sin^2 t = (1 - cos 2t) / 2 with the vectorised polynomial cos (9x faster on CPU)
+            sin2 = lambda t: 0.5 * (1.0 - fast_cos(2.0 * t))
+            v = 0.25 * sin2(s * amag) * (sin2(s * dax) + sin2(s * day))
             return (v * gmf[:, None]).sum(0) / ng  # (Ps,)
 
         G2 = jax.vmap(g2m)(trial)  # (T,Ps)
@@ -340,11 +376,16 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         if use_init:
             cands.append(fac_l[:, None] * th_init[None])
         cand = jnp.concatenate(cands, 0)  # (C,M)
-        cst = 1 if blur > 0 else 2  # candidate costs on a fixed pixel subset
+        cst = 1 if side > 0 else 2  # candidate costs on a fixed pixel subset
         ph = jnp.einsum("pcm,nm->npc", S[::cst], cand)
-        s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True)  # (C,P')
+        if local_blur:
+            g2c = _grad_phase_sq(ph, jnp.einsum("pcm,nm->npc", Sx_f[::cst], cand),
+                                 jnp.einsum("pcm,nm->npc", Sy_f[::cst], cand))
+            s2 = _s2_local_blur(ph[..., 0] ** 2 + ph[..., 1] ** 2, g2c, blur, dark, True)
+        else:
+            s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True)  # (C,P')
         yc, wc = y[::cst], w[::cst]
-        if blur > 0:
+        if blur > 0 and side > 0:
             # model = I0 * blur(s2 * inside) + bg (the blur of a constant is the constant)
             s2b = jnp.where(ins[None], s2, 0.0)
             s2 = gaussian_blur(s2b.reshape(-1, side, side), blur).reshape(s2.shape[0], -1)
@@ -358,7 +399,8 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         p0 = jnp.where(jnp.isfinite(p0), p0, 0.0)
         p0 = p0.at[:, :M].multiply(free[None].astype(dt))
         info = jnp.concatenate([sg, target[None], f_loc, a_loc])
-        return (S, p0, info, G) if want_full else (S, p0, info)
+        out = (S, p0, info, G) if want_full else (S, p0, info)
+        return out + ((Sx_f, Sy_f) if local_blur else ())
 
     return jax.lax.map(one, (pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th,
                              near_idx, near_ok), batch_size=8)
@@ -467,7 +509,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                max_steps: int = 30, tol: float | None = None, engine: str | None = None,
                max_fringe_density: float = 0.4, stage1_steps: int = 0, noise: float | None = None, fail_factor: float = 2.5, batch_size: int = 128,
                newton3: bool = False, newton3_exact_max: int = 6000, newton3_steps: int = 30,
-               dtype=None) -> FitResult:
+               blur_model: str = "auto", dtype=None) -> FitResult:
     """Fit the contact forces of every disk in ``image``.
 
     Args:
@@ -515,6 +557,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
       newton3_exact_max: largest number of frame force unknowns for the exact frame null
         space; above it balance is a penalty.
       newton3_steps: iterations of the joint blocked LM.
+      blur_model: how ``optics.blur_sigma_px > 0`` is modelled: ``"local"`` (plane-wave
+        contrast attenuation on pixel lists, see the module docstring), ``"exact"`` (blurred
+        square crops) or ``"auto"`` (local, exact in Newton's-third-law mode).
       dtype: computation dtype.
 
     Returns:
@@ -529,6 +574,10 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         raise ValueError(f"balance must be 'exact' or 'penalty', got {balance!r}")
     if int(subsample) < 1:
         raise ValueError(f"subsample must be an integer >= 1, got {subsample}")
+    if blur_model not in ("auto", "local", "exact"):
+        raise ValueError(f"blur_model must be 'auto', 'local' or 'exact', got {blur_model!r}")
+    if newton3 and blur_model == "local" and float(optics.blur_sigma_px) > 0:
+        raise ValueError("newton3=True models blur exactly: use blur_model='auto' or 'exact'")
     if n_starts < 1 or n_scales < 1 or span < 1:
         raise ValueError("n_starts and n_scales must be >= 1 and span >= 1")
     if dtype is None:
@@ -559,12 +608,20 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                            (n,)).astype(float)
     if blur > 0:
         excl = excl + 2.0 * blur
-    rim = float(rim_px) + (2.0 * blur if blur > 0 else 0.0)
+    exact_blur = blur > 0 and (blur_model == "exact" or (blur_model == "auto" and newton3))
+    # blur mixes the outside into the rim band: 2 sigma when modelled on crops, 3 sigma (0.1 %
+    # leakage) for the local model, which does not model the rim
+    rim = float(rim_px) + ((2.0 if exact_blur else 3.0) * blur if blur > 0 else 0.0)
     I0_opt = np.broadcast_to(np.asarray(optics.I0 if I0 is None else I0, float), (n,))
     bg_opt = np.broadcast_to(np.asarray(optics.background if background is None else background, float), (n,))
 
+    # the local blur model holds where the PSF halves the fringe contrast at most:
+    # exp(-s^2 |grad phi|^2 / 2) >= 1/2  <=>  fringe density <= sqrt(2 ln 2) / (2 pi s)
+    rho_max = float(max_fringe_density)
+    if blur > 0 and not exact_blur:
+        rho_max = min(rho_max, math.sqrt(2.0 * math.log(2.0)) / (2.0 * math.pi * blur))
     # ---- pixel sets
-    if blur > 0:
+    if exact_blur:
         margin = int(math.ceil(3 * blur))
         pix = disk_pixels(disks, (H, W), layout="crop", margin=margin)
         side = pix.side
@@ -620,7 +677,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         I0est = I0_opt.copy()
 
     # compact (list layout) to the pixels actually used, bucketed size
-    if blur <= 0:
+    if side == 0:
         keep = w_fit | gmask
         Pn = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
         order = np.argsort(~keep, axis=1, kind="stable")[:, :Pn]
@@ -705,7 +762,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             thb = np.asarray(p0)[:, 0, :M]
             x0 = np.einsum("nkm,nm->nk", Bm[pad], thb)
             fk = np.hypot(x0[:, :K], x0[:, K:])
-            rk = np.sqrt(np.maximum(fk, 0.0) * R[pad, None] / (2.0 * max_fringe_density))
+            rk = np.sqrt(np.maximum(fk, 0.0) * R[pad, None] / (2.0 * rho_max))
             rk = np.minimum(rk, 0.45 * R[pad, None])
             wv = np.asarray(w_fit)[pad].copy()
             for k in range(K):
@@ -717,11 +774,27 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             rep = lambda a: jnp.repeat(a, ns, axis=0)
             npx = np.maximum(wv.sum(1), 1.0)
             sw = np.sqrt(npx)
-            args = {"S": rep(S), "y": rep(Jd(yv)), "w": rep(jnp.asarray(wv)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
+            y_c, ins_c = Jd(yv), J(inside)
+            extra = {}
+            if side == 0:
+                # the LM sees only the fitted pixels (subsampled, outside the adaptive
+                # exclusion), compacted to a bucketed length: its cost scales with them
+                Pl = min(_bucket(int(wv.sum(1).max())), wv.shape[1])
+                sel_px = np.argsort(~wv, axis=1, kind="stable")[:, :Pl]
+                wv = np.take_along_axis(wv, sel_px, 1)
+                gi = jnp.asarray(sel_px)
+                S = jnp.take_along_axis(S, gi[:, :, None, None], axis=1)
+                if blur > 0:  # local blur model: spatial derivatives of the basis
+                    Sxy = outs[4:6] if newton3 else outs[3:5]
+                    extra = {k: rep(jnp.take_along_axis(a, gi[:, :, None, None], axis=1))
+                             for k, a in zip(("Sx", "Sy"), Sxy)}
+                y_c = jnp.take_along_axis(y_c, gi, axis=1)
+                ins_c = jnp.take_along_axis(ins_c, gi, axis=1)
+            args = {"S": rep(S), "y": rep(y_c), "w": rep(jnp.asarray(wv)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
                     "pw": rep(jnp.asarray(bound_weight * sw, dtype)),
                     "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
                     "A": rep(Jd(A)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
-                    "inside": rep(J(inside))}
+                    "inside": rep(ins_c)} | extra
             pm = np.concatenate([np.asarray(free)[pad], np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)],
                                 -1)
             p0f = p0.reshape(bs * ns, M + 2)
