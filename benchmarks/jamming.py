@@ -25,8 +25,12 @@ from photojax import jamming as jm  # noqa: E402
 from photojax.plot import jamming_figures  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
-TARGETS = {"phi_c": (0.837, 0.843), "Zc_nr": (3.9, 4.1), "beta_nr": (0.45, 0.55), "psi": (0.95, 1.15),
+# beta: the paper's MD value 0.5015 is for Z with rattlers included (its Fig. 3 caption: Zc =
+# 3.94, beta = 0.5015), so the 0.50 +- 0.05 target applies to that definition; beta without
+# rattlers is reported next to it (the paper's experiment: 0.561).
+TARGETS = {"phi_c": (0.837, 0.843), "Zc_nr": (3.9, 4.1), "beta": (0.45, 0.55), "psi": (0.95, 1.15),
            "psi_hertz": (1.4, 1.6), "total_s": (0, 600)}
+REPORTED = ("beta_nr",)  # measured and reported, no target
 
 
 def run(n, potential, seeds, n_fine, lo, below, phi_tol, progress):
@@ -69,7 +73,8 @@ def main(argv=None):
     total = time.perf_counter() - t0
     n_states = len(df)
     zp = summ["Z_without_rattlers"]["params"]
-    measured = {"phi_c": pcm, "Zc_nr": zp.get("Zc"), "beta_nr": zp.get("beta"), "psi": summ["P"]["params"].get("psi"),
+    measured = {"phi_c": pcm, "Zc_nr": zp.get("Zc"), "beta": summ["Z_with_rattlers"]["params"].get("beta"),
+                "beta_nr": zp.get("beta"), "psi": summ["P"]["params"].get("psi"),
                 "psi_hertz": summh["P"]["params"].get("psi"), "total_s": total}
     verdict = {k: (measured[k] is not None and TARGETS[k][0] <= measured[k] <= TARGETS[k][1]) for k in TARGETS}
     res = {
