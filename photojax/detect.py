@@ -1,13 +1,18 @@
 """Image -> disks and contacts.
 
 Disks: OpenCV Hough circles (one pass per size class, on a downscaled copy) refined to
-sub-pixel precision by fitting a circle to the rim: along rays from the centre the radial
-intensity profile of the disk image is sampled (bilinear), the rim is where it crosses
-half-way between the disk's inside and outside levels, rays that never reach the
-background (a touching neighbour) or leave the image are discarded, and a geometric circle
-fit with outlier rejection gives ``x, y, r``. Duplicates / overlapping detections are
-resolved by the rim-fit score; disks cut by the image border are kept and get PeGS edge
-codes (-1/+1 left/right, -2/+2 top/bottom).
+sub-pixel precision by fitting a circle to the rim (:func:`refine_circles`). Along rays
+from the centre the radial profile of the disk image is sampled (bilinear); rim points are
+falling edges (bright inside, dark outside) beyond which the profile comes down to the
+background, so rays into a touching neighbour, a wall or off the image give none, located
+where the profile crosses half-way between the level just inside and the background. A
+consensus stage (RANSAC over circles through three rim candidates, every falling edge
+within -35 % / +25 % of the radius being a candidate) takes the circle the most rays
+support, so Hough centres ~0.3 r off converge and fringe edges inside a disk, walls and
+neighbours do not pull the fit; robust least-squares fits on the rim edge nearest the
+circle follow. Duplicates / overlapping detections are resolved by the rim-fit score; disks
+cut by the image border are kept and get PeGS edge codes (-1/+1 left/right, -2/+2
+top/bottom).
 
 Contacts (the paper's supplement): candidates are pairs whose centre distance is within
 ``(r1 + r2)(1 +- tol)`` (walls: rim within ``tol * r`` of a wall); each is validated by the
@@ -24,6 +29,7 @@ pipeline drops contacts whose force is zero within its standard error
 from __future__ import annotations
 
 import math
+import warnings
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -99,7 +105,7 @@ def image_noise(image) -> float:
 
 
 def hough_circles(image, radius_range: tuple[float, float], *, scale: float | None = None, sensitivity: float = 10.0,
-                  min_dist: float | None = None, method: str = "std") -> np.ndarray:
+                  min_dist: float | None = None, method: str = "std", levels=None) -> np.ndarray:
     """Hough circle candidates ``(M, 3)`` = ``x, y, r`` (px, full resolution) for radii in
     ``radius_range``. The image is padded (so disks cut by the border can be found) and
     downscaled so that the smallest radius is ~16 px (speed)."""
@@ -109,7 +115,7 @@ def hough_circles(image, radius_range: tuple[float, float], *, scale: float | No
     if not (0 < rmin <= rmax):
         raise ValueError(f"radius range must satisfy 0 < rmin <= rmax, got {radius_range}")
     s = scale if scale is not None else min(1.0, 16.0 / rmin)
-    bg, fg = image_levels(image)
+    bg, fg = levels if levels is not None else image_levels(image)
     u8 = to_uint8(image, bg - 0.1 * (fg - bg), fg + 0.3 * (fg - bg))
     pad = int(math.ceil(rmax * 0.6)) + 2
     u8 = cv2.copyMakeBorder(u8, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=int(to_uint8(
@@ -163,13 +169,167 @@ class RimFit(NamedTuple):
     rms: np.ndarray  #: rms rim residual, px
     n_valid: np.ndarray  #: rays used
     n_inside: np.ndarray  #: rays whose rim lies inside the image
-    contrast: np.ndarray  #: (inside - outside) level / image contrast
+    contrast: np.ndarray  #: (rim - outside) level / image contrast
+
+
+def _smooth_profiles(prof):
+    """1-2-1 smoothing (twice) along the last axis; NaN (outside the image) propagates."""
+    ps = prof.copy()
+    for _ in range(2):
+        ps[..., 1:-1] = 0.25 * ps[..., :-2] + 0.5 * ps[..., 1:-1] + 0.25 * ps[..., 2:]
+    return ps
+
+
+def _edge_candidates(ps, I_out, tau, d):
+    """Falling edges (bright inside, dark outside) of smoothed radial profiles ``ps``
+    (M, R, S): local maxima of the outward drop whose drop over +-``d`` samples exceeds
+    ``tau`` (M,) and beyond which the profile comes down to (close to) the background
+    ``I_out`` (M,) within ``d + 8`` samples -- a rim, not the contact with a touching
+    neighbour or a wall. Returns the (M, R, S) mask."""
+    S = ps.shape[-1]
+    g = np.full_like(ps, np.nan)
+    g[..., 1:-1] = ps[..., :-2] - ps[..., 2:]  # > 0 on falling edges
+    inner = np.full_like(ps, np.nan)
+    outer = np.full_like(ps, np.nan)
+    inner[..., d:] = ps[..., :-d]
+    outer[..., :-d] = ps[..., d:]
+    peak = np.zeros(ps.shape, bool)
+    peak[..., 1:-1] = (g[..., 1:-1] >= g[..., :-2]) & (g[..., 1:-1] > g[..., 2:])
+    L = d + 8
+    pad = np.concatenate([ps, np.full(ps.shape[:-1] + (L,), np.nan)], -1)
+    win = np.lib.stride_tricks.sliding_window_view(pad[..., 1:], L, axis=-1)[..., :S, :]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        low = np.nanmin(win, -1)
+        nfin = np.isfinite(win[..., :d + 2]).all(-1)
+        reach = low < I_out[:, None, None] + 0.3 * (inner - I_out[:, None, None])
+        return peak & (inner - outer > tau[:, None, None]) & reach & nfin & np.isfinite(inner)
+
+
+def _subpixel_edges(ps, raw, k, d, I_out):
+    """Sub-pixel positions (in samples) of the edges at indices ``k`` (M, R, K) of profiles
+    ``raw`` (M, R, S) (``ps`` smoothed): where the raw profile crosses half-way between the
+    smoothed level ``d`` samples inside the edge (the rim's own level: a dark or bright
+    fringe further in does not move the point) and the disk's background level ``I_out``
+    (M,) (a neighbour's blur just outside does not either), two iterations. Returns
+    ``pos, ok, top`` (top: the brighter smoothed level ``d`` or ``2 d`` samples inside)."""
+    S = ps.shape[-1]
+    raw = np.nan_to_num(raw, nan=0.0)
+    pos = k.astype(float)
+    ok = np.ones(k.shape, bool)
+    sl = np.arange(2 * d + 1)
+    for _ in range(2):
+        pi = np.clip(np.round(pos).astype(int), d, S - 1 - d)
+        lv = 0.5 * (np.take_along_axis(ps, pi - d, -1) + I_out.reshape((-1,) + (1,) * (ps.ndim - 1)))
+        lo = pi - d
+        idx = np.clip(lo[..., None] + sl, 0, S - 1)  # (..., K, 2d+1)
+        seg = np.take_along_axis(raw[..., None, :], idx, -1)
+        above = seg >= lv[..., None]
+        cross = above[..., :-1] & ~above[..., 1:]
+        cm = np.where(cross, np.abs(sl[:-1] + 0.5 - d), np.inf)
+        c = np.argmin(cm, -1)
+        okc = np.isfinite(np.min(cm, -1))
+        p0 = np.take_along_axis(seg, c[..., None], -1)[..., 0]
+        p1 = np.take_along_axis(seg, (c + 1)[..., None], -1)[..., 0]
+        frac = np.clip((p0 - lv) / np.where(p0 - p1 != 0, p0 - p1, 1.0), 0, 1)
+        pos = np.where(okc, lo + c + frac, pos)
+        ok &= okc & np.isfinite(lv)
+    pi = np.round(pos).astype(int)
+    top = np.fmax(np.take_along_axis(ps, np.clip(pi - d, 0, S - 1), -1),
+                  np.take_along_axis(ps, np.clip(pi - 2 * d, 0, S - 1), -1))
+    return pos, ok, top
+
+
+def _circle3(p1, p2, p3):
+    """Circles through three points (..., 2) each: centres (..., 2) and radii (...)."""
+    ax, ay = p1[..., 0], p1[..., 1]
+    bx, by = p2[..., 0], p2[..., 1]
+    cx, cy = p3[..., 0], p3[..., 1]
+    den = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    with np.errstate(all="ignore"):
+        a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / den
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / den
+        rr = np.hypot(ax - ux, ay - uy)
+    return np.stack([ux, uy], -1), rr
+
+
+def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, rng, trials: int = 300):
+    """The circle through three candidate rim points (``px, py`` (P,), on rays ``ray``)
+    that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
+    and centre within 0.45 r0 of the start: RANSAC. Returns ``(x, y, r, support)`` or None."""
+    P = len(px)
+    if P < 6 or len(np.unique(ray)) < 6:
+        return None
+    idx = rng.integers(0, P, (trials, 3))
+    q = np.stack([px, py], -1)
+    cen, rr = _circle3(q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]])
+    r3 = ray[idx]
+    distinct = (r3[:, 0] != r3[:, 1]) & (r3[:, 1] != r3[:, 2]) & (r3[:, 0] != r3[:, 2])
+    good = distinct & np.isfinite(rr) & (rr >= rlo) & (rr <= rhi) & \
+        (np.hypot(cen[:, 0] - x0, cen[:, 1] - y0) <= 0.45 * r0)
+    if not good.any():
+        return None
+    cen, rr = cen[good], rr[good]
+    res = np.abs(np.hypot(px[None] - cen[:, :1], py[None] - cen[:, 1:]) - rr[:, None])  # (T, P)
+    hit = res < tol
+    nray = int(ray.max()) + 1
+    sup = np.zeros((len(rr), nray), bool)
+    t_i, p_i = np.nonzero(hit)
+    sup[t_i, ray[p_i]] = True
+    score = sup.sum(1) + 1e-3 * np.sum(np.where(hit, tol - res, 0.0), 1) / max(tol, 1e-9)
+    b = int(np.argmax(score))
+    return float(cen[b, 0]), float(cen[b, 1]), float(rr[b]), int(sup[b].sum())
+
+
+def _robust_circle_fit(px, py, ok, x, y, r, *, iters: int = 4, k: float = 2.5, floor: float = 0.35):
+    """Geometric circle fits with iterative outlier rejection (residual beyond ``k`` robust
+    sigmas, MAD, or ``floor`` px), vectorised over disks. Returns ``x, y, r, res, inlier``."""
+    w = ok.astype(float)
+    for _ in range(iters):
+        fit_ok = w.sum(1) >= 6
+        xf, yf, rf, res = _fit_circles(np.where(ok, px, 0.0), np.where(ok, py, 0.0), w, x, y, r)
+        x, y, r = np.where(fit_ok, xf, x), np.where(fit_ok, yf, y), np.where(fit_ok, rf, r)
+        a = np.where(ok, np.abs(res), np.nan)
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            s = 1.4826 * np.nanmedian(a, 1)
+        s = np.nan_to_num(s, nan=floor)
+        w = (ok & (np.abs(res) < np.maximum(k * s, floor)[:, None])).astype(float)
+    dx = px - x[:, None]
+    dy = py - y[:, None]
+    res = np.sqrt(dx * dx + dy * dy) - r[:, None]
+    return x, y, r, res, w > 0
+
+
+def _profiles(a, x, y, r, ct, st, rho):
+    R = r[:, None, None] + rho[None, None, :]
+    return sample_bilinear(a, x[:, None, None] + R * ct[None, :, None], y[:, None, None] + R * st[None, :, None])
+
+
+def _outer_level(prof, rho, w_out, bg, C):
+    """Background level next to each disk: 10th percentile of the profiles' outer part."""
+    M = prof.shape[0]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        q = np.nanpercentile(prof[..., rho > 0.5 * w_out].reshape(M, -1), 10, axis=1)
+    return np.where(np.isfinite(q), np.minimum(q, bg + 0.5 * C), bg)
 
 
 def refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
-                   passes: int = 2) -> RimFit:
+                   passes: int = 2, radius_bounds=None, capture: bool = True, noise: float | None = None,
+                   seed: int = 0) -> RimFit:
     """Sub-pixel refinement of circle candidates ``(M, 3)`` on a disk image (bright disks
-    on a darker background)."""
+    on a darker background).
+
+    Rim points are falling edges along rays from the centre (:func:`_edge_candidates`) at
+    sub-pixel precision (:func:`_subpixel_edges`). ``capture``: first, every falling edge
+    within -35 % / +25 % of the radius is a candidate and the circle most rays support is
+    found by RANSAC (:func:`_consensus_circle`, radius within ``radius_bounds`` +- 10 %), so a
+    start ~0.3 r off converges and fringes, walls and neighbours do not pull the fit. Then
+    ``passes`` robust least-squares fits on the edge nearest to the circle in bands of
+    +-max(5 px, 6 % r) and +-5 px.
+    """
     a = np.asarray(image, np.float32)
     c = np.asarray(circles, float).reshape(-1, 3)
     M = len(c)
@@ -177,66 +337,88 @@ def refine_circles(image, circles, *, n_rays: int | None = None, width: float | 
         z = np.zeros(0)
         return RimFit(z, z, z, z, z.astype(int), z.astype(int), z)
     bg, fg = levels if levels is not None else image_levels(a)
+    C = max(fg - bg, 1e-12)
+    noise = image_noise(a) if noise is None else float(noise)
     x, y, r = c[:, 0].copy(), c[:, 1].copy(), c[:, 2].copy()
+    if radius_bounds is not None:
+        r = np.clip(r, *radius_bounds)
+    rb = radius_bounds if radius_bounds is not None else (float(r.min()), float(r.max()))
     nr = n_rays or int(np.clip(2 * np.pi * np.median(r) / 2.5, 48, 180))
     th = np.linspace(0, 2 * np.pi, nr, endpoint=False)
     ct, st = np.cos(th), np.sin(th)
     H, W = a.shape
+    step = 0.5
+    d = 6  # samples (3 px) either side of an edge
+    tau = np.full(M, max(0.1 * C, 6.0 * noise))
+    found = np.ones(M, bool)
+    if capture:
+        rng = np.random.default_rng(seed)
+        K = 4
+        rmed = float(np.median(r))
+        w_in, w_out = max(8.0, 0.35 * rmed), max(8.0, 0.25 * rmed)
+        rho = np.arange(-w_in, w_out + 1e-9, step)
+        for s0 in range(0, M, 64):
+            sl_ = slice(s0, min(M, s0 + 64))
+            xs, ys, rs = x[sl_], y[sl_], r[sl_]
+            prof = _profiles(a, xs, ys, rs, ct, st, rho)
+            ps = _smooth_profiles(prof)
+            I_out = _outer_level(prof, rho, w_out, bg, C)
+            cand = _edge_candidates(ps, I_out, tau[sl_], d)
+            # the K outermost candidates per ray
+            S = len(rho)
+            key = np.where(cand, -np.arange(S), 1)  # candidates sort first, outermost first
+            kk = np.argsort(key, -1, kind="stable")[..., :K]
+            okk = np.take_along_axis(cand, kk, -1)
+            pos, oks, _ = _subpixel_edges(ps, prof, kk, d, I_out)
+            okk &= oks
+            Rr = rs[:, None, None] + rho[0] + pos * step  # (m, nr, K) radius along the ray
+            PX = xs[:, None, None] + Rr * ct[None, :, None]
+            PY = ys[:, None, None] + Rr * st[None, :, None]
+            for m in range(len(xs)):
+                sel = okk[m]
+                ray = np.nonzero(sel)[0]
+                tol = max(1.5, 0.012 * rs[m])
+                out = _consensus_circle(PX[m][sel], PY[m][sel], ray, xs[m], ys[m], rs[m], 0.9 * rb[0], 1.1 * rb[1],
+                                        tol, rng)
+                i = s0 + m
+                if out is None:
+                    found[i] = False
+                else:
+                    x[i], y[i], r[i] = out[:3]
+    passes = max(int(passes), 1)
     for it in range(passes):
-        w = width if width is not None else (max(5.0, 0.15 * float(np.median(r))) if it == 0 else 4.0)
-        rho = np.arange(-w, w + 1e-9, 0.5)  # (S,)
-        R = r[:, None, None] + rho[None, None, :]
-        sx = x[:, None, None] + R * ct[None, :, None]
-        sy = y[:, None, None] + R * st[None, :, None]
-        prof = sample_bilinear(a, sx, sy)  # (M, nr, S)
-        inner = prof[..., : len(rho) // 4]
-        outer = prof[..., -len(rho) // 4:]
-        I_in = np.nanmedian(inner.reshape(M, -1), 1)
-        q_out = np.nanpercentile(outer.reshape(M, -1), 10, axis=1)
-        I_out = np.where(np.isfinite(q_out), np.minimum(q_out, bg + 0.5 * (fg - bg)), bg)
-        I_out = np.where(q_out < I_in, I_out, bg)
-        thr = 0.5 * (I_in + I_out)
-        above = prof > thr[:, None, None]
-        below = prof < thr[:, None, None]
-        # first sample below the threshold after the inner part, going outward
-        started = np.cumsum(above, -1) > 0
-        cand = below & started
-        idx = np.argmax(cand, -1)  # (M, nr)
-        has = cand.any(-1) & (idx > 0)
-        i1 = np.clip(idx, 1, len(rho) - 1)
-        p0 = np.take_along_axis(prof, (i1 - 1)[..., None], -1)[..., 0]
-        p1 = np.take_along_axis(prof, i1[..., None], -1)[..., 0]
-        frac = np.clip((p0 - thr[:, None]) / np.where(p0 - p1 != 0, p0 - p1, 1.0), 0, 1)
-        rc = rho[i1 - 1] + 0.5 * frac  # crossing, relative to r
-        # the profile must reach (close to) the background beyond the crossing: a real gap
-        j = np.arange(len(rho))[None, None, :]
-        beyond = (j >= i1[..., None]) & (j <= i1[..., None] + 8)
-        pmin = np.nanmin(np.where(beyond, prof, np.inf), -1)
-        gap = pmin < (I_out + 0.3 * (I_in - I_out))[:, None]
-        finite = np.all(np.isfinite(prof), -1)
-        ok = has & gap & finite & np.isfinite(p0) & np.isfinite(p1)
-        # rays whose rim point is inside the image
+        if width is not None:
+            w_in = w_out = float(width)
+        else:
+            w_in = w_out = max(5.0, 0.06 * float(np.median(r))) if it < passes - 1 else 5.0
+        rho = np.arange(-w_in, w_out + 1e-9, step)
+        prof = _profiles(a, x, y, r, ct, st, rho)
+        ps = _smooth_profiles(prof)
+        I_out = _outer_level(prof, rho, w_out, bg, C)
+        cand = _edge_candidates(ps, I_out, tau, d)
+        k = np.argmin(np.where(cand, np.abs(rho)[None, None, :], np.inf), -1)
+        ok = cand.any(-1)
+        pos, oks, top = _subpixel_edges(ps, prof, k[..., None], d, I_out)
+        pos, top = pos[..., 0], top[..., 0]
+        ok &= oks[..., 0]
+        rc = rho[0] + pos * step
         ex = x[:, None] + r[:, None] * ct[None]
         ey = y[:, None] + r[:, None] * st[None]
         n_inside = ((ex >= 0) & (ex <= W - 1) & (ey >= 0) & (ey <= H - 1)).sum(1)
         R0 = r[:, None] + np.where(ok, rc, 0.0)
         px = x[:, None] + R0 * ct[None]
         py = y[:, None] + R0 * st[None]
-        wgt = ok.astype(float)
-        x1, y1, r1 = x.copy(), y.copy(), r.copy()
-        for _ in range(3):  # robust refits
-            fit_ok = wgt.sum(1) >= 6
-            xf, yf, rf, res = _fit_circles(px, py, wgt, x1, y1, r1)
-            mad = np.sqrt(np.sum(wgt * res ** 2, 1) / np.maximum(wgt.sum(1), 1))
-            wgt = (ok & (np.abs(res) < np.maximum(3.0 * mad, 0.35)[:, None])).astype(float)
-            x1 = np.where(fit_ok, xf, x1)
-            y1 = np.where(fit_ok, yf, y1)
-            r1 = np.where(fit_ok, rf, r1)
+        x1, y1, r1, res, inl = _robust_circle_fit(px, py, ok, x, y, r)
         shift = np.hypot(x1 - x, y1 - y) + np.abs(r1 - r)
-        sane = shift < max(6.0, 0.3 * float(np.median(r)))
+        sane = (shift < np.maximum(6.0, 0.15 * r)) & (inl.sum(1) >= 6) & (r1 > 0)
         x, y, r = np.where(sane, x1, x), np.where(sane, y1, y), np.where(sane, r1, r)
+    inl &= (found & sane)[:, None]  # a capture without consensus or a last fit that jumped: no rim
+    wgt = inl.astype(float)
     rms = np.sqrt(np.sum(wgt * res ** 2, 1) / np.maximum(wgt.sum(1), 1))
-    contrast = (I_in - I_out) / max(fg - bg, 1e-12)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        I_in = np.nanmedian(np.where(inl, top, np.nan), 1)
+    contrast = np.nan_to_num((I_in - I_out) / C, nan=0.0)
     return RimFit(x, y, r, rms, wgt.sum(1).astype(int), n_inside, contrast)
 
 
@@ -286,7 +468,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
                method: str = "std",
                bounds=None, edge_tol: float = 2.0, min_valid_fraction: float = 0.25, max_overlap: float = 0.15,
                refine: bool = True, second_pass: bool = True, hough_px: float = 24.0,
-               min_contrast: float = 0.3) -> pd.DataFrame:
+               min_contrast: float = 0.2) -> pd.DataFrame:
     """Detect disks: Hough per size class, sub-pixel rim fit, duplicates resolved.
 
     Args:
@@ -295,8 +477,10 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
       bounds: ``(xmin, ymin, xmax, ymax)`` for edge codes (default the image frame).
       hough_px: the Hough transform runs on a copy downscaled so that the smallest radius
         is about this many pixels (speed); larger is slower and finds more.
-      min_contrast: a disk's inside-outside level difference must exceed this fraction of
-        the image's contrast (and 8 noise sigmas).
+      min_contrast: a disk's rim-outside level difference must exceed this fraction of
+        the image's contrast (and 8 noise sigmas). Where one channel carries the disks and
+        the fringes the bright fringes set the image's contrast and the rim of a dark,
+        unloaded disk is ~0.25 of it (the PeGS hopper image).
     Returns:
       DataFrame ``x, y, r, edge, rim_rms, rim_rays, score`` sorted by (y, x), index = id.
     """
@@ -311,14 +495,19 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
     levels = image_levels(a)
     noise = image_noise(a)
     min_contrast = max(min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12))
-    cand = [hough_circles(a, rr, sensitivity=sensitivity, method=method, scale=min(1.0, hough_px / rr[0]))
-            for rr in ranges]
+    cand = []
+    for rr in ranges:
+        c = hough_circles(a, rr, sensitivity=sensitivity, method=method, scale=min(1.0, hough_px / rr[0]),
+                          levels=levels)
+        c[:, 2] = np.clip(c[:, 2], rr[0], rr[1])  # a radius at the Hough's search bound is no estimate
+        cand.append(c)
     cand = np.concatenate(cand) if cand else np.zeros((0, 3))
     H, W = a.shape
+    rb = (min(rr[0] for rr in ranges), max(rr[1] for rr in ranges))
     if len(cand) == 0:
         return _empty_disks()
     if refine:
-        fit = refine_circles(a, cand, levels=levels)
+        fit = refine_circles(a, cand, levels=levels, radius_bounds=rb, noise=noise)
         x, y, r = fit.x, fit.y, fit.r
         frac = fit.n_valid / np.maximum(fit.n_inside, 1)
         lo = min(rr[0] for rr in ranges) * 0.85
@@ -339,7 +528,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
         # disks Hough missed: uncovered foreground blobs, seeded at their distance-transform maxima
         seeds = _uncovered_seeds(a, levels, x[keep], y[keep], r[keep], lo, hi)
         if len(seeds):
-            f2 = refine_circles(a, seeds, levels=levels)
+            f2 = refine_circles(a, seeds, levels=levels, radius_bounds=rb, noise=noise)
             frac2 = f2.n_valid / np.maximum(f2.n_inside, 1)
             good2 = (frac2 >= min_valid_fraction) & (f2.contrast > min_contrast) & (f2.r >= lo) & (f2.r <= hi)
             good2 &= (f2.x >= -0.5 * f2.r) & (f2.x <= W - 1 + 0.5 * f2.r) & (f2.y >= -0.5 * f2.r) & (f2.y <= H - 1 + 0.5 * f2.r)

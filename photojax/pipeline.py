@@ -59,7 +59,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "edge_tol": 2.0,  # px: disks this close to a wall / the image border get edge codes
         "max_overlap": 0.15,  # duplicates: overlap above this fraction of the smaller diameter
         "hough_px": 24.0,  # Hough runs downscaled so the smallest radius is ~this many px
-        "min_contrast": 0.3,  # disk inside-outside contrast, fraction of the image's contrast
+        "min_contrast": 0.2,  # disk rim-outside contrast, fraction of the image's contrast
     },
     "contacts": {
         "tol": 0.1,  # candidates: centre distance within (r1 + r2)(1 +- tol)

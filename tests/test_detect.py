@@ -42,6 +42,18 @@ def test_every_disk_found_subpixel(frame):
     np.testing.assert_array_equal(disks.edge.to_numpy()[pf.edge[k] != 0], pf.edge[k][pf.edge[k] != 0])
 
 
+def test_rim_fit_converges_from_offset_starts(frame):
+    # Hough centres 0.3 r off with radii 15 % too large: the consensus stage still finds the rim
+    pf, fr, _ = frame
+    c = np.asarray(pf.disks.centers, float)
+    r = np.asarray(pf.disks.radii, float)
+    ang = np.random.default_rng(1).uniform(0, 2 * np.pi, len(r))
+    start = np.c_[c[:, 0] + 0.3 * r * np.cos(ang), c[:, 1] + 0.3 * r * np.sin(ang), 1.15 * r]
+    fit = D.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0))
+    assert np.hypot(fit.x - c[:, 0], fit.y - c[:, 1]).max() < 0.5
+    assert np.abs(fit.r - r).max() < 0.5
+
+
 def test_radius_classes_from_the_image(frame):
     pf, fr, _ = frame
     rr = estimate_radius_ranges(fr.disk_image)

@@ -18,20 +18,28 @@ S9 = [[45, 56], [68, 80]]
 def test_step09_disks_match_pegs2(real_data):
     ref = read_centers(real_data / "step09" / "Step09-0001_centers.txt")
     pos = read_centers(real_data / "step09" / "particle_positions.txt")
+    ours, theirs = {}, {}
     for f in range(1, 5):
         fr = load_frame(real_data / "step09" / f"Step09-000{f}.tif")
         df = find_disks(fr.disk_image, S9)
         assert len(df) == 29, f"frame {f}: {len(df)} disks"
-        r = ref if f == 1 else pos[pos.frame == f]
+        r = (ref if f == 1 else pos[pos.frame == f]).reset_index(drop=True)
         d, k = cKDTree(r[["x", "y"]].to_numpy()).query(df[["x", "y"]].to_numpy())
         assert len(set(k)) == 29
-        print(f"\nStep09 frame {f}: centre distance to PeGS2 median {np.median(d):.2f} px, max {d.max():.2f} px")
-        if f == 1:
-            # PeGS2's own centres scatter by ~0.8 px (integer radii, Hough); the rim fit agrees
-            # within 2 px for all but at most two disks, which are within 2.5 px
-            assert np.median(d) < 1.2 and (d < 2.0).sum() >= 27 and d.max() < 2.5
-        else:
-            assert np.median(d) < 1.5 and d.max() < 4.0
+        o = np.argsort(k)
+        ours[f], theirs[f] = df[["x", "y"]].to_numpy()[o], r[["x", "y"]].to_numpy()
+        print(f"\nStep09 frame {f}: centre distance to PeGS2 median {np.median(d):.2f} px, max {d.max():.2f} px, "
+              f"{(d < 2).sum()}/29 within 2 px")
+        # PeGS2's centres (Hough, integer radii) scatter by ~0.8 px per coordinate, with a few
+        # 2-3.5 px outliers: its circle misses the rim's gradient ring on one side where ours
+        # (and an independent 2-D blurred-disk fit, within 0.3 px of ours) sit on it
+        assert np.median(d) < 1.1 and (d < 2.0).sum() >= 27
+        assert d.max() < (2.5 if f == 1 else 3.5)
+    # frame-to-frame steps of the same disks: PeGS2's scatter adds to its steps, ours are smaller
+    step = {w: np.median([np.median(np.hypot(*(c[f] - c[f - 1]).T)) for f in (2, 3, 4)]) for w, c in
+            (("ours", ours), ("pegs2", theirs))}
+    print(f"median frame-to-frame displacement: photojax {step['ours']:.2f} px, PeGS2 {step['pegs2']:.2f} px")
+    assert step["ours"] < step["pegs2"]
 
 
 @pytest.fixture(scope="module")
@@ -108,11 +116,22 @@ def test_step09_and_step06_end_to_end(real_data, tmp_path):
 def test_hopper_disks(real_data):
     ref = read_centers(real_data / "hopper" / "hopper_centers.txt")
     fr = load_frame(real_data / "hopper" / "hopper.jpg", disk_channel="red", fringe_channel="red")
-    # dim disks with bright fringes in one channel: a finer Hough and a lower contrast bar
-    df = find_disks(fr.disk_image, [(105, 140)], hough_px=32, min_contrast=0.15)
-    d, _ = cKDTree(df[["x", "y"]].to_numpy()).query(ref[["x", "y"]].to_numpy())
-    d2, _ = cKDTree(ref[["x", "y"]].to_numpy()).query(df[["x", "y"]].to_numpy())
-    found, extra = int((d < 10).sum()), int((d2 >= 10).sum())
-    print(f"\nhopper: {len(df)} disks detected, {found} of {len(ref)} PeGS2 disks matched within 10 px "
-          f"(median {np.median(d[d < 10]):.2f} px), {extra} not in PeGS2's list")
-    assert found >= 0.9 * len(ref) and extra <= 10
+    df = find_disks(fr.disk_image, [(105, 140)])  # default settings
+    R, X, rr = ref[["x", "y"]].to_numpy(), df[["x", "y"]].to_numpy(), ref.r.to_numpy()
+    d, k = cKDTree(X).query(R)
+    d2, k2 = cKDTree(R).query(X)
+    # the same disk: mutual nearest neighbours within a quarter radius
+    same = (d < 0.25 * rr) & (k2[k] == np.arange(len(R)))
+    extra = int((d2 >= 0.25 * rr[k2]).sum())
+    # PeGS2 entries that overlap another PeGS2 disk by over half a radius duplicate it (two:
+    # an r = 148 circle across three disks and a copy of a disk shifted by 0.6 r)
+    ov = [max(rr[i] + rr[j] - np.hypot(*(R[i] - R[j])) for j in range(len(R)) if j != i) for i in range(len(R))]
+    dup = np.asarray(ov) > 0.5 * rr
+    print(f"\nhopper: {len(df)} disks detected, {int(same.sum())} of {len(ref)} PeGS2 disks found (the "
+          f"{int((~same).sum())} others overlap a PeGS2 disk by > r/2: {bool(np.all(same | dup))}), "
+          f"{int((d < 10).sum())} within 10 px (median {np.median(d[same]):.2f} px), {extra} detections not in "
+          f"PeGS2's list; radius median {df.r.median():.1f} px")
+    assert extra == 0 and len(df) == same.sum()  # no false positives, every detection a PeGS2 disk
+    assert np.all(same | dup) and same.sum() >= len(ref) - 2  # every real PeGS2 disk found
+    assert (d < 10).sum() >= 180 and np.median(d[same]) < 3.0
+    assert 119 < df.r.median() < 126
