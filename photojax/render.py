@@ -123,7 +123,9 @@ def _intensity_xy(x, y, radius_px, geo, mask, f_sigma, polariscope, I0, bg, supe
     acc = 0.0
     offs = _subsample_offsets(supersample) if supersample > 1 else np.zeros((1, 2))
     for ox, oy in offs:  # static s x s sub-pixel grid, averaged
-        xs, ys = (x + ox, y + oy) if supersample > 1 else (x, y)
+        # numpy float64 scalars would promote float32 inputs: cast to the input dtype
+        xs, ys = (x + jnp.asarray(ox, jnp.result_type(x)), y + jnp.asarray(oy, jnp.result_type(y))) \
+            if supersample > 1 else (x, y)
         sxx, syy, sxy = stress_at(xs, ys, geo, radius_px)
         I = photoelastic_intensity(sxx, syy, sxy, f_sigma, I0, bg, polariscope)
         acc = acc + (jnp.where(xs * xs + ys * ys < radius_px ** 2, I, bg) if clip_rim else I)
@@ -170,15 +172,18 @@ def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg,
     ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
     H, W = shape
     S = 2 * half + 1
-    off = jnp.arange(-half, half + 1, dtype=centers.dtype)
-    ci = jnp.round(centers)
+    ci = jnp.round(centers).astype(jnp.int32)
     geo = contact_geometry(radii, f, alpha, beta, mask, m_per_px)  # (N, K, 5)
-    # the image is padded by S on every side; a crop's top-left there is centre - half + S.
-    # Disks centred more than `half` outside the image cover none of its pixels.
-    r0 = jnp.clip(ci[:, 1].astype(jnp.int32) + (S - half), 0, H + S)
-    c0 = jnp.clip(ci[:, 0].astype(jnp.int32) + (S - half), 0, W + S)
-    dx = ci[:, 0:1] - centers[:, 0:1] + off  # (N, S) column offsets
-    dy = ci[:, 1:2] - centers[:, 1:2] + off  # (N, S) row offsets
+    idx = jnp.arange(S, dtype=jnp.int32)
+    # Crops start at the rounded centre - half, clamped into the image: every in-image pixel
+    # of a disk lies in its clamped crop, so no padded copy of the image is needed (filling
+    # and slicing one costs as much as a fifth of the whole render). Images smaller than a
+    # crop are padded by S on every side instead.
+    P = S if (H < S or W < S) else 0
+    r0 = jnp.clip(ci[:, 1] - half + P, 0, H + 2 * P - S)
+    c0 = jnp.clip(ci[:, 0] - half + P, 0, W + 2 * P - S)
+    dx = (c0[:, None] - P + idx).astype(centers.dtype) - centers[:, 0:1]  # (N, S) column offsets
+    dy = (r0[:, None] - P + idx).astype(centers.dtype) - centers[:, 1:2]  # (N, S) row offsets
     single = supersample == 1
 
     def paste(k, i, im):
@@ -191,10 +196,10 @@ def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg,
         old = jax.lax.dynamic_slice(im, (r0[i], c0[i]), (S, S))
         return jax.lax.dynamic_update_slice(im, jnp.where(inside, vals, old), (r0[i], c0[i]))
 
-    img = jnp.full((H + 2 * S, W + 2 * S), bg_out, centers.dtype)
+    img = jnp.full((H + 2 * P, W + 2 * P), bg_out, centers.dtype)
     for g, k in enumerate(groups):
         img = jax.lax.fori_loop(bounds[g], bounds[g + 1], partial(paste, k), img)
-    return img[S:S + H, S:S + W]
+    return img[P:P + H, P:P + W] if P else img
 
 
 def _group_by_contacts(mask):

@@ -208,6 +208,12 @@ def test_float32_matches_float64():
     i64 = np.asarray(pj.render(shape, disks, contacts, forces, optics, dtype=jnp.float64))
     i32 = np.asarray(pj.render(shape, disks, contacts, forces, optics, dtype=jnp.float32))
     assert i32.dtype == np.float32
+    # supersampling and exclusion keep float32 (no float64 promotion by sub-pixel offsets)
+    s32 = np.asarray(pj.render(shape, disks, contacts, forces, optics, dtype=jnp.float32, supersample=2,
+                               exclusion_px=2.0))
+    s64 = np.asarray(pj.render(shape, disks, contacts, forces, optics, dtype=jnp.float64, supersample=2,
+                               exclusion_px=2.0))
+    assert s32.dtype == np.float32 and np.median(np.abs(s32 - s64)) <= 1e-5
     # distance to the nearest contact
     yy, xx = np.mgrid[: shape[0], : shape[1]]
     far = np.ones(shape, bool)
