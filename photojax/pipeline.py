@@ -6,9 +6,10 @@ image and the forward model), solve (:func:`photojax.solve.fit_forces`; the mode
 check drops contacts whose fitted force is zero within its standard error and refits),
 analysis (Z, rattlers, per-disk stress and pressure via :mod:`photojax.analysis`).
 
-Newton's third law mode (default, ``solver.newton3 = true``): the frame is first fitted
-disk by disk (independent mode, whose two-sided disagreement on shared contacts is reported
-in ``summary.json``), then jointly with one force per shared contact.
+Default: independent mode (each disk fitted on its own, exactly balanced; the two-sided
+disagreement of shared contacts is reported in ``summary.json``). Newton's third law mode
+(``solver.newton3 = true``): the frame is then refitted jointly with one force per shared
+contact (a dense frame-level solve: seconds for 30 disks, minutes for 1000).
 
 Output tables (0-based ids, pixels 0-based as in DESIGN.md):
 
@@ -76,7 +77,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "blur_sigma_px": 0.0,
     },
     "solver": {
-        "newton3": True,  # one force per shared contact (joint fit) after the independent fit
+        "newton3": False,  # true: one force per shared contact (joint frame fit after the independent one)
+        "blur_model": "auto",  # "local" (plane-wave PSF attenuation, fast), "exact" (blurred crops), "auto"
         "subsample": 2,
         "n_starts": 1,
         "n_scales": 8,
@@ -96,6 +98,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 _CHOICES = {("image", "normalise"): ("dtype", "percentile"), ("optics", "polariscope"): ("dark", "bright"),
+            ("solver", "blur_model"): ("auto", "local", "exact"),
             ("solver", "dtype"): ("float32", "float64")}
 _POSITIVE = {("detect", "hough_px"), ("detect", "min_contrast"), ("optics", "f_sigma"), ("optics", "m_per_px"), ("detect", "sensitivity"), ("contacts", "k_sigma"),
              ("solver", "mu")}
@@ -393,6 +396,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
     disks = Disks(ddf[["x", "y"]].to_numpy(dtype), ddf["r"].to_numpy(dtype))
     kw = dict(subsample=sc["subsample"], n_starts=sc["n_starts"], n_scales=sc["n_scales"],
               max_steps=sc["max_steps"], bounds=sc["bounds"], mu=sc["mu"], batch_size=sc["batch_size"],
+              blur_model=sc["blur_model"],
               dtype=dtype)
     z = cc["significance"]
     n_dropped = 0

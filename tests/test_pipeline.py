@@ -52,7 +52,7 @@ def test_synthetic_frame_disks_contacts_forces_Z(solved):
     assert np.median(err) <= 0.005 and np.percentile(err, 95) <= 0.02  # the solver's moderate-load tolerances
     Z_true = np.asarray(pf.contacts.mask).sum() / n
     assert abs(fr.summary["Z"] - Z_true) <= 0.015 * Z_true
-    assert fr.summary["mode"].startswith("newton3")
+    assert fr.summary["mode"] == "independent"  # the default; newton3 is tested in test_solve / test_real
     assert fr.summary["two_sided_disagreement"]["median"] < 0.02  # independent fits of shared contacts agree
     assert fr.summary["fit_correlation"] > 0.98
     # tables have the documented columns
