@@ -69,6 +69,7 @@ def bench_render(n, dtype, repeats, supersample=1):
         "pixel_contacts": pc * supersample**2, "pixels_in_disks": int(n_px.sum()),
         "evaluated_pixel_contacts": int(np.sum((2 * kw["half"] + 1) ** 2 * contacts.mask.sum(1))) * supersample**2,
         "first_call_s": t_first, "compile_s_approx": max(t_first - run, 0.0), "run_s": run, "kernel_s": krun,
+        "run_s_min": float(np.min(times)), "kernel_s_min": float(np.min(kt)),
         "pixel_contacts_per_s": pc * supersample**2 / run, "kernel_pixel_contacts_per_s": pc * supersample**2 / krun,
         "ns_per_pixel_contact_one_core_equiv": 2 * krun / (pc * supersample**2) * 1e9,
         "xla_flops": flops, "kernel_gflops_per_s": flops / krun / 1e9,
@@ -120,7 +121,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     sizes = [1, 100] if args.quick else [1, 100, 1200]
-    rep = 3 if args.quick else 5
+    rep = 3 if args.quick else 9
     rows = []
     for dtype in (jnp.float32, jnp.float64):
         for n in sizes:

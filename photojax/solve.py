@@ -260,7 +260,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
     eye = jnp.eye(2 * K, dtype=dt)
     trial = jnp.asarray(np.geomspace(0.03, 40.0, 32), dt)  # fringe units
     fgrid = jnp.asarray(np.geomspace(0.1, 4.0, 36), dt)  # x the disk's G^2 mean force
-    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 7), dt)  # the fine sweep covers half a step
+    agrid = jnp.asarray(np.linspace(-0.8, 0.8, 9), dt)
 
     def one(a):
         pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init, nidx, nok = a
@@ -356,9 +356,13 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
             x = x.at[k].set(jnp.where(upd, cf[j], x[k]))
             return x.at[K + k].set(jnp.where(upd, sf[j], x[K + k]))
 
+        # only active contacts are swept (in slot order): padded slots would cost a full grid each
+        act = jnp.argsort(~km, stable=True)
+        nact = km.sum()
+
         def sweeps(x):
-            x = jax.lax.fori_loop(0, n_sweeps * K, lambda i, x: sweep_k(i % K, x, False), x)
-            x = jax.lax.fori_loop(0, K, lambda k, x: sweep_k(k, x, True), x)
+            x = jax.lax.fori_loop(0, n_sweeps * nact, lambda i, x: sweep_k(act[i % jnp.maximum(nact, 1)], x, False), x)
+            x = jax.lax.fori_loop(0, nact, lambda j, x: sweep_k(act[j], x, True), x)
             return jnp.where(kmm, x, 0.0)
 
         zk = jnp.zeros((K,), dt)
