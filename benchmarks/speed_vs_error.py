@@ -228,7 +228,7 @@ def main(argv=None):
     pepe = None if a.no_pepe else pepe_block(6 if a.quick else 24)
     big = None if a.no_big else big_frame(200 if a.quick else 1200, subsample=2, n_starts=1)
     out = dict(suite=f"{n} disks (half moderate 1.5-4 fringes at 0.1 R, half high 8-12), R 30-50 px, 2-6 contacts, "
-                     "noise 0.02 I0, seed 0", machine=f"{os.cpu_count()} CPU cores, shared with other jobs",
+                     "noise 0.02 I0, seed 0", machine=f"{os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.2f} at the end",
                error_metric="|f_fit - f_true| / f_true per contact", settings=rows, pepe=pepe, big_frame=big)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out + ".json").write_text(json.dumps(out, indent=2))

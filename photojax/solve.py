@@ -563,7 +563,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
       newton3_steps: iterations of the joint blocked LM.
       blur_model: how ``optics.blur_sigma_px > 0`` is modelled: ``"local"`` (plane-wave
         contrast attenuation on pixel lists, see the module docstring), ``"exact"`` (blurred
-        square crops) or ``"auto"`` (local, exact in Newton's-third-law mode).
+        square crops) or ``"auto"`` (local while blur <= median radius / 40, else exact;
+        exact in Newton's-third-law mode).
       dtype: computation dtype.
 
     Returns:
@@ -612,7 +613,10 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                            (n,)).astype(float)
     if blur > 0:
         excl = excl + 2.0 * blur
-    exact_blur = blur > 0 and (blur_model == "exact" or (blur_model == "auto" and newton3))
+    # the local model's bias grows with blur / radius (measured median |F| bias 0.24 % at
+    # sigma = R / 50, 0.6 % at R / 25): "auto" takes it up to sigma = R / 40
+    exact_blur = blur > 0 and (blur_model == "exact" or (blur_model == "auto" and (
+        newton3 or blur > float(np.median(np.asarray(disks.radii, float))) / 40.0)))
     # blur mixes the outside into the rim band: 2 sigma when modelled on crops, 3 sigma (0.1 %
     # leakage) for the local model, which does not model the rim
     rim = float(rim_px) + ((2.0 if exact_blur else 3.0) * blur if blur > 0 else 0.0)
