@@ -47,6 +47,7 @@ residuals. It starts from the independent fit.
 from __future__ import annotations
 
 import math
+import warnings
 from functools import partial
 from typing import NamedTuple
 
@@ -1045,7 +1046,9 @@ def _newton3(G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, f
             Aa[~act, :] = 0.0
             Aa[:, ~act] = 0.0
             Aa[~act, ~act] = 1.0
-            step = -scipy.linalg.solve(Aa, np.where(act, g, 0.0), assume_a="sym")
+            with warnings.catch_warnings():  # ill-conditioned at small damping: the LM rejects bad steps
+                warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
+                step = -scipy.linalg.solve(Aa, np.where(act, g, 0.0), assume_a="sym")
             en, In, bn = eta + step[:q], I0 + step[q:q + n], bg + step[q + n:]
             cn_d = total(en, In, bn)
             cn = cn_d.sum()

@@ -78,7 +78,7 @@ def test_step09_fit_beats_pegs2_forces(real_data, step09_frame1):
             a = c.set_index(["id1", "id2"])[["fn", "ft"]]
             b = c.set_index(["id2", "id1"])[["fn", "ft"]]
             b.index.names = ["id1", "id2"]
-            j = a.join(b, rsuffix="_other", how="inner")
+            j = a.merge(b, left_index=True, right_index=True, how="inner", suffixes=("", "_other"))
             np.testing.assert_allclose(j.fn, j.fn_other, rtol=1e-5, atol=1e-9)
             np.testing.assert_allclose(j.ft, j.ft_other, rtol=1e-5, atol=1e-9)
 
