@@ -402,9 +402,10 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
     n_dropped = 0
 
     def build(ci, cj, cb):
-        # contact slots padded to a multiple of 4 so frames share compiled solver shapes
+        # contact slots padded to an even number (>= 4) so frames share compiled solver shapes;
+        # every padded slot costs a phase-basis column and two null-space dimensions
         cnt = np.bincount(np.concatenate([ci, cj[cj >= 0]]), minlength=n) if len(ci) else np.zeros(n, int)
-        K = max(4, int(math.ceil(max(int(cnt.max()) if n else 1, 1) / 4.0)) * 4)
+        K = max(4, int(math.ceil(max(int(cnt.max()) if n else 1, 1) / 2.0)) * 2)
         return D.build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
 
     def fit(ci, cj, cb, newton3):
