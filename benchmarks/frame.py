@@ -33,26 +33,15 @@ REAL = ROOT.parent / "shared" / "data" / "real"
 
 
 def evaluate(pf, fr):
-    from scipy.spatial import cKDTree
-
-    from photojax.synthetic import contact_key, truth_contacts
+    from photojax.synthetic import match_frame
 
     c = np.asarray(pf.disks.centers, float)
-    r = np.asarray(pf.disks.radii, float)
-    det = fr.disks
-    d, k = cKDTree(c).query(det[["x", "y"]].to_numpy())
-    out = {"n_true": int(len(c)), "n_found": int(len(det)), "centre_err_max_px": float(d.max()),
-           "centre_err_median_px": float(np.median(d)),
-           "radius_err_max_px": float(np.abs(det.r.to_numpy() - r[k]).max())}
-    tr = truth_contacts(pf)
-    found = {}
-    for row in fr.contacts.itertuples():
-        key = contact_key(k[row.id1], k[row.id2] if row.id2 >= 0 else -1, row.beta)
-        found[key] = (row.fn, row.ft)
-    tp = set(found) & set(tr)
-    err = np.array([np.hypot(found[q][0] - tr[q][0], found[q][1] - tr[q][1]) / np.hypot(*tr[q]) for q in tp])
+    m = match_frame(pf, fr.disks, fr.contacts)
+    d, err = m["centre_err"], m["force_err"]
+    out = {"n_true": int(len(c)), "n_found": int(len(fr.disks)), "centre_err_max_px": float(d.max()),
+           "centre_err_median_px": float(np.median(d)), "radius_err_max_px": float(m["radius_err"].max())}
     Zt = np.asarray(pf.contacts.mask).sum() / len(c)
-    out.update({"contact_precision": len(tp) / max(len(found), 1), "contact_recall": len(tp) / max(len(tr), 1),
+    out.update({"contact_precision": m["precision"], "contact_recall": m["recall"],
                 "force_err_median": float(np.median(err)) if err.size else None,
                 "force_err_p95": float(np.percentile(err, 95)) if err.size else None,
                 "Z_true": float(Zt), "Z_found": float(fr.summary["Z"]),

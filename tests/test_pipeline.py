@@ -7,11 +7,10 @@ import cv2
 import numpy as np
 import pytest
 import tifffile
-from scipy.spatial import cKDTree
 
 from photojax import cli
 from photojax.pipeline import DEFAULTS, load_config, solve_image, validate_config
-from photojax.synthetic import contact_key, packing_frame, truth_contacts
+from photojax.synthetic import match_frame, packing_frame
 
 FAST = {"solver": {"subsample": 8}}
 
@@ -32,19 +31,12 @@ def test_synthetic_frame_disks_contacts_forces_Z(solved):
     pf, fr = solved
     n = len(pf.disks.radii)
     assert n >= 200
-    c = np.asarray(pf.disks.centers, float)
-    d, k = cKDTree(c).query(fr.disks[["x", "y"]].to_numpy())
+    m = match_frame(pf, fr.disks, fr.contacts)
+    d, k = m["centre_err"], m["k"]
     assert len(fr.disks) == n and len(set(k)) == n and d.max() < 0.5
-    assert np.abs(fr.disks.r.to_numpy() - np.asarray(pf.disks.radii)[k]).max() < 0.5
+    assert m["radius_err"].max() < 0.5
     assert fr.disks.cut.sum() == (pf.edge != 0).sum() > 0
-    tr = truth_contacts(pf)
-    found = {}
-    for row in fr.contacts.itertuples():
-        key = contact_key(k[row.id1], k[row.id2] if row.id2 >= 0 else -1, row.beta)
-        found[key] = (row.fn, row.ft)
-    tp = set(found) & set(tr)
-    precision, recall = len(tp) / len(found), len(tp) / len(tr)
-    err = np.array([np.hypot(found[q][0] - tr[q][0], found[q][1] - tr[q][1]) / np.hypot(*tr[q]) for q in tp])
+    precision, recall, err = m["precision"], m["recall"], m["force_err"]
     print(f"\nprecision {precision:.4f} recall {recall:.4f} |F| err median {np.median(err):.5f} "
           f"p95 {np.percentile(err, 95):.5f}; Z {fr.summary['Z']:.4f}; two-sided (independent) "
           f"{fr.summary['two_sided_disagreement']}; timings {fr.summary['timings_s']}")
