@@ -253,12 +253,9 @@ def _print_table(df, fits, summary):
 
 
 def _figures(out, df, fits, first):
-    import matplotlib
+    from .plot import _mpl, save_figure
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from . import analysis as A
+    plt = _mpl()
 
     paths = []
     if first is not None:
@@ -292,20 +289,12 @@ def _figures(out, df, fits, first):
     ax[1].set_xlabel("phi - phi_c")
     ax[1].set_ylabel("P (N/m)")
     ax[1].legend(fontsize=7)
-    fig.tight_layout()
-    p = out / "jamming_recovered.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p.name)
+    paths.append(save_figure(fig, out / "jamming_recovered.png", dpi=110).name)
     # speed vs error on the frames of this demo
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.scatter(df.time_s, 100 * df.median_force_err, c=df.dphi, cmap="viridis")
     ax.set_xlabel("wall time per frame (s): detect + contacts + solve")
     ax.set_ylabel("median |F| error (%)")
     ax.set_title("speed vs error, demo frames (colour: phi - phi_c)", fontsize=9)
-    fig.tight_layout()
-    p = out / "speed_vs_error.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p.name)
+    paths.append(save_figure(fig, out / "speed_vs_error.png", dpi=110).name)
     return paths

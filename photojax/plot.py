@@ -18,6 +18,17 @@ def _mpl():
     return plt
 
 
+def save_figure(fig, path, dpi=None):
+    """Lay out, write ``fig`` to ``path`` atomically (PNG) and close it; returns the path."""
+    from .io import atomic_path
+
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    _mpl().close(fig)
+    return path
+
+
 def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: float = 6.0, color="tab:red",
                        wall_color="tab:blue", show_disks: bool = True, walls=None):
     """Force chains on ``ax``: one segment per contact from centre to centre (walls: from the
@@ -84,13 +95,10 @@ def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: 
         ax.set_yticks([])
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
     if path is not None:
-        from .io import atomic_path
-
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format="png")
-        plt.close(fig)
+        save_figure(fig, path)
+    else:
+        fig.tight_layout()
     return fig
 
 
@@ -138,10 +146,7 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
     ax[1].set_xlabel("phi - phi_c")
     ax[1].set_ylabel("P")
     ax[1].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out / f"{prefix}_fig2.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(save_figure(fig, out / f"{prefix}_fig2.png", dpi=120))
 
     dd = df[df.converged]
     fig, ax = plt.subplots(3, 1, figsize=(5, 8), sharex=True)
@@ -159,10 +164,7 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
     ax[2].set_ylabel("Z")
     ax[2].set_xlabel("phi - phi_c")
     ax[2].legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out / f"{prefix}_fig3.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(save_figure(fig, out / f"{prefix}_fig3.png", dpi=120))
 
     fig, ax = plt.subplots(1, 2, figsize=(9, 4))
     ax[0].plot(d.Z_nr, d.P, "o", ms=3, label="data")
@@ -190,10 +192,7 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
         ax[1].legend(fontsize=7)
     ax[1].set_xlabel("phi - phi_c")
     ax[1].set_ylabel("rattler fraction")
-    fig.tight_layout()
-    paths.append(out / f"{prefix}_fig4.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(save_figure(fig, out / f"{prefix}_fig4.png", dpi=120))
     return paths
 
 
