@@ -16,13 +16,12 @@ do not. Stress is compressive-positive, ``P = tr(sigma)`` (REFERENCE.md section 
 """
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from .fit import Status, confidence_interval, least_squares
+from .fit import Status, least_squares
 from .scene import NONE, WALL, Contacts, Disks, Forces, to_vectors
 
 # --------------------------------------------------------------------------- contacts and Z

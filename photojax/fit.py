@@ -101,7 +101,6 @@ def covariance(fn, params, args, param_mask=None):
 def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
     """Levenberg-Marquardt (Marquardt scaling, Nielsen damping update) for one problem."""
     dtype = p0.dtype
-    n = p0.shape[0]
 
     def lin(p):
         r, _ = _residual(fn, p, args)

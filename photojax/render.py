@@ -289,20 +289,3 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
                               dtype)
     img = _render_jit(*args, **kw)
     return gaussian_blur(img, float(optics.blur_sigma_px))
-
-
-class _Hashable:
-    """Wrap a numpy array as a static (hashable) jit argument."""
-
-    def __init__(self, a):
-        self.a = np.ascontiguousarray(a)
-        self._h = hash((self.a.shape, self.a.tobytes()))
-
-    def __array__(self, dtype=None, copy=None):
-        return self.a if dtype is None else self.a.astype(dtype)
-
-    def __hash__(self):
-        return self._h
-
-    def __eq__(self, other):
-        return isinstance(other, _Hashable) and self._h == other._h and np.array_equal(self.a, other.a)

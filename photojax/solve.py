@@ -59,7 +59,7 @@ from . import fit as _fit
 from .fit import Status
 from .optics import cos_sqrt, fast_cos
 from .render import disk_pixels, gaussian_blur
-from .scene import NONE, WALL, Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
+from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
 
 __all__ = ["FitResult", "fit_forces", "contact_table", "fringe_scale"]
@@ -140,9 +140,13 @@ def _phase_basis(points, R, beta, mask, B=None):
     return G if B is None else G @ B  # (P,2,M)
 
 
-def _s2(u, dark: bool, fast: bool = False):
+def _s2(u, dark: bool, fast: bool = False, contrast=None):
+    """``sin^2(phi / 2)`` (dark) / ``cos^2`` (bright) of ``phi = sqrt(u)``; ``contrast``
+    multiplies ``cos(phi)`` (the local blur model's attenuation)."""
     # fast: plain polynomial cos of the root (no series branch; the caller needs no gradient)
     c = fast_cos(jnp.sqrt(jnp.maximum(u, 0.0))) if fast else cos_sqrt(u)
+    if contrast is not None:
+        c = c * contrast
     return 0.5 * (1.0 - c) if dark else 0.5 * (1.0 + c)
 
 
@@ -156,12 +160,10 @@ def _grad_phase_sq(ph, phx, phy):
     return (a * a + b * b) / (u + 1e-12)
 
 
-def _s2_local_blur(u, g2, sigma, dark: bool, fast: bool = False):
-    """Blurred ``sin^2(phi / 2)`` (dark) / ``cos^2`` (bright) for a locally linear phase:
-    ``(1 -+ cos(phi) exp(-sigma^2 |grad phi|^2 / 2)) / 2``."""
-    c = fast_cos(jnp.sqrt(jnp.maximum(u, 0.0))) if fast else cos_sqrt(u)
-    c = c * jnp.exp(-0.5 * sigma * sigma * g2)
-    return 0.5 * (1.0 - c) if dark else 0.5 * (1.0 + c)
+def _blur_contrast(g2, sigma):
+    """Contrast left of ``cos(phi)`` by a Gaussian PSF of width ``sigma`` (px) for a locally
+    linear phase: ``exp(-sigma^2 |grad phi|^2 / 2)``."""
+    return jnp.exp(-0.5 * sigma * sigma * g2)
 
 
 def _model(cfg, params, args):
@@ -173,7 +175,8 @@ def _model(cfg, params, args):
     ph = S @ th
     u = ph[:, 0] ** 2 + ph[:, 1] ** 2
     if blur > 0 and side == 0:  # local plane-wave blur on a pixel list
-        m = I0 * _s2_local_blur(u, _grad_phase_sq(ph, args["Sx"] @ th, args["Sy"] @ th), blur, dark) + bg
+        g2 = _grad_phase_sq(ph, args["Sx"] @ th, args["Sy"] @ th)
+        m = I0 * _s2(u, dark, contrast=_blur_contrast(g2, blur)) + bg
     else:
         m = I0 * _s2(u, dark) + bg
     if blur > 0 and side > 0:
@@ -258,7 +261,6 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
     K = beta.shape[-1]
     M = B.shape[-1]
     dt = pts.dtype
-    eye = jnp.eye(2 * K, dtype=dt)
     trial = jnp.asarray(np.geomspace(0.03, 40.0, 32), dt)  # fringe units
     fgrid = jnp.asarray(np.geomspace(0.1, 4.0, 36), dt)  # x the disk's G^2 mean force
     agrid = jnp.asarray(np.linspace(-0.8, 0.8, 9), dt)
@@ -274,13 +276,12 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         ty = jnp.zeros_like(pts).at[:, 1].set(1.0)
         st_ = 2  # fixed strides: a disk's answer must not depend on the batch's pixel padding
         local_blur = blur > 0 and side == 0
-        if local_blur:  # spatial derivatives of the basis at every pixel (the blur model needs them)
-            Sx_f = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (tx,))[1]
-            Sy_f = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts,), (ty,))[1]
-            Sx, Sy = Sx_f[::st_], Sy_f[::st_]
-        else:
-            Sx = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (tx[::st_],))[1]
-            Sy = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[::st_],), (ty[::st_],))[1]
+        # spatial derivatives of the basis: on the strided pixels for the G^2 calibration, at
+        # every pixel when the local blur model needs them
+        src = slice(None) if local_blur else slice(None, None, st_)
+        Sx_f = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[src],), (tx[src],))[1]
+        Sy_f = jax.jvp(lambda p: _phase_basis(p, R, beta, km, B), (pts[src],), (ty[src],))[1]
+        Sx, Sy = (Sx_f[::st_], Sy_f[::st_]) if local_blur else (Sx_f, Sy_f)
         pk = R * jnp.stack([jnp.cos(beta), jnp.sin(beta)], -1)
         dist = jnp.sqrt(jnp.sum((pts[:, None, :] - pk[None]) ** 2, -1))  # (P,K)
         near = gm[:, None] & (dist < 0.45 * R) & (dist > ex) & km[None, :]
@@ -329,7 +330,6 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         # included, starting from the G^2 guess; the result is projected on the null space
         Gnear = G[nidx]  # (K,Pn,2,2K)
         yk = y[nidx]  # (K,Pn)
-        ca, sa = jnp.cos(agrid), jnp.sin(agrid)
         fine_f = jnp.asarray(np.geomspace(0.85, 1.18, 7), dt)
         fine_a = jnp.asarray(np.linspace(-0.12, 0.12, 5), dt)
         kmm = jnp.concatenate([km, km])
@@ -386,7 +386,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         if local_blur:
             g2c = _grad_phase_sq(ph, jnp.einsum("pcm,nm->npc", Sx_f[::cst], cand),
                                  jnp.einsum("pcm,nm->npc", Sy_f[::cst], cand))
-            s2 = _s2_local_blur(ph[..., 0] ** 2 + ph[..., 1] ** 2, g2c, blur, dark, True)
+            s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True, contrast=_blur_contrast(g2c, blur))
         else:
             s2 = _s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True)  # (C,P')
         yc, wc = y[::cst], w[::cst]
@@ -794,9 +794,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                 gi = jnp.asarray(sel_px)
                 S = jnp.take_along_axis(S, gi[:, :, None, None], axis=1)
                 if blur > 0:  # local blur model: spatial derivatives of the basis
-                    Sxy = outs[4:6] if newton3 else outs[3:5]
                     extra = {k: rep(jnp.take_along_axis(a, gi[:, :, None, None], axis=1))
-                             for k, a in zip(("Sx", "Sy"), Sxy)}
+                             for k, a in zip(("Sx", "Sy"), outs[-2:])}  # _starts appends them last
                 y_c = jnp.take_along_axis(y_c, gi, axis=1)
                 ins_c = jnp.take_along_axis(ins_c, gi, axis=1)
             args = {"S": rep(S), "y": rep(y_c), "w": rep(jnp.asarray(wv)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),

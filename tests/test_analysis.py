@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from photojax import analysis as an
-from photojax.scene import NONE, WALL, Contacts, Disks, Forces, pad_contacts
+from photojax.scene import WALL, Contacts, Disks, pad_contacts
 
 
 def graph_contacts(n, edges, walls=()):

@@ -1,5 +1,4 @@
 """Shared least-squares layer: recovery, covariance, status codes, batching, engines."""
-from functools import partial
 
 import jax.numpy as jnp
 import numpy as np

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import photojax as pj
-from photojax.optics import cos_sqrt, photoelastic_intensity
+from photojax.optics import cos_sqrt
 from photojax.render import disk_intensity, exclusion_mask
 from photojax.scene import Contacts, Disks, Forces, Optics, nullspace_basis, pad_contacts
 from photojax.stress import stress, stress_batched

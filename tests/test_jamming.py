@@ -1,7 +1,6 @@
 """photojax.jamming: contact law, minimisation, protocols, stress identities (float64)."""
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
