@@ -9,6 +9,7 @@ Error metrics: ``|F| error`` = |f_fit - f_true| / f_true per contact; for the we
 the error is relative to the disk's mean force (a relative error on a near-zero force says
 nothing). Many disks are fitted per call; shapes are shared so jit caches are reused.
 """
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -279,6 +280,28 @@ def test_newton3_frame():
 
 
 # --------------------------------------------------------------------------- API
+
+
+def test_local_blur_model_nan_free_at_zero_phase():
+    """The local blur model's |grad phi|^2 = (ph . d ph)^2 / |ph|^2 at ph = 0 (zero force, and
+    isochromatic zeros): value and Jacobian finite, and equal to the sharp model there."""
+    import jax
+
+    from photojax.solve import _model
+
+    rng = np.random.default_rng(3)
+    P, M = 50, 5
+    args = {k: jnp.asarray(rng.normal(size=(P, 2, M))) for k in ("S", "Sx", "Sy")}
+    args["inside"] = jnp.ones(P, bool)
+    sharp, blurred = (True, 0.0, 0, False), (True, 0.8, 0, False)
+    for th in (np.zeros(M), np.r_[1e-9, np.zeros(M - 1)], rng.normal(size=M)):
+        p = jnp.asarray(np.r_[th, 0.9, 0.05])
+        for cfg in (sharp, blurred):
+            assert np.all(np.isfinite(np.asarray(_model(cfg, p, args))))
+            assert np.all(np.isfinite(np.asarray(jax.jacfwd(lambda q: _model(cfg, q, args))(p))))
+    zero = jnp.asarray(np.r_[np.zeros(M), 0.9, 0.05])
+    np.testing.assert_allclose(np.asarray(_model(blurred, zero, args)), np.asarray(_model(sharp, zero, args)),
+                               atol=1e-12)
 
 
 def test_validation_errors():
