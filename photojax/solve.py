@@ -62,7 +62,7 @@ from .render import disk_pixels, gaussian_blur
 from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
 
-__all__ = ["FitResult", "fit_forces", "contact_table", "fringe_scale"]
+__all__ = ["FitResult", "fit_forces", "condition_on_zero", "contact_table", "fringe_scale"]
 
 
 class FitResult(NamedTuple):
@@ -83,6 +83,8 @@ class FitResult(NamedTuple):
       pairs: (Q, 4) int ``(i, k, j, l)``: each shared disk-disk contact once (i < j) in
         ``newton3`` mode, empty otherwise.
       mode: ``"independent"`` or ``"newton3-exact"`` / ``"newton3-penalty"``.
+      cov_x: (N, 2K, 2K) covariance of each disk's ``x = [fn, ft]`` (N^2); in Newton's-third-
+        law mode the per-disk block of the frame covariance.
     """
 
     forces: Forces
@@ -101,6 +103,7 @@ class FitResult(NamedTuple):
     balance: np.ndarray
     pairs: np.ndarray
     mode: str
+    cov_x: np.ndarray | None = None
 
 
 def fringe_scale(radius_px, optics: Optics):
@@ -253,11 +256,17 @@ def _vp_cost_clip(s2, y, w, I0lo, I0hi):
 
 
 @partial(jax.jit, static_argnames=("dark", "blur", "side", "n_scales", "span", "n_starts", "fix_I0", "fix_bg",
-                                   "use_init", "want_full", "n_sweeps"))
-def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, near_idx,
-            near_ok, *, dark, blur, side, n_scales, span, n_starts, fix_I0, fix_bg, use_init, want_full,
-            n_sweeps):
-    """Phase basis, initial guesses and multi-start selection for a chunk of disks."""
+                                   "want_full", "g2_stride"))
+def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, has_init,
+            near_idx, near_ok, n_sweeps, *, dark, blur, side, n_scales, span, n_starts, fix_I0, fix_bg, want_full,
+            g2_stride=2):
+    """Phase basis, initial guesses and multi-start selection for a chunk of disks.
+
+    ``has_init`` (C,) bool: the disk's ``init_th`` is a start (else ignored); ``n_sweeps``
+    (traced int): coarse contact sweeps. Both are traced, so first fits, rescues and warm
+    refits share one compiled function per shape. ``g2_stride``: stride of the G^2 calibration
+    through the pixel list (1 when the list is already a checkerboard: a stride there can
+    alias with the lattice)."""
     K = beta.shape[-1]
     M = B.shape[-1]
     dt = pts.dtype
@@ -266,7 +275,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
     agrid = jnp.asarray(np.linspace(-0.8, 0.8, 9), dt)
 
     def one(a):
-        pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init, nidx, nok = a
+        pts, R, beta, km, B, free, y, w, gm, ins, g2d, I0e, ex, i0f, bgf, th_init, hi, nidx, nok = a
         G = _phase_basis(pts, R, beta, km)  # (P,2,2K) full basis
         S = G @ B  # (P,2,M)
         nk = jnp.maximum(km.sum(), 1)
@@ -274,7 +283,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         # ---- (2) G^2 splits calibrated by the forward model's own G^2
         tx = jnp.zeros_like(pts).at[:, 0].set(1.0)
         ty = jnp.zeros_like(pts).at[:, 1].set(1.0)
-        st_ = 2  # fixed strides: a disk's answer must not depend on the batch's pixel padding
+        st_ = g2_stride  # fixed strides: a disk's answer must not depend on the batch's pixel padding
         local_blur = blur > 0 and side == 0
         # spatial derivatives of the basis: on the strided pixels for the G^2 calibration, at
         # every pixel when the local blur model needs them
@@ -368,8 +377,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
 
         zk = jnp.zeros((K,), dt)
         x_st = [jnp.concatenate([sg[0] * splits[0], zk]), jnp.concatenate([0.6 * sg[1] * splits[1], zk])]
-        if use_init:
-            x_st[1] = th_init @ B.T
+        x_st[1] = jnp.where(hi, th_init @ B.T, x_st[1])
         xl = jax.vmap(sweeps)(jnp.stack(x_st))  # (2,2K)
         th_loc = xl @ B  # (2,M) projected on the balanced subspace
         f_loc, a_loc = jnp.hypot(xl[0, :K], xl[0, K:]), jnp.arctan2(xl[0, K:], xl[0, :K])
@@ -378,8 +386,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         fac_l = jnp.asarray(np.geomspace(1.0 / 1.3, 1.3, 2 * (n_scales // 4) + 1), dt)
         cands = [(sg[:, None, None] * fac_g[None, :, None] * thp[:, None, :]).reshape(-1, M),
                  (fac_l[None, :, None] * th_loc[:, None, :]).reshape(-1, M)]
-        if use_init:
-            cands.append(fac_l[:, None] * th_init[None])
+        cands.append(fac_l[:, None] * jnp.where(hi, th_init, th_loc[0])[None])  # (a repeat without init)
         cand = jnp.concatenate(cands, 0)  # (C,M)
         cst = 1 if side > 0 else 2  # candidate costs on a fixed pixel subset
         ph = jnp.einsum("pcm,nm->npc", S[::cst], cand)
@@ -408,7 +415,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         return out + ((Sx_f, Sy_f) if local_blur else ())
 
     return jax.lax.map(one, (pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th,
-                             near_idx, near_ok), batch_size=8)
+                             has_init, near_idx, near_ok), batch_size=8)
 
 
 _FN_CACHE: dict = {}
@@ -684,6 +691,15 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     I0est = np.maximum(hi - lo - 2 * sig, 1e-3 * max(np.abs(imgf).max(), 1e-12))
     if not fit_I0:
         I0est = I0_opt.copy()
+    # checkerboard fits (subsample 2): the G^2 and near-field statistics on the device use the
+    # fit's lattice too, which halves the pixel list (the noise and brightness estimates above
+    # use every pixel)
+    # ... while each contact's near-field ring (see near_idx below) keeps >= 96 of them
+    Rm = float(np.median(R)) if n else 0.0
+    inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
+    lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
+    if lattice:
+        gmask &= sub
 
     # compact (list layout) to the pixels actually used, bucketed size
     if side == 0:
@@ -722,73 +738,114 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         near_ok[:, k] = (cnt > 0)[:, None] & ((np.arange(Pn)[None, :] < cnt[:, None]) | (cnt[:, None] >= Pn))
 
     # ---- null space
-    if balance == "exact":
-        Bm, free = nullspace_basis(beta, kmask)
-    else:
-        Bm = np.broadcast_to(np.eye(2 * K), (n, 2 * K, 2 * K)).copy()
+    def basis(beta, kmask):
+        if balance == "exact":
+            return nullspace_basis(beta, kmask)
         free = np.concatenate([kmask, kmask], -1)
-        Bm = Bm * free[:, None, :]
+        return np.broadcast_to(np.eye(2 * beta.shape[1]), free.shape + free.shape[-1:]) * free[:, None, :], free
+
+    Bm, free = basis(beta, kmask)
     M = Bm.shape[-1]
-    th_init = np.zeros((n, M))
+    x_init = np.zeros((n, 2 * K))  # balanced-or-not start in fringe units, projected per chunk
     if init is not None:
         fi = np.asarray(init.f, float)
         ai = np.asarray(init.alpha, float)
         x0 = np.concatenate([fi * np.cos(ai), fi * np.sin(ai)], -1) / F1[:, None]
-        x0 = np.where(np.concatenate([kmask, kmask], -1), x0, 0.0)
-        th_init = np.einsum("nkm,nk->nm", Bm, x0)
+        x_init = np.where(np.concatenate([kmask, kmask], -1), x0, 0.0)
     A = balance_matrix(beta, kmask)
     npix = w_fit.sum(1).astype(float)
 
-    # ---- chunks
+    # ---- chunks: in independent mode the disks are sorted by active contacts and pixel count,
+    # and each chunk carries only the contact slots (active ones first, an even count) and the
+    # pixels its disks need: the basis costs P K M and the LM P M^2, so padding is not free
     bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
     cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
     fn = _residual_fn(cfg)
+    grouped = not newton3
+    # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
+    # that need more continue together in later rounds
+    s1 = min(int(max_steps), 8)
+    # contact classes (even slot counts); a class of fewer than two chunks joins the next larger
+    # one (each class is one more compiled shape, which costs more than padding a few chunks)
+    kcls = np.minimum(K, np.maximum(2, 2 * ((kmask.sum(1) + 1) // 2)))
+    for kc in np.unique(kcls)[:-1]:
+        if (kcls == kc).sum() < bs:
+            kcls[kcls == kc] = np.min(kcls[kcls > kc])
+    # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
+    Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
     G_keep = np.zeros((n, P, 2, 2 * K)) if newton3 else None
-    res_params = np.zeros((n, M + 2))
-    res_cov = np.zeros((n, M + 2, M + 2))
+    res_x = np.zeros((n, 2 * K))
+    res_covx = np.zeros((n, 2 * K, 2 * K))
+    res_I0 = np.zeros(n)
+    res_bg = np.zeros(n)
     res_cost = np.zeros(n)
     res_status = np.zeros(n, np.int64)
     res_it = np.zeros(n, np.int64)
-    def run_pass(sel, th0, use_init, bs=bs):
+
+    def run_pass(sel, x0n, use_init):
+        if grouped:
+            sel = sel[np.argsort(kcls[sel], kind="stable")]
         nsel = len(sel)
+        done, pending = [], []
         for c in range(max(1, int(math.ceil(nsel / bs)))):
             idx = sel[c * bs:(c + 1) * bs]
             if len(idx) == 0:
                 continue
             pad = np.concatenate([idx, np.full(bs - len(idx), idx[-1])])
-            J = lambda a: jnp.asarray(np.asarray(a)[pad])
-            Jd = lambda a: jnp.asarray(np.asarray(a, float)[pad], dtype)
-            pts = jnp.stack([Jd(px), Jd(py)], -1)
-            outs = _starts(pts, Jd(R), Jd(beta), J(kmask), Jd(Bm), J(free), Jd(yv), J(w_fit), J(gmask),
-                           J(inside), Jd(g2c), Jd(I0est), Jd(excl), Jd(I0_opt), Jd(bg_opt), Jd(th0), J(near_idx),
-                           J(near_ok), dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span),
-                           n_starts=int(n_starts), fix_I0=not fit_I0, fix_bg=not fit_background,
-                           use_init=bool(use_init), want_full=bool(newton3), n_sweeps=int(n_sweeps))
+            if grouped:
+                Kc = int(kcls[pad].max())
+                perm = np.argsort(~kmask[pad], axis=1, kind="stable")[:, :Kc]
+                beta_c, km_c = np.take_along_axis(beta[pad], perm, 1), np.take_along_axis(kmask[pad], perm, 1)
+                B_c, free_c = basis(beta_c, km_c)
+                A_c = balance_matrix(beta_c, km_c)
+                nidx_c = np.take_along_axis(near_idx[pad], perm[:, :, None], 1)
+                nok_c = np.take_along_axis(near_ok[pad], perm[:, :, None], 1)
+            else:
+                Kc = K
+                perm = np.broadcast_to(np.arange(K), (bs, K))
+                beta_c, km_c, B_c, free_c, A_c = beta[pad], kmask[pad], Bm[pad], free[pad], A[pad]
+                nidx_c, nok_c = near_idx[pad], near_ok[pad]
+            Mc = B_c.shape[-1]
+            perm2 = np.concatenate([perm, perm + K], 1)  # chunk x slots -> frame x slots
+            th0 = np.einsum("nkm,nk->nm", B_c, np.take_along_axis(x0n[pad], perm2, 1))
+            cut = lambda a: np.asarray(a)[pad]
+            J = lambda a: jnp.asarray(a)
+            Jd = lambda a: jnp.asarray(np.asarray(a, float), dtype)
+            px_c, py_c = cut(px), cut(py)
+            pts = jnp.stack([Jd(px_c), Jd(py_c)], -1)
+            w_c = cut(w_fit)
+            outs = _starts(pts, Jd(R[pad]), Jd(beta_c), J(km_c), Jd(B_c), J(free_c), Jd(cut(yv)), J(w_c),
+                           J(cut(gmask)), J(cut(inside)), Jd(cut(g2c)), Jd(I0est[pad]), Jd(excl[pad]),
+                           Jd(I0_opt[pad]), Jd(bg_opt[pad]), Jd(th0), J(np.full(bs, bool(use_init))), J(nidx_c),
+                           J(nok_c), jnp.asarray(int(n_sweeps), jnp.int32), dark=dark, blur=blur, side=side,
+                           n_scales=int(n_scales), span=float(span), n_starts=int(n_starts), fix_I0=not fit_I0,
+                           fix_bg=not fit_background, want_full=bool(newton3), g2_stride=1 if lattice else 2)
             S, p0 = outs[:2]
             # adaptive exclusion: drop pixels where the best start's Flamant fringe density
             # exceeds max_fringe_density (aliased fringes make the landscape rough there):
             # dN/dr = theta R / (2 r^2) per px  ->  r_k >= sqrt(theta_k R / (2 rho))
-            thb = np.asarray(p0)[:, 0, :M]
-            x0 = np.einsum("nkm,nm->nk", Bm[pad], thb)
-            fk = np.hypot(x0[:, :K], x0[:, K:])
-            rk = np.sqrt(np.maximum(fk, 0.0) * R[pad, None] / (2.0 * rho_max))
-            rk = np.minimum(rk, 0.45 * R[pad, None])
-            wv = np.asarray(w_fit)[pad].copy()
-            for k in range(K):
-                dk = np.hypot(px[pad] - pkx[pad, k:k + 1], py[pad] - pky[pad, k:k + 1])
-                wv &= ~((dk < rk[:, k:k + 1]) & kmask[pad, k:k + 1])
+            thb = np.asarray(p0)[:, 0, :Mc]
+            x0 = np.einsum("nkm,nm->nk", B_c, thb)
+            fk = np.hypot(x0[:, :Kc], x0[:, Kc:])
+            Rp = R[pad, None]
+            rk = np.minimum(np.sqrt(np.maximum(fk, 0.0) * Rp / (2.0 * rho_max)), 0.45 * Rp)
+            wv = w_c.copy()
+            pkx_c, pky_c = Rp * np.cos(beta_c), Rp * np.sin(beta_c)
+            for k in range(Kc):
+                dk = np.hypot(px_c - pkx_c[:, k:k + 1], py_c - pky_c[:, k:k + 1])
+                wv &= ~((dk < rk[:, k:k + 1]) & km_c[:, k:k + 1])
             if newton3:
                 G_keep[idx] = np.asarray(outs[3])[:len(idx)]
             ns = int(n_starts)
-            rep = lambda a: jnp.repeat(a, ns, axis=0)
+            rep = (lambda a: jnp.repeat(a, ns, axis=0)) if ns > 1 else (lambda a: a)
             npx = np.maximum(wv.sum(1), 1.0)
             sw = np.sqrt(npx)
-            y_c, ins_c = Jd(yv), J(inside)
+            y_c, ins_c = Jd(cut(yv)), J(cut(inside))
             extra = {}
             if side == 0:
                 # the LM sees only the fitted pixels (subsampled, outside the adaptive
                 # exclusion), compacted to a bucketed length: its cost scales with them
-                Pl = min(_bucket(int(wv.sum(1).max())), wv.shape[1])
+                Pl = Pl_frame
                 sel_px = np.argsort(~wv, axis=1, kind="stable")[:, :Pl]
                 wv = np.take_along_axis(wv, sel_px, 1)
                 gi = jnp.asarray(sel_px)
@@ -798,63 +855,108 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                              for k, a in zip(("Sx", "Sy"), outs[-2:])}  # _starts appends them last
                 y_c = jnp.take_along_axis(y_c, gi, axis=1)
                 ins_c = jnp.take_along_axis(ins_c, gi, axis=1)
-            args = {"S": rep(S), "y": rep(y_c), "w": rep(jnp.asarray(wv)), "B": rep(Jd(Bm)), "kmask": rep(J(kmask)),
+            args = {"S": rep(S), "y": rep(y_c), "w": rep(jnp.asarray(wv)), "B": rep(Jd(B_c)), "kmask": rep(J(km_c)),
                     "pw": rep(jnp.asarray(bound_weight * sw, dtype)),
                     "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
-                    "A": rep(Jd(A)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
+                    "A": rep(Jd(A_c)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
                     "inside": rep(ins_c)} | extra
-            pm = np.concatenate([np.asarray(free)[pad], np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)],
-                                -1)
-            p0f = p0.reshape(bs * ns, M + 2)
+            pm = np.concatenate([free_c, np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)], -1)
+            p0f = p0.reshape(bs * ns, Mc + 2)
             if fit_I0 and stage1_steps > 0:
                 # stage 1: brightness held at the image's estimate so that a poor start cannot
                 # collapse into a flat, fringe-free model (I0 -> 0); stage 2 frees it
-                p0f = p0f.at[:, M].set(rep(Jd(I0est)))
+                p0f = p0f.at[:, Mc].set(rep(Jd(I0est[pad])))
                 pm1 = pm.copy()
-                pm1[:, M] = False
+                pm1[:, Mc] = False
                 o1 = _fit.least_squares(fn, p0f, args, param_mask=rep(jnp.asarray(pm1)), engine=engine,
                                         max_steps=int(stage1_steps), tol=tol, covariance=False)
                 p0f = o1.params
-            out = _fit.least_squares(fn, p0f, args, param_mask=rep(jnp.asarray(pm)),
-                                     engine=engine, max_steps=max_steps, tol=tol)
-            cost = np.asarray(out.cost, float).reshape(bs, ns)
-            st = np.asarray(out.status).reshape(bs, ns)
+            pmf = rep(jnp.asarray(pm))
+            out = _fit.least_squares(fn, p0f, args, param_mask=pmf, engine=engine, max_steps=s1, tol=tol)
+            rec = {k: np.array(getattr(out, k)) for k in ("params", "cost", "status", "iterations", "covariance")}
+            rows = np.nonzero((rec["status"] == Status.MAX_STEPS) & (np.arange(bs * ns) < len(idx) * ns))[0]
+            if len(rows) and max_steps > s1:
+                # host copies of the rows (device gathers would compile one kernel per row count)
+                pending.append((len(done), rows, jax.tree.map(lambda a: np.asarray(a)[rows], (args, pmf))))
+            done.append((idx, B_c, perm2, Mc, npx, rec))
+        # stragglers: the rows still iterating after s1 steps continue, regrouped into full
+        # batches of the same shape (same compiled solver), s1 steps a round
+        left = max_steps - s1
+        while pending and left > 0:
+            again = []
+            for Mc in sorted({int(p[2][0]["S"].shape[-1]) for p in pending}):
+                grp = [p for p in pending if p[2][0]["S"].shape[-1] == Mc]
+                src = np.concatenate([np.stack([np.full(len(p[1]), p[0]), p[1]], 1) for p in grp])
+                data = jax.tree.map(lambda *a: np.concatenate(a), *[p[2] for p in grp])
+                p0s = np.concatenate([done[c][5]["params"][r] for c, r in ((p[0], p[1]) for p in grp)])
+                B_rows = bs * ns
+                for b0 in range(0, len(src), B_rows):
+                    sl = np.arange(b0, min(b0 + B_rows, len(src)))
+                    padr = np.concatenate([sl, np.full(B_rows - len(sl), sl[-1])])
+                    a_b, pm_b = jax.tree.map(lambda a: jnp.asarray(a[padr]), data)
+                    o = _fit.least_squares(fn, jnp.asarray(p0s[padr]), a_b, param_mask=pm_b, engine=engine,
+                                           max_steps=s1, tol=tol)
+                    o = {k: np.array(getattr(o, k))[:len(sl)] for k in
+                         ("params", "cost", "status", "iterations", "covariance")}
+                    for q, (c, r) in enumerate(src[sl]):
+                        rec = done[c][5]
+                        for k in ("params", "cost", "status", "covariance"):
+                            rec[k][r] = o[k][q]
+                        rec["iterations"][r] += o["iterations"][q]
+                    more = np.nonzero(o["status"] == Status.MAX_STEPS)[0]
+                    if len(more):
+                        for c in np.unique(src[sl][more, 0]):
+                            qs = more[src[sl][more, 0] == c]
+                            again.append((int(c), src[sl][qs, 1], jax.tree.map(lambda a: a[sl[qs]], data)))
+            pending, left = again, left - s1
+        for idx, B_c, perm2, Mc, npx, rec in done:
+            cost = rec["cost"].astype(float).reshape(bs, ns)
+            st = rec["status"].reshape(bs, ns)
             cost_sel = np.where(np.isfinite(cost) & (st != Status.DIVERGED), cost, np.inf)
             best = np.argmin(cost_sel, 1)
-            take = lambda a: np.asarray(a).reshape((bs, ns) + np.asarray(a).shape[1:])[np.arange(bs), best]
+            take = lambda a: a.reshape((bs, ns) + a.shape[1:])[np.arange(bs), best]
             m = len(idx)
-            newc = take(out.cost)[:m]
+            newc = take(rec["cost"])[:m]
             better = ~(newc >= res_cost[idx])  # first pass: res_cost = inf
             ii = idx[better]
-            res_params[ii] = take(out.params)[:m][better]
-            res_cov[ii] = take(out.covariance)[:m][better]
+            prm = take(rec["params"]).astype(float)[:m][better]
+            cov = take(rec["covariance"]).astype(float)[:m][better][:, :Mc, :Mc]
+            Bb, p2 = B_c[:m][better], perm2[:m][better]
+            xb = np.zeros((len(ii), 2 * K))
+            np.put_along_axis(xb, p2, np.einsum("nkm,nm->nk", Bb, prm[:, :Mc]), 1)
+            cb = np.zeros((len(ii), 2 * K, 2 * K))
+            cb[np.arange(len(ii))[:, None, None], p2[:, :, None], p2[:, None, :]] = np.einsum(
+                "nkm,nml,njl->nkj", Bb, cov, Bb)
+            res_x[ii], res_covx[ii] = xb, cb
+            res_I0[ii], res_bg[ii] = prm[:, Mc], prm[:, Mc + 1]
             res_cost[ii] = newc[better]
-            res_status[ii] = take(out.status)[:m][better]
-            res_it[ii] = take(out.iterations)[:m][better]
+            res_status[ii] = take(rec["status"])[:m][better]
+            res_it[ii] = take(rec["iterations"])[:m][better]
             npix[ii] = npx[:m][better]
 
     res_cost[:] = np.inf
-    run_pass(np.arange(n), th_init, init is not None)
+    run_pass(np.arange(n), x_init, init is not None)
     for _ in range(int(rescue)):
         rms_ = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
         bad = np.nonzero(~(rms_ <= fail_factor * np.maximum(sig, 1e-12)) & (kmask.sum(1) >= 2))[0]
         if len(bad) == 0:
             break
-        run_pass(bad, res_params[:, :M], True, bs=int(min(bs, max(8, 2 ** int(math.ceil(math.log2(len(bad))))))))
+        run_pass(bad, res_x, True)  # the first pass's chunk size: no new compiled shape
 
-    theta = res_params[:, :M]
-    x = np.einsum("nkm,nm->nk", Bm, theta) * F1[:, None]
-    covx = np.einsum("nkm,nml,njl->nkj", Bm, res_cov[:, :M, :M], Bm) * (F1 ** 2)[:, None, None]
-    se = np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0))
+    x = res_x * F1[:, None]
+    covx = res_covx * (F1 ** 2)[:, None, None]
     fnv, ftv = x[:, :K], x[:, K:]
-    I0f, bgf = res_params[:, M], res_params[:, M + 1]
+    I0f, bgf = res_I0, res_bg
     mode = "independent"
     pairs = np.zeros((0, 4), np.int64)
     if newton3:
-        fnv, ftv, I0f, bgf, res_cost, res_status, res_it, se, pairs, mode = _newton3(
+        fnv, ftv, I0f, bgf, res_cost, res_status, res_it, covx, pairs, mode = _newton3(
             G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, fnv, ftv, I0f, bgf, res_status,
             cfg, fit_I0, fit_background, sat if censor else np.inf, newton3_exact_max, newton3_steps, dtype,
             npix, res_it)
+    kk = np.concatenate([kmask, kmask], -1)
+    covx = np.nan_to_num(np.where(kk[:, :, None] & kk[:, None, :], covx, 0.0), nan=np.inf)
+    se = np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0))
     # zero-contact (K <= 1 active) disks have no free force parameter
     nact = kmask.sum(1)
     fnv = np.where(kmask, fnv, 0.0)
@@ -876,7 +978,43 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     forces = Forces(np.asarray(forces.f), np.where(kmask, np.asarray(forces.alpha), 0.0))
     bal = np.einsum("nij,nj->ni", A, np.concatenate([fnv, ftv], -1))
     return FitResult(forces, fnv, ftv, se_fn, se_ft, status, rms, sig, np.nan_to_num(I0f), np.nan_to_num(bgf),
-                     res_it, res_cost, npix, bal, pairs, mode)
+                     res_it, res_cost, npix, bal, pairs, mode, covx)
+
+
+def condition_on_zero(result: FitResult, contacts: Contacts, drop) -> FitResult:
+    """Impose zero force on the contacts ``drop`` (N, K) bool of an independent fit without
+    refitting.
+
+    The fit's Gaussian (Laplace) posterior of each disk's ``x = [fn, ft]`` is conditioned on
+    ``x_D = 0``:  ``x' = x - S[:, D] S[D, D]^+ x_D``,  ``S' = S - S[:, D] S[D, D]^+ S[D, :]``
+    (``S = cov_x``). To first order this is the least-squares optimum with those contacts
+    removed, and it is balanced on the remaining ones (the balanced subspace with
+    ``x_D = 0`` is the new one). Meant for contacts whose force is indistinguishable from
+    zero, so the step stays within their standard errors; ``cost``, ``rms``, ``status``,
+    ``I0`` and ``background`` are those of the fit. The layout (N, K) is kept, with the
+    dropped slots zeroed (their ``contacts.mask`` must be cleared by the caller).
+    """
+    drop = np.asarray(drop, bool) & np.asarray(contacts.mask, bool)
+    K = drop.shape[1]
+    x = np.concatenate([result.fn, result.ft], -1).astype(float)
+    S = np.asarray(result.cov_x, float).copy()
+    for i in np.nonzero(drop.any(1))[0]:
+        D = np.concatenate([np.nonzero(drop[i])[0], K + np.nonzero(drop[i])[0]])
+        if np.all(np.isfinite(S[i])):
+            G = S[i][:, D] @ np.linalg.pinv(S[i][np.ix_(D, D)], rcond=1e-10)
+            x[i] = x[i] - G @ x[i, D]
+            S[i] = S[i] - G @ S[i][D, :]
+        x[i, D] = 0.0
+        S[i][D, :] = S[i][:, D] = 0.0
+    keep = np.asarray(contacts.mask, bool) & ~drop
+    fn, ft = np.where(keep, x[:, :K], 0.0), np.where(keep, x[:, K:], 0.0)
+    se = np.sqrt(np.maximum(np.diagonal(S, axis1=1, axis2=2), 0.0))
+    forces = from_fnft(fn, ft)
+    A = balance_matrix(np.asarray(contacts.beta, float), keep)
+    return result._replace(forces=Forces(np.asarray(forces.f), np.where(keep, np.asarray(forces.alpha), 0.0)),
+                           fn=fn, ft=ft, stderr_fn=np.where(keep, se[:, :K], 0.0),
+                           stderr_ft=np.where(keep, se[:, K:], 0.0), cov_x=S,
+                           balance=np.einsum("nij,nj->ni", A, np.concatenate([fn, ft], -1)))
 
 
 # --------------------------------------------------------------------------- Newton's third law
@@ -1074,12 +1212,11 @@ def _newton3(G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, f
     s2 = 2.0 * cost_d.sum() / dof
     cov_eta = np.linalg.pinv(Hee, rcond=1e-12) * s2
     xfr = np.einsum("nkq,q->nk", LN, eta)  # fringe units of each disk
-    covx = np.einsum("nkq,qr,nlr->nkl", LN, cov_eta, LN)
+    covx = np.einsum("nkq,qr,nlr->nkl", LN, cov_eta, LN) * (F1 ** 2)[:, None, None]
     x = xfr * F1[:, None]
-    se = np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0)) * F1[:, None]
     st = np.full(n, status, np.int64)
     st = np.where(st0 == Status.DIVERGED, Status.MAX_STEPS, st)
-    return (x[:, :K], x[:, K:], I0, bg, cost_d, st, np.full(n, it, np.int64) + it0, se, pairs, mode)
+    return (x[:, :K], x[:, K:], I0, bg, cost_d, st, np.full(n, it, np.int64) + it0, covx, pairs, mode)
 
 
 def contact_table(result: FitResult, contacts: Contacts):
