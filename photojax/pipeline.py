@@ -327,7 +327,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
     """
     from . import detect as D
     from .io import load_frame, read_centers
-    from .solve import fit_forces
+    from .solve import condition_on_zero, fit_forces
 
     cfg = copy.deepcopy(config) if config is not None else {}
     for k, v in overrides.items():
@@ -414,19 +414,26 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         return contacts, slots, res
 
     contacts, slots, res_ind = fit(ci, cj, cb, False)
-    two_sided = _two_sided(res_ind, slots, ci, cj)
     if cc["recheck"] and len(ci):
         keep2 = _check(res_ind, slots, ci, cj, z)
         n_dropped += int((~keep2).sum())
         if not keep2.all():
-            # refit only the disks that lost a contact (independent fits do not interact)
-            aff = np.unique(np.concatenate([ci[~keep2], cj[~keep2][cj[~keep2] >= 0]]))
+            # the dropped contacts carry forces indistinguishable from zero: condition each
+            # disk's fit on zero force there (a first-order refit, balanced on the remaining
+            # contacts; solve.condition_on_zero) instead of fitting those disks again
+            drop = np.zeros(np.asarray(contacts.mask).shape, bool)
+            dc, ds = ci[~keep2], slots[~keep2]
+            drop[dc, ds[:, 0]] = True
+            w = cj[~keep2] >= 0
+            drop[cj[~keep2][w], ds[w, 1]] = True
+            res_ind = condition_on_zero(res_ind, contacts, drop)
+            old = slots[keep2]
             ci, cj, cb = ci[keep2], cj[keep2], cb[keep2]
             contacts, slots = build(ci, cj, cb)
-            sub_c = Contacts(*(np.asarray(a)[aff] for a in contacts))
-            sub_d = Disks(np.asarray(disks.centers)[aff], np.asarray(disks.radii)[aff])
-            res_sub = fit_forces(img, sub_d, sub_c, optics, newton3=False, **kw)
-            res_ind = _merge_fit(res_ind, res_sub, aff, np.asarray(contacts.mask).shape[1])
+            w = cj >= 0
+            res_ind = _relayout(res_ind, np.concatenate([ci, cj[w]]), np.concatenate([old[:, 0], old[w, 1]]),
+                                np.concatenate([slots[:, 0], slots[w, 1]]), np.asarray(contacts.mask).shape[1])
+    two_sided = _two_sided(res_ind, slots, ci, cj)
     res = res_ind
     mode = "independent"
     if sc["newton3"] and len(ci):
@@ -501,31 +508,24 @@ def _version():
     return __version__
 
 
-def _merge_fit(old, sub, idx, K):
-    """Independent-mode FitResult ``old`` with the rows ``idx`` replaced by ``sub`` (whose
-    contacts are the new layout, width ``K``); unchanged disks keep their slots."""
-    out = {}
-    for name, a in old._asdict().items():
-        if name in ("pairs", "mode"):
-            out[name] = a
-            continue
-        if name == "forces":
-            out[name] = Forces(*(_merge_rows(x, y, idx, K) for x, y in zip(a, sub.forces)))
-            continue
-        out[name] = _merge_rows(a, getattr(sub, name), idx, K)
-    return type(old)(**out)
+def _relayout(res, disk, old_slot, new_slot, K):
+    """``res`` with each per-contact entry moved from ``(disk, old_slot)`` to
+    ``(disk, new_slot)`` of a layout K slots wide (the other slots zero)."""
+    n, Ko = np.asarray(res.fn).shape
 
+    def mv(a):
+        out = np.zeros((n, K))
+        out[disk, new_slot] = np.asarray(a, float)[disk, old_slot]
+        return out
 
-def _merge_rows(a, b, idx, K):
-    a = np.array(a)
-    b = np.asarray(b)
-    if a.ndim >= 2 and a.shape[1] != b.shape[1] and a.ndim == 2:  # (N, K) per-contact arrays
-        w = np.zeros((a.shape[0], K), a.dtype)
-        m = min(K, a.shape[1])
-        w[:, :m] = a[:, :m]
-        a = w
-    a[idx] = b
-    return a
+    src = np.full((n, 2 * K), -1)  # new x coordinate -> old one
+    src[disk, new_slot], src[disk, K + new_slot] = old_slot, Ko + old_slot
+    ok = src >= 0
+    s0 = np.where(ok, src, 0)
+    cov = np.take_along_axis(np.take_along_axis(np.asarray(res.cov_x, float), s0[:, :, None], 1), s0[:, None, :], 2)
+    return res._replace(forces=Forces(mv(res.forces.f), mv(res.forces.alpha)), fn=mv(res.fn), ft=mv(res.ft),
+                        stderr_fn=mv(res.stderr_fn), stderr_ft=mv(res.stderr_ft),
+                        cov_x=np.where(ok[:, :, None] & ok[:, None, :], cov, 0.0))
 
 
 def _per_contact(res, slots, ci, cj):
