@@ -10,6 +10,11 @@ reached, for
 * the real PeGS samples (Step09 frame 1, Step06 frame 11; hopper detection only), when
   ``../shared/data/real`` exists.
 
+The synthetic frame is solved three times: cold (a fresh process with an empty persistent
+compilation cache), in a fresh process that finds the compiled solvers in that cache (every
+``photojax solve`` run after the first on a machine), and again in the same process (the
+next frame of a folder).
+
 Usage: ``python benchmarks/frame.py [--quick] [--out benchmarks/results/frame.json]``.
 ``--quick``: a 300-disk synthetic frame and Step09 only; ``--n``, ``--subsample`` and
 ``--independent`` override the frame size and solver settings (recorded in the JSON). Results are written after every
@@ -80,9 +85,31 @@ def synthetic_case(n, seed=0, config_extra=None):
     t_write = time.perf_counter() - t
     timings = dict(fr.summary["timings_s"], write=t_write)
     timings["total_with_write"] = timings["total"] + t_write
+    # the same frame again (a) in a fresh process that finds the compiled solvers in the
+    # persistent cache the first run filled (every `photojax solve` after the first), and
+    # (b) in the same process (the next frame of a folder)
+    again = {}
+    if os.environ.get("PHOTOJAX_CACHE_DIR"):
+        code = ("import json, sys, time; from photojax.cli import enable_compilation_cache; "
+                "enable_compilation_cache(); from photojax.pipeline import solve_image, write_frame; "
+                "cfg = json.loads(sys.argv[2]); fr = solve_image(sys.argv[1], cfg); t = time.perf_counter(); "
+                "write_frame(fr, sys.argv[3], overlay=True); "
+                "print(json.dumps(dict(fr.summary['timings_s'], write=time.perf_counter() - t)))")
+        import subprocess
+
+        out = subprocess.run([sys.executable, "-c", code, str(png), json.dumps(cfg), str(tmp / "out_cached")],
+                             capture_output=True, text=True, check=True)
+        again["fresh_process_cached_compilation"] = json.loads(out.stdout.strip().splitlines()[-1])
+    fr2 = solve_image(png, cfg)
+    t = time.perf_counter()
+    write_frame(fr2, tmp / "out_again", overlay=True)
+    again["same_process"] = dict(fr2.summary["timings_s"], write=time.perf_counter() - t)
+    for v in again.values():
+        v["total_with_write"] = v["total"] + v["write"]
     return {"case": f"synthetic_{n}", "shape": list(pf.image.shape), "n_disks": n,
             "r_small_px": float(rs), "r_large_px": float(rs / ratio), "generate_s": t_gen,
-            "timings_s": timings, "accuracy": evaluate(pf, fr), "mode": fr.summary["mode"],
+            "timings_s": timings, "timings_repeat_s": again, "accuracy": evaluate(pf, fr),
+            "mode": fr.summary["mode"],
             "two_sided_disagreement_independent": fr.summary["two_sided_disagreement"],
             "fit_correlation": fr.summary["fit_correlation"], "settings": fr.summary["settings"]["solver"]}, fr
 
@@ -140,6 +167,11 @@ def main(argv=None):
     ap.add_argument("--independent", action="store_true", help="solver.newton3 = false (one fit per disk)")
     a = ap.parse_args(argv)
     out = Path(a.out or ROOT / "benchmarks" / "results" / ("frame_quick.json" if a.quick else "frame.json"))
+    # a fresh, empty persistent compilation cache: the first solve below is a true cold start
+    os.environ["PHOTOJAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="photojax_jaxcache_")
+    from photojax.cli import enable_compilation_cache
+
+    enable_compilation_cache()
     import jax
 
     from photojax.io import write_json_atomic
