@@ -330,3 +330,32 @@ def test_float32():
     rel, da, _ = _errors(res, forces, contacts)
     assert np.mean(np.isin(res.status, [Status.CONVERGED, Status.MAX_STEPS])) >= 7 / 8
     assert np.median(rel) <= 0.01
+
+
+def test_condition_on_zero_matches_refit():
+    """Dropping a contact whose fitted force is ~0 by conditioning the fit's Gaussian on zero
+    force there agrees with a fresh fit without it, and stays balanced."""
+    from photojax.solve import condition_on_zero
+
+    rng, shape, disks, contacts, forces = _hard(21, k=(3, 4))
+    img = _image(rng, shape, disks, contacts, forces)
+    m = np.asarray(contacts.mask)
+    beta = np.asarray(contacts.beta).copy()
+    spur = np.zeros_like(m)
+    for i in range(len(m)):  # one spurious (force-free) contact, far from the real ones
+        k = int(np.argmin(m[i]))
+        grid = np.linspace(-np.pi, np.pi, 72, endpoint=False)
+        gap = np.abs(np.angle(np.exp(1j * (grid[:, None] - beta[i][m[i]][None]))))
+        beta[i, k] = grid[np.argmax(gap.min(1))]
+        spur[i, k] = True
+    with_spur = contacts._replace(beta=jnp.asarray(beta, contacts.beta.dtype), mask=jnp.asarray(m | spur))
+    res = condition_on_zero(fit_forces(img, disks, with_spur, OPT), with_spur, spur)
+    ref = fit_forces(img, disks, contacts, OPT)
+    assert np.all(res.forces.f[spur] == 0.0) and np.all(res.stderr_fn[spur] == 0.0)
+    f = np.asarray(forces.f)[m]
+    assert np.max(np.abs(res.forces.f[m] - ref.forces.f[m]) / f) < 0.01
+    rel, _, _ = _errors(res, forces, contacts)
+    rel_ref, _, _ = _errors(ref, forces, contacts)
+    assert np.median(rel) <= 1.5 * np.median(rel_ref) + 1e-3
+    assert np.max(np.abs(res.balance)) < 1e-6 * max(f.max(), 1.0)
+    assert np.all(np.isfinite(res.stderr_fn)) and np.all(res.stderr_fn[m] > 0)
