@@ -31,15 +31,44 @@ def test_step09_disks_match_pegs2(real_data):
         print(f"\nStep09 frame {f}: centre distance to PeGS2 median {np.median(d):.2f} px, max {d.max():.2f} px, "
               f"{(d < 2).sum()}/29 within 2 px")
         # PeGS2's centres (Hough, integer radii) scatter by ~0.8 px per coordinate, with a few
-        # 2-3.5 px outliers: its circle misses the rim's gradient ring on one side where ours
-        # (and an independent 2-D blurred-disk fit, within 0.3 px of ours) sit on it
+        # 2-3.5 px outliers: its circle is 1.5-4 px off the rim's half-max edge on one side (too
+        # small on some: r = 50, 72 px where every rim definition gives > 51.3, > 73.2 px). Rim
+        # definitions (plateau half-max, gradient peak) move ours < 0.7 px; 4 outliers stay > 2 px
         assert np.median(d) < 1.1 and (d < 2.0).sum() >= 27
         assert d.max() < (2.5 if f == 1 else 3.5)
+        # every disk beyond 2 px, checked without either detector: the midpoint of the disk's
+        # chords (half-max edges at both ends) along the disagreement is nearer ours
+        for i in np.flatnonzero(d >= 2.0):
+            c, q = df[["x", "y"]].to_numpy()[i], r[["x", "y"]].to_numpy()[k[i]]
+            mid = _chord_midpoint_offset(fr.disk_image, c, (c - q) / d[i], df.r[i])
+            assert abs(mid) < abs(mid + d[i]) - 0.3, f"frame {f} PeGS2 disk {k[i] + 1}"
     # frame-to-frame steps of the same disks: PeGS2's scatter adds to its steps, ours are smaller
     step = {w: np.median([np.median(np.hypot(*(c[f] - c[f - 1]).T)) for f in (2, 3, 4)]) for w, c in
             (("ours", ours), ("pegs2", theirs))}
     print(f"median frame-to-frame displacement: photojax {step['ours']:.2f} px, PeGS2 {step['pegs2']:.2f} px")
     assert step["ours"] < step["pegs2"]
+
+
+def _chord_midpoint_offset(img, c, u, r, fan=(-10, -5, 0, 5, 10)):
+    """Mean offset (px, along ``u``) of the midpoints of chords through ``c`` at ``fan``
+    degrees from ``u``; each end's edge: where the red channel (smoothed, sigma 1 px) crosses
+    half-way between the plateau 7-14 px inside radius ``r`` and the minimum just outside."""
+    from scipy.ndimage import gaussian_filter1d, map_coordinates
+
+    s = np.arange(r - 20, r + 15, 0.25)
+    out = []
+    for a in np.radians(fan):
+        e = np.array([np.cos(a) * u[0] - np.sin(a) * u[1], np.sin(a) * u[0] + np.cos(a) * u[1]])
+        ends = []
+        for sg in (1, -1):
+            p = map_coordinates(np.asarray(img, float), [c[1] + sg * s * e[1], c[0] + sg * s * e[0]], order=1)
+            ps = gaussian_filter1d(p, 4)
+            w = (s >= r - 2) & (s <= r + 10)
+            lv = 0.5 * (np.median(p[(s >= r - 14) & (s <= r - 7)]) + ps[w].min())
+            j = np.flatnonzero((s >= r - 8) & (s <= s[w][np.argmin(ps[w])]) & (ps < lv))[0]
+            ends.append(s[j - 1] + (ps[j - 1] - lv) / (ps[j - 1] - ps[j]) * 0.25)
+        out.append(0.5 * (ends[0] - ends[1]))
+    return float(np.mean(out))
 
 
 @pytest.fixture(scope="module")
