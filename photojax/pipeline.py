@@ -69,6 +69,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "significance": 3.0,  # model-based check: keep contacts with fn > significance * stderr
         "recheck": True,  # run the model-based check and refit
         "walls": True,  # look for wall contacts
+        "gap_correction": True,  # contact points where touching disks meet (median contact gap / 2 added to the radii)
     },
     "optics": {
         "f_sigma": 140.0,  # N/m
@@ -387,14 +388,18 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
                               min_force_fringes=cc["min_force_fringes"])
     keep = sig.valid
     ci, cj, cb = cand.i[keep], cand.j[keep], cand.beta[keep]
+    dr = contact_gap_correction(ddf, ci, cj) if cc["gap_correction"] else 0.0
     t = stage("contacts", t)
 
     # ---- solve
     sc = cfg["solver"]
     dtype = np.float32 if sc["dtype"] == "float32" else np.float64
     img = fr.fringe_image.astype(dtype)
-    disks = Disks(ddf[["x", "y"]].to_numpy(dtype), ddf["r"].to_numpy(dtype))
-    kw = dict(subsample=sc["subsample"], n_starts=sc["n_starts"], n_scales=sc["n_scales"],
+    disks_det = Disks(ddf[["x", "y"]].to_numpy(dtype), ddf["r"].to_numpy(dtype))
+    # the fit's disks: radii grown by the contact-gap correction (contact points where the
+    # disks touch), the fitted pixel domain unchanged (the rim band grows by the same amount)
+    disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
+    kw = dict(subsample=sc["subsample"], rim_px=1.0 + dr, n_starts=sc["n_starts"], n_scales=sc["n_scales"],
               max_steps=sc["max_steps"], bounds=sc["bounds"], mu=sc["mu"], batch_size=sc["batch_size"],
               blur_model=sc["blur_model"],
               dtype=dtype)
@@ -480,7 +485,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
     bg_out = float(np.median(res.background)) if n else 0.0
     fitted = np.asarray(render((H, W), disks, contacts, forces, optics._replace(background=bg_out),
                                I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
-    corr = fit_correlation(fr.fringe_image, fitted, disks)
+    corr = fit_correlation(fr.fringe_image, fitted, disks_det)
     t = stage("analysis", t)
     n_disk_contacts = int((cj >= 0).sum())
     summary = {
@@ -495,6 +500,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
+        "contact_gap_correction_px": float(dr),
         "g2_noise": sig.noise_g2, "g2_threshold_force_N": sig.f_threshold,
         "timings_s": timings, "settings": cfg, "version": _version(),
     }
@@ -506,6 +512,26 @@ def _version():
     from . import __version__
 
     return __version__
+
+
+def contact_gap_correction(ddf, ci, cj, *, max_frac: float = 0.05) -> float:
+    """Radius correction (px) from the gaps of validated disk-disk contacts.
+
+    Disks that carry a force touch, so the centre distance of a validated contact is
+    ``r_i + r_j`` of the physical disks; the detected radius (half-way point of the blurred,
+    dark rim in the disk image) is systematically smaller, leaving a gap between the rims.
+    The point-load model puts each contact at the rim (``R (cos beta, sin beta)``), so that
+    gap would place the two sides' loads ~gap/2 apart from the real contact point, where the
+    near field (1/r) is steep. Returns half the median gap, clipped to ``[0, max_frac *
+    median r]`` (overlaps, as in compressed simulations, leave the radii as detected)."""
+    ci, cj = np.asarray(ci), np.asarray(cj)
+    dd = cj >= 0
+    if not dd.any():
+        return 0.0
+    x, y, r = (ddf[c].to_numpy(float) for c in ("x", "y", "r"))
+    i, j = ci[dd], cj[dd]
+    gap = np.hypot(x[i] - x[j], y[i] - y[j]) - r[i] - r[j]
+    return float(np.clip(0.5 * np.median(gap), 0.0, max_frac * np.median(r)))
 
 
 def _relayout(res, disk, old_slot, new_slot, K):
