@@ -3,7 +3,10 @@
 Stages (timed separately): load (channels, flat field), detect (Hough + sub-pixel rim fit,
 or user centres), contacts (geometric candidates validated by G^2, thresholds from the
 image and the forward model), solve (:func:`photojax.solve.fit_forces`; the model-based
-check drops contacts whose fitted force is zero within its standard error and refits),
+check drops contacts whose fitted force is zero within its standard error and conditions
+each disk's fit on zero force there, :func:`photojax.solve.condition_on_zero`; Newton's-
+third-law mode refits the frame), the fit's radii grown by half the median gap of touching
+disks (``contacts.gap_correction``),
 analysis (Z, rattlers, per-disk stress and pressure via :mod:`photojax.analysis`).
 
 Default: independent mode (each disk fitted on its own, exactly balanced; the two-sided
@@ -67,7 +70,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "k_sigma": 5.0,  # G^2 noise threshold: mean + k_sigma std of the background patch G^2
         "min_force_fringes": 0.01,  # smallest force considered, in fringe forces (forward model)
         "significance": 3.0,  # model-based check: keep contacts with fn > significance * stderr
-        "recheck": True,  # run the model-based check and refit
+        "recheck": True,  # run the model-based check (drop contacts with zero force within stderr)
         "walls": True,  # look for wall contacts
         "gap_correction": True,  # contact points where touching disks meet (median contact gap / 2 added to the radii)
     },
