@@ -18,11 +18,13 @@ def _mpl():
     return plt
 
 
-def save_figure(fig, path, dpi=None):
-    """Lay out, write ``fig`` to ``path`` atomically (PNG) and close it; returns the path."""
+def save_figure(fig, path, dpi=None, *, tight: bool = True):
+    """Lay out (``tight``: ``tight_layout``, which draws the figure once more), write ``fig``
+    to ``path`` atomically (PNG) and close it; returns the path."""
     from .io import atomic_path
 
-    fig.tight_layout()
+    if tight:
+        fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
     _mpl().close(fig)
@@ -33,7 +35,7 @@ def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: floa
                        wall_color="tab:blue", show_disks: bool = True, walls=None):
     """Force chains on ``ax``: one segment per contact from centre to centre (walls: from the
     centre to the contact point), width ~ |F| (largest force = ``max_width`` points)."""
-    from matplotlib.collections import LineCollection
+    from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Circle, Rectangle
 
     if image is not None:
@@ -42,8 +44,9 @@ def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: floa
     y = disks_df["y"].to_numpy(float)
     r = disks_df["r"].to_numpy(float)
     if show_disks:
-        for xi, yi, ri in zip(x, y, r):
-            ax.add_patch(Circle((xi, yi), ri, fill=False, lw=0.4, ec="0.6"))
+        # one collection (per-patch add_patch updates the data limits 1000s of times)
+        ax.add_collection(PatchCollection([Circle((xi, yi), ri) for xi, yi, ri in zip(x, y, r)],
+                                          facecolor="none", edgecolor="0.6", linewidths=0.4))
     if walls is not None:
         x0, y0, x1, y1 = walls
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=0.8, ec=wall_color, ls="--"))
@@ -81,11 +84,21 @@ def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: 
     scale = min(1.0, max_px / max(H, W))
     fig_w = 3 * W * scale / dpi + 0.6
     fig, axes = plt.subplots(1, 3, figsize=(fig_w, H * scale / dpi + 0.6), dpi=dpi)
+    # the panels are drawn at most max_px wide: resample the images once (area average) and
+    # keep pixel coordinates through the extent, instead of letting matplotlib resample
+    # full-size arrays three times
+    ext = (-0.5, W - 0.5, H - 0.5, -0.5)
+    if scale < 1.0:
+        import cv2
+
+        size = (max(1, int(round(W * scale))), max(1, int(round(H * scale))))
+        small = lambda a: cv2.resize(np.nan_to_num(np.asarray(a, np.float32)), size, interpolation=cv2.INTER_AREA)
+        observed, fitted = small(observed), small(fitted)
     lo, hi = np.nanpercentile(observed, [0.5, 99.5])
     for ax, im, t in ((axes[0], observed, "observed"), (axes[1], fitted, "fitted")):
-        ax.imshow(im, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
+        ax.imshow(im, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest", extent=ext)
         ax.set_title(t, fontsize=8)
-    axes[2].imshow(observed, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
+    axes[2].imshow(observed, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest", extent=ext)
     draw_force_network(axes[2], disks_df, contacts_df, walls=walls)
     axes[2].set_title("force network (width ~ |F|)", fontsize=8)
     for ax in axes:
@@ -95,8 +108,9 @@ def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: 
         ax.set_yticks([])
     if title:
         fig.suptitle(title, fontsize=9)
+    fig.subplots_adjust(left=0.005, right=0.995, bottom=0.005, top=0.9 if title else 0.95, wspace=0.02)
     if path is not None:
-        save_figure(fig, path)
+        save_figure(fig, path, tight=False)
     else:
         fig.tight_layout()
     return fig
