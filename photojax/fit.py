@@ -142,8 +142,9 @@ def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
         tiny_cost = c2 <= jnp.finfo(dtype).tiny * 1e3
         grad_small = jnp.max(jnp.abs(J2.T @ r2)) <= tol * 1e-3 * (1.0 + c2)
         # MINPACK's ftol test: actual and predicted relative reductions both below tol, whether
-        # or not the step was taken (at the float32 floor every step is rejected)
-        flat = (jnp.abs(c - cn) <= tol * c) & (pred <= tol * c)
+        # or not the step was taken (at the float32 floor every step is rejected), while the
+        # damping is light (a heavily damped step predicts little anywhere)
+        flat = (jnp.abs(c - cn) <= tol * c) & (pred <= tol * c) & (lam <= 1.0)
         conv = small_dec | flat | (small_step & ok) | tiny_cost | grad_small | (small_step & (lam > 1e8))
         blown = (lam2 > 1e16) | ~jnp.isfinite(c2)
         # a damping blow-up at a stationary point counts as converged

@@ -386,7 +386,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         fac_l = jnp.asarray(np.geomspace(1.0 / 1.3, 1.3, 2 * (n_scales // 4) + 1), dt)
         cands = [(sg[:, None, None] * fac_g[None, :, None] * thp[:, None, :]).reshape(-1, M),
                  (fac_l[None, :, None] * th_loc[:, None, :]).reshape(-1, M)]
-        cands.append(fac_l[:, None] * jnp.where(hi, th_init, th_loc[0])[None])  # (a repeat without init)
+        cands.append(fac_l[:, None] * jnp.where(hi, th_init, th_loc[0])[None])  # (excluded without init)
         cand = jnp.concatenate(cands, 0)  # (C,M)
         cst = 1 if side > 0 else 2  # candidate costs on a fixed pixel subset
         ph = jnp.einsum("pcm,nm->npc", S[::cst], cand)
@@ -406,6 +406,9 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         else:
             cost, I0c, bgc = _vp_cost_clip(s2, yc, wc, I0lo, I0hi)
         cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+        # without an init the last candidates repeat others: never pick them (n_starts > 1
+        # would start twice from the same point)
+        cost = cost.at[-fac_l.shape[0]:].set(jnp.where(hi, cost[-fac_l.shape[0]:], jnp.inf))
         order = jnp.argsort(cost)[:n_starts]
         p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
         p0 = jnp.where(jnp.isfinite(p0), p0, 0.0)
