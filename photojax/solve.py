@@ -469,24 +469,50 @@ def _noise_map(img):
 
 
 def _g2_map(img):
-    p = np.pad(img, 1, mode="edge")
-    gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
-    gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
-    return gx * gx + gy * gy
+    """|grad I|^2 by central differences (half-differences to the edge value at the border)."""
+    if min(img.shape) < 3:
+        p = np.pad(img, 1, mode="edge")
+        gx, gy = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2]), 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+        return gx * gx + gy * gy
+    gx = np.empty_like(img)
+    np.subtract(img[:, 2:], img[:, :-2], out=gx[:, 1:-1])
+    gx[:, 1:-1] *= 0.5
+    gx[:, 0], gx[:, -1] = 0.5 * (img[:, 1] - img[:, 0]), 0.5 * (img[:, -1] - img[:, -2])
+    gy = np.empty_like(img)
+    np.subtract(img[2:], img[:-2], out=gy[1:-1])
+    gy[1:-1] *= 0.5
+    gy[0], gy[-1] = 0.5 * (img[1] - img[0]), 0.5 * (img[-1] - img[-2])
+    np.multiply(gx, gx, out=gx)
+    np.multiply(gy, gy, out=gy)
+    gx += gy
+    return gx
+
+
+def _masked_quantiles(v, m, qs):
+    """Per-row quantiles (numpy's linear rule) of ``v`` where ``m``, 0 for empty rows; one
+    vectorised sort instead of nanpercentile's per-row loop. Returns a list, one (N,) per q."""
+    a = np.where(m, v, np.inf)
+    a.sort(axis=1)
+    k1 = np.maximum(m.sum(1) - 1, 0)
+    rows = np.arange(a.shape[0])
+    out = []
+    for q in qs:
+        pos = k1 * float(q)
+        lo = np.floor(pos).astype(np.int64)
+        hi = np.minimum(lo + 1, k1)
+        f = pos - lo
+        with np.errstate(invalid="ignore"):  # empty rows (inf - inf) are replaced below
+            val = a[rows, lo] + f * (a[rows, hi] - a[rows, lo]) if a.shape[1] else np.zeros(len(rows))
+        out.append(np.where(m.any(1), val, 0.0) if a.shape[1] else val)
+    return out
 
 
 def _masked_median(v, m):
-    v = np.where(m, v, np.nan)
-    with np.errstate(all="ignore"):
-        out = np.nanmedian(v, axis=1)
-    return np.where(np.isfinite(out), out, 0.0)
+    return _masked_quantiles(v, m, [0.5])[0]
 
 
 def _masked_pct(v, m, q):
-    v = np.where(m, v, np.nan)
-    with np.errstate(all="ignore"):
-        out = np.nanpercentile(v, q, axis=1)
-    return np.where(np.isfinite(out), out, 0.0)
+    return _masked_quantiles(v, m, [q / 100.0])[0]
 
 
 def _bucket(n: int) -> int:
