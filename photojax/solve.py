@@ -37,6 +37,12 @@ scale factors for several splits in one vectorised pass, and Levenberg-Marquardt
 (:func:`photojax.fit.least_squares`) starts from the best few; the lowest cost wins. Every
 disk is an independent problem: its answer does not depend on the rest of the batch.
 
+Batching: disks are fitted in chunks of ``batch_size``. In independent mode they are sorted
+by contact count and each chunk carries only the contact slots its disks need (active ones
+first, an even count; padding a slot costs basis columns and null-space dimensions). The LM
+runs in rounds of 8 steps; problems still iterating are regrouped into full batches of the
+same shape, so a batch no longer waits for its slowest disk.
+
 Newton's third law mode (``newton3=True``): every disk-disk contact carries one Cartesian
 force shared (equal and opposite) by both disks, walls are one-sided, and the whole frame
 is fitted jointly by a blocked Levenberg-Marquardt (per-disk Jacobian blocks assembled into
