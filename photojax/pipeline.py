@@ -626,7 +626,7 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
     """Write one frame's outputs into ``folder`` atomically: everything is written into a
     temporary sibling folder that then replaces ``folder`` in one rename, so a crash never
     leaves a half-written frame (``summary.json`` present means the frame is complete)."""
-    from .io import write_adjacency, write_csv_atomic, write_json_atomic
+    from .io import current_umask, write_adjacency, write_csv_atomic, write_json_atomic
 
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -643,6 +643,7 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
                           title=f"{Path(str(result.summary.get('image') or 'frame')).name}: "
                                 f"{result.summary['n_disks']} disks, {result.summary['n_contacts']} contacts, "
                                 f"Z = {result.summary['Z']:.2f}", walls=result.walls)
+        os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp creates 0700: use the usual mode
         summary = dict(result.summary)
         summary["timings_s"] = dict(summary["timings_s"], write=time.perf_counter() - t, **(extra_timings or {}))
         write_json_atomic(tmp / "summary.json", _jsonable(summary))

@@ -144,3 +144,13 @@ def test_bad_images(tmp_path):
         io.load_frame(np.zeros((0, 0)))
     with pytest.raises(ValueError, match="channels"):
         io.load_frame(np.zeros((8, 8, 2), np.uint8))
+
+
+def test_atomic_writes_use_the_umask_mode(tmp_path):
+    """Atomic writes go through mkstemp (mode 0600); the result must have the usual mode."""
+    import os
+
+    from photojax.io import current_umask, write_json_atomic
+
+    p = write_json_atomic(tmp_path / "a.json", {"x": 1})
+    assert (os.stat(p).st_mode & 0o777) == (0o666 & ~current_umask())
