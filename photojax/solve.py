@@ -392,7 +392,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         fac_l = jnp.asarray(np.geomspace(1.0 / 1.3, 1.3, 2 * (n_scales // 4) + 1), dt)
         cands = [(sg[:, None, None] * fac_g[None, :, None] * thp[:, None, :]).reshape(-1, M),
                  (fac_l[None, :, None] * th_loc[:, None, :]).reshape(-1, M)]
-        cands.append(fac_l[:, None] * jnp.where(hi, th_init, th_loc[0])[None])  # (excluded without init)
+        cands.append(fac_l[:, None] * th_init[None])  # never picked without an init (below)
         cand = jnp.concatenate(cands, 0)  # (C,M)
         cst = 1 if side > 0 else 2  # candidate costs on a fixed pixel subset
         ph = jnp.einsum("pcm,nm->npc", S[::cst], cand)
@@ -412,8 +412,7 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
         else:
             cost, I0c, bgc = _vp_cost_clip(s2, yc, wc, I0lo, I0hi)
         cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-        # without an init the last candidates repeat others: never pick them (n_starts > 1
-        # would start twice from the same point)
+        # the init's candidates count only for disks that have one
         cost = cost.at[-fac_l.shape[0]:].set(jnp.where(hi, cost[-fac_l.shape[0]:], jnp.inf))
         order = jnp.argsort(cost)[:n_starts]
         p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
@@ -497,6 +496,8 @@ def _g2_map(img):
 def _masked_quantiles(v, m, qs):
     """Per-row quantiles (numpy's linear rule) of ``v`` where ``m``, 0 for empty rows; one
     vectorised sort instead of nanpercentile's per-row loop. Returns a list, one (N,) per q."""
+    if v.shape[1] == 0:
+        return [np.zeros(v.shape[0]) for _ in qs]
     a = np.where(m, v, np.inf)
     a.sort(axis=1)
     k1 = np.maximum(m.sum(1) - 1, 0)
@@ -506,19 +507,10 @@ def _masked_quantiles(v, m, qs):
         pos = k1 * float(q)
         lo = np.floor(pos).astype(np.int64)
         hi = np.minimum(lo + 1, k1)
-        f = pos - lo
         with np.errstate(invalid="ignore"):  # empty rows (inf - inf) are replaced below
-            val = a[rows, lo] + f * (a[rows, hi] - a[rows, lo]) if a.shape[1] else np.zeros(len(rows))
-        out.append(np.where(m.any(1), val, 0.0) if a.shape[1] else val)
+            val = a[rows, lo] + (pos - lo) * (a[rows, hi] - a[rows, lo])
+        out.append(np.where(m.any(1), val, 0.0))
     return out
-
-
-def _masked_median(v, m):
-    return _masked_quantiles(v, m, [0.5])[0]
-
-
-def _masked_pct(v, m, q):
-    return _masked_quantiles(v, m, [q / 100.0])[0]
 
 
 def _bucket(n: int) -> int:
@@ -717,19 +709,18 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     g2 = _g2_map(imgf)[rc, cc]
     nz = _noise_map(imgf)[rc, cc]
     if noise is None:
-        sig = 1.4826 * _masked_median(np.abs(nz), gmask)
+        sig = 1.4826 * _masked_quantiles(np.abs(nz), gmask, [0.5])[0]
     else:
         sig = np.full(n, float(noise))
     g2c = g2 - sig[:, None] ** 2  # remove the noise floor of central differences
-    lo = _masked_pct(yv, gmask, 1.0)
-    hi = _masked_pct(yv, gmask, 99.0)
+    lo, hi = _masked_quantiles(yv, gmask, [0.01, 0.99])
     I0est = np.maximum(hi - lo - 2 * sig, 1e-3 * max(np.abs(imgf).max(), 1e-12))
     if not fit_I0:
         I0est = I0_opt.copy()
     # checkerboard fits (subsample 2): the G^2 and near-field statistics on the device use the
-    # fit's lattice too, which halves the pixel list (the noise and brightness estimates above
-    # use every pixel)
-    # ... while each contact's near-field ring (see near_idx below) keeps >= 96 of them
+    # fit's lattice too, which halves the pixel list, while each contact's near-field ring (see
+    # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates above use
+    # every pixel)
     Rm = float(np.median(R)) if n else 0.0
     inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
     lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
@@ -790,9 +781,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     A = balance_matrix(beta, kmask)
     npix = w_fit.sum(1).astype(float)
 
-    # ---- chunks: in independent mode the disks are sorted by active contacts and pixel count,
-    # and each chunk carries only the contact slots (active ones first, an even count) and the
-    # pixels its disks need: the basis costs P K M and the LM P M^2, so padding is not free
+    # ---- chunks: in independent mode the disks are sorted by active contacts and each chunk
+    # carries only the contact slots its disks need (active ones first, an even count): the
+    # basis costs P K M and the LM P M^2, so padded slots are not free
     bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
     cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
     fn = _residual_fn(cfg)
@@ -800,8 +791,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
     # that need more continue together in later rounds
     s1 = min(int(max_steps), 8)
-    # contact classes (even slot counts); a class of fewer than two chunks joins the next larger
-    # one (each class is one more compiled shape, which costs more than padding a few chunks)
+    # contact classes (even slot counts); a class smaller than one chunk joins the next larger
+    # one (each class is one more compiled shape, which costs more than padding a chunk)
     kcls = np.minimum(K, np.maximum(2, 2 * ((kmask.sum(1) + 1) // 2)))
     for kc in np.unique(kcls)[:-1]:
         if (kcls == kc).sum() < bs:
