@@ -430,17 +430,13 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
             # disk's fit on zero force there (a first-order refit, balanced on the remaining
             # contacts; solve.condition_on_zero) instead of fitting those disks again
             drop = np.zeros(np.asarray(contacts.mask).shape, bool)
-            dc, ds = ci[~keep2], slots[~keep2]
-            drop[dc, ds[:, 0]] = True
-            w = cj[~keep2] >= 0
-            drop[cj[~keep2][w], ds[w, 1]] = True
+            drop[_contact_slots(ci[~keep2], cj[~keep2], slots[~keep2])] = True
             res_ind = condition_on_zero(res_ind, contacts, drop)
-            old = slots[keep2]
+            disk, old = _contact_slots(ci[keep2], cj[keep2], slots[keep2])
             ci, cj, cb = ci[keep2], cj[keep2], cb[keep2]
             contacts, slots = build(ci, cj, cb)
-            w = cj >= 0
-            res_ind = _relayout(res_ind, np.concatenate([ci, cj[w]]), np.concatenate([old[:, 0], old[w, 1]]),
-                                np.concatenate([slots[:, 0], slots[w, 1]]), np.asarray(contacts.mask).shape[1])
+            res_ind = _relayout(res_ind, disk, old, _contact_slots(ci, cj, slots)[1],
+                                np.asarray(contacts.mask).shape[1])
     two_sided = _two_sided(res_ind, slots, ci, cj)
     res = res_ind
     mode = "independent"
@@ -535,6 +531,13 @@ def contact_gap_correction(ddf, ci, cj, *, max_frac: float = 0.05) -> float:
     i, j = ci[dd], cj[dd]
     gap = np.hypot(x[i] - x[j], y[i] - y[j]) - r[i] - r[j]
     return float(np.clip(0.5 * np.median(gap), 0.0, max_frac * np.median(r)))
+
+
+def _contact_slots(ci, cj, slots):
+    """(disk, slot) index arrays of every side of the contacts ``ci, cj`` (walls: one side),
+    for indexing (N, K) per-contact arrays."""
+    w = cj >= 0
+    return np.concatenate([ci, cj[w]]), np.concatenate([slots[:, 0], slots[w, 1]])
 
 
 def _relayout(res, disk, old_slot, new_slot, K):
