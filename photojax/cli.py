@@ -52,7 +52,9 @@ def enable_compilation_cache() -> str | None:
     try:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        # every kernel, small ones included: ~80 kernels of < 0.5 s each still cost ~4 s per
+        # process when only the big ones are cached (1200-disk frame, measured)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     except Exception:  # noqa: BLE001 - a cache is an optimisation, never an error
         return None
     return path

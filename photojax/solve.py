@@ -513,6 +513,31 @@ def _masked_quantiles(v, m, qs):
     return out
 
 
+def _pixel_d2(px, py, pkx, pky, kmask, block: int = 32):
+    """Squared distances of the (N, P) pixel lists from the disk centres and from the nearest
+    active contact point (1e18 where a disk has none), both (N, P), in blocks of disks so that
+    the temporaries stay in cache (5x faster than whole-array numpy on 1200 disks)."""
+    r2 = np.empty(px.shape)
+    d2 = np.empty(px.shape)
+    qxa = np.where(kmask, pkx, 1e9)  # absent contacts sit far away
+    qya = np.where(kmask, pky, 1e9)
+    for s in range(0, px.shape[0], block):
+        x, y, d = px[s:s + block], py[s:s + block], d2[s:s + block]
+        t, u = np.empty_like(x), np.empty_like(x)
+        np.multiply(x, x, out=t)
+        np.multiply(y, y, out=u)
+        np.add(t, u, out=r2[s:s + block])
+        d[:] = np.inf
+        for k in range(pkx.shape[1]):
+            np.subtract(x, qxa[s:s + block, k, None], out=t)
+            t *= t
+            np.subtract(y, qya[s:s + block, k, None], out=u)
+            u *= u
+            t += u
+            np.minimum(d, t, out=d)
+    return r2, d2
+
+
 def _bucket(n: int) -> int:
     """Round a size up to a few steps per octave (fewer distinct compiled shapes)."""
     if n <= 64:
@@ -676,19 +701,17 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
     px = cols - C[:, None, 0]
     py = rows - C[:, None, 1]
-    rr = np.hypot(px, py)
-    inside = rr < R[:, None]
-    use = inimg & (rr <= R[:, None] - rim)
+    # squared distances throughout (hypot on the (N, P) lists cost ~1.5 s a 1200-disk frame)
+    sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
+    pkx = R[:, None] * np.cos(beta)
+    pky = R[:, None] * np.sin(beta)
+    r2, d2min = _pixel_d2(px, py, pkx, pky, kmask)
+    inside = r2 < (R * R)[:, None]
+    use = inimg & (r2 <= sq(R - rim)[:, None])
     if blur > 0:
         bm = int(math.ceil(2 * blur))
         use &= (rows >= bm) & (rows < H - bm) & (cols >= bm) & (cols < W - bm)
-    pkx = R[:, None] * np.cos(beta)
-    pky = R[:, None] * np.sin(beta)
-    dmin = np.full(rows.shape, np.inf)
-    for k in range(K):
-        dk = np.hypot(px - pkx[:, k:k + 1], py - pky[:, k:k + 1])
-        dmin = np.where(kmask[:, k:k + 1], np.minimum(dmin, dk), dmin)
-    use &= dmin > excl[:, None]
+    use &= d2min > sq(excl)[:, None]
     yv = imgf[rc, cc]
     # saturation
     if isinstance(saturation, str):
@@ -703,7 +726,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     sub = _subsample_mask(rows, cols, int(subsample))
     w_fit = use & sub
     # G^2 / noise pixels: interior, away from contacts, not saturated
-    gmask = use & (rr <= R[:, None] - rim - 1.5) & (dmin > excl[:, None] + 1.0)
+    gmask = use & (r2 <= sq(R - rim - 1.5)[:, None]) & (d2min > sq(excl + 1.0)[:, None])
     if censor:
         gmask &= yv < sat
     g2 = _g2_map(imgf)[rc, cc]
@@ -751,10 +774,10 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     Pn = 96
     near_idx = np.zeros((n, K, Pn), np.int64)
     near_ok = np.zeros((n, K, Pn), bool)
+    inner = np.maximum(excl, 0.2 * R)
     for k in range(K):
-        dk = np.hypot(px - pkx[:, k:k + 1], py - pky[:, k:k + 1])
-        inner = np.maximum(excl, 0.2 * R)[:, None]
-        cand = gmask & (dk > inner) & (dk < inner + 0.3 * R[:, None]) & kmask[:, k:k + 1]
+        dk2 = np.square(px - pkx[:, k:k + 1]) + np.square(py - pky[:, k:k + 1])
+        cand = gmask & (dk2 > sq(inner)[:, None]) & (dk2 < sq(inner + 0.3 * R)[:, None]) & kmask[:, k:k + 1]
         cnt = cand.sum(1)
         order = np.argsort(~cand, axis=1, kind="stable")
         # evenly strided choice among the candidates

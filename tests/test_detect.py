@@ -106,3 +106,36 @@ def test_duplicates_walls_and_empty():
     assert list(codes) == [-1, -2, 1, 2]
     blank = np.full((120, 160), 0.1, np.float32) + 0.01 * np.random.default_rng(0).standard_normal((120, 160))
     assert len(D.find_disks(blank.astype(np.float32), [(20, 30)])) == 0
+
+
+def test_edge_candidates_matches_sliding_window_reference():
+    """The running-minimum form of the rim test equals the direct sliding-window one,
+    missing (NaN) samples included."""
+    import warnings
+
+    from photojax.detect import _edge_candidates
+
+    rng = np.random.default_rng(2)
+    M, R, S, d = 7, 16, 30, 3
+    ps = np.cumsum(rng.normal(0, 0.2, (M, R, S)), -1)[..., ::-1].copy()
+    ps[rng.random(ps.shape) < 0.08] = np.nan
+    I_out, tau = rng.uniform(-1, 0, M), rng.uniform(0.0, 0.3, M)
+    got = _edge_candidates(ps, I_out, tau, d)
+    # reference: reduce explicit windows
+    g = np.full_like(ps, np.nan)
+    g[..., 1:-1] = ps[..., :-2] - ps[..., 2:]
+    inner, outer = np.full_like(ps, np.nan), np.full_like(ps, np.nan)
+    inner[..., d:], outer[..., :-d] = ps[..., :-d], ps[..., d:]
+    peak = np.zeros(ps.shape, bool)
+    peak[..., 1:-1] = (g[..., 1:-1] >= g[..., :-2]) & (g[..., 1:-1] > g[..., 2:])
+    L = d + 8
+    pad = np.concatenate([ps, np.full(ps.shape[:-1] + (L,), np.nan)], -1)
+    win = np.lib.stride_tricks.sliding_window_view(pad[..., 1:], L, axis=-1)[..., :S, :]
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        low = np.nanmin(win, -1)
+        reach = low < I_out[:, None, None] + 0.3 * (inner - I_out[:, None, None])
+        ref = peak & (inner - outer > tau[:, None, None]) & reach & np.isfinite(win[..., :d + 2]).all(-1) \
+            & np.isfinite(inner)
+    assert ref.sum() > 20
+    np.testing.assert_array_equal(got, ref)

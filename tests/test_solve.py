@@ -359,3 +359,23 @@ def test_condition_on_zero_matches_refit():
     assert np.median(rel) <= 1.5 * np.median(rel_ref) + 1e-3
     assert np.max(np.abs(res.balance)) < 1e-6 * max(f.max(), 1.0)
     assert np.all(np.isfinite(res.stderr_fn)) and np.all(res.stderr_fn[m] > 0)
+
+
+def test_pixel_d2_matches_direct():
+    """The blocked host helper equals the direct distances (including disks without any
+    active contact and a block size that does not divide N)."""
+    from photojax.solve import _pixel_d2
+
+    rng = np.random.default_rng(5)
+    n, P, K = 37, 50, 4
+    px, py = rng.uniform(-30, 30, (n, P)), rng.uniform(-30, 30, (n, P))
+    pkx, pky = rng.uniform(-25, 25, (n, K)), rng.uniform(-25, 25, (n, K))
+    km = rng.random((n, K)) < 0.6
+    km[3] = False
+    r2, d2 = _pixel_d2(px, py, pkx, pky, km, block=8)
+    np.testing.assert_allclose(r2, px ** 2 + py ** 2, rtol=1e-14)
+    dk = (px[:, :, None] - pkx[:, None]) ** 2 + (py[:, :, None] - pky[:, None]) ** 2
+    ref = np.where(km[:, None], dk, np.inf).min(-1)
+    has = km.any(1)
+    np.testing.assert_allclose(d2[has], ref[has], rtol=1e-14)
+    assert np.all(d2[~has] > 1e17)
