@@ -10,10 +10,10 @@ reached, for
 * the real PeGS samples (Step09 frame 1, Step06 frame 11; hopper detection only), when
   ``../shared/data/real`` exists.
 
-The synthetic frame is solved three times: cold (a fresh process with an empty persistent
-compilation cache), in a fresh process that finds the compiled solvers in that cache (every
-``photojax solve`` run after the first on a machine), and again in the same process (the
-next frame of a folder).
+The synthetic frame is solved three times, each timed solve in a fresh process as
+``photojax solve`` runs: cold (an empty persistent compilation cache: the first run on a
+machine), in a second process that finds the compiled solvers in that cache (every later
+``photojax solve``), and again in that same process (the next frame of a folder).
 
 Usage: ``python benchmarks/frame.py [--quick] [--out benchmarks/results/frame.json]``.
 ``--quick``: a 300-disk synthetic frame and Step09 only; ``--n``, ``--subsample`` and
@@ -57,7 +57,6 @@ def evaluate(pf, fr):
 def synthetic_case(n, seed=0, config_extra=None):
     import cv2
 
-    from photojax.pipeline import solve_image, write_frame
     from photojax.synthetic import packing_frame
 
     ratio = 0.74 / 0.86
@@ -79,39 +78,55 @@ def synthetic_case(n, seed=0, config_extra=None):
                       "blur_sigma_px": pf.optics.blur_sigma_px}}
     for sec, vals in (config_extra or {}).items():
         cfg.setdefault(sec, {}).update(vals)
-    fr = solve_image(png, cfg)
-    t = time.perf_counter()
-    write_frame(fr, tmp / "out", overlay=True)
-    t_write = time.perf_counter() - t
-    timings = dict(fr.summary["timings_s"], write=t_write)
-    timings["total_with_write"] = timings["total"] + t_write
-    # the same frame again (a) in a fresh process that finds the compiled solvers in the
-    # persistent cache the first run filled (every `photojax solve` after the first), and
-    # (b) in the same process (the next frame of a folder)
-    again = {}
-    if os.environ.get("PHOTOJAX_CACHE_DIR"):
-        code = ("import json, sys, time; from photojax.cli import enable_compilation_cache; "
-                "enable_compilation_cache(); from photojax.pipeline import solve_image, write_frame; "
-                "cfg = json.loads(sys.argv[2]); fr = solve_image(sys.argv[1], cfg); t = time.perf_counter(); "
-                "write_frame(fr, sys.argv[3], overlay=True); "
-                "print(json.dumps(dict(fr.summary['timings_s'], write=time.perf_counter() - t)))")
-        import subprocess
+    # every timed solve runs in a fresh process, as `photojax solve` does: (1) cold, with an
+    # empty persistent compilation cache (the first run on a machine); (2) a second process
+    # that finds the compiled solvers in that cache (every later run), which then solves the
+    # frame again (3) in the same process (the next frame of a folder)
+    import pickle
+    import subprocess
 
-        out = subprocess.run([sys.executable, "-c", code, str(png), json.dumps(cfg), str(tmp / "out_cached")],
-                             capture_output=True, text=True, check=True)
-        again["fresh_process_cached_compilation"] = json.loads(out.stdout.strip().splitlines()[-1])
-    fr2 = solve_image(png, cfg)
-    t = time.perf_counter()
-    write_frame(fr2, tmp / "out_again", overlay=True)
-    again["same_process"] = dict(fr2.summary["timings_s"], write=time.perf_counter() - t)
-    for v in again.values():
-        v["total_with_write"] = v["total"] + v["write"]
+    env = dict(os.environ, PHOTOJAX_CACHE_DIR=tempfile.mkdtemp(prefix="photojax_jaxcache_"))
+
+    def solve_in_fresh_process(runs):
+        res = tmp / f"result_{runs}.pkl"
+        out = subprocess.run([sys.executable, "-c", _SOLVE_CODE, str(png), json.dumps(cfg), str(tmp), str(runs),
+                              str(res)], capture_output=True, text=True, env=env)
+        if out.returncode:
+            raise RuntimeError(f"benchmark subprocess failed:\n{out.stderr[-3000:]}")
+        with open(res, "rb") as f:
+            return pickle.load(f)
+
+    (timings,), _ = solve_in_fresh_process(1)
+    (cached, same), fr = solve_in_fresh_process(2)
+    again = {"fresh_process_cached_compilation": cached, "same_process": same}
     return {"case": f"synthetic_{n}", "shape": list(pf.image.shape), "n_disks": n,
             "r_small_px": float(rs), "r_large_px": float(rs / ratio), "generate_s": t_gen,
             "timings_s": timings, "timings_repeat_s": again, "accuracy": evaluate(pf, fr),
             "mode": fr.summary["mode"],
             "two_sided_disagreement_independent": fr.summary["two_sided_disagreement"],
             "fit_correlation": fr.summary["fit_correlation"], "settings": fr.summary["settings"]["solver"]}, fr
+
+
+# one fresh process: solve + write the frame `runs` times, pickle the stage timings and the
+# last FrameResult (argv: png, config JSON, output dir, runs, result file)
+_SOLVE_CODE = """
+import json, pickle, sys, time
+from pathlib import Path
+from photojax.cli import enable_compilation_cache
+enable_compilation_cache()
+from photojax.pipeline import solve_image, write_frame
+png, cfg, out, runs, res = sys.argv[1], json.loads(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+timings = []
+for r in range(runs):
+    fr = solve_image(png, cfg)
+    t = time.perf_counter()
+    write_frame(fr, out / f"out_{runs}_{r}", overlay=True)
+    tw = dict(fr.summary["timings_s"], write=time.perf_counter() - t)
+    tw["total_with_write"] = tw["total"] + tw["write"]
+    timings.append(tw)
+with open(res, "wb") as f:
+    pickle.dump((timings, fr), f)
+"""
 
 
 def real_cases(quick, extra=None):

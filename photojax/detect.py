@@ -198,13 +198,13 @@ def _edge_candidates(ps, I_out, tau, d):
     from scipy.ndimage import minimum_filter1d
 
     # over the forward windows [s + 1, s + L]: the lowest sample (missing ones never count)
-    # and whether the first d + 2 are all present (a running minimum and a cumulative count,
-    # 3x faster than reducing sliding-window views)
+    # and whether the first d + 2 are all present (running minima: 3x faster than reducing
+    # sliding-window views)
     L = d + 8
     pad = np.concatenate([np.where(np.isnan(ps), np.inf, ps), np.full(ps.shape[:-1] + (L + 1,), np.inf)], -1)
     low = minimum_filter1d(pad, L, axis=-1, mode="nearest")[..., 1 + L // 2:1 + L // 2 + S]
-    nbad = np.concatenate([np.zeros(ps.shape[:-1] + (1,), np.int64), np.cumsum(~np.isfinite(pad), -1)], -1)
-    nfin = nbad[..., d + 3:d + 3 + S] == nbad[..., 1:1 + S]
+    nfin = minimum_filter1d(np.isfinite(pad).astype(np.uint8), d + 2, axis=-1,
+                            mode="nearest")[..., 1 + (d + 2) // 2:1 + (d + 2) // 2 + S] == 1
     with np.errstate(all="ignore"):
         reach = low < I_out[:, None, None] + 0.3 * (inner - I_out[:, None, None])
         return peak & (inner - outer > tau[:, None, None]) & reach & nfin & np.isfinite(inner)

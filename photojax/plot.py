@@ -18,15 +18,15 @@ def _mpl():
     return plt
 
 
-def save_figure(fig, path, dpi=None, *, tight: bool = True):
+def save_figure(fig, path, dpi=None, *, tight: bool = True, compress_level: int = 6):
     """Lay out (``tight``: ``tight_layout``, which draws the figure once more), write ``fig``
-    to ``path`` atomically (PNG) and close it; returns the path."""
+    to ``path`` atomically (PNG, zlib ``compress_level`` 0-9) and close it; returns the path."""
     from .io import atomic_path
 
     if tight:
         fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+        fig.savefig(tmp, format="png", dpi=dpi, pil_kwargs={"compress_level": int(compress_level)})
     _mpl().close(fig)
     return path
 
@@ -110,7 +110,8 @@ def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: 
         fig.suptitle(title, fontsize=9)
     fig.subplots_adjust(left=0.005, right=0.995, bottom=0.005, top=0.9 if title else 0.95, wspace=0.02)
     if path is not None:
-        save_figure(fig, path, tight=False)
+        # fast zlib level: encoding a paper-scale overlay at the default level took 1.2 s
+        save_figure(fig, path, tight=False, compress_level=1)
     else:
         fig.tight_layout()
     return fig

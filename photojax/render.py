@@ -238,6 +238,11 @@ def gaussian_blur(image, sigma_px: float):
     return x.reshape(lead + x.shape[-2:])
 
 
+# one compiled kernel per image shape (op by op, the blur's pad, reshapes and two
+# convolutions each compiled, and looked up in the persistent cache, separately)
+_blur_jit = jax.jit(gaussian_blur, static_argnames=("sigma_px",))
+
+
 def _render_inputs(shape, disks, contacts, forces, optics, I0, background, supersample, exclusion_px, dtype):
     """Host-side arguments of :func:`_render_jit` (disks grouped by contact count)."""
     n = int(np.asarray(disks.radii).shape[0])
@@ -288,4 +293,5 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
     args, kw = _render_inputs((H, W), disks, contacts, forces, optics, I0, background, supersample, exclusion_px,
                               dtype)
     img = _render_jit(*args, **kw)
-    return gaussian_blur(img, float(optics.blur_sigma_px))
+    blur = float(optics.blur_sigma_px)
+    return _blur_jit(img, sigma_px=blur) if blur > 0 else img
