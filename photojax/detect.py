@@ -705,28 +705,40 @@ def patch_g2(g2, x, y, r, beta, *, depth: float = 0.2, radius: float = 0.12):
     return np.where(frac > 0.5, m, np.nan)
 
 
-def model_patch_g2(radius_px: float, forces, optics: Optics, *, depth: float = 0.2, radius: float = 0.12,
+def model_patch_g2(radius_px, forces, optics: Optics, *, depth: float = 0.2, radius: float = 0.12,
                    I0: float = 1.0, background: float = 0.0) -> np.ndarray:
     """Forward-model calibration of :func:`patch_g2`: the patch G^2 next to one contact of a
     diametrally loaded disk of radius ``radius_px`` for each force in ``forces`` (N),
-    rendered (with the optics' blur) by :func:`photojax.render.render`."""
+    rendered (with the optics' blur) by :func:`photojax.render.render`.
+
+    ``radius_px`` scalar -> (F,); (Q,) radii -> (Q, F), ``forces`` (F,) or (Q, F). All disks are drawn on one canvas
+    (one cell each, 6+ px apart, beyond the blur's reach), so one compiled render serves every
+    radius; the canvas is bucketed (cell size to 8 px, rows to a power of two) so that frames
+    with similar radii share it."""
     import jax.numpy as jnp
 
     from .render import render
     from .scene import Forces
 
-    fs = np.atleast_1d(np.asarray(forces, float))
-    h = int(math.ceil(radius_px)) + 6
-    shape = (2 * h + 1, 2 * h + 1)
-    disks = Disks(np.array([[h, h]], float), np.array([radius_px], float))
-    cts, _ = pad_contacts([[0.0, np.pi]], [[WALL, WALL]])
-    out = []
-    for f in fs:
-        img = np.asarray(render(shape, disks, cts, Forces(np.array([[f, f]]), np.zeros((1, 2))),
-                                optics._replace(I0=I0, background=background), supersample=2,
-                                dtype=jnp.float32))
-        out.append(float(patch_g2(g2_image(img), h, h, radius_px, 0.0, depth=depth, radius=radius)[0]))
-    return np.asarray(out)
+    rq = np.atleast_1d(np.asarray(radius_px, float))
+    fs = np.asarray(forces, float)
+    fs = np.broadcast_to(fs if fs.ndim == 2 else np.atleast_1d(fs)[None], (len(rq), np.atleast_1d(fs).shape[-1]))
+    Q, F = fs.shape
+    h = 8 * int(math.ceil((math.ceil(float(rq.max())) + 6 + math.ceil(4 * float(optics.blur_sigma_px))) / 8))
+    c = 2 * h + 1
+    rows = 1 << max(Q - 1, 0).bit_length()  # padded rows repeat the last radius
+    rr = np.concatenate([rq, np.full(rows - Q, rq[-1])])
+    ff = np.concatenate([fs, np.repeat(fs[-1:], rows - Q, 0)]).ravel()
+    gy, gx = np.meshgrid(np.arange(rows), np.arange(F), indexing="ij")
+    cen = np.stack([gx.ravel() * c + h, gy.ravel() * c + h], -1).astype(float)
+    rad = np.repeat(rr, F)
+    disks = Disks(cen, rad)
+    cts, _ = pad_contacts([[0.0, np.pi]] * len(rad), [[WALL, WALL]] * len(rad))
+    img = np.asarray(render((rows * c, F * c), disks, cts, Forces(np.stack([ff, ff], -1), np.zeros((len(rad), 2))),
+                            optics._replace(I0=I0, background=background), supersample=2, dtype=jnp.float32))
+    out = patch_g2(g2_image(img), cen[:, 0], cen[:, 1], rad, 0.0, depth=depth, radius=radius)
+    out = out.reshape(rows, F)[:Q]
+    return out[0] if np.ndim(radius_px) == 0 else out
 
 
 class ContactSignal(NamedTuple):
@@ -819,6 +831,7 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     I0 = disk_brightness(fringe, disks_df) if n else np.zeros(0)
     # model threshold per disk
     thr_model = np.zeros(n)
+    g2_calibration(np.unique(np.round(r)), optics, depth=depth, radius=radius)  # all radii in one render
     for rv in np.unique(np.round(r)):
         sel = np.round(r) == rv
         fs, gs = g2_calibration(rv, optics, depth=depth, radius=radius)
@@ -853,18 +866,25 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
 _G2_CAL = {}
 
 
-def g2_calibration(radius_px: float, optics: Optics, *, I0: float = 1.0, depth: float = 0.2, radius: float = 0.12,
+def g2_calibration(radius_px, optics: Optics, *, I0: float = 1.0, depth: float = 0.2, radius: float = 0.12,
                    n: int = 12):
-    """Forward-model curve ``f -> patch G^2`` (cached) from 0.02 to 3 fringe forces."""
+    """Forward-model curve ``f -> patch G^2`` (cached) from 0.02 to 3 fringe forces, for the
+    radius rounded to 1 px. ``radius_px`` may be an array: every radius not yet cached is
+    rendered in one call (:func:`model_patch_g2`) and ``None`` is returned."""
     from .synthetic import fringe_force
 
-    key = (round(float(radius_px), 0), float(optics.f_sigma), float(optics.m_per_px), float(optics.blur_sigma_px),
-           optics.polariscope, round(float(I0), 2), depth, radius)
-    if key not in _G2_CAL:
-        F1 = fringe_force(key[0], optics.f_sigma, optics.m_per_px)
-        fs = F1 * np.geomspace(0.02, 3.0, n)
-        _G2_CAL[key] = (fs, model_patch_g2(key[0], fs, optics, depth=depth, radius=radius, I0=I0))
-    return _G2_CAL[key]
+    key = lambda rv: (round(float(rv), 0), float(optics.f_sigma), float(optics.m_per_px),
+                      float(optics.blur_sigma_px), optics.polariscope, round(float(I0), 2), depth, radius)
+    todo = sorted({key(rv)[0] for rv in np.atleast_1d(radius_px) if key(rv) not in _G2_CAL})
+    if todo:
+        u = np.geomspace(0.02, 3.0, n)  # fringe forces
+        fs = np.array([u * fringe_force(rv, optics.f_sigma, optics.m_per_px) for rv in todo])  # (Q, n) N
+        gs = model_patch_g2(np.array(todo), fs, optics, depth=depth, radius=radius, I0=I0)
+        for rv, f, g in zip(todo, fs, gs):
+            _G2_CAL[key(rv)] = (f, g)
+    if np.ndim(radius_px) == 0:
+        return _G2_CAL[key(radius_px)]
+    return None
 
 
 def initial_force_guess(g2, radius_px, optics: Optics, *, I0: float | None = None, depth: float = 0.2,
@@ -876,6 +896,7 @@ def initial_force_guess(g2, radius_px, optics: Optics, *, I0: float | None = Non
     if g2.size == 0:
         return out
     I0 = 1.0 if I0 is None else float(I0)
+    g2_calibration(np.unique(np.round(rr)), optics, I0=I0, depth=depth, radius=radius)
     for rv in np.unique(np.round(rr)):
         sel = np.round(rr) == rv
         fs, gs = g2_calibration(rv, optics, I0=I0, depth=depth, radius=radius)
