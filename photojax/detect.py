@@ -711,10 +711,10 @@ def model_patch_g2(radius_px, forces, optics: Optics, *, depth: float = 0.2, rad
     diametrally loaded disk of radius ``radius_px`` for each force in ``forces`` (N),
     rendered (with the optics' blur) by :func:`photojax.render.render`.
 
-    ``radius_px`` scalar -> (F,); (Q,) radii -> (Q, F), ``forces`` (F,) or (Q, F). All disks are drawn on one canvas
-    (one cell each, 6+ px apart, beyond the blur's reach), so one compiled render serves every
-    radius; the canvas is bucketed (cell size to 8 px, rows to a power of two) so that frames
-    with similar radii share it."""
+    ``radius_px`` scalar -> (F,); (Q,) radii -> (Q, F), with ``forces`` (F,) or (Q, F). All
+    disks are drawn on one canvas (one cell each, 6 px + the blur's reach apart), so one
+    compiled render serves every radius; the canvas is bucketed (cell size to 8 px, rows to a
+    power of two) so that frames with similar radii share it."""
     import jax.numpy as jnp
 
     from .render import render
