@@ -18,12 +18,28 @@ Status codes (per problem, never an exception under vmap): see :class:`Status`.
 """
 from __future__ import annotations
 
+import os
 from functools import partial
 from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+def _jit_options() -> dict:
+    """XLA options for photojax's batched solver kernels (``jax.jit(compiler_options=...)``).
+
+    jaxlib 0.10's XLA:CPU hands reduction/dot fusions to YNNPACK; on these kernels (many small
+    per-disk reductions inside ``lax.map`` / ``while`` loops) that ran 2x slower: guess stage
+    0.75 -> 0.37 s per 128-disk chunk, LM 4.8 -> 4.0 s on the 1200-disk frame, identical
+    results. The option is ignored on GPUs; ``PHOTOJAX_YNN=1`` keeps YNNPACK."""
+    if os.environ.get("PHOTOJAX_YNN", "0") == "1" or tuple(jax.__version_info__[:2]) < (0, 10):
+        return {}
+    return {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+JIT_OPTIONS = _jit_options()
 
 
 class Status:
@@ -193,7 +209,7 @@ ENGINES = {"lm": _lm_single, "jaxopt": _jaxopt_single, "optimistix": _optimistix
 DEFAULT_ENGINE = "lm"
 
 
-@partial(jax.jit, static_argnames=("fn", "engine", "max_steps", "with_cov"))
+@partial(jax.jit, static_argnames=("fn", "engine", "max_steps", "with_cov"), compiler_options=JIT_OPTIONS)
 def _solve(fn, params0, args, param_mask, *, engine, max_steps, tol, lam0, with_cov):
     single = ENGINES[engine]
 

@@ -262,7 +262,7 @@ def _vp_cost_clip(s2, y, w, I0lo, I0hi):
 
 
 @partial(jax.jit, static_argnames=("dark", "blur", "side", "n_scales", "span", "n_starts", "fix_I0", "fix_bg",
-                                   "want_full", "g2_stride"))
+                                   "want_full", "g2_stride"), compiler_options=_fit.JIT_OPTIONS)
 def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, has_init,
             near_idx, near_ok, n_sweeps, *, dark, blur, side, n_scales, span, n_starts, fix_I0, fix_bg, want_full,
             g2_stride=2):
@@ -1099,7 +1099,7 @@ def _pair_contacts(partner, kmask, beta):
     return np.asarray(pairs, np.int64).reshape(-1, 4)
 
 
-@partial(jax.jit, static_argnames=("cfg",))
+@partial(jax.jit, static_argnames=("cfg",), compiler_options=_fit.JIT_OPTIONS)
 def _n3_blocks(params, S, y, w, inside, sat, cfg):
     """Per-disk residual, J^T J and J^T r w.r.t. (x [2K, fringe units], I0, bg)."""
 
@@ -1113,7 +1113,7 @@ def _n3_blocks(params, S, y, w, inside, sat, cfg):
     return jax.vmap(one)(params, S, y, w, inside, sat)
 
 
-@partial(jax.jit, static_argnames=("cfg",))
+@partial(jax.jit, static_argnames=("cfg",), compiler_options=_fit.JIT_OPTIONS)
 def _n3_cost(params, S, y, w, inside, sat, cfg):
     def one(p, S, y, w, ins, s):
         args = {"S": S, "y": y, "w": w, "inside": ins, "sat": s}
