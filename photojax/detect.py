@@ -721,8 +721,8 @@ def model_patch_g2(radius_px, forces, optics: Optics, *, depth: float = 0.2, rad
     from .scene import Forces
 
     rq = np.atleast_1d(np.asarray(radius_px, float))
-    fs = np.asarray(forces, float)
-    fs = np.broadcast_to(fs if fs.ndim == 2 else np.atleast_1d(fs)[None], (len(rq), np.atleast_1d(fs).shape[-1]))
+    fs = np.atleast_1d(np.asarray(forces, float))
+    fs = np.broadcast_to(fs, (len(rq), fs.shape[-1]))
     Q, F = fs.shape
     h = 8 * int(math.ceil((math.ceil(float(rq.max())) + 6 + math.ceil(4 * float(optics.blur_sigma_px))) / 8))
     c = 2 * h + 1
@@ -831,10 +831,9 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     I0 = disk_brightness(fringe, disks_df) if n else np.zeros(0)
     # model threshold per disk
     thr_model = np.zeros(n)
-    g2_calibration(np.unique(np.round(r)), optics, depth=depth, radius=radius)  # all radii in one render
-    for rv in np.unique(np.round(r)):
+    rvs = np.unique(np.round(r))
+    for rv, (fs, gs) in zip(rvs, g2_calibration(rvs, optics, depth=depth, radius=radius)):  # one render
         sel = np.round(r) == rv
-        fs, gs = g2_calibration(rv, optics, depth=depth, radius=radius)
         f_min = min_force_fringes * fringe_force(rv, optics.f_sigma, optics.m_per_px)
         thr_model[sel] = np.interp(f_min, fs, np.maximum.accumulate(gs)) * I0[sel] ** 2
     thr_disk = np.maximum(noise_thr, thr_model)
@@ -869,8 +868,8 @@ _G2_CAL = {}
 def g2_calibration(radius_px, optics: Optics, *, I0: float = 1.0, depth: float = 0.2, radius: float = 0.12,
                    n: int = 12):
     """Forward-model curve ``f -> patch G^2`` (cached) from 0.02 to 3 fringe forces, for the
-    radius rounded to 1 px. ``radius_px`` may be an array: every radius not yet cached is
-    rendered in one call (:func:`model_patch_g2`) and ``None`` is returned."""
+    radius rounded to 1 px: ``(forces (n,) N, patch G^2 (n,))``. For an array of radii, a list
+    of those pairs; every radius not yet cached is rendered in one call (:func:`model_patch_g2`)."""
     from .synthetic import fringe_force
 
     key = lambda rv: (round(float(rv), 0), float(optics.f_sigma), float(optics.m_per_px),
@@ -884,7 +883,7 @@ def g2_calibration(radius_px, optics: Optics, *, I0: float = 1.0, depth: float =
             _G2_CAL[key(rv)] = (f, g)
     if np.ndim(radius_px) == 0:
         return _G2_CAL[key(radius_px)]
-    return None
+    return [_G2_CAL[key(rv)] for rv in np.asarray(radius_px).ravel()]
 
 
 def initial_force_guess(g2, radius_px, optics: Optics, *, I0: float | None = None, depth: float = 0.2,
@@ -896,10 +895,9 @@ def initial_force_guess(g2, radius_px, optics: Optics, *, I0: float | None = Non
     if g2.size == 0:
         return out
     I0 = 1.0 if I0 is None else float(I0)
-    g2_calibration(np.unique(np.round(rr)), optics, I0=I0, depth=depth, radius=radius)
-    for rv in np.unique(np.round(rr)):
+    rvs = np.unique(np.round(rr))
+    for rv, (fs, gs) in zip(rvs, g2_calibration(rvs, optics, I0=I0, depth=depth, radius=radius)):
         sel = np.round(rr) == rv
-        fs, gs = g2_calibration(rv, optics, I0=I0, depth=depth, radius=radius)
         gm = np.maximum.accumulate(gs)
         out[sel] = np.interp(np.nan_to_num(g2[sel], nan=gm[0]), gm, fs)
     return out

@@ -85,6 +85,12 @@ def test_g2_model_calibration_rises_with_force(frame):
     assert g[0] < g[2] < g[4]  # small loads: G^2 grows with the force
     f = D.initial_force_guess(np.array([g[3]]), np.array([20.0]), pf.optics)
     assert f[0] == pytest.approx(fs[3], rel=0.05)
+    # several radii in one render (one canvas) match one render per radius
+    D._G2_CAL.clear()
+    both = D.g2_calibration(np.array([20.0, 31.0]), pf.optics)
+    g31 = D.model_patch_g2(31.0, both[1][0], pf.optics)
+    np.testing.assert_allclose(both[0][1], g, rtol=1e-4)
+    np.testing.assert_allclose(both[1][1], g31, rtol=1e-4)
 
 
 def test_model_based_check():
