@@ -256,7 +256,7 @@ def least_squares(fn: Callable[[jnp.ndarray, Any], Any], params0, args=None, *, 
     params0 = jnp.asarray(params0)
     if params0.ndim != 2:
         raise ValueError(f"params0 must have shape (B, n), got {params0.shape}")
-    if not bool(jnp.all(jnp.isfinite(params0))):
+    if not np.isfinite(np.asarray(params0)).all():  # on the host: no small kernel to compile
         raise ValueError("params0 contains non-finite values")
     B, n = params0.shape
     pm = jnp.ones((B, n), bool) if param_mask is None else jnp.asarray(param_mask, bool)
@@ -266,6 +266,22 @@ def least_squares(fn: Callable[[jnp.ndarray, Any], Any], params0, args=None, *, 
         args = jnp.zeros((B,), params0.dtype)
     return _solve(fn, params0, args, pm, engine=engine, max_steps=int(max_steps), tol=tol, lam0=lam0,
                   with_cov=bool(covariance))
+
+
+def precompile(fn, params0, args=None, *, param_mask=None, engine: str | None = None, max_steps: int = 50,
+               tol: float = 1e-10, lam0: float = 1e-3, covariance: bool = True):
+    """Trace and compile the solver :func:`least_squares` would run for these argument shapes.
+
+    ``params0``, ``args`` and ``param_mask`` may be ``jax.ShapeDtypeStruct`` (same shapes and
+    dtypes as the later call; ``param_mask`` is required). The executable lands in JAX's
+    compilation caches, so the later ``least_squares`` call with those shapes does not
+    compile; useful from a worker thread while other work runs. Returns the compiled object.
+    """
+    engine = engine or DEFAULT_ENGINE
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {sorted(ENGINES)}, got {engine!r}")
+    return _solve.lower(fn, params0, args, param_mask, engine=engine, max_steps=int(max_steps), tol=tol, lam0=lam0,
+                        with_cov=bool(covariance)).compile()
 
 
 def fit_curve(model: Callable, x, y, p0, *, sigma=None, **kw) -> LSQResult:

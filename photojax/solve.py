@@ -53,6 +53,7 @@ residuals. It starts from the independent fit.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from functools import partial
 from typing import NamedTuple
@@ -67,6 +68,9 @@ from .optics import cos_sqrt, fast_cos
 from .render import disk_pixels, gaussian_blur
 from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
+
+#: compile each chunk shape's kernels in worker threads ahead of use (``PHOTOJAX_PRECOMPILE=0``: off)
+_PRECOMPILE = os.environ.get("PHOTOJAX_PRECOMPILE", "1") != "0"
 
 __all__ = ["FitResult", "fit_forces", "condition_on_zero", "contact_table", "fringe_scale"]
 
@@ -426,6 +430,18 @@ def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl,
                              has_init, near_idx, near_ok), batch_size=8)
 
 
+@partial(jax.jit, static_argnames=("ns",))
+def _lm_inputs(args, p0, pm, gi, *, ns):
+    """The LM's inputs for one chunk, on the device: the pixel lists (``S``, ``Sx``, ``Sy``,
+    ``y``, ``inside``; (C, P, ...)) gathered to ``gi`` (C, Pl) (None: all pixels), and every
+    problem repeated once per start (C -> C ns rows). ``p0`` (C, ns, M + 2), ``pm`` (C, M + 2)."""
+    if gi is not None:
+        take = lambda v: jnp.take_along_axis(v, gi.reshape(gi.shape + (1,) * (v.ndim - 2)), axis=1)
+        args = {k: take(v) if k in ("S", "Sx", "Sy", "y", "inside") else v for k, v in args.items()}
+    rep = lambda a: jnp.repeat(a, ns, axis=0)
+    return jax.tree.map(rep, args), p0.reshape(-1, p0.shape[-1]), rep(pm)
+
+
 _FN_CACHE: dict = {}
 
 
@@ -513,29 +529,63 @@ def _masked_quantiles(v, m, qs):
     return out
 
 
-def _pixel_d2(px, py, pkx, pky, kmask, block: int = 32):
-    """Squared distances of the (N, P) pixel lists from the disk centres and from the nearest
-    active contact point (1e18 where a disk has none), both (N, P), in blocks of disks so that
-    the temporaries stay in cache (5x faster than whole-array numpy on 1200 disks)."""
-    r2 = np.empty(px.shape)
-    d2 = np.empty(px.shape)
-    qxa = np.where(kmask, pkx, 1e9)  # absent contacts sit far away
-    qya = np.where(kmask, pky, 1e9)
-    for s in range(0, px.shape[0], block):
-        x, y, d = px[s:s + block], py[s:s + block], d2[s:s + block]
-        t, u = np.empty_like(x), np.empty_like(x)
-        np.multiply(x, x, out=t)
-        np.multiply(y, y, out=u)
-        np.add(t, u, out=r2[s:s + block])
-        d[:] = np.inf
-        for k in range(pkx.shape[1]):
-            np.subtract(x, qxa[s:s + block, k, None], out=t)
-            t *= t
-            np.subtract(y, qya[s:s + block, k, None], out=u)
-            u *= u
-            t += u
-            np.minimum(d, t, out=d)
-    return r2, d2
+def _near_contacts(C, t, pkx, pky, kmask, thr2, within=None):
+    """Pixels within given distances of their disk's active contact points.
+
+    Every disk's pixel list is one template ``t`` (P, 2) of integer offsets (dx, dy) placed at
+    its rounded centre (:func:`photojax.render.disk_pixels`), so each contact's neighbourhood is
+    a small patch of template slots: the squared distances ``(x - pkx)^2 + (y - pky)^2`` (with
+    ``x = col - c_x`` as the solver computes it) are evaluated there only.
+
+    Args:
+      C: (N, 2) disk centres (x, y), px.
+      t: (P, 2) int template offsets.
+      pkx, pky, kmask: (N, K) contact points relative to the centres, active slots.
+      thr2: list of (N,) squared distances (negative: none).
+      within: optional (N,) radius: only pixels within it of the disk centre are evaluated
+        (the others stay False).
+
+    Returns:
+      list of (N, P) bool: ``near[j][i, p]`` when an active contact of disk i lies within
+      ``sqrt(thr2[j][i])`` of pixel p (``d^2 <= thr2[j][i]``).
+    """
+    n, P = C.shape[0], t.shape[0]
+    out = [np.zeros((n, P), bool) for _ in thr2]
+    ii, kk = np.nonzero(kmask)
+    top = max((float(np.max(th)) for th in thr2 if np.size(th)), default=-1.0)
+    if n == 0 or len(ii) == 0 or top < 0:
+        return out
+    tx, ty = t[:, 0].astype(np.int64), t[:, 1].astype(np.int64)
+    h = int(max(np.abs(tx).max(), np.abs(ty).max()))
+    grid = np.full((2 * h + 1) ** 2, -1, np.int64)  # offset -> template slot
+    grid[(ty + h) * (2 * h + 1) + tx + h] = np.arange(P)
+    ci = np.rint(C).astype(np.int64)
+    # each contact's patch: the offsets within sqrt(top) + 1 px of its rounded position
+    q = int(math.ceil(math.sqrt(top))) + 1
+    o = np.arange(-q, q + 1)
+    oy, ox = [a.ravel() for a in np.meshgrid(o, o, indexing="ij")]
+    disc = ox * ox + oy * oy <= (q + 0.5) ** 2
+    ox, oy = ox[disc], oy[disc]
+    cx, cy = pkx[ii, kk], pky[ii, kk]
+    gx = np.rint(cx + C[ii, 0] - ci[ii, 0]).astype(np.int64)[:, None] + ox[None, :]  # (m, s) offsets
+    gy = np.rint(cy + C[ii, 1] - ci[ii, 1]).astype(np.int64)[:, None] + oy[None, :]
+    ok = (np.abs(gx) <= h) & (np.abs(gy) <= h)
+    if within is not None:  # |pixel - centre| <= within  =>  |offset| <= within + 0.71
+        ok &= gx * gx + gy * gy <= np.square(np.maximum(np.asarray(within, float)[ii], 0.0) + 0.75)[:, None]
+    slot = grid[np.where(ok, (gy + h) * (2 * h + 1) + gx + h, 0)]
+    slot[~ok] = -1
+    m_, s_ = np.nonzero(slot >= 0)
+    i_, pp = ii[m_], slot[m_, s_]
+    # the pixel coordinates exactly as the (N, P) lists hold them: float(col) - c
+    d = (ci[i_, 0] + tx[pp]).astype(float) - C[i_, 0] - cx[m_]
+    d *= d
+    u = (ci[i_, 1] + ty[pp]).astype(float) - C[i_, 1] - cy[m_]
+    u *= u
+    d += u
+    flat = i_ * P + pp
+    for mask, th in zip(out, thr2):
+        mask.ravel()[flat[d <= np.asarray(th)[i_]]] = True
+    return out
 
 
 def _bucket(n: int) -> int:
@@ -552,10 +602,10 @@ def _bucket(n: int) -> int:
 def _subsample_mask(rows, cols, q: int):
     if q <= 1:
         return np.ones(rows.shape, bool)
-    if q == 2:
-        return (rows + cols) % 2 == 0
+    if q == 2:  # (rows + cols) even, by the low bits (the same for negative indices)
+        return ((rows ^ cols) & 1) == 0
     if q == 4:
-        return (rows % 2 == 0) & (cols % 2 == 0)
+        return ((rows | cols) & 1) == 0
     k = int(math.ceil(math.sqrt(q)))
     while math.gcd(k, q) != 1:
         k += 1
@@ -696,7 +746,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     else:
         pix = disk_pixels(disks, (H, W), layout="list")
         side = 0
-    rows, cols = pix.rows.astype(np.int64), pix.cols.astype(np.int64)
+    rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
     inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
     rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
     px = cols - C[:, None, 0]
@@ -705,13 +755,17 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
     pkx = R[:, None] * np.cos(beta)
     pky = R[:, None] * np.sin(beta)
-    r2, d2min = _pixel_d2(px, py, pkx, pky, kmask)
+    r2 = px * px
+    r2 += py * py
+    ci0 = np.rint(C[:1]).astype(np.int64)  # disk_pixels places one template at the rounded centres
+    tmpl = np.stack([cols[0] - ci0[0, 0], rows[0] - ci0[0, 1]], -1) if n else np.zeros((px.shape[1], 2), np.int64)
+    near_ex, near_ex1 = _near_contacts(C, tmpl, pkx, pky, kmask, [sq(excl), sq(excl + 1.0)], within=R - rim)
     inside = r2 < (R * R)[:, None]
     use = inimg & (r2 <= sq(R - rim)[:, None])
     if blur > 0:
         bm = int(math.ceil(2 * blur))
         use &= (rows >= bm) & (rows < H - bm) & (cols >= bm) & (cols < W - bm)
-    use &= d2min > sq(excl)[:, None]
+    use &= ~near_ex
     yv = imgf[rc, cc]
     # saturation
     if isinstance(saturation, str):
@@ -726,9 +780,108 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     sub = _subsample_mask(rows, cols, int(subsample))
     w_fit = use & sub
     # G^2 / noise pixels: interior, away from contacts, not saturated
-    gmask = use & (r2 <= sq(R - rim - 1.5)[:, None]) & (d2min > sq(excl + 1.0)[:, None])
+    gmask = use & (r2 <= sq(R - rim - 1.5)[:, None]) & ~near_ex1
     if censor:
         gmask &= yv < sat
+    # checkerboard fits (subsample 2): the G^2 and near-field statistics on the device use the
+    # fit's lattice too, which halves the pixel list, while each contact's near-field ring (see
+    # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates below use
+    # every pixel)
+    Rm = float(np.median(R)) if n else 0.0
+    inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
+    lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
+    gm_lat = gmask & sub if lattice else gmask
+    if side == 0:
+        keep = w_fit | gm_lat
+        P = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
+    else:
+        P = px.shape[1]
+
+    # ---- chunks: in independent mode the disks are sorted by active contacts and each chunk
+    # carries only the contact slots its disks need (active ones first, an even count): the
+    # basis costs P K M and the LM P M^2, so padded slots are not free
+    bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
+    cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
+    fn = _residual_fn(cfg)
+    grouped = not newton3
+    # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
+    # that need more continue together in later rounds
+    s1 = min(int(max_steps), 8)
+    # contact classes (even slot counts); a class smaller than one chunk joins the next larger
+    # one (each class is one more compiled shape, which costs more than padding a chunk)
+    kcls = np.minimum(K, np.maximum(2, 2 * ((kmask.sum(1) + 1) // 2)))
+    for kc in np.unique(kcls)[:-1]:
+        if (kcls == kc).sum() < bs:
+            kcls[kcls == kc] = np.min(kcls[kcls > kc])
+    # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
+    Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
+    # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
+    # compiled in worker threads as soon as the shapes are known, overlapping the host work
+    # below and the execution of the earlier chunks (a cold frame compiles ~8 s of kernels;
+    # XLA compiles with the GIL released)
+    skw = dict(dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span), n_starts=int(n_starts),
+               fix_I0=not fit_I0, fix_bg=not fit_background, want_full=bool(newton3), g2_stride=1 if lattice else 2)
+    ns = int(n_starts)
+    n_near = 96  # near-field pixels per contact (guess stage)
+    mdim = lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc
+    f_av = lambda *sh: jax.ShapeDtypeStruct(sh, dtype)
+    b_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.bool_)
+
+    def starts_avals(Kc):
+        """Shapes of ``_starts``'s arguments for a chunk of contact class Kc (see prep_chunk)."""
+        Mc = mdim(Kc)
+        return (f_av(bs, P, 2), f_av(bs), f_av(bs, Kc), b_av(bs, Kc), f_av(bs, 2 * Kc, Mc), b_av(bs, Mc),
+                f_av(bs, P), b_av(bs, P), b_av(bs, P), b_av(bs, P), f_av(bs, P), f_av(bs), f_av(bs), f_av(bs),
+                f_av(bs), f_av(bs, Mc), b_av(bs), jax.ShapeDtypeStruct((bs, Kc, n_near), jnp.asarray(np.int64(0)).dtype),
+                b_av(bs, Kc, n_near), jax.ShapeDtypeStruct((), jnp.int32))
+
+    def lm_avals(Kc, nb, Pl, Pw):
+        """Shapes of a chunk's LM arguments (nb problems; Pl pixels, Pw for ``w``) for contact
+        class Kc (see the chunk loop)."""
+        Mc = mdim(Kc)
+        args = {"S": f_av(nb, Pl, 2, Mc), "y": f_av(nb, Pl), "w": b_av(nb, Pw), "B": f_av(nb, 2 * Kc, Mc),
+                "kmask": b_av(nb, Kc), "pw": f_av(nb), "bw": f_av(nb), "A": f_av(nb, 3, 2 * Kc), "sat": f_av(nb),
+                "inside": b_av(nb, Pl)}
+        if side == 0 and blur > 0:
+            args |= {"Sx": f_av(nb, Pl, 2, Mc), "Sy": f_av(nb, Pl, 2, Mc)}
+        return args
+
+    ahead: dict = {}
+    pool = None
+    if _PRECOMPILE and stage1_steps == 0 and n:
+        import concurrent.futures as cf
+
+        order0 = np.argsort(kcls, kind="stable") if grouped else np.arange(n)  # run_pass's first-pass order
+        classes = dict.fromkeys(int(kcls[order0[c:c + bs]].max()) if grouped else K for c in range(0, n, bs))
+        # one worker: XLA compiles one kernel at a time anyway, and a compile in flight also
+        # holds up any new small kernel of the main thread (none is left in the chunk loop)
+        pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-compile")
+        Pl = Pl_frame if side == 0 else P
+        gi_av = jax.ShapeDtypeStruct((bs, Pl), jnp.asarray(np.int64(0)).dtype) if side == 0 else None
+        for Kc in classes:
+            av = starts_avals(Kc)
+            ahead[("starts", Kc)] = (pool.submit(lambda a=av: _starts.lower(*a, **skw).compile()), av)
+            Mc = mdim(Kc)
+            av = (lm_avals(Kc, bs, P, Pl), f_av(bs, ns, Mc + 2), b_av(bs, Mc + 2), gi_av)
+            ahead[("inputs", Kc)] = (pool.submit(lambda a=av: _lm_inputs.lower(*a, ns=ns).compile()), av)
+            av = (f_av(bs * ns, Mc + 2), lm_avals(Kc, bs * ns, Pl, Pl), b_av(bs * ns, Mc + 2))
+            ahead[("lm", Kc)] = (pool.submit(_fit.precompile, fn, av[0], av[1], param_mask=av[2], engine=engine,
+                                             max_steps=s1, tol=tol), av)
+
+    def wait(key, actual):
+        """Before a kernel's first call: wait for its compilation ahead and check the shapes."""
+        fut, av = ahead.pop(key, (None, None))
+        if fut is None:
+            return
+        try:
+            fut.result()
+        except Exception as e:  # the call itself compiles then (and raises if it must)
+            warnings.warn(f"photojax: compiling {key} ahead failed ({e!r}); compiling on first use")
+        shapes = lambda t: [(tuple(a.shape), jnp.dtype(a.dtype)) for a in jax.tree.leaves(t)]
+        if shapes(av) != shapes(actual):
+            warnings.warn(f"photojax: kernel {key} was compiled ahead for other shapes (a photojax bug; "
+                          "it costs one more compilation, the results are unaffected)")
+
     g2 = _g2_map(imgf)[rc, cc]
     nz = _noise_map(imgf)[rc, cc]
     if noise is None:
@@ -740,20 +893,11 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     I0est = np.maximum(hi - lo - 2 * sig, 1e-3 * max(np.abs(imgf).max(), 1e-12))
     if not fit_I0:
         I0est = I0_opt.copy()
-    # checkerboard fits (subsample 2): the G^2 and near-field statistics on the device use the
-    # fit's lattice too, which halves the pixel list, while each contact's near-field ring (see
-    # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates above use
-    # every pixel)
-    Rm = float(np.median(R)) if n else 0.0
-    inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
-    lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
-    if lattice:
-        gmask &= sub
+    gmask = gm_lat
 
     # compact (list layout) to the pixels actually used, bucketed size
     if side == 0:
-        keep = w_fit | gmask
-        Pn = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
+        Pn = P
         order = np.argsort(~keep, axis=1, kind="stable")[:, :Pn]
         if order.shape[1] < Pn:
             order = np.concatenate([order, np.repeat(order[:, -1:], Pn - order.shape[1], 1)], 1)
@@ -771,7 +915,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         inside = tk(inside)
     P = px.shape[1]
     # per-contact near-field pixel lists (local Flamant match): up to Pn pixels per contact
-    Pn = 96
+    Pn = n_near
     near_idx = np.zeros((n, K, Pn), np.int64)
     near_ok = np.zeros((n, K, Pn), bool)
     inner = np.maximum(excl, 0.2 * R)
@@ -804,24 +948,6 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     A = balance_matrix(beta, kmask)
     npix = w_fit.sum(1).astype(float)
 
-    # ---- chunks: in independent mode the disks are sorted by active contacts and each chunk
-    # carries only the contact slots its disks need (active ones first, an even count): the
-    # basis costs P K M and the LM P M^2, so padded slots are not free
-    bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
-    cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
-    fn = _residual_fn(cfg)
-    grouped = not newton3
-    # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
-    # that need more continue together in later rounds
-    s1 = min(int(max_steps), 8)
-    # contact classes (even slot counts); a class smaller than one chunk joins the next larger
-    # one (each class is one more compiled shape, which costs more than padding a chunk)
-    kcls = np.minimum(K, np.maximum(2, 2 * ((kmask.sum(1) + 1) // 2)))
-    for kc in np.unique(kcls)[:-1]:
-        if (kcls == kc).sum() < bs:
-            kcls[kcls == kc] = np.min(kcls[kcls > kc])
-    # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
-    Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
     G_keep = np.zeros((n, P, 2, 2 * K)) if newton3 else None
     res_x = np.zeros((n, 2 * K))
     res_covx = np.zeros((n, 2 * K, 2 * K))
@@ -831,44 +957,57 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     res_status = np.zeros(n, np.int64)
     res_it = np.zeros(n, np.int64)
 
+    def prep_chunk(pad, x0n, use_init):
+        """Host inputs of one chunk: its contact slots, basis and the guess stage's arguments."""
+        if grouped:
+            Kc = int(kcls[pad].max())
+            perm = np.argsort(~kmask[pad], axis=1, kind="stable")[:, :Kc]
+            beta_c, km_c = np.take_along_axis(beta[pad], perm, 1), np.take_along_axis(kmask[pad], perm, 1)
+            B_c, free_c = basis(beta_c, km_c)
+            A_c = balance_matrix(beta_c, km_c)
+            nidx_c = np.take_along_axis(near_idx[pad], perm[:, :, None], 1)
+            nok_c = np.take_along_axis(near_ok[pad], perm[:, :, None], 1)
+        else:
+            Kc = K
+            perm = np.broadcast_to(np.arange(K), (bs, K))
+            beta_c, km_c, B_c, free_c, A_c = beta[pad], kmask[pad], Bm[pad], free[pad], A[pad]
+            nidx_c, nok_c = near_idx[pad], near_ok[pad]
+        perm2 = np.concatenate([perm, perm + K], 1)  # chunk x slots -> frame x slots
+        th0 = np.einsum("nkm,nk->nm", B_c, np.take_along_axis(x0n[pad], perm2, 1))
+        cut = lambda a: np.asarray(a)[pad]
+        J = lambda a: jnp.asarray(a)
+        Jd = lambda a: jnp.asarray(np.asarray(a, dtype))  # converted on the host: no device kernel
+        pts = Jd(np.stack([cut(px), cut(py)], -1))
+        sargs = (pts, Jd(R[pad]), Jd(beta_c), J(km_c), Jd(B_c), J(free_c), Jd(cut(yv)), J(cut(w_fit)),
+                 J(cut(gmask)), J(cut(inside)), Jd(cut(g2c)), Jd(I0est[pad]), Jd(excl[pad]),
+                 Jd(I0_opt[pad]), Jd(bg_opt[pad]), Jd(th0), J(np.full(bs, bool(use_init))), J(nidx_c),
+                 J(nok_c), jnp.asarray(int(n_sweeps), jnp.int32))
+        return Kc, perm2, beta_c, km_c, B_c, free_c, A_c, sargs
+
+    def ready(key):
+        """The kernel needs no waiting: compiled ahead (or not compiled ahead at all)."""
+        return key not in ahead or ahead[key][0].done()
+
+    done, pending, deferred, pads = [], [], [], []
+
     def run_pass(sel, x0n, use_init):
         if grouped:
             sel = sel[np.argsort(kcls[sel], kind="stable")]
         nsel = len(sel)
-        done, pending = [], []
+        done.clear(), pending.clear(), deferred.clear()
+        pads.clear()
         for c in range(max(1, int(math.ceil(nsel / bs)))):
             idx = sel[c * bs:(c + 1) * bs]
-            if len(idx) == 0:
-                continue
-            pad = np.concatenate([idx, np.full(bs - len(idx), idx[-1])])
-            if grouped:
-                Kc = int(kcls[pad].max())
-                perm = np.argsort(~kmask[pad], axis=1, kind="stable")[:, :Kc]
-                beta_c, km_c = np.take_along_axis(beta[pad], perm, 1), np.take_along_axis(kmask[pad], perm, 1)
-                B_c, free_c = basis(beta_c, km_c)
-                A_c = balance_matrix(beta_c, km_c)
-                nidx_c = np.take_along_axis(near_idx[pad], perm[:, :, None], 1)
-                nok_c = np.take_along_axis(near_ok[pad], perm[:, :, None], 1)
-            else:
-                Kc = K
-                perm = np.broadcast_to(np.arange(K), (bs, K))
-                beta_c, km_c, B_c, free_c, A_c = beta[pad], kmask[pad], Bm[pad], free[pad], A[pad]
-                nidx_c, nok_c = near_idx[pad], near_ok[pad]
+            if len(idx):
+                pads.append((idx, np.concatenate([idx, np.full(bs - len(idx), idx[-1])])))
+        for idx, pad in pads:
+            Kc, perm2, beta_c, km_c, B_c, free_c, A_c, sargs = prep_chunk(pad, x0n, use_init)
             Mc = B_c.shape[-1]
-            perm2 = np.concatenate([perm, perm + K], 1)  # chunk x slots -> frame x slots
-            th0 = np.einsum("nkm,nk->nm", B_c, np.take_along_axis(x0n[pad], perm2, 1))
             cut = lambda a: np.asarray(a)[pad]
-            J = lambda a: jnp.asarray(a)
-            Jd = lambda a: jnp.asarray(np.asarray(a, float), dtype)
             px_c, py_c = cut(px), cut(py)
-            pts = jnp.stack([Jd(px_c), Jd(py_c)], -1)
             w_c = cut(w_fit)
-            outs = _starts(pts, Jd(R[pad]), Jd(beta_c), J(km_c), Jd(B_c), J(free_c), Jd(cut(yv)), J(w_c),
-                           J(cut(gmask)), J(cut(inside)), Jd(cut(g2c)), Jd(I0est[pad]), Jd(excl[pad]),
-                           Jd(I0_opt[pad]), Jd(bg_opt[pad]), Jd(th0), J(np.full(bs, bool(use_init))), J(nidx_c),
-                           J(nok_c), jnp.asarray(int(n_sweeps), jnp.int32), dark=dark, blur=blur, side=side,
-                           n_scales=int(n_scales), span=float(span), n_starts=int(n_starts), fix_I0=not fit_I0,
-                           fix_bg=not fit_background, want_full=bool(newton3), g2_stride=1 if lattice else 2)
+            wait(("starts", Kc), sargs)
+            outs = _starts(*sargs, **skw)
             S, p0 = outs[:2]
             # adaptive exclusion: drop pixels where the best start's Flamant fringe density
             # exceeds max_fringe_density (aliased fringes make the landscape rough there):
@@ -885,49 +1024,56 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                 wv &= ~((dk < rk[:, k:k + 1]) & km_c[:, k:k + 1])
             if newton3:
                 G_keep[idx] = np.asarray(outs[3])[:len(idx)]
-            ns = int(n_starts)
-            rep = (lambda a: jnp.repeat(a, ns, axis=0)) if ns > 1 else (lambda a: a)
             npx = np.maximum(wv.sum(1), 1.0)
             sw = np.sqrt(npx)
-            y_c, ins_c = Jd(cut(yv)), J(cut(inside))
-            extra = {}
+            gi = None
             if side == 0:
                 # the LM sees only the fitted pixels (subsampled, outside the adaptive
                 # exclusion), compacted to a bucketed length: its cost scales with them
-                Pl = Pl_frame
-                sel_px = np.argsort(~wv, axis=1, kind="stable")[:, :Pl]
+                sel_px = np.argsort(~wv, axis=1, kind="stable")[:, :Pl_frame]
                 wv = np.take_along_axis(wv, sel_px, 1)
                 gi = jnp.asarray(sel_px)
-                S = jnp.take_along_axis(S, gi[:, :, None, None], axis=1)
-                if blur > 0:  # local blur model: spatial derivatives of the basis
-                    extra = {k: rep(jnp.take_along_axis(a, gi[:, :, None, None], axis=1))
-                             for k, a in zip(("Sx", "Sy"), outs[-2:])}  # _starts appends them last
-                y_c = jnp.take_along_axis(y_c, gi, axis=1)
-                ins_c = jnp.take_along_axis(ins_c, gi, axis=1)
-            args = {"S": rep(S), "y": rep(y_c), "w": rep(jnp.asarray(wv)), "B": rep(Jd(B_c)), "kmask": rep(J(km_c)),
-                    "pw": rep(jnp.asarray(bound_weight * sw, dtype)),
-                    "bw": rep(jnp.asarray(balance_weight * sw, dtype)),
-                    "A": rep(Jd(A_c)), "sat": rep(jnp.asarray(np.full(bs, sat if censor else np.inf), dtype)),
-                    "inside": rep(ins_c)} | extra
+            H_ = lambda a: jnp.asarray(np.asarray(a, dtype))
+            args = {"S": S, "y": sargs[6], "w": jnp.asarray(wv), "B": H_(B_c), "kmask": jnp.asarray(km_c),
+                    "pw": H_(bound_weight * sw), "bw": H_(balance_weight * sw), "A": H_(A_c),
+                    "sat": H_(np.full(bs, sat if censor else np.inf)), "inside": sargs[9]}
+            if side == 0 and blur > 0:  # local blur model: spatial derivatives of the basis
+                args |= dict(zip(("Sx", "Sy"), outs[-2:]))  # _starts appends them last
             pm = np.concatenate([free_c, np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)], -1)
-            p0f = p0.reshape(bs * ns, Mc + 2)
-            if fit_I0 and stage1_steps > 0:
-                # stage 1: brightness held at the image's estimate so that a poor start cannot
-                # collapse into a flat, fringe-free model (I0 -> 0); stage 2 frees it
-                p0f = p0f.at[:, Mc].set(rep(Jd(I0est[pad])))
-                pm1 = pm.copy()
-                pm1[:, Mc] = False
-                o1 = _fit.least_squares(fn, p0f, args, param_mask=rep(jnp.asarray(pm1)), engine=engine,
-                                        max_steps=int(stage1_steps), tol=tol, covariance=False)
-                p0f = o1.params
-            pmf = rep(jnp.asarray(pm))
-            out = _fit.least_squares(fn, p0f, args, param_mask=pmf, engine=engine, max_steps=s1, tol=tol)
-            rec = {k: np.array(getattr(out, k)) for k in ("params", "cost", "status", "iterations", "covariance")}
-            rows = np.nonzero((rec["status"] == Status.MAX_STEPS) & (np.arange(bs * ns) < len(idx) * ns))[0]
-            if len(rows) and max_steps > s1:
-                # host copies of the rows (device gathers would compile one kernel per row count)
-                pending.append((len(done), rows, jax.tree.map(lambda a: np.asarray(a)[rows], (args, pmf))))
-            done.append((idx, B_c, perm2, Mc, npx, rec))
+            deferred.append((idx, pad, Kc, Mc, B_c, perm2, npx, args, p0, pm, gi))
+            # while this class's LM is still compiling, go on with the next chunks' guess stage
+            # (bounded: the deferred chunks hold their phase bases)
+            nxt = pads[len(done) + len(deferred)][1] if len(done) + len(deferred) < len(pads) else None
+            can_defer = lambda: (nxt is not None and len(deferred) < 8 and not ready(("lm", deferred[0][2]))
+                                 and ready(("starts", int(kcls[nxt].max()) if grouped else K)))
+            while deferred and not can_defer():
+                run_lm(*deferred.pop(0))
+        finish_pass()
+
+    def run_lm(idx, pad, Kc, Mc, B_c, perm2, npx, args, p0, pm, gi):
+        wait(("inputs", Kc), (args, p0, pm, gi))
+        args, p0f, pmf = _lm_inputs(args, p0, jnp.asarray(pm), gi, ns=ns)
+        if fit_I0 and stage1_steps > 0:
+            # stage 1: brightness held at the image's estimate so that a poor start cannot
+            # collapse into a flat, fringe-free model (I0 -> 0); stage 2 frees it
+            p0f = p0f.at[:, Mc].set(jnp.repeat(jnp.asarray(np.asarray(I0est[pad], dtype)), ns))
+            pm1 = pm.copy()
+            pm1[:, Mc] = False
+            o1 = _fit.least_squares(fn, p0f, args, param_mask=jnp.repeat(jnp.asarray(pm1), ns, axis=0),
+                                    engine=engine, max_steps=int(stage1_steps), tol=tol, covariance=False)
+            p0f = o1.params
+        wait(("lm", Kc), (p0f, args, pmf))
+        out = _fit.least_squares(fn, p0f, args, param_mask=pmf, engine=engine, max_steps=s1, tol=tol)
+        rec = {k: np.array(getattr(out, k)) for k in ("params", "cost", "status", "iterations", "covariance")}
+        rows = np.nonzero((rec["status"] == Status.MAX_STEPS) & (np.arange(bs * ns) < len(idx) * ns))[0]
+        if len(rows) and max_steps > s1:
+            # host copies of the rows (device gathers would compile one kernel per row count)
+            pending.append((len(done), rows, jax.tree.map(lambda a: np.asarray(a)[rows], (args, pmf))))
+        done.append((idx, B_c, perm2, Mc, npx, rec))
+
+    def finish_pass():
+        while deferred:
+            run_lm(*deferred.pop(0))
         # stragglers: the rows still iterating after s1 steps continue, regrouped into full
         # batches of the same shape (same compiled solver), s1 steps a round
         left = max_steps - s1
@@ -957,7 +1103,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                         for c in np.unique(src[sl][more, 0]):
                             qs = more[src[sl][more, 0] == c]
                             again.append((int(c), src[sl][qs, 1], jax.tree.map(lambda a: a[sl[qs]], data)))
-            pending, left = again, left - s1
+            pending[:] = again
+            left -= s1
         for idx, B_c, perm2, Mc, npx, rec in done:
             cost = rec["cost"].astype(float).reshape(bs, ns)
             st = rec["status"].reshape(bs, ns)
@@ -984,13 +1131,17 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             npix[ii] = npx[:m][better]
 
     res_cost[:] = np.inf
-    run_pass(np.arange(n), x_init, init is not None)
-    for _ in range(int(rescue)):
-        rms_ = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
-        bad = np.nonzero(~(rms_ <= fail_factor * np.maximum(sig, 1e-12)) & (kmask.sum(1) >= 2))[0]
-        if len(bad) == 0:
-            break
-        run_pass(bad, res_x, True)  # the first pass's chunk size: no new compiled shape
+    try:
+        run_pass(np.arange(n), x_init, init is not None)
+        for _ in range(int(rescue)):
+            rms_ = np.sqrt(np.maximum(2.0 * res_cost, 0.0) / np.maximum(npix, 1))
+            bad = np.nonzero(~(rms_ <= fail_factor * np.maximum(sig, 1e-12)) & (kmask.sum(1) >= 2))[0]
+            if len(bad) == 0:
+                break
+            run_pass(bad, res_x, True)  # the first pass's chunk size: no new compiled shape
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     x = res_x * F1[:, None]
     covx = res_covx * (F1 ** 2)[:, None, None]

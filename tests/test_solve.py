@@ -361,21 +361,78 @@ def test_condition_on_zero_matches_refit():
     assert np.all(np.isfinite(res.stderr_fn)) and np.all(res.stderr_fn[m] > 0)
 
 
-def test_pixel_d2_matches_direct():
-    """The blocked host helper equals the direct distances (including disks without any
-    active contact and a block size that does not divide N)."""
-    from photojax.solve import _pixel_d2
+def test_near_contacts_matches_direct():
+    """The patch-wise contact neighbourhoods equal the direct all-pixel distances (disks cut
+    by the image border, a disk without active contacts, contacts on the rim, thresholds
+    that are negative for some disks)."""
+    from photojax.render import disk_pixels, pixel_template
+    from photojax.solve import _near_contacts
 
     rng = np.random.default_rng(5)
-    n, P, K = 37, 50, 4
-    px, py = rng.uniform(-30, 30, (n, P)), rng.uniform(-30, 30, (n, P))
-    pkx, pky = rng.uniform(-25, 25, (n, K)), rng.uniform(-25, 25, (n, K))
+    n, K = 37, 4
+    C = rng.uniform(-5, 205, (n, 2))
+    R = rng.uniform(10, 25, n)
+    pix = disk_pixels(scene.Disks(C, R), (200, 200))
+    px, py = pix.cols - C[:, None, 0], pix.rows - C[:, None, 1]
+    beta = rng.uniform(-np.pi, np.pi, (n, K))
+    pkx, pky = R[:, None] * np.cos(beta), R[:, None] * np.sin(beta)
     km = rng.random((n, K)) < 0.6
     km[3] = False
-    r2, d2 = _pixel_d2(px, py, pkx, pky, km, block=8)
-    np.testing.assert_allclose(r2, px ** 2 + py ** 2, rtol=1e-14)
+    ci = np.rint(C).astype(np.int64)
+    t = pixel_template(float(R.max()))
+    assert np.array_equal(pix.cols[0] - ci[0, 0], t[:, 0])
+    thr = [rng.uniform(1, 8, n) ** 2, np.where(np.arange(n) % 5 == 0, -1.0, rng.uniform(2, 12, n) ** 2)]
+    got = _near_contacts(C, t, pkx, pky, km, thr)
     dk = (px[:, :, None] - pkx[:, None]) ** 2 + (py[:, :, None] - pky[:, None]) ** 2
-    ref = np.where(km[:, None], dk, np.inf).min(-1)
-    has = km.any(1)
-    np.testing.assert_allclose(d2[has], ref[has], rtol=1e-14)
-    assert np.all(d2[~has] > 1e17)
+    d2 = np.where(km[:, None], dk, np.inf).min(-1)
+    for g, th in zip(got, thr):
+        ref = d2 <= th[:, None]
+        assert ref.sum() > 100
+        assert np.array_equal(g, ref)
+    # restricted to the pixels within a radius of the centre
+    w = R - 3.0
+    got = _near_contacts(C, t, pkx, pky, km, thr, within=w)
+    inner = px ** 2 + py ** 2 <= (w ** 2)[:, None]
+    for g, th in zip(got, thr):
+        assert np.array_equal(g & inner, (d2 <= th[:, None]) & inner)
+
+
+def test_compile_ahead(moderate, monkeypatch):
+    """Kernels compiled ahead in the worker thread are the ones the chunks run: the main
+    thread compiles no guess-stage or LM kernel, each is compiled once, and the answer is the
+    one without compiling ahead."""
+    import logging
+    import warnings
+
+    import jax
+
+    import photojax.solve as S
+
+    img, disks, contacts, _, _ = moderate
+    recs = []
+
+    class Grab(logging.Handler):
+        def emit(self, r):
+            m = r.getMessage()
+            if m.startswith("Finished XLA compilation of jit(") and ("_starts" in m or "_solve" in m):
+                recs.append((r.threadName, m.split()[4]))
+
+    h = Grab()
+    logging.getLogger("jax").addHandler(h)
+    old = jax.config.jax_log_compiles
+    jax.config.update("jax_log_compiles", True)
+    kw = dict(batch_size=8, n_scales=7)  # unusual static settings: kernels not compiled yet
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # "compiled ahead for other shapes" would raise
+            r1 = fit_forces(img, disks, contacts, OPT, **kw)
+    finally:
+        jax.config.update("jax_log_compiles", old)
+        logging.getLogger("jax").removeHandler(h)
+    kinds = [k for _, k in recs]
+    assert kinds.count("jit(_starts)") >= 2  # several contact classes
+    assert all(t.startswith("photojax-compile") for t, _ in recs), recs
+    assert kinds.count("jit(_solve)") == kinds.count("jit(_starts)")
+    monkeypatch.setattr(S, "_PRECOMPILE", False)
+    r2 = fit_forces(img, disks, contacts, OPT, **kw)
+    assert np.array_equal(r1.fn, r2.fn) and np.array_equal(r1.ft, r2.ft) and np.array_equal(r1.status, r2.status)
