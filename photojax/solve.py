@@ -41,7 +41,10 @@ Batching: disks are fitted in chunks of ``batch_size``. In independent mode they
 by contact count and each chunk carries only the contact slots its disks need (active ones
 first, an even count; padding a slot costs basis columns and null-space dimensions). The LM
 runs in rounds of 8 steps; problems still iterating are regrouped into full batches of the
-same shape, so a batch no longer waits for its slowest disk.
+same shape, so a batch no longer waits for its slowest disk. The compiled kernels of every
+chunk shape are traced and compiled ahead in a worker thread as soon as the frame's shapes are
+known (``PHOTOJAX_PRECOMPILE=0``: on first use); a chunk whose LM is still compiling waits
+while the next chunks' guess stages run.
 
 Newton's third law mode (``newton3=True``): every disk-disk contact carries one Cartesian
 force shared (equal and opposite) by both disks, walls are one-sided, and the whole frame
