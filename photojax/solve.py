@@ -1045,9 +1045,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             pm = np.concatenate([free_c, np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)], -1)
             deferred.append((idx, pad, Kc, Mc, B_c, perm2, npx, args, p0, pm, gi))
             # while this class's LM is still compiling, go on with the next chunks' guess stage
-            # (bounded: the deferred chunks hold their phase bases)
+            # (at most 4 chunks: each holds its phase bases, ~0.1 GB for 128 disks)
             nxt = pads[len(done) + len(deferred)][1] if len(done) + len(deferred) < len(pads) else None
-            can_defer = lambda: (nxt is not None and len(deferred) < 8 and not ready(("lm", deferred[0][2]))
+            can_defer = lambda: (nxt is not None and len(deferred) < 4 and not ready(("lm", deferred[0][2]))
                                  and ready(("starts", int(kcls[nxt].max()) if grouped else K)))
             while deferred and not can_defer():
                 run_lm(*deferred.pop(0))
