@@ -72,7 +72,7 @@ from .render import disk_pixels, gaussian_blur
 from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
 
-#: compile each chunk shape's kernels in worker threads ahead of use (``PHOTOJAX_PRECOMPILE=0``: off)
+#: compile each chunk shape's kernels in a worker thread ahead of use (``PHOTOJAX_PRECOMPILE=0``: off)
 _PRECOMPILE = os.environ.get("PHOTOJAX_PRECOMPILE", "1") != "0"
 
 __all__ = ["FitResult", "fit_forces", "condition_on_zero", "contact_table", "fringe_scale"]
@@ -819,7 +819,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
     Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
     # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
-    # compiled in worker threads as soon as the shapes are known, overlapping the host work
+    # compiled in a worker thread as soon as the shapes are known, overlapping the host work
     # below and the execution of the earlier chunks (a cold frame compiles ~8 s of kernels;
     # XLA compiles with the GIL released)
     skw = dict(dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span), n_starts=int(n_starts),
@@ -829,14 +829,17 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     mdim = lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc
     f_av = lambda *sh: jax.ShapeDtypeStruct(sh, dtype)
     b_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.bool_)
+    i_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.asarray(np.int64(0)).dtype)  # int32 unless x64
+    to_dev = lambda a: jnp.asarray(np.asarray(a, dtype))  # converted on the host: no device kernel
+    chunk_class = lambda pad: int(kcls[pad].max()) if grouped else K  # contact slots of a chunk
 
     def starts_avals(Kc):
         """Shapes of ``_starts``'s arguments for a chunk of contact class Kc (see prep_chunk)."""
         Mc = mdim(Kc)
         return (f_av(bs, P, 2), f_av(bs), f_av(bs, Kc), b_av(bs, Kc), f_av(bs, 2 * Kc, Mc), b_av(bs, Mc),
                 f_av(bs, P), b_av(bs, P), b_av(bs, P), b_av(bs, P), f_av(bs, P), f_av(bs), f_av(bs), f_av(bs),
-                f_av(bs), f_av(bs, Mc), b_av(bs), jax.ShapeDtypeStruct((bs, Kc, n_near), jnp.asarray(np.int64(0)).dtype),
-                b_av(bs, Kc, n_near), jax.ShapeDtypeStruct((), jnp.int32))
+                f_av(bs), f_av(bs, Mc), b_av(bs), i_av(bs, Kc, n_near), b_av(bs, Kc, n_near),
+                jax.ShapeDtypeStruct((), jnp.int32))
 
     def lm_avals(Kc, nb, Pl, Pw):
         """Shapes of a chunk's LM arguments (nb problems; Pl pixels, Pw for ``w``) for contact
@@ -855,12 +858,12 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         import concurrent.futures as cf
 
         order0 = np.argsort(kcls, kind="stable") if grouped else np.arange(n)  # run_pass's first-pass order
-        classes = dict.fromkeys(int(kcls[order0[c:c + bs]].max()) if grouped else K for c in range(0, n, bs))
+        classes = dict.fromkeys(chunk_class(order0[c:c + bs]) for c in range(0, n, bs))
         # one worker: XLA compiles one kernel at a time anyway, and a compile in flight also
         # holds up any new small kernel of the main thread (none is left in the chunk loop)
         pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-compile")
         Pl = Pl_frame if side == 0 else P
-        gi_av = jax.ShapeDtypeStruct((bs, Pl), jnp.asarray(np.int64(0)).dtype) if side == 0 else None
+        gi_av = i_av(bs, Pl) if side == 0 else None
         for Kc in classes:
             av = starts_avals(Kc)
             ahead[("starts", Kc)] = (pool.submit(lambda a=av: _starts.lower(*a, **skw).compile()), av)
@@ -962,8 +965,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
 
     def prep_chunk(pad, x0n, use_init):
         """Host inputs of one chunk: its contact slots, basis and the guess stage's arguments."""
+        Kc = chunk_class(pad)
         if grouped:
-            Kc = int(kcls[pad].max())
             perm = np.argsort(~kmask[pad], axis=1, kind="stable")[:, :Kc]
             beta_c, km_c = np.take_along_axis(beta[pad], perm, 1), np.take_along_axis(kmask[pad], perm, 1)
             B_c, free_c = basis(beta_c, km_c)
@@ -971,7 +974,6 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             nidx_c = np.take_along_axis(near_idx[pad], perm[:, :, None], 1)
             nok_c = np.take_along_axis(near_ok[pad], perm[:, :, None], 1)
         else:
-            Kc = K
             perm = np.broadcast_to(np.arange(K), (bs, K))
             beta_c, km_c, B_c, free_c, A_c = beta[pad], kmask[pad], Bm[pad], free[pad], A[pad]
             nidx_c, nok_c = near_idx[pad], near_ok[pad]
@@ -979,7 +981,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         th0 = np.einsum("nkm,nk->nm", B_c, np.take_along_axis(x0n[pad], perm2, 1))
         cut = lambda a: np.asarray(a)[pad]
         J = lambda a: jnp.asarray(a)
-        Jd = lambda a: jnp.asarray(np.asarray(a, dtype))  # converted on the host: no device kernel
+        Jd = to_dev
         pts = Jd(np.stack([cut(px), cut(py)], -1))
         sargs = (pts, Jd(R[pad]), Jd(beta_c), J(km_c), Jd(B_c), J(free_c), Jd(cut(yv)), J(cut(w_fit)),
                  J(cut(gmask)), J(cut(inside)), Jd(cut(g2c)), Jd(I0est[pad]), Jd(excl[pad]),
@@ -997,8 +999,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         if grouped:
             sel = sel[np.argsort(kcls[sel], kind="stable")]
         nsel = len(sel)
-        done.clear(), pending.clear(), deferred.clear()
-        pads.clear()
+        for lst in (done, pending, deferred, pads):
+            lst.clear()
         for c in range(max(1, int(math.ceil(nsel / bs)))):
             idx = sel[c * bs:(c + 1) * bs]
             if len(idx):
@@ -1036,10 +1038,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                 sel_px = np.argsort(~wv, axis=1, kind="stable")[:, :Pl_frame]
                 wv = np.take_along_axis(wv, sel_px, 1)
                 gi = jnp.asarray(sel_px)
-            H_ = lambda a: jnp.asarray(np.asarray(a, dtype))
-            args = {"S": S, "y": sargs[6], "w": jnp.asarray(wv), "B": H_(B_c), "kmask": jnp.asarray(km_c),
-                    "pw": H_(bound_weight * sw), "bw": H_(balance_weight * sw), "A": H_(A_c),
-                    "sat": H_(np.full(bs, sat if censor else np.inf)), "inside": sargs[9]}
+            args = {"S": S, "y": sargs[6], "w": jnp.asarray(wv), "B": to_dev(B_c), "kmask": jnp.asarray(km_c),
+                    "pw": to_dev(bound_weight * sw), "bw": to_dev(balance_weight * sw), "A": to_dev(A_c),
+                    "sat": to_dev(np.full(bs, sat if censor else np.inf)), "inside": sargs[9]}
             if side == 0 and blur > 0:  # local blur model: spatial derivatives of the basis
                 args |= dict(zip(("Sx", "Sy"), outs[-2:]))  # _starts appends them last
             pm = np.concatenate([free_c, np.full((bs, 1), fit_I0), np.full((bs, 1), fit_background)], -1)
@@ -1048,7 +1049,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             # (at most 4 chunks: each holds its phase bases, ~0.1 GB for 128 disks)
             nxt = pads[len(done) + len(deferred)][1] if len(done) + len(deferred) < len(pads) else None
             can_defer = lambda: (nxt is not None and len(deferred) < 4 and not ready(("lm", deferred[0][2]))
-                                 and ready(("starts", int(kcls[nxt].max()) if grouped else K)))
+                                 and ready(("starts", chunk_class(nxt))))
             while deferred and not can_defer():
                 run_lm(*deferred.pop(0))
         finish_pass()
@@ -1059,7 +1060,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         if fit_I0 and stage1_steps > 0:
             # stage 1: brightness held at the image's estimate so that a poor start cannot
             # collapse into a flat, fringe-free model (I0 -> 0); stage 2 frees it
-            p0f = p0f.at[:, Mc].set(jnp.repeat(jnp.asarray(np.asarray(I0est[pad], dtype)), ns))
+            p0f = p0f.at[:, Mc].set(jnp.repeat(to_dev(I0est[pad]), ns))
             pm1 = pm.copy()
             pm1[:, Mc] = False
             o1 = _fit.least_squares(fn, p0f, args, param_mask=jnp.repeat(jnp.asarray(pm1), ns, axis=0),
