@@ -42,6 +42,15 @@ def _jit_options() -> dict:
 JIT_OPTIONS = _jit_options()
 
 
+def to_device(a, dtype=None):
+    """A host array on the default device, in JAX's canonical dtype (float32 / int32 unless
+    x64). ``jnp.asarray`` of a NumPy array compiles a small conversion kernel per shape
+    (jax 0.10), which waits behind any compile in flight; ``jax.device_put`` compiles none."""
+    if isinstance(a, jax.Array):
+        return a if dtype is None or a.dtype == jnp.dtype(dtype) else a.astype(dtype)
+    return jax.device_put(np.asarray(a, dtype))
+
+
 class Status:
     """Per-problem result codes."""
 
@@ -253,13 +262,13 @@ def least_squares(fn: Callable[[jnp.ndarray, Any], Any], params0, args=None, *, 
     engine = engine or DEFAULT_ENGINE
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {sorted(ENGINES)}, got {engine!r}")
-    params0 = jnp.asarray(params0)
+    params0 = to_device(params0)
     if params0.ndim != 2:
         raise ValueError(f"params0 must have shape (B, n), got {params0.shape}")
     if not np.isfinite(np.asarray(params0)).all():  # on the host: no small kernel to compile
         raise ValueError("params0 contains non-finite values")
     B, n = params0.shape
-    pm = jnp.ones((B, n), bool) if param_mask is None else jnp.asarray(param_mask, bool)
+    pm = jnp.ones((B, n), bool) if param_mask is None else to_device(param_mask, bool)
     if pm.shape != (B, n):
         raise ValueError(f"param_mask must have shape {(B, n)}, got {pm.shape}")
     if args is None:

@@ -195,19 +195,29 @@ def pad_contacts(betas: Sequence[Sequence[float]], partners: Sequence[Sequence[i
 # --------------------------------------------------------------------------- conversions
 
 
+def _xp(*arrays):
+    """NumPy for host inputs, jax.numpy for device arrays and tracers: host tables stay on the
+    host (an eager jnp op compiles a small kernel per shape on first use)."""
+    import jax
+
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
 def to_fnft(forces: Forces) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(f, alpha) -> (fn, ft), both (N, K) in N."""
     return forces.f * jnp.cos(forces.alpha), forces.f * jnp.sin(forces.alpha)
 
 
 def from_fnft(fn, ft) -> Forces:
-    """(fn, ft) -> Forces. Safe (NaN-free value and gradient) at fn = ft = 0."""
-    fn = jnp.asarray(fn)
-    ft = jnp.asarray(ft)
+    """(fn, ft) -> Forces. Safe (NaN-free value and gradient) at fn = ft = 0. NumPy in,
+    NumPy out; JAX arrays or tracers in, JAX out."""
+    xp = _xp(fn, ft)
+    fn = xp.asarray(fn)
+    ft = xp.asarray(ft)
     r2 = fn * fn + ft * ft
     nz = r2 > 0
-    f = jnp.where(nz, jnp.sqrt(jnp.where(nz, r2, 1.0)), 0.0)
-    alpha = jnp.arctan2(jnp.where(nz, ft, 0.0), jnp.where(nz, fn, 1.0))
+    f = xp.where(nz, xp.sqrt(xp.where(nz, r2, 1.0)), 0.0)
+    alpha = xp.arctan2(xp.where(nz, ft, 0.0), xp.where(nz, fn, 1.0))
     return Forces(f, alpha)
 
 
@@ -218,10 +228,12 @@ def normal_tangent(beta) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 
 def to_vectors(contacts: Contacts, forces: Forces) -> jnp.ndarray:
-    """Cartesian force on each disk at each contact, (N, K, 2) N as (Fx, Fy); 0 where masked."""
-    d = contacts.beta - forces.alpha
-    v = -forces.f[..., None] * jnp.stack([jnp.cos(d), jnp.sin(d)], -1)
-    return jnp.where(contacts.mask[..., None], v, 0.0)
+    """Cartesian force on each disk at each contact, (N, K, 2) N as (Fx, Fy); 0 where masked
+    (NumPy when every input is a host array, else JAX)."""
+    xp = _xp(contacts.beta, contacts.mask, forces.f, forces.alpha)
+    d = xp.asarray(contacts.beta) - xp.asarray(forces.alpha)
+    v = -xp.asarray(forces.f)[..., None] * xp.stack([xp.cos(d), xp.sin(d)], -1)
+    return xp.where(xp.asarray(contacts.mask)[..., None], v, 0.0)
 
 
 def from_vectors(contacts: Contacts, vectors) -> Forces:

@@ -74,6 +74,8 @@ from .scene import validate_contacts, validate_disks, validate_optics
 
 #: compile each chunk shape's kernels in a worker thread ahead of use (``PHOTOJAX_PRECOMPILE=0``: off)
 _PRECOMPILE = os.environ.get("PHOTOJAX_PRECOMPILE", "1") != "0"
+#: contact classes merge while the chunk work grows by at most this fraction (see _contact_classes)
+_CLASS_MERGE_TOLERANCE = 0.1
 
 __all__ = ["FitResult", "fit_forces", "condition_on_zero", "contact_table", "fringe_scale"]
 
@@ -618,6 +620,32 @@ def _subsample_mask(rows, cols, q: int):
 # --------------------------------------------------------------------------- main API
 
 
+def _contact_classes(kmask, bs: int, mdim, tolerance: float = 0.1):
+    """Contact slots per disk's chunk class, (N,) even ints in [2, K].
+
+    In independent mode disks are fitted in chunks of ``bs`` of one class each, with only
+    the slots the class needs (the basis costs P K M, the LM P M^2). Each class is one more
+    set of compiled kernels (~4 s to compile on a 2-core CPU), so a class smaller than one
+    chunk joins the next larger one, and further classes merge (smallest first) while the
+    frame's chunk work, ``sum over chunks of (8 + M)`` (measured: a 128-disk chunk takes
+    ~0.43 s + 0.05 s per parameter M on this CPU), stays within ``1 + tolerance`` of the
+    unmerged layout's. ``mdim(Kc)``: parameters M of a class."""
+    K = kmask.shape[1]
+    kcls = np.minimum(K, np.maximum(2, 2 * ((kmask.sum(1) + 1) // 2)))
+    for kc in np.unique(kcls)[:-1]:
+        if (kcls == kc).sum() < bs:
+            kcls[kcls == kc] = np.min(kcls[kcls > kc])
+    work = lambda kc: sum(-(-int((kc == c).sum()) // bs) * (8 + mdim(int(c))) for c in np.unique(kc))
+    base = work(kcls)
+    while len(np.unique(kcls)) > 1:
+        c0, c1 = np.unique(kcls)[:2]
+        trial = np.where(kcls == c0, c1, kcls)
+        if work(trial) > (1.0 + tolerance) * base:
+            break
+        kcls = trial
+    return kcls
+
+
 def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init: Forces | None = None,
                fit_I0: bool = True, fit_background: bool = True, I0=None, background=None,
                exclusion_px=None, rim_px: float = 1.0, subsample: int = 1, saturation="auto",
@@ -810,12 +838,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
     # that need more continue together in later rounds
     s1 = min(int(max_steps), 8)
-    # contact classes (even slot counts); a class smaller than one chunk joins the next larger
-    # one (each class is one more compiled shape, which costs more than padding a chunk)
-    kcls = np.minimum(K, np.maximum(2, 2 * ((kmask.sum(1) + 1) // 2)))
-    for kc in np.unique(kcls)[:-1]:
-        if (kcls == kc).sum() < bs:
-            kcls[kcls == kc] = np.min(kcls[kcls > kc])
+    kcls = _contact_classes(kmask, bs, lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc,
+                            _CLASS_MERGE_TOLERANCE)
     # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
     Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
     # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
@@ -830,7 +854,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     f_av = lambda *sh: jax.ShapeDtypeStruct(sh, dtype)
     b_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.bool_)
     i_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.asarray(np.int64(0)).dtype)  # int32 unless x64
-    to_dev = lambda a: jnp.asarray(np.asarray(a, dtype))  # converted on the host: no device kernel
+    to_dev = lambda a: _fit.to_device(a, dtype)  # converted on the host: no device kernel
     chunk_class = lambda pad: int(kcls[pad].max()) if grouped else K  # contact slots of a chunk
 
     def starts_avals(Kc):
@@ -980,13 +1004,13 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         perm2 = np.concatenate([perm, perm + K], 1)  # chunk x slots -> frame x slots
         th0 = np.einsum("nkm,nk->nm", B_c, np.take_along_axis(x0n[pad], perm2, 1))
         cut = lambda a: np.asarray(a)[pad]
-        J = lambda a: jnp.asarray(a)
+        J = _fit.to_device
         Jd = to_dev
         pts = Jd(np.stack([cut(px), cut(py)], -1))
         sargs = (pts, Jd(R[pad]), Jd(beta_c), J(km_c), Jd(B_c), J(free_c), Jd(cut(yv)), J(cut(w_fit)),
                  J(cut(gmask)), J(cut(inside)), Jd(cut(g2c)), Jd(I0est[pad]), Jd(excl[pad]),
                  Jd(I0_opt[pad]), Jd(bg_opt[pad]), Jd(th0), J(np.full(bs, bool(use_init))), J(nidx_c),
-                 J(nok_c), jnp.asarray(int(n_sweeps), jnp.int32))
+                 J(nok_c), J(np.int32(n_sweeps)))
         return Kc, perm2, beta_c, km_c, B_c, free_c, A_c, sargs
 
     def ready(key):
@@ -1037,8 +1061,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                 # exclusion), compacted to a bucketed length: its cost scales with them
                 sel_px = np.argsort(~wv, axis=1, kind="stable")[:, :Pl_frame]
                 wv = np.take_along_axis(wv, sel_px, 1)
-                gi = jnp.asarray(sel_px)
-            args = {"S": S, "y": sargs[6], "w": jnp.asarray(wv), "B": to_dev(B_c), "kmask": jnp.asarray(km_c),
+                gi = _fit.to_device(sel_px)
+            args = {"S": S, "y": sargs[6], "w": _fit.to_device(wv), "B": to_dev(B_c), "kmask": _fit.to_device(km_c),
                     "pw": to_dev(bound_weight * sw), "bw": to_dev(balance_weight * sw), "A": to_dev(A_c),
                     "sat": to_dev(np.full(bs, sat if censor else np.inf)), "inside": sargs[9]}
             if side == 0 and blur > 0:  # local blur model: spatial derivatives of the basis
@@ -1056,14 +1080,14 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
 
     def run_lm(idx, pad, Kc, Mc, B_c, perm2, npx, args, p0, pm, gi):
         wait(("inputs", Kc), (args, p0, pm, gi))
-        args, p0f, pmf = _lm_inputs(args, p0, jnp.asarray(pm), gi, ns=ns)
+        args, p0f, pmf = _lm_inputs(args, p0, _fit.to_device(pm), gi, ns=ns)
         if fit_I0 and stage1_steps > 0:
             # stage 1: brightness held at the image's estimate so that a poor start cannot
             # collapse into a flat, fringe-free model (I0 -> 0); stage 2 frees it
             p0f = p0f.at[:, Mc].set(jnp.repeat(to_dev(I0est[pad]), ns))
             pm1 = pm.copy()
             pm1[:, Mc] = False
-            o1 = _fit.least_squares(fn, p0f, args, param_mask=jnp.repeat(jnp.asarray(pm1), ns, axis=0),
+            o1 = _fit.least_squares(fn, p0f, args, param_mask=_fit.to_device(np.repeat(pm1, ns, axis=0)),
                                     engine=engine, max_steps=int(stage1_steps), tol=tol, covariance=False)
             p0f = o1.params
         wait(("lm", Kc), (p0f, args, pmf))
@@ -1092,8 +1116,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
                 for b0 in range(0, len(src), B_rows):
                     sl = np.arange(b0, min(b0 + B_rows, len(src)))
                     padr = np.concatenate([sl, np.full(B_rows - len(sl), sl[-1])])
-                    a_b, pm_b = jax.tree.map(lambda a: jnp.asarray(a[padr]), data)
-                    o = _fit.least_squares(fn, jnp.asarray(p0s[padr]), a_b, param_mask=pm_b, engine=engine,
+                    a_b, pm_b = jax.tree.map(lambda a: _fit.to_device(a[padr]), data)
+                    o = _fit.least_squares(fn, _fit.to_device(p0s[padr]), a_b, param_mask=pm_b, engine=engine,
                                            max_steps=s1, tol=tol)
                     o = {k: np.array(getattr(o, k))[:len(sl)] for k in
                          ("params", "cost", "status", "iterations", "covariance")}
@@ -1178,8 +1202,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     failed = (rms > fail_factor * np.maximum(sig, 1e-12)) & (status != Status.DIVERGED)
     status[failed] = Status.FAILED
     status[npix == 0] = np.where(nact[npix == 0] <= 1, Status.CONVERGED, Status.FAILED)
-    forces = from_fnft(fnv, ftv)
-    forces = Forces(np.asarray(forces.f), np.where(kmask, np.asarray(forces.alpha), 0.0))
+    # from_fnft on the host (eager jnp ops would compile one small kernel each)
+    nzf = (fnv != 0) | (ftv != 0)
+    forces = Forces(np.hypot(fnv, ftv), np.where(kmask & nzf, np.arctan2(ftv, np.where(nzf, fnv, 1.0)), 0.0))
     bal = np.einsum("nij,nj->ni", A, np.concatenate([fnv, ftv], -1))
     return FitResult(forces, fnv, ftv, se_fn, se_ft, status, rms, sig, np.nan_to_num(I0f), np.nan_to_num(bgf),
                      res_it, res_cost, npix, bal, pairs, mode, covx)
@@ -1285,7 +1310,7 @@ def _newton3(G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, f
     pairs = _pair_contacts(partner, kmask, beta)
     # per-disk phase basis in full x = [fn, ft] coordinates (fringe units of each disk);
     # balance is imposed at frame level
-    Sx = jnp.asarray(G_keep, dtype)
+    Sx = _fit.to_device(G_keep, dtype)
     # unknowns z: for each pair a Cartesian force (Fx, Fy) on disk i (N); for each other
     # active contact (walls, unmatched) its (fn, ft) (N)
     nb, tb = np.stack([np.cos(beta), np.sin(beta)], -1), np.stack([np.sin(beta), -np.cos(beta)], -1)
@@ -1332,8 +1357,8 @@ def _newton3(G_keep, n, K, M, Bm, F1, beta, kmask, partner, yv, w_fit, inside, f
     I0, bg = I00.copy(), bg0.copy()
     LN = np.einsum("nkz,zq->nkq", Lmat, Nb)  # (n,2K,q)
     cfg4 = cfg[:4]
-    dev = lambda a: jnp.asarray(a, dtype)
-    Sd, yd, wd, ind = Sx, dev(yv), jnp.asarray(w_fit), jnp.asarray(inside)
+    dev = lambda a: _fit.to_device(a, dtype)
+    Sd, yd, wd, ind = Sx, dev(yv), _fit.to_device(w_fit), _fit.to_device(inside)
     satd = dev(np.full(n, sat))
     sw_bal = 1.0 * np.sqrt(np.maximum(npix, 1.0))
 

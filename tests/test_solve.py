@@ -422,6 +422,7 @@ def test_compile_ahead(moderate, monkeypatch):
     old = jax.config.jax_log_compiles
     jax.config.update("jax_log_compiles", True)
     kw = dict(batch_size=8, n_scales=7)  # unusual static settings: kernels not compiled yet
+    monkeypatch.setattr(S, "_CLASS_MERGE_TOLERANCE", -1.0)  # keep every contact class of >= 1 chunk
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # "compiled ahead for other shapes" would raise
@@ -436,3 +437,29 @@ def test_compile_ahead(moderate, monkeypatch):
     monkeypatch.setattr(S, "_PRECOMPILE", False)
     r2 = fit_forces(img, disks, contacts, OPT, **kw)
     assert np.array_equal(r1.fn, r2.fn) and np.array_equal(r1.ft, r2.ft) and np.array_equal(r1.status, r2.status)
+
+
+def test_contact_classes():
+    """Chunk classes: a class under one chunk joins the next larger one; classes merge while
+    the chunk work sum(8 + M) grows by at most the tolerance."""
+    from photojax.solve import _contact_classes
+
+    md = lambda Kc: max(2 * Kc - 3, 1)
+
+    def mask(counts, K=8):
+        m = np.zeros((len(counts), K), bool)
+        for i, c in enumerate(counts):
+            m[i, :c] = True
+        return m
+
+    cls = lambda counts, tol=0.1: dict(zip(*np.unique(_contact_classes(mask(counts), 128, md, tol), return_counts=True)))
+    # the 1200-disk benchmark frame's counts: 4 + 7 chunks of M = 5 / 9 (work 171) vs 10 of
+    # M = 9 (170): one class
+    frame = [0] * 10 + [1] * 3 + [3] * 64 + [4] * 354 + [5] * 579 + [6] * 190
+    assert cls(frame) == {6: 1200}
+    assert cls(frame, -1.0) == {4: 431, 6: 769}  # the 13 disks of class 2 joined class 4
+    # cheap disks stay apart: 5 x 9 + 5 x 13 = 110 vs 10 x 13 = 130 (+18 %)
+    assert cls([2] * 600 + [4] * 600) == {2: 600, 4: 600}
+    assert cls([2] * 600 + [4] * 600, 0.2) == {4: 1200}
+    # merging stops at the first merge that would cost too much
+    assert cls([3] * 500 + [6] * 300 + [8] * 400) == {6: 800, 8: 400}
