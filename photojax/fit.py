@@ -40,6 +40,11 @@ def _jit_options() -> dict:
 
 
 JIT_OPTIONS = _jit_options()
+#: the guess-stage kernel (``photojax.solve._starts``) also without XLA:CPU's new fusion
+#: emitters: measured on a 128-disk chunk of the 1200-disk frame, its compile 2.0-2.2 s ->
+#: 1.6 s (compile CPU 4.2 -> 3.4 s), execution 0.51 -> 0.48 s, answers equal to float32
+#: round-off; the LM kernel is left as is (it compiles faster too but runs ~5 % slower)
+JIT_OPTIONS_GUESS = {**JIT_OPTIONS, "xla_cpu_use_fusion_emitters": False} if JIT_OPTIONS else {}
 
 
 def to_device(a, dtype=None):

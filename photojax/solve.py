@@ -271,7 +271,7 @@ def _vp_cost_clip(s2, y, w, I0lo, I0hi):
 
 
 @partial(jax.jit, static_argnames=("dark", "blur", "side", "n_scales", "span", "n_starts", "fix_I0", "fix_bg",
-                                   "want_full", "g2_stride"), compiler_options=_fit.JIT_OPTIONS)
+                                   "want_full", "g2_stride"), compiler_options=_fit.JIT_OPTIONS_GUESS)
 def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, has_init,
             near_idx, near_ok, n_sweeps, *, dark, blur, side, n_scales, span, n_starts, fix_I0, fix_bg, want_full,
             g2_stride=2):
