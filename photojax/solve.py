@@ -39,7 +39,9 @@ disk is an independent problem: its answer does not depend on the rest of the ba
 
 Batching: disks are fitted in chunks of ``batch_size``. In independent mode they are sorted
 by contact count and each chunk carries only the contact slots its disks need (active ones
-first, an even count; padding a slot costs basis columns and null-space dimensions). The LM
+first, an even count; padding a slot costs basis columns and null-space dimensions); contact
+classes merge while that costs at most 10 % more chunk work, since each class is one more
+set of compiled kernels (:func:`_contact_classes`). The LM
 runs in rounds of 8 steps; problems still iterating are regrouped into full batches of the
 same shape, so a batch no longer waits for its slowest disk. The compiled kernels of every
 chunk shape are traced and compiled ahead in a worker thread as soon as the frame's shapes are
