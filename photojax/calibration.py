@@ -151,7 +151,7 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
     rim_ok = np.min(np.abs(rr - R[:, None]), 0) > 2.0
     use = rim_ok & ~near & (owner >= 0)
     use |= (owner < 0) & (np.min(rr - R[:, None], 0) < 8.0) & rim_ok
-    dt = jnp.float64 if jnp.asarray(0.0).dtype == jnp.float64 else jnp.float32
+    dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
     args = {"pts": jnp.asarray(np.stack([dx, dy], -1), dt), "R": jnp.asarray(R, dt),
             "f": jnp.asarray(forces.f, dt), "alpha": jnp.asarray(forces.alpha, dt), "beta": jnp.asarray(beta, dt),
             "mask": jnp.asarray(mask), "owner": jnp.asarray(owner), "shape": jnp.zeros(crop.shape, dt),

@@ -286,7 +286,7 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
     H, W = int(shape[0]), int(shape[1])
     if H <= 0 or W <= 0:
         raise ValueError(f"image shape must be positive, got {shape}")
-    dtype = dtype or jnp.asarray(0.0).dtype
+    dtype = dtype or jax.dtypes.canonicalize_dtype(np.float64)  # JAX's default float
     n = int(np.asarray(disks.radii).shape[0])
     if n == 0:
         return gaussian_blur(jnp.full((H, W), optics.background, dtype), float(optics.blur_sigma_px))

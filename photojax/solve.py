@@ -728,9 +728,10 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         raise ValueError("newton3=True models blur exactly: use blur_model='auto' or 'exact'")
     if n_starts < 1 or n_scales < 1 or span < 1:
         raise ValueError("n_starts and n_scales must be >= 1 and span >= 1")
+    jax_float = jax.dtypes.canonicalize_dtype(np.float64)  # JAX's default float (no array created)
     if dtype is None:
         dtype = img.dtype if img.dtype in (np.float32, np.float64) and (
-            img.dtype == np.float32 or jnp.asarray(0.0).dtype == jnp.float64) else jnp.asarray(0.0).dtype
+            img.dtype == np.float32 or jax_float == jnp.float64) else jax_float
     dtype = jnp.dtype(dtype)
     if tol is None:
         tol = 1e-8 if dtype == jnp.float64 else 1e-5
@@ -840,22 +841,21 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
     # that need more continue together in later rounds
     s1 = min(int(max_steps), 8)
-    kcls = _contact_classes(kmask, bs, lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc,
-                            _CLASS_MERGE_TOLERANCE)
+    mdim = lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc  # parameters M of Kc slots
+    kcls = _contact_classes(kmask, bs, mdim, _CLASS_MERGE_TOLERANCE)
     # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
     Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
     # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
     # compiled in a worker thread as soon as the shapes are known, overlapping the host work
-    # below and the execution of the earlier chunks (a cold frame compiles ~8 s of kernels;
-    # XLA compiles with the GIL released)
+    # below and the execution of the earlier chunks (a cold frame compiles several seconds of
+    # kernels; XLA compiles with the GIL released)
     skw = dict(dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span), n_starts=int(n_starts),
                fix_I0=not fit_I0, fix_bg=not fit_background, want_full=bool(newton3), g2_stride=1 if lattice else 2)
     ns = int(n_starts)
     n_near = 96  # near-field pixels per contact (guess stage)
-    mdim = lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc
     f_av = lambda *sh: jax.ShapeDtypeStruct(sh, dtype)
     b_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.bool_)
-    i_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.asarray(np.int64(0)).dtype)  # int32 unless x64
+    i_av = lambda *sh: jax.ShapeDtypeStruct(sh, jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
     to_dev = lambda a: _fit.to_device(a, dtype)  # converted on the host: no device kernel
     chunk_class = lambda pad: int(kcls[pad].max()) if grouped else K  # contact slots of a chunk
 
@@ -1204,9 +1204,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     failed = (rms > fail_factor * np.maximum(sig, 1e-12)) & (status != Status.DIVERGED)
     status[failed] = Status.FAILED
     status[npix == 0] = np.where(nact[npix == 0] <= 1, Status.CONVERGED, Status.FAILED)
-    # from_fnft on the host (eager jnp ops would compile one small kernel each)
-    nzf = (fnv != 0) | (ftv != 0)
-    forces = Forces(np.hypot(fnv, ftv), np.where(kmask & nzf, np.arctan2(ftv, np.where(nzf, fnv, 1.0)), 0.0))
+    forces = from_fnft(fnv, ftv)  # NumPy in, NumPy out: no device kernels
+    forces = Forces(forces.f, np.where(kmask, forces.alpha, 0.0))
     bal = np.einsum("nij,nj->ni", A, np.concatenate([fnv, ftv], -1))
     return FitResult(forces, fnv, ftv, se_fn, se_ft, status, rms, sig, np.nan_to_num(I0f), np.nan_to_num(bgf),
                      res_it, res_cost, npix, bal, pairs, mode, covx)
