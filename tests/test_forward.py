@@ -359,3 +359,25 @@ def test_rim_fringe_scale_matches_forward_model():
     f = rim_fringes_to_scale(10.0, 0.1) * F1
     s = stress(jnp.array([[0.9 * R, 0.0]]), R, jnp.array([f]), jnp.array([0.0]), jnp.array([0.0]), jnp.array([True]), MPP)
     np.testing.assert_allclose(float(pj.principal_difference(*s)[0]) / FS, 10.0, rtol=1e-12)
+
+
+def test_from_fnft_to_vectors_host_and_device_agree_and_nan_free():
+    """from_fnft / to_vectors: NumPy in -> NumPy out, JAX in -> JAX out, the same values;
+    zero force (and masked slots) give zeros, with NaN-free gradients on the JAX path."""
+    fn = np.array([[0.3, 0.0, -0.2, 0.0]])
+    ft = np.array([[0.1, 0.0, 0.0, 0.4]])
+    fh = pj.from_fnft(fn, ft)
+    fd = pj.from_fnft(jnp.asarray(fn), jnp.asarray(ft))
+    assert isinstance(fh.f, np.ndarray) and isinstance(fd.f, jax.Array)
+    np.testing.assert_allclose(fh.f, np.asarray(fd.f), rtol=1e-6)
+    np.testing.assert_allclose(fh.alpha, np.asarray(fd.alpha), rtol=1e-6, atol=1e-7)
+    assert fh.f[0, 1] == 0.0 and fh.alpha[0, 1] == 0.0 and np.all(np.isfinite(fh.alpha))
+    g = jax.grad(lambda a: jnp.sum(pj.from_fnft(a, 0.0 * a).f) + jnp.sum(pj.from_fnft(a, a).alpha))(jnp.zeros(3))
+    assert np.all(np.isfinite(np.asarray(g)))
+    contacts = Contacts(np.array([[0.3, 1.2, 2.5, -1.0]]), np.array([[True, True, True, False]]),
+                        np.array([[-1, -1, -1, -2]]))
+    vh = pj.to_vectors(contacts, fh)
+    vd = pj.to_vectors(Contacts(*(jnp.asarray(a) for a in contacts)), fd)
+    assert isinstance(vh, np.ndarray) and isinstance(vd, jax.Array)
+    np.testing.assert_allclose(vh, np.asarray(vd), rtol=1e-6, atol=1e-7)
+    assert np.all(vh[0, 1] == 0.0) and np.all(vh[0, 3] == 0.0)
