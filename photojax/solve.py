@@ -45,8 +45,9 @@ set of compiled kernels (:func:`_contact_classes`). The LM
 runs in rounds of 8 steps; problems still iterating are regrouped into full batches of the
 same shape, so a batch no longer waits for its slowest disk. The compiled kernels of every
 chunk shape are traced and compiled ahead in a worker thread as soon as the frame's shapes are
-known (``PHOTOJAX_PRECOMPILE=0``: on first use); a chunk whose LM is still compiling waits
-while the next chunks' guess stages run.
+known (``PHOTOJAX_PRECOMPILE=0``: on first use); the guess stage's, before the pixel lists are
+built, from the few largest disks (:func:`_early_bucket`; lists and checkerboard fits). A chunk
+whose LM is still compiling waits while the next chunks' guess stages run.
 
 Newton's third law mode (``newton3=True``): every disk-disk contact carries one Cartesian
 force shared (equal and opposite) by both disks, walls are one-sided, and the whole frame
@@ -70,7 +71,7 @@ import numpy as np
 from . import fit as _fit
 from .fit import Status
 from .optics import cos_sqrt, fast_cos
-from .render import disk_pixels, gaussian_blur
+from .render import disk_pixels, gaussian_blur, pixel_template
 from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
 
@@ -595,6 +596,59 @@ def _near_contacts(C, t, pkx, pky, kmask, thr2, within=None):
     return out
 
 
+def _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, shape, blur):
+    """The fit's per-pixel geometry on pixel lists ``rows, cols`` (N, P) of disks ``C, R``:
+    ``(inimg, px, py, r2, near_ex, near_ex1, use)``, with ``use`` = in the image, within
+    ``R - rim`` of the centre, ``2 sigma`` of blur inside the border and farther than ``excl``
+    from every active contact (``near_ex``; ``near_ex1``: ``excl + 1``). Per disk, so a subset
+    of disks gives exactly its rows of the full frame's arrays."""
+    H, W = shape
+    sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
+    inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
+    px = cols - C[:, None, 0]
+    py = rows - C[:, None, 1]
+    # squared distances throughout (hypot on the (N, P) lists cost ~1.5 s a 1200-disk frame)
+    r2 = px * px
+    r2 += py * py
+    n = len(R)
+    ci0 = np.rint(C[:1]).astype(np.int64)  # disk_pixels places one template at the rounded centres
+    tmpl = np.stack([cols[0] - ci0[0, 0], rows[0] - ci0[0, 1]], -1) if n else np.zeros((px.shape[1], 2), np.int64)
+    near_ex, near_ex1 = _near_contacts(C, tmpl, pkx, pky, kmask, [sq(excl), sq(excl + 1.0)], within=R - rim)
+    use = inimg & (r2 <= sq(R - rim)[:, None])
+    if blur > 0:
+        bm = int(math.ceil(2 * blur))
+        use &= (rows >= bm) & (rows < H - bm) & (cols >= bm) & (cols < W - bm)
+    use &= ~near_ex
+    return inimg, px, py, r2, near_ex, near_ex1, use
+
+
+def _early_bucket(C, R, rim, excl, pkx, pky, kmask, shape, blur, q: int, batch: int = 64, max_disks: int = 512):
+    """The pixel bucket ``_bucket(max_i count(use_i [& checkerboard]))`` of a frame, from a few
+    disks: the others are bounded by the lattice points within ``rho = R - rim``, at most
+    ``pi (rho + h)^2 / a`` (cells of area a = 1 / 2 and circumradius h = 0.71 / 1 for q = 1 / 2
+    tile the plane). Disks are counted exactly, largest bound first, until the bucket is
+    settled; None when it is not within ``max_disks`` disks."""
+    rho = np.maximum(np.asarray(R, float) - rim, 0.0)
+    h, a = (0.7072, 1.0) if q == 1 else (1.0, 2.0)
+    U = np.where(np.asarray(R, float) - rim >= 0, np.floor(np.pi * (rho + h) ** 2 / a) + 1, 0).astype(np.int64)
+    order = np.argsort(-U, kind="stable")
+    best = 0
+    for s0 in range(0, min(len(order), max_disks), batch):
+        rest = int(U[order[s0]])
+        if rest <= best or _bucket(max(rest, 1)) == _bucket(max(best, 1)):
+            return _bucket(max(best, 1))
+        sel = order[s0:s0 + batch]
+        ps = disk_pixels(Disks(C[sel], R[sel]), shape, layout="list")
+        rows, cols = ps.rows.astype(np.int32), ps.cols.astype(np.int32)
+        use = _pixel_geometry(rows, cols, C[sel], R[sel], rim, excl[sel], pkx[sel], pky[sel], kmask[sel], shape,
+                              blur)[-1]
+        best = max(best, int((use & _subsample_mask(rows, cols, q)).sum(1).max()))
+    if len(order) <= max_disks:
+        return _bucket(max(best, 1))
+    rest = int(U[order[max_disks]])
+    return _bucket(max(best, 1)) if rest <= best or _bucket(max(rest, 1)) == _bucket(max(best, 1)) else None
+
+
 def _bucket(n: int) -> int:
     """Round a size up to a few steps per octave (fewer distinct compiled shapes)."""
     if n <= 64:
@@ -772,34 +826,98 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     rho_max = float(max_fringe_density)
     if blur > 0 and not exact_blur:
         rho_max = min(rho_max, math.sqrt(2.0 * math.log(2.0)) / (2.0 * math.pi * blur))
-    # ---- pixel sets
-    if exact_blur:
-        margin = int(math.ceil(3 * blur))
-        pix = disk_pixels(disks, (H, W), layout="crop", margin=margin)
-        side = pix.side
-    else:
-        pix = disk_pixels(disks, (H, W), layout="list")
-        side = 0
-    rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
-    inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
-    rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
-    px = cols - C[:, None, 0]
-    py = rows - C[:, None, 1]
-    # squared distances throughout (hypot on the (N, P) lists cost ~1.5 s a 1200-disk frame)
-    sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
+    # ---- chunks: in independent mode the disks are sorted by active contacts and each chunk
+    # carries only the contact slots its disks need (active ones first, an even count): the
+    # basis costs P K M and the LM P M^2, so padded slots are not free
+    bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
+    grouped = not newton3
+    # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
+    # that need more continue together in later rounds
+    s1 = min(int(max_steps), 8)
+    mdim = lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc  # parameters M of Kc slots
+    kcls = _contact_classes(kmask, bs, mdim, _CLASS_MERGE_TOLERANCE)
+    # checkerboard fits (subsample 2): the G^2 and near-field statistics on the device use the
+    # fit's lattice too, which halves the pixel list, while each contact's near-field ring (see
+    # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates below use
+    # every pixel)
+    Rm = float(np.median(R)) if n else 0.0
+    inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
+    lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
     pkx = R[:, None] * np.cos(beta)
     pky = R[:, None] * np.sin(beta)
-    r2 = px * px
-    r2 += py * py
-    ci0 = np.rint(C[:1]).astype(np.int64)  # disk_pixels places one template at the rounded centres
-    tmpl = np.stack([cols[0] - ci0[0, 0], rows[0] - ci0[0, 1]], -1) if n else np.zeros((px.shape[1], 2), np.int64)
-    near_ex, near_ex1 = _near_contacts(C, tmpl, pkx, pky, kmask, [sq(excl), sq(excl + 1.0)], within=R - rim)
+    sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
+    margin = int(math.ceil(3 * blur)) if exact_blur else 0
+    # crops (exact blur): side of the square crop of disk_pixels(layout="crop"); lists: 0
+    side = int(round(math.sqrt(pixel_template(float(R.max()) if n else 1.0, 0.0, max(margin, 1)).shape[0]))) \
+        if exact_blur else 0
+    # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
+    # compiled in a worker thread as soon as the shapes are known, overlapping the host work
+    # below and the execution of the earlier chunks (a cold frame compiles several seconds of
+    # kernels; XLA compiles with the GIL released)
+    skw = dict(dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span), n_starts=int(n_starts),
+               fix_I0=not fit_I0, fix_bg=not fit_background, want_full=bool(newton3), g2_stride=1 if lattice else 2)
+    ns = int(n_starts)
+    n_near = 96  # near-field pixels per contact (guess stage)
+    f_av = lambda *sh: jax.ShapeDtypeStruct(sh, dtype)
+    b_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.bool_)
+    i_av = lambda *sh: jax.ShapeDtypeStruct(sh, jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
+    to_dev = lambda a: _fit.to_device(a, dtype)  # converted on the host: no device kernel
+    chunk_class = lambda pad: int(kcls[pad].max()) if grouped else K  # contact slots of a chunk
+
+    def starts_avals(Kc, P):
+        """Shapes of ``_starts``'s arguments for a chunk of contact class Kc (see prep_chunk)."""
+        Mc = mdim(Kc)
+        return (f_av(bs, P, 2), f_av(bs), f_av(bs, Kc), b_av(bs, Kc), f_av(bs, 2 * Kc, Mc), b_av(bs, Mc),
+                f_av(bs, P), b_av(bs, P), b_av(bs, P), b_av(bs, P), f_av(bs, P), f_av(bs), f_av(bs), f_av(bs),
+                f_av(bs), f_av(bs, Mc), b_av(bs), i_av(bs, Kc, n_near), b_av(bs, Kc, n_near),
+                jax.ShapeDtypeStruct((), jnp.int32))
+
+    def lm_avals(Kc, nb, Pl, Pw):
+        """Shapes of a chunk's LM arguments (nb problems; Pl pixels, Pw for ``w``) for contact
+        class Kc (see the chunk loop)."""
+        Mc = mdim(Kc)
+        args = {"S": f_av(nb, Pl, 2, Mc), "y": f_av(nb, Pl), "w": b_av(nb, Pw), "B": f_av(nb, 2 * Kc, Mc),
+                "kmask": b_av(nb, Kc), "pw": f_av(nb), "bw": f_av(nb), "A": f_av(nb, 3, 2 * Kc), "sat": f_av(nb),
+                "inside": b_av(nb, Pl)}
+        if side == 0 and blur > 0:
+            args |= {"Sx": f_av(nb, Pl, 2, Mc), "Sy": f_av(nb, Pl, 2, Mc)}
+        return args
+
+    ahead: dict = {}
+    pool = None
+    classes = ()
+    if _PRECOMPILE and stage1_steps == 0 and n:
+        import concurrent.futures as cf
+
+        order0 = np.argsort(kcls, kind="stable") if grouped else np.arange(n)  # run_pass's first-pass order
+        classes = tuple(dict.fromkeys(chunk_class(order0[c:c + bs]) for c in range(0, n, bs)))
+        # one worker: XLA compiles one kernel at a time anyway, and a compile in flight also
+        # holds up any new small kernel of the main thread (none is left in the chunk loop)
+        pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-compile")
+
+    def submit_starts(Kc, P):
+        """Compile the guess stage of class Kc for pixel bucket P ahead (once per shape)."""
+        av = starts_avals(Kc, P)
+        if ("starts", Kc) not in ahead or ahead[("starts", Kc)][1] != av:
+            ahead[("starts", Kc)] = (pool.submit(lambda a=av: _starts.lower(*a, **skw).compile()), av)
+
+    if pool is not None and side == 0 and (int(subsample) == 1 or lattice):
+        # the guess stage's shapes follow from the geometry alone here (kept pixels = use
+        # [& checkerboard]): its compile starts before the pixel lists are built
+        P_early = _early_bucket(C, R, rim, excl, pkx, pky, kmask, (H, W), blur, int(subsample))
+        if P_early is not None:
+            for Kc in classes:
+                submit_starts(Kc, P_early)
+
+    # ---- pixel sets
+    pix = disk_pixels(disks, (H, W), layout="crop", margin=margin) if exact_blur else \
+        disk_pixels(disks, (H, W), layout="list")
+    assert pix.side == side
+    rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
+    rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
+    inimg, px, py, r2, near_ex, near_ex1, use = _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, (H, W),
+                                                                 blur)
     inside = r2 < (R * R)[:, None]
-    use = inimg & (r2 <= sq(R - rim)[:, None])
-    if blur > 0:
-        bm = int(math.ceil(2 * blur))
-        use &= (rows >= bm) & (rows < H - bm) & (cols >= bm) & (cols < W - bm)
-    use &= ~near_ex
     yv = imgf[rc, cc]
     # saturation
     if isinstance(saturation, str):
@@ -821,78 +939,21 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # fit's lattice too, which halves the pixel list, while each contact's near-field ring (see
     # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates below use
     # every pixel)
-    Rm = float(np.median(R)) if n else 0.0
-    inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
-    lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
     gm_lat = gmask & sub if lattice else gmask
     if side == 0:
         keep = w_fit | gm_lat
         P = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
     else:
         P = px.shape[1]
-
-    # ---- chunks: in independent mode the disks are sorted by active contacts and each chunk
-    # carries only the contact slots its disks need (active ones first, an even count): the
-    # basis costs P K M and the LM P M^2, so padded slots are not free
-    bs = int(min(batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))
     cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
     fn = _residual_fn(cfg)
-    grouped = not newton3
-    # LM rounds of s1 steps: a batch iterates until its slowest problem stops, so the few
-    # that need more continue together in later rounds
-    s1 = min(int(max_steps), 8)
-    mdim = lambda Kc: max(2 * Kc - 3, 1) if balance == "exact" else 2 * Kc  # parameters M of Kc slots
-    kcls = _contact_classes(kmask, bs, mdim, _CLASS_MERGE_TOLERANCE)
     # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
     Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
-    # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
-    # compiled in a worker thread as soon as the shapes are known, overlapping the host work
-    # below and the execution of the earlier chunks (a cold frame compiles several seconds of
-    # kernels; XLA compiles with the GIL released)
-    skw = dict(dark=dark, blur=blur, side=side, n_scales=int(n_scales), span=float(span), n_starts=int(n_starts),
-               fix_I0=not fit_I0, fix_bg=not fit_background, want_full=bool(newton3), g2_stride=1 if lattice else 2)
-    ns = int(n_starts)
-    n_near = 96  # near-field pixels per contact (guess stage)
-    f_av = lambda *sh: jax.ShapeDtypeStruct(sh, dtype)
-    b_av = lambda *sh: jax.ShapeDtypeStruct(sh, jnp.bool_)
-    i_av = lambda *sh: jax.ShapeDtypeStruct(sh, jax.dtypes.canonicalize_dtype(np.int64))  # int32 unless x64
-    to_dev = lambda a: _fit.to_device(a, dtype)  # converted on the host: no device kernel
-    chunk_class = lambda pad: int(kcls[pad].max()) if grouped else K  # contact slots of a chunk
-
-    def starts_avals(Kc):
-        """Shapes of ``_starts``'s arguments for a chunk of contact class Kc (see prep_chunk)."""
-        Mc = mdim(Kc)
-        return (f_av(bs, P, 2), f_av(bs), f_av(bs, Kc), b_av(bs, Kc), f_av(bs, 2 * Kc, Mc), b_av(bs, Mc),
-                f_av(bs, P), b_av(bs, P), b_av(bs, P), b_av(bs, P), f_av(bs, P), f_av(bs), f_av(bs), f_av(bs),
-                f_av(bs), f_av(bs, Mc), b_av(bs), i_av(bs, Kc, n_near), b_av(bs, Kc, n_near),
-                jax.ShapeDtypeStruct((), jnp.int32))
-
-    def lm_avals(Kc, nb, Pl, Pw):
-        """Shapes of a chunk's LM arguments (nb problems; Pl pixels, Pw for ``w``) for contact
-        class Kc (see the chunk loop)."""
-        Mc = mdim(Kc)
-        args = {"S": f_av(nb, Pl, 2, Mc), "y": f_av(nb, Pl), "w": b_av(nb, Pw), "B": f_av(nb, 2 * Kc, Mc),
-                "kmask": b_av(nb, Kc), "pw": f_av(nb), "bw": f_av(nb), "A": f_av(nb, 3, 2 * Kc), "sat": f_av(nb),
-                "inside": b_av(nb, Pl)}
-        if side == 0 and blur > 0:
-            args |= {"Sx": f_av(nb, Pl, 2, Mc), "Sy": f_av(nb, Pl, 2, Mc)}
-        return args
-
-    ahead: dict = {}
-    pool = None
-    if _PRECOMPILE and stage1_steps == 0 and n:
-        import concurrent.futures as cf
-
-        order0 = np.argsort(kcls, kind="stable") if grouped else np.arange(n)  # run_pass's first-pass order
-        classes = dict.fromkeys(chunk_class(order0[c:c + bs]) for c in range(0, n, bs))
-        # one worker: XLA compiles one kernel at a time anyway, and a compile in flight also
-        # holds up any new small kernel of the main thread (none is left in the chunk loop)
-        pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-compile")
+    if pool is not None:
         Pl = Pl_frame if side == 0 else P
         gi_av = i_av(bs, Pl) if side == 0 else None
         for Kc in classes:
-            av = starts_avals(Kc)
-            ahead[("starts", Kc)] = (pool.submit(lambda a=av: _starts.lower(*a, **skw).compile()), av)
+            submit_starts(Kc, P)  # nothing new when the early bucket was right
             Mc = mdim(Kc)
             av = (lm_avals(Kc, bs, P, Pl), f_av(bs, ns, Mc + 2), b_av(bs, Mc + 2), gi_av)
             ahead[("inputs", Kc)] = (pool.submit(lambda a=av: _lm_inputs.lower(*a, ns=ns).compile()), av)

@@ -439,6 +439,37 @@ def test_compile_ahead(moderate, monkeypatch):
     assert np.array_equal(r1.fn, r2.fn) and np.array_equal(r1.ft, r2.ft) and np.array_equal(r1.status, r2.status)
 
 
+def test_early_bucket_is_the_frame_bucket():
+    """The guess stage's pixel bucket found from a few disks before the pixel lists are built
+    (solve._early_bucket) equals the bucket of the full lists, for disks cut by the border,
+    contacts, blur and both lattices; with too few disks allowed it answers None or the same."""
+    from photojax.render import disk_pixels
+    from photojax.solve import _bucket, _early_bucket, _pixel_geometry, _subsample_mask
+
+    rng = np.random.default_rng(3)
+    H, W = 300, 420
+    n, K = 60, 5
+    C = np.stack([rng.uniform(-10, W + 10, n), rng.uniform(-10, H + 10, n)], -1)
+    R = rng.uniform(12.0, 30.0, n)
+    C[0], R[0] = (0.0, 0.0), 40.0  # the largest bound is a disk cut to a quarter by the corner
+    beta = rng.uniform(-np.pi, np.pi, (n, K))
+    kmask = rng.random((n, K)) < 0.7
+    pkx, pky = R[:, None] * np.cos(beta), R[:, None] * np.sin(beta)
+    excl = np.maximum(3.0, 0.12 * R)
+    seen = set()
+    for blur, rim, q in [(0.0, 1.0, 1), (0.0, 1.0, 2), (0.8, 3.4, 2), (1.5, 2.0, 1)]:
+        pix = disk_pixels(scene.Disks(C, R), (H, W), layout="list")
+        rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
+        use = _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, (H, W), blur)[-1]
+        full = _bucket(max(int((use & _subsample_mask(rows, cols, q)).sum(1).max()), 1))
+        assert _early_bucket(C, R, rim, excl, pkx, pky, kmask, (H, W), blur, q) == full
+        for batch, most in [(1, 1), (2, 4), (7, 14)]:
+            got = _early_bucket(C, R, rim, excl, pkx, pky, kmask, (H, W), blur, q, batch=batch, max_disks=most)
+            assert got in (None, full)
+            seen.add(got is None)
+    assert seen == {True, False}  # both outcomes exercised
+
+
 def test_contact_classes():
     """Chunk classes: a class under one chunk joins the next larger one; classes merge while
     the chunk work sum(8 + M) grows by at most the tolerance."""
