@@ -70,9 +70,11 @@ res.contacts.head(10)
 
 # %% [markdown]
 # ## Shared contacts: the two one-sided estimates
-# Fitting each disk alone (as PeGS does) gives every disk-disk contact twice; PeGS2's two
-# values differ by a median 17-30 % on Step09. photojax reports the same measure for its
-# independent fit; in Newton's-third-law mode (default) each shared contact is one force.
+# Fitting each disk alone (as PeGS does and as photojax's default independent mode does)
+# gives every disk-disk contact twice; PeGS2's two force magnitudes differ by a median
+# 17-30 % on Step09 (`magnitude_median`: |F1 - F2| / max). photojax reports that measure and
+# the stricter vector one (`median`, direction included) for its independent fit; in
+# Newton's-third-law mode (`solver.newton3 = true`) each shared contact is one force.
 
 # %%
 print("two-sided disagreement (independent fit):", s["two_sided_disagreement"])

@@ -585,19 +585,33 @@ def _check(res, slots, ci, cj, z):
     return fn > z * se
 
 
+def two_sided_stats(a, b) -> dict:
+    """Disagreement of two one-sided estimates ``a, b`` (C, 2) = (fn, ft) of the same C
+    contacts, each in its own disk's contact frame (where Newton's third law makes them equal):
+
+    * ``median``, ``p90``: of ``|F_a - F_b| / mean(|F_a|, |F_b|)``, the force vectors
+      (magnitude and direction);
+    * ``magnitude_median``, ``magnitude_p90``: of ``| |F_a| - |F_b| | / max(|F_a|, |F_b|)``,
+      magnitudes only: the measure behind PeGS2's quoted 17-30 % on the Step09 sample
+      (its solved forces give 25 / 17 / 30 / 23 % on frames 1-4);
+    * ``n``: contacts."""
+    a = np.asarray(a, float).reshape(-1, 2)
+    b = np.asarray(b, float).reshape(-1, 2)
+    if len(a) == 0:
+        nan = float("nan")
+        return {"median": nan, "p90": nan, "magnitude_median": nan, "magnitude_p90": nan, "n": 0}
+    fa, fb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    d = np.linalg.norm(a - b, axis=1) / np.maximum(0.5 * (fa + fb), 1e-300)
+    m = np.abs(fa - fb) / np.maximum(np.maximum(fa, fb), 1e-300)
+    return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)),
+            "magnitude_median": float(np.median(m)), "magnitude_p90": float(np.percentile(m, 90)), "n": int(len(a))}
+
+
 def _two_sided(res, slots, ci, cj):
-    """Median and 90th percentile of |F_i - F_j| / mean(|F_i|, |F_j|) over shared contacts of
-    the independent fit (both sides' forces in the contact frame; Newton's third law says
-    they are equal)."""
+    """:func:`two_sided_stats` of the shared contacts of the independent fit."""
     v = _per_contact(res, slots, ci, cj)
     ok = cj >= 0
-    if not ok.any():
-        return {"median": float("nan"), "p90": float("nan"), "n": 0}
-    a = v[0, :2, ok]
-    b = v[1, :2, ok]
-    d = np.linalg.norm(a - b, axis=1) / np.maximum(0.5 * (np.linalg.norm(a, axis=1) + np.linalg.norm(b, axis=1)),
-                                                    1e-300)
-    return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "n": int(ok.sum())}
+    return two_sided_stats(v[0, :2, ok], v[1, :2, ok])
 
 
 def fit_correlation(observed, fitted, disks: Disks) -> float:
@@ -761,7 +775,8 @@ def forces_correlation(observed, disks: Disks, contacts: Contacts, forces: Force
 
 def pegs_forces(adjacency: pd.DataFrame, positions: pd.DataFrame, disks_df: pd.DataFrame, frame: int):
     """PeGS2 solved forces of one frame mapped onto detected disks: ``(Contacts, Forces,
-    two_sided)``. ``adjacency``: :func:`photojax.io.read_adjacency` (0-based ids);
+    two_sided)``, ``two_sided`` the :func:`two_sided_stats` of the contacts PeGS2 fitted from
+    both sides. ``adjacency``: :func:`photojax.io.read_adjacency` (0-based ids);
     ``positions``: tracked centres (``frame, id, x, y, r, edge``, 0-based) whose ids the
     adjacency refers to. Wall contacts point to the wall given by the disk's edge code."""
     from scipy.spatial import cKDTree
@@ -799,7 +814,6 @@ def pegs_forces(adjacency: pd.DataFrame, positions: pd.DataFrame, disks_df: pd.D
         partners[i].append(j)
         fl[i].append((math.hypot(row.fn, row.ft), math.atan2(row.ft, row.fn)))
     contacts, forces = pad_contacts(betas, partners, fl)
-    d = [np.hypot(a[0] - vals[(q, p)][0], a[1] - vals[(q, p)][1]) / max(
-        0.5 * (np.hypot(*a) + np.hypot(*vals[(q, p)])), 1e-300) for (p, q), a in vals.items() if (q, p) in vals and p < q]
-    two = {"median": float(np.median(d)) if d else float("nan"), "n": len(d)}
+    pairs = [(a, vals[(q, p)]) for (p, q), a in vals.items() if (q, p) in vals and p < q]
+    two = two_sided_stats([a for a, _ in pairs], [b for _, b in pairs])
     return contacts, forces, two

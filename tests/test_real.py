@@ -97,10 +97,16 @@ def test_step09_fit_beats_pegs2_forces(real_data, step09_frame1):
         print(f"\nStep09 frame 1 ({'newton3' if n3 else 'independent'}): correlation with the fringe image "
               f"photojax {ours:.3f} vs PeGS2 {theirs:.3f}; {fr.summary['n_contacts']} contacts, "
               f"Z = {fr.summary['Z']:.2f}; two-sided disagreement photojax (independent) median "
-              f"{ts['median']:.3f} p90 {ts['p90']:.3f}, PeGS2 {two_pegs['median']:.3f}")
+              f"{ts['median']:.3f} p90 {ts['p90']:.3f}, PeGS2 {two_pegs['median']:.3f}; magnitudes "
+              f"(PeGS2's measure) {ts['magnitude_median']:.3f} vs PeGS2 {two_pegs['magnitude_median']:.3f}")
         assert fr.summary["n_disks"] == 29
         assert ours > theirs
-        assert np.isfinite(ts["median"])
+        # the independent fit's two one-sided estimates of each shared contact: magnitudes
+        # disagree by half of PeGS2's (its quoted 17-30 % is this measure: 25 % on frame 1),
+        # vectors (direction included) by less than PeGS2's
+        assert ts["n"] >= 25 and two_pegs["n"] >= 20
+        assert ts["magnitude_median"] < min(0.6 * two_pegs["magnitude_median"], 0.17)
+        assert ts["median"] < two_pegs["median"]
         if n3:
             # Newton's third law mode: shared contacts carry one force (zero disagreement)
             c = fr.contacts[fr.contacts.id2 >= 0]
@@ -121,6 +127,8 @@ def test_step09_and_step06_end_to_end(real_data, tmp_path):
     out = tmp_path / "out"
     assert cli.main(["solve", *s9, *s6, "--out", str(out), "--config", str(cfg), "--quiet"]) == 0
     trk = read_centers(real_data / "step06" / "centers_tracked.txt")
+    adj = read_adjacency(real_data / "step09" / "pegs2_reference" / "Adjacency_list.txt")
+    pos = read_centers(real_data / "step09" / "particle_positions.txt")
     for p in s9 + s6:
         from pathlib import Path
 
@@ -131,6 +139,17 @@ def test_step09_and_step06_end_to_end(real_data, tmp_path):
         assert s["fit_correlation"] > 0.6
         if "Step09" in p:
             assert s["n_disks"] == 29
+            # two-sided disagreement of shared contacts (independent mode) vs PeGS2's on the frame
+            import pandas as pd
+
+            f = int(Path(p).stem[-1])
+            two_pegs = pegs_forces(adj, pos, pd.read_csv(out / Path(p).stem / "disks.csv"), f)[2]
+            ts = s["two_sided_disagreement"]
+            print(f"  two-sided: magnitudes {ts['magnitude_median']:.3f} (PeGS2 {two_pegs['magnitude_median']:.3f}), "
+                  f"vectors {ts['median']:.3f} (PeGS2 {two_pegs['median']:.3f}), {ts['n']} contacts")
+            # below PeGS2's on the same frame and below the bottom of its quoted 17-30 %
+            assert ts["magnitude_median"] < min(two_pegs["magnitude_median"], 0.17)
+            assert ts["median"] < two_pegs["median"]
         else:
             assert 27 <= s["n_disks"] <= 31
     # Step06: detected centres agree with the tracked centres of the run
