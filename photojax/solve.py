@@ -935,11 +935,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     gmask = use & (r2 <= sq(R - rim - 1.5)[:, None]) & ~near_ex1
     if censor:
         gmask &= yv < sat
-    # checkerboard fits (subsample 2): the G^2 and near-field statistics on the device use the
-    # fit's lattice too, which halves the pixel list, while each contact's near-field ring (see
-    # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates below use
-    # every pixel)
-    gm_lat = gmask & sub if lattice else gmask
+    gm_lat = gmask & sub if lattice else gmask  # (the lattice: see above)
     if side == 0:
         keep = w_fit | gm_lat
         P = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
