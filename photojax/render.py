@@ -53,6 +53,12 @@ def pixel_template(rmax: float, pad: float = 0.0, margin: int = 0) -> np.ndarray
     return t[keep]
 
 
+def crop_side(rmax: float, pad: float = 0.0, margin: int = 0) -> int:
+    """Side (px) of the square crops of ``disk_pixels(..., layout="crop", margin=margin)``:
+    ``pixel_template(rmax, pad, max(margin, 1))`` is that square."""
+    return 2 * (int(math.ceil(rmax + max(pad, 0.0))) + 1 + max(margin, 1)) + 1
+
+
 def disk_pixels(disks: Disks, shape: tuple[int, int], pad: float = 0.0, layout: str = "list",
                 margin: int = 0) -> PixelSet:
     """Host-side pixel sets of every disk.
@@ -80,7 +86,8 @@ def disk_pixels(disks: Disks, shape: tuple[int, int], pad: float = 0.0, layout: 
     rows = ci[:, None, 1] + t[None, :, 1]
     inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
     if layout == "crop":
-        S = int(round(math.sqrt(t.shape[0])))
+        S = crop_side(rmax, pad, margin)
+        assert t.shape[0] == S * S
         return PixelSet(rows.astype(np.int32), cols.astype(np.int32), inimg, S)
     d2 = (cols - c[:, None, 0]) ** 2 + (rows - c[:, None, 1]) ** 2
     valid = inimg & (d2 <= (r[:, None] + pad) ** 2)

@@ -71,7 +71,7 @@ import numpy as np
 from . import fit as _fit
 from .fit import Status
 from .optics import cos_sqrt, fast_cos
-from .render import disk_pixels, gaussian_blur, pixel_template
+from .render import crop_side, disk_pixels, gaussian_blur
 from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
 
@@ -596,6 +596,11 @@ def _near_contacts(C, t, pkx, pky, kmask, thr2, within=None):
     return out
 
 
+def _sq(a):
+    """Squared distance thresholds: ``d <= a  <=>  d^2 <= _sq(a)`` for d >= 0 (-1 where a < 0)."""
+    return np.where(a >= 0, np.square(a), -1.0)
+
+
 def _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, shape, blur):
     """The fit's per-pixel geometry on pixel lists ``rows, cols`` (N, P) of disks ``C, R``:
     ``(inimg, px, py, r2, near_ex, near_ex1, use)``, with ``use`` = in the image, within
@@ -603,7 +608,6 @@ def _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, shape, blur):
     from every active contact (``near_ex``; ``near_ex1``: ``excl + 1``). Per disk, so a subset
     of disks gives exactly its rows of the full frame's arrays."""
     H, W = shape
-    sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
     inimg = (rows >= 0) & (rows < H) & (cols >= 0) & (cols < W)
     px = cols - C[:, None, 0]
     py = rows - C[:, None, 1]
@@ -613,8 +617,8 @@ def _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, shape, blur):
     n = len(R)
     ci0 = np.rint(C[:1]).astype(np.int64)  # disk_pixels places one template at the rounded centres
     tmpl = np.stack([cols[0] - ci0[0, 0], rows[0] - ci0[0, 1]], -1) if n else np.zeros((px.shape[1], 2), np.int64)
-    near_ex, near_ex1 = _near_contacts(C, tmpl, pkx, pky, kmask, [sq(excl), sq(excl + 1.0)], within=R - rim)
-    use = inimg & (r2 <= sq(R - rim)[:, None])
+    near_ex, near_ex1 = _near_contacts(C, tmpl, pkx, pky, kmask, [_sq(excl), _sq(excl + 1.0)], within=R - rim)
+    use = inimg & (r2 <= _sq(R - rim)[:, None])
     if blur > 0:
         bm = int(math.ceil(2 * blur))
         use &= (rows >= bm) & (rows < H - bm) & (cols >= bm) & (cols < W - bm)
@@ -626,27 +630,26 @@ def _early_bucket(C, R, rim, excl, pkx, pky, kmask, shape, blur, q: int, batch: 
     """The pixel bucket ``_bucket(max_i count(use_i [& checkerboard]))`` of a frame, from a few
     disks: the others are bounded by the lattice points within ``rho = R - rim``, at most
     ``pi (rho + h)^2 / a`` (cells of area a = 1 / 2 and circumradius h = 0.71 / 1 for q = 1 / 2
-    tile the plane). Disks are counted exactly, largest bound first, until the bucket is
-    settled; None when it is not within ``max_disks`` disks."""
+    tile the plane). Disks are counted exactly, ``batch`` at a time, largest bound first, until
+    the bucket is settled; None when ``max_disks`` counted disks do not settle it."""
     rho = np.maximum(np.asarray(R, float) - rim, 0.0)
     h, a = (0.7072, 1.0) if q == 1 else (1.0, 2.0)
     U = np.where(np.asarray(R, float) - rim >= 0, np.floor(np.pi * (rho + h) ** 2 / a) + 1, 0).astype(np.int64)
     order = np.argsort(-U, kind="stable")
     best = 0
-    for s0 in range(0, min(len(order), max_disks), batch):
-        rest = int(U[order[s0]])
-        if rest <= best or _bucket(max(rest, 1)) == _bucket(max(best, 1)):
-            return _bucket(max(best, 1))
+    settled = lambda rest: rest <= best or _bucket(max(rest, 1)) == _bucket(max(best, 1))
+    for s0 in range(0, len(order), batch):
+        if settled(int(U[order[s0]])):  # no disk left can reach another bucket
+            break
+        if s0 >= max_disks:
+            return None
         sel = order[s0:s0 + batch]
         ps = disk_pixels(Disks(C[sel], R[sel]), shape, layout="list")
         rows, cols = ps.rows.astype(np.int32), ps.cols.astype(np.int32)
         use = _pixel_geometry(rows, cols, C[sel], R[sel], rim, excl[sel], pkx[sel], pky[sel], kmask[sel], shape,
                               blur)[-1]
         best = max(best, int((use & _subsample_mask(rows, cols, q)).sum(1).max()))
-    if len(order) <= max_disks:
-        return _bucket(max(best, 1))
-    rest = int(U[order[max_disks]])
-    return _bucket(max(best, 1)) if rest <= best or _bucket(max(rest, 1)) == _bucket(max(best, 1)) else None
+    return _bucket(max(best, 1))
 
 
 def _bucket(n: int) -> int:
@@ -841,15 +844,13 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # near_idx below) keeps >= 96 of its pixels (the noise and brightness estimates below use
     # every pixel)
     Rm = float(np.median(R)) if n else 0.0
-    inner = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)
-    lattice = int(subsample) == 2 and 0.25 * math.pi * ((inner + 0.3 * Rm) ** 2 - inner ** 2) >= 96
+    ring_in = max(float(np.median(excl)) if n else 0.0, 0.2 * Rm)  # the typical near-field ring
+    lattice = int(subsample) == 2 and 0.25 * math.pi * ((ring_in + 0.3 * Rm) ** 2 - ring_in ** 2) >= 96
     pkx = R[:, None] * np.cos(beta)
     pky = R[:, None] * np.sin(beta)
-    sq = lambda a: np.where(a >= 0, np.square(a), -1.0)  # d <= a  <=>  d^2 <= sq(a), for d >= 0
     margin = int(math.ceil(3 * blur)) if exact_blur else 0
     # crops (exact blur): side of the square crop of disk_pixels(layout="crop"); lists: 0
-    side = int(round(math.sqrt(pixel_template(float(R.max()) if n else 1.0, 0.0, max(margin, 1)).shape[0]))) \
-        if exact_blur else 0
+    side = crop_side(float(R.max()) if n else 1.0, 0.0, margin) if exact_blur else 0
     # ---- compile ahead: the guess-stage and LM kernels of every chunk shape are traced and
     # compiled in a worker thread as soon as the shapes are known, overlapping the host work
     # below and the execution of the earlier chunks (a cold frame compiles several seconds of
@@ -912,7 +913,6 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # ---- pixel sets
     pix = disk_pixels(disks, (H, W), layout="crop", margin=margin) if exact_blur else \
         disk_pixels(disks, (H, W), layout="list")
-    assert pix.side == side
     rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
     rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
     inimg, px, py, r2, near_ex, near_ex1, use = _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, (H, W),
@@ -932,7 +932,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     sub = _subsample_mask(rows, cols, int(subsample))
     w_fit = use & sub
     # G^2 / noise pixels: interior, away from contacts, not saturated
-    gmask = use & (r2 <= sq(R - rim - 1.5)[:, None]) & ~near_ex1
+    gmask = use & (r2 <= _sq(R - rim - 1.5)[:, None]) & ~near_ex1
     if censor:
         gmask &= yv < sat
     gm_lat = gmask & sub if lattice else gmask  # (the lattice: see above)
@@ -1010,7 +1010,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     inner = np.maximum(excl, 0.2 * R)
     for k in range(K):
         dk2 = np.square(px - pkx[:, k:k + 1]) + np.square(py - pky[:, k:k + 1])
-        cand = gmask & (dk2 > sq(inner)[:, None]) & (dk2 < sq(inner + 0.3 * R)[:, None]) & kmask[:, k:k + 1]
+        cand = gmask & (dk2 > _sq(inner)[:, None]) & (dk2 < _sq(inner + 0.3 * R)[:, None]) & kmask[:, k:k + 1]
         cnt = cand.sum(1)
         order = np.argsort(~cand, axis=1, kind="stable")
         # evenly strided choice among the candidates
