@@ -112,7 +112,8 @@ def synthetic_case(n, seed=0, config_extra=None):
 _SOLVE_CODE = """
 import json, pickle, sys, time
 from pathlib import Path
-from photojax.cli import enable_compilation_cache
+from photojax.cli import enable_compilation_cache, tune_malloc
+tune_malloc()  # as the command line does (PHOTOJAX_MALLOC=default: glibc's own settings)
 enable_compilation_cache()
 from photojax.pipeline import solve_image, write_frame
 png, cfg, out, runs, res = sys.argv[1], json.loads(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]), sys.argv[5]

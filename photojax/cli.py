@@ -60,7 +60,37 @@ def enable_compilation_cache() -> str | None:
     return path
 
 
+def tune_malloc() -> bool:
+    """Keep freed memory for reuse instead of returning it to the OS (glibc only).
+
+    XLA:CPU and NumPy allocate and free the solver's large buffers (tens of MB each) for
+    every chunk of disks. glibc serves blocks above 32 MB with ``mmap`` and gives them back
+    with ``munmap``, and threads get their own arenas whose heaps shrink, so every chunk
+    faults its buffers in again page by page: ~0.5 M page faults and ~3 s of system time per
+    1200-disk frame on a 2-core VM (measured). With one arena, no ``mmap`` for large blocks
+    and no trimming (``mallopt``), freed blocks are reused: the resident size stays at the
+    run's peak. Call it before the first JAX computation (the command line does, first
+    thing); ``PHOTOJAX_MALLOC=default`` leaves glibc's settings alone. Returns whether the
+    settings were applied."""
+    import ctypes
+    import ctypes.util
+    import os
+
+    if os.environ.get("PHOTOJAX_MALLOC", "").lower() in ("default", "0", "off", "none") or \
+            not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl, ...): nothing to tune
+        return False
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    M_TRIM_THRESHOLD, M_MMAP_MAX, M_ARENA_MAX = -1, -4, -8
+    return all(mallopt(p, v) == 1 for p, v in ((M_ARENA_MAX, 1), (M_MMAP_MAX, 0), (M_TRIM_THRESHOLD, 2 ** 31 - 1)))
+
+
 def main(argv=None) -> int:
+    tune_malloc()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

@@ -40,3 +40,39 @@ def test_bad_argument_is_a_clear_error_and_writes_nothing(tmp_path, capsys):
     assert main(["render-example", "--out", str(out), "--n", "0"]) == 2
     assert "--n must be >= 1" in capsys.readouterr().err
     assert not out.exists()
+
+
+_REFAULT = """
+import os, resource, sys
+import numpy as np
+from photojax.cli import tune_malloc
+applied = tune_malloc()
+flt = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+a = np.ones(8 << 20); del a  # 64 MB, freed
+f0 = flt(); b = np.ones(8 << 20); print(applied, flt() - f0)
+"""
+
+
+def test_tune_malloc_reuses_freed_memory():
+    """With tune_malloc a freed 64 MB buffer is reused (no page faults the second time);
+    glibc's defaults return it to the OS and fault it in again. PHOTOJAX_MALLOC=default
+    turns the tuning off."""
+    import os
+    import platform
+
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        import pytest
+
+        pytest.skip("glibc only")
+
+    def refaults(env):
+        r = subprocess.run([sys.executable, "-c", _REFAULT], capture_output=True, text=True,
+                           env=dict(os.environ, **env))
+        assert r.returncode == 0, r.stderr
+        applied, n = r.stdout.split()
+        return applied == "True", int(n)
+
+    on, n_on = refaults({})
+    off, n_off = refaults({"PHOTOJAX_MALLOC": "default"})
+    assert on and not off
+    assert n_off >= 32 and n_on * 4 < n_off, (n_on, n_off)
