@@ -258,14 +258,15 @@ def _circle3(p1, p2, p3):
     return np.stack([ux, uy], -1), rr
 
 
-def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, rng, trials: int = 300):
+def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
     """The circle through three candidate rim points (``px, py`` (P,), on rays ``ray``)
     that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
-    and centre within 0.45 r0 of the start: RANSAC. Returns ``(x, y, r, support)`` or None."""
+    and centre within 0.45 r0 of the start: RANSAC over the triples drawn by the uniforms
+    ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None."""
     P = len(px)
     if P < 6 or len(np.unique(ray)) < 6:
         return None
-    idx = rng.integers(0, P, (trials, 3))
+    idx = np.minimum((u * P).astype(np.int64), P - 1)
     q = np.stack([px, py], -1)
     cen, rr = _circle3(q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]])
     r3 = ray[idx]
@@ -295,8 +296,7 @@ def _robust_circle_fit(px, py, ok, x, y, r, *, iters: int = 4, k: float = 2.5, f
         xf, yf, rf, res = _fit_circles(np.where(ok, px, 0.0), np.where(ok, py, 0.0), w, x, y, r)
         x, y, r = np.where(fit_ok, xf, x), np.where(fit_ok, yf, y), np.where(fit_ok, rf, r)
         a = np.where(ok, np.abs(res), np.nan)
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
+        with np.errstate(all="ignore"):  # all-NaN rows: warnings filtered by the caller
             s = 1.4826 * np.nanmedian(a, 1)
         s = np.nan_to_num(s, nan=floor)
         w = (ok & (np.abs(res) < np.maximum(k * s, floor)[:, None])).astype(float)
@@ -311,18 +311,58 @@ def _profiles(a, x, y, r, ct, st, rho):
     return sample_bilinear(a, x[:, None, None] + R * ct[None, :, None], y[:, None, None] + R * st[None, :, None])
 
 
+def _row_nanpercentile(v, q):
+    """``np.nanpercentile(v, q, axis=1)`` of a 2-D array, the same numbers: rows without
+    NaN in one vectorised call (NumPy's nanpercentile loops over rows in Python), the
+    others row by row."""
+    out = np.empty(v.shape[0], np.result_type(v.dtype, np.float64) if v.dtype.kind != "f" else v.dtype)
+    nan = np.isnan(v).any(1)
+    if (~nan).any():
+        out[~nan] = np.percentile(v[~nan], q, axis=1)
+    if nan.any():
+        with np.errstate(all="ignore"):  # all-NaN rows: warnings filtered by the caller
+            out[nan] = np.nanpercentile(v[nan], q, axis=1)
+    return out
+
+
 def _outer_level(prof, rho, w_out, bg, C):
     """Background level next to each disk: 10th percentile of the profiles' outer part."""
     M = prof.shape[0]
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        q = np.nanpercentile(prof[..., rho > 0.5 * w_out].reshape(M, -1), 10, axis=1)
+    q = _row_nanpercentile(prof[..., rho > 0.5 * w_out].reshape(M, -1), 10)
     return np.where(np.isfinite(q), np.minimum(q, bg + 0.5 * C), bg)
 
 
-def refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
-                   passes: int = 2, radius_bounds=None, capture: bool = True, noise: float | None = None,
-                   seed: int = 0) -> RimFit:
+def _blocks(n: int, size: int, workers: int | None):
+    """``(slices of at most size, map)``: the map runs a function over the slices in a
+    thread pool of ``workers`` (default: the CPU count). NumPy releases the GIL in its
+    array loops, so disjoint blocks of disks refine in parallel."""
+    import os
+
+    sl = [slice(s0, min(n, s0 + size)) for s0 in range(0, n, size)]
+    w = min(len(sl), int(workers) if workers else (os.cpu_count() or 1))
+    if w <= 1:
+        return sl, lambda f, it: list(map(f, it))
+    import concurrent.futures as cf
+
+    def run(f, it):
+        with cf.ThreadPoolExecutor(max_workers=w, thread_name_prefix="photojax-detect") as ex:
+            return list(ex.map(f, it))
+
+    return sl, run
+
+
+def refine_circles(image, circles, **kw) -> RimFit:
+    """Sub-pixel refinement of circle candidates ``(M, 3)``; see :func:`_refine_circles`."""
+    # the block threads share the process's warning filters (catch_warnings is not
+    # thread-safe): all-NaN rims (rays off the image) are expected, filtered once here
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _refine_circles(image, circles, **kw)
+
+
+def _refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
+                    passes: int = 2, radius_bounds=None, capture: bool = True, noise: float | None = None,
+                    seed: int = 0, workers: int | None = None) -> RimFit:
     """Sub-pixel refinement of circle candidates ``(M, 3)`` on a disk image (bright disks
     on a darker background).
 
@@ -332,7 +372,8 @@ def refine_circles(image, circles, *, n_rays: int | None = None, width: float | 
     found by RANSAC (:func:`_consensus_circle`, radius within ``radius_bounds`` +- 10 %), so a
     start ~0.3 r off converges and fringes, walls and neighbours do not pull the fit. Then
     ``passes`` robust least-squares fits on the edge nearest to the circle in bands of
-    +-max(5 px, 6 % r) and +-5 px.
+    +-max(5 px, 6 % r) and +-5 px. Disks are refined in blocks on ``workers`` threads
+    (default: the CPU count); each disk's answer depends on its own rim and ``seed`` only.
     """
     a = np.asarray(image, np.float32)
     c = np.asarray(circles, float).reshape(-1, 3)
@@ -356,13 +397,14 @@ def refine_circles(image, circles, *, n_rays: int | None = None, width: float | 
     tau = np.full(M, max(0.1 * C, 6.0 * noise))
     found = np.ones(M, bool)
     if capture:
-        rng = np.random.default_rng(seed)
         K = 4
+        trials = 300
+        u = np.random.default_rng(seed).random((M, trials, 3))  # RANSAC draws, per disk
         rmed = float(np.median(r))
         w_in, w_out = max(8.0, 0.35 * rmed), max(8.0, 0.25 * rmed)
         rho = np.arange(-w_in, w_out + 1e-9, step)
-        for s0 in range(0, M, 64):
-            sl_ = slice(s0, min(M, s0 + 64))
+
+        def capture_block(sl_):
             xs, ys, rs = x[sl_], y[sl_], r[sl_]
             prof = _profiles(a, xs, ys, rs, ct, st, rho)
             ps = _smooth_profiles(prof)
@@ -378,44 +420,57 @@ def refine_circles(image, circles, *, n_rays: int | None = None, width: float | 
             Rr = rs[:, None, None] + rho[0] + pos * step  # (m, nr, K) radius along the ray
             PX = xs[:, None, None] + Rr * ct[None, :, None]
             PY = ys[:, None, None] + Rr * st[None, :, None]
+            out = []
             for m in range(len(xs)):
                 sel = okk[m]
                 ray = np.nonzero(sel)[0]
                 tol = max(1.5, 0.012 * rs[m])
-                out = _consensus_circle(PX[m][sel], PY[m][sel], ray, xs[m], ys[m], rs[m], 0.9 * rb[0], 1.1 * rb[1],
-                                        tol, rng)
-                i = s0 + m
-                if out is None:
+                out.append(_consensus_circle(PX[m][sel], PY[m][sel], ray, xs[m], ys[m], rs[m], 0.9 * rb[0],
+                                             1.1 * rb[1], tol, u[sl_.start + m]))
+            return out
+
+        blocks, run = _blocks(M, 64, workers)
+        for sl_, outs in zip(blocks, run(capture_block, blocks)):
+            for i, o in zip(range(sl_.start, sl_.stop), outs):
+                if o is None:
                     found[i] = False
                 else:
-                    x[i], y[i], r[i] = out[:3]
+                    x[i], y[i], r[i] = o[:3]
     passes = max(int(passes), 1)
+    blocks, run = _blocks(M, max(64, -(-M // 4)), workers)
     for it in range(passes):
         if width is not None:
             w_in = w_out = float(width)
         else:
             w_in = w_out = max(5.0, 0.06 * float(np.median(r))) if it < passes - 1 else 5.0
         rho = np.arange(-w_in, w_out + 1e-9, step)
-        prof = _profiles(a, x, y, r, ct, st, rho)
-        ps = _smooth_profiles(prof)
-        I_out = _outer_level(prof, rho, w_out, bg, C)
-        cand = _edge_candidates(ps, I_out, tau, d)
-        k = np.argmin(np.where(cand, np.abs(rho)[None, None, :], np.inf), -1)
-        ok = cand.any(-1)
-        pos, oks, top = _subpixel_edges(ps, prof, k[..., None], d, I_out)
-        pos, top = pos[..., 0], top[..., 0]
-        ok &= oks[..., 0]
-        rc = rho[0] + pos * step
-        ex = x[:, None] + r[:, None] * ct[None]
-        ey = y[:, None] + r[:, None] * st[None]
-        n_inside = ((ex >= 0) & (ex <= W - 1) & (ey >= 0) & (ey <= H - 1)).sum(1)
-        R0 = r[:, None] + np.where(ok, rc, 0.0)
-        px = x[:, None] + R0 * ct[None]
-        py = y[:, None] + R0 * st[None]
-        x1, y1, r1, res, inl = _robust_circle_fit(px, py, ok, x, y, r)
-        shift = np.hypot(x1 - x, y1 - y) + np.abs(r1 - r)
-        sane = (shift < np.maximum(6.0, 0.15 * r)) & (inl.sum(1) >= 6) & (r1 > 0)
-        x, y, r = np.where(sane, x1, x), np.where(sane, y1, y), np.where(sane, r1, r)
+
+        def fit_block(sl_):
+            xb, yb, rb_ = x[sl_], y[sl_], r[sl_]
+            prof = _profiles(a, xb, yb, rb_, ct, st, rho)
+            ps = _smooth_profiles(prof)
+            I_out = _outer_level(prof, rho, w_out, bg, C)
+            cand = _edge_candidates(ps, I_out, tau[sl_], d)
+            k = np.argmin(np.where(cand, np.abs(rho)[None, None, :], np.inf), -1)
+            ok = cand.any(-1)
+            pos, oks, top = _subpixel_edges(ps, prof, k[..., None], d, I_out)
+            pos, top = pos[..., 0], top[..., 0]
+            ok &= oks[..., 0]
+            rc = rho[0] + pos * step
+            ex = xb[:, None] + rb_[:, None] * ct[None]
+            ey = yb[:, None] + rb_[:, None] * st[None]
+            n_inside = ((ex >= 0) & (ex <= W - 1) & (ey >= 0) & (ey <= H - 1)).sum(1)
+            R0 = rb_[:, None] + np.where(ok, rc, 0.0)
+            px = xb[:, None] + R0 * ct[None]
+            py = yb[:, None] + R0 * st[None]
+            x1, y1, r1, res, inl = _robust_circle_fit(px, py, ok, xb, yb, rb_)
+            shift = np.hypot(x1 - xb, y1 - yb) + np.abs(r1 - rb_)
+            sane = (shift < np.maximum(6.0, 0.15 * rb_)) & (inl.sum(1) >= 6) & (r1 > 0)
+            return (np.where(sane, x1, xb), np.where(sane, y1, yb), np.where(sane, r1, rb_), res, inl, sane,
+                    top, I_out, n_inside)
+
+        parts = run(fit_block, blocks)
+        x, y, r, res, inl, sane, top, I_out, n_inside = (np.concatenate(v) for v in zip(*parts))
     inl &= (found & sane)[:, None]  # a capture without consensus or a last fit that jumped: no rim
     wgt = inl.astype(float)
     rms = np.sqrt(np.sum(wgt * res ** 2, 1) / np.maximum(wgt.sum(1), 1))
@@ -472,7 +527,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
                method: str = "std",
                bounds=None, edge_tol: float = 2.0, min_valid_fraction: float = 0.25, max_overlap: float = 0.15,
                refine: bool = True, second_pass: bool = True, hough_px: float = 24.0,
-               min_contrast: float = 0.2) -> pd.DataFrame:
+               min_contrast: float = 0.2, levels=None) -> pd.DataFrame:
     """Detect disks: Hough per size class, sub-pixel rim fit, duplicates resolved.
 
     Args:
@@ -485,6 +540,8 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
         the image's contrast (and 8 noise sigmas). Where one channel carries the disks and
         the fringes the bright fringes set the image's contrast and the rim of a dark,
         unloaded disk is ~0.25 of it (the PeGS hopper image).
+      levels: ``(background, foreground)`` of the image if already known
+        (:func:`image_levels`).
     Returns:
       DataFrame ``x, y, r, edge, rim_rms, rim_rays, score`` sorted by (y, x), index = id.
     """
@@ -496,7 +553,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], *, sensitiv
     ranges = [tuple(map(float, rr)) for rr in radius_ranges]
     if not ranges:
         raise ValueError("radius_ranges must hold at least one (rmin, rmax) pair")
-    levels = image_levels(a)
+    levels = image_levels(a) if levels is None else tuple(map(float, levels))
     noise = image_noise(a)
     min_contrast = max(min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12))
     cand = []

@@ -279,15 +279,16 @@ class FrameResult(NamedTuple):
     geometry: tuple
 
 
-def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0) -> list[list[float]]:
+def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) -> list[list[float]]:
     """Size classes from the image itself: maxima of the distance transform of the bright
-    (disk) pixels, clustered into one or two classes (bidisperse when two clear groups)."""
+    (disk) pixels, clustered into one or two classes (bidisperse when two clear groups).
+    ``levels``: the image's ``(background, foreground)`` if known (:func:`detect.image_levels`)."""
     import cv2
 
     from .detect import image_levels
 
     a = np.asarray(disk_image, np.float32)
-    bg, fg = image_levels(a)
+    bg, fg = image_levels(a) if levels is None else levels
     m = (a > 0.5 * (bg + fg)).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
     dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
@@ -363,10 +364,12 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         ranges = None
     else:
         ranges = dc["radius_ranges"]
+        levels = D.image_levels(fr.disk_image)
         if ranges == "auto":
-            ranges = estimate_radius_ranges(fr.disk_image)
+            ranges = estimate_radius_ranges(fr.disk_image, levels=levels)
         ddf = D.find_disks(fr.disk_image, ranges, sensitivity=dc["sensitivity"], edge_tol=dc["edge_tol"],
-                           max_overlap=dc["max_overlap"], hough_px=dc["hough_px"], min_contrast=dc["min_contrast"])
+                           max_overlap=dc["max_overlap"], hough_px=dc["hough_px"], min_contrast=dc["min_contrast"],
+                           levels=levels)
     if len(ddf) == 0:
         raise ValueError(f"no disks found in {fr.path or 'the image'}: check detect.radius_ranges and "
                          f"image.disk_channel (the disks must be brighter than the background)")

@@ -54,6 +54,24 @@ def test_rim_fit_converges_from_offset_starts(frame):
     assert np.abs(fit.r - r).max() < 0.5
 
 
+def test_rim_fit_threads_change_nothing(frame):
+    # disks are refined in blocks on threads: one thread or several, the same numbers, and
+    # the process's warning filters are left as they were
+    import warnings
+
+    pf, fr, _ = frame
+    c = np.asarray(pf.disks.centers, float)
+    r = np.asarray(pf.disks.radii, float)
+    start = np.c_[c[:, 0] + 2.0, c[:, 1] - 1.5, 1.1 * r]
+    before = list(warnings.filters)
+    one = D.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0), workers=1)
+    many = D.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0), workers=3)
+    assert warnings.filters == before
+    for a, b in zip(one, many):
+        np.testing.assert_array_equal(a, b)
+    assert np.hypot(one.x - c[:, 0], one.y - c[:, 1]).max() < 0.5
+
+
 def test_radius_classes_from_the_image(frame):
     pf, fr, _ = frame
     rr = estimate_radius_ranges(fr.disk_image)
