@@ -624,8 +624,8 @@ def fit_correlation(observed, fitted, disks: Disks) -> float:
     H, W = np.shape(observed)
     pix = disk_pixels(disks, (H, W), pad=-1.0)
     rows, cols = pix.rows[pix.valid], pix.cols[pix.valid]
-    a = np.asarray(observed, float)[rows, cols]
-    b = np.asarray(fitted, float)[rows, cols]
+    a = np.asarray(observed)[rows, cols].astype(float)  # gathered first: no full-frame float64 copies
+    b = np.asarray(fitted)[rows, cols].astype(float)
     if a.size < 3 or a.std() == 0 or b.std() == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
