@@ -351,18 +351,9 @@ def _blocks(n: int, size: int, workers: int | None):
     return sl, run
 
 
-def refine_circles(image, circles, **kw) -> RimFit:
-    """Sub-pixel refinement of circle candidates ``(M, 3)``; see :func:`_refine_circles`."""
-    # the block threads share the process's warning filters (catch_warnings is not
-    # thread-safe): all-NaN rims (rays off the image) are expected, filtered once here
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return _refine_circles(image, circles, **kw)
-
-
-def _refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
-                    passes: int = 2, radius_bounds=None, capture: bool = True, noise: float | None = None,
-                    seed: int = 0, workers: int | None = None) -> RimFit:
+def refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
+                   passes: int = 2, radius_bounds=None, capture: bool = True, noise: float | None = None,
+                   seed: int = 0, workers: int | None = None) -> RimFit:
     """Sub-pixel refinement of circle candidates ``(M, 3)`` on a disk image (bright disks
     on a darker background).
 
@@ -375,6 +366,18 @@ def _refine_circles(image, circles, *, n_rays: int | None = None, width: float |
     +-max(5 px, 6 % r) and +-5 px. Disks are refined in blocks on ``workers`` threads
     (default: the CPU count); each disk's answer depends on its own rim and ``seed`` only.
     """
+    # the block threads share the process's warning filters (catch_warnings is not
+    # thread-safe): all-NaN rims (rays off the image) are expected, filtered once here
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _refine_circles(image, circles, n_rays=n_rays, width=width, levels=levels, passes=passes,
+                               radius_bounds=radius_bounds, capture=capture, noise=noise, seed=seed,
+                               workers=workers)
+
+
+def _refine_circles(image, circles, *, n_rays, width, levels, passes, radius_bounds, capture, noise, seed,
+                    workers) -> RimFit:
+    """:func:`refine_circles` (its arguments), with RuntimeWarnings filtered by the caller."""
     a = np.asarray(image, np.float32)
     c = np.asarray(circles, float).reshape(-1, 3)
     M = len(c)
