@@ -332,6 +332,15 @@ def _outer_level(prof, rho, w_out, bg, C):
     return np.where(np.isfinite(q), np.minimum(q, bg + 0.5 * C), bg)
 
 
+def _rim_edges(a, x, y, r, ct, st, rho, w_out, bg, C, tau, d):
+    """Radial profiles around circles ``x, y, r`` (M,) on rays ``ct, st`` at offsets ``rho``
+    from the rim: ``(raw, smoothed, background level (M,), falling-edge mask)``."""
+    prof = _profiles(a, x, y, r, ct, st, rho)
+    ps = _smooth_profiles(prof)
+    I_out = _outer_level(prof, rho, w_out, bg, C)
+    return prof, ps, I_out, _edge_candidates(ps, I_out, tau, d)
+
+
 def _blocks(n: int, size: int, workers: int | None):
     """``(slices of at most size, map)``: the map runs a function over the slices in a
     thread pool of ``workers`` (default: the CPU count). NumPy releases the GIL in its
@@ -409,10 +418,7 @@ def _refine_circles(image, circles, *, n_rays, width, levels, passes, radius_bou
 
         def capture_block(sl_):
             xs, ys, rs = x[sl_], y[sl_], r[sl_]
-            prof = _profiles(a, xs, ys, rs, ct, st, rho)
-            ps = _smooth_profiles(prof)
-            I_out = _outer_level(prof, rho, w_out, bg, C)
-            cand = _edge_candidates(ps, I_out, tau[sl_], d)
+            prof, ps, I_out, cand = _rim_edges(a, xs, ys, rs, ct, st, rho, w_out, bg, C, tau[sl_], d)
             # the K outermost candidates per ray
             S = len(rho)
             key = np.where(cand, -np.arange(S), 1)  # candidates sort first, outermost first
@@ -450,10 +456,7 @@ def _refine_circles(image, circles, *, n_rays, width, levels, passes, radius_bou
 
         def fit_block(sl_):
             xb, yb, rb_ = x[sl_], y[sl_], r[sl_]
-            prof = _profiles(a, xb, yb, rb_, ct, st, rho)
-            ps = _smooth_profiles(prof)
-            I_out = _outer_level(prof, rho, w_out, bg, C)
-            cand = _edge_candidates(ps, I_out, tau[sl_], d)
+            prof, ps, I_out, cand = _rim_edges(a, xb, yb, rb_, ct, st, rho, w_out, bg, C, tau[sl_], d)
             k = np.argmin(np.where(cand, np.abs(rho)[None, None, :], np.inf), -1)
             ok = cand.any(-1)
             pos, oks, top = _subpixel_edges(ps, prof, k[..., None], d, I_out)
