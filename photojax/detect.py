@@ -315,7 +315,7 @@ def _row_nanpercentile(v, q):
     """``np.nanpercentile(v, q, axis=1)`` of a 2-D array, the same numbers: rows without
     NaN in one vectorised call (NumPy's nanpercentile loops over rows in Python), the
     others row by row."""
-    out = np.empty(v.shape[0], np.result_type(v.dtype, np.float64) if v.dtype.kind != "f" else v.dtype)
+    out = np.empty(v.shape[0], v.dtype if v.dtype.kind == "f" else np.float64)
     nan = np.isnan(v).any(1)
     if (~nan).any():
         out[~nan] = np.percentile(v[~nan], q, axis=1)

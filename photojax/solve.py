@@ -645,7 +645,7 @@ def _early_bucket(C, R, rim, excl, pkx, pky, kmask, shape, blur, q: int, batch: 
             return None
         sel = order[s0:s0 + batch]
         ps = disk_pixels(Disks(C[sel], R[sel]), shape, layout="list")
-        rows, cols = ps.rows.astype(np.int32), ps.cols.astype(np.int32)
+        rows, cols = ps.rows, ps.cols  # int32 (PixelSet)
         use = _pixel_geometry(rows, cols, C[sel], R[sel], rim, excl[sel], pkx[sel], pky[sel], kmask[sel], shape,
                               blur)[-1]
         best = max(best, int((use & _subsample_mask(rows, cols, q)).sum(1).max()))
@@ -913,7 +913,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # ---- pixel sets
     pix = disk_pixels(disks, (H, W), layout="crop", margin=margin) if exact_blur else \
         disk_pixels(disks, (H, W), layout="list")
-    rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
+    rows, cols = pix.rows, pix.cols  # int32 (PixelSet): no copies of the (N, P) lists
     rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
     inimg, px, py, r2, near_ex, near_ex1, use = _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, (H, W),
                                                                  blur)
