@@ -35,7 +35,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
-from .scene import WALL, Disks, Optics, pad_contacts
+from .scene import WALL, Disks, Optics, disk_blocks, pad_contacts
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -341,25 +341,6 @@ def _rim_edges(a, x, y, r, ct, st, rho, w_out, bg, C, tau, d):
     return prof, ps, I_out, _edge_candidates(ps, I_out, tau, d)
 
 
-def _blocks(n: int, size: int, workers: int | None):
-    """``(slices of at most size, map)``: the map runs a function over the slices in a
-    thread pool of ``workers`` (default: the CPU count). NumPy releases the GIL in its
-    array loops, so disjoint blocks of disks refine in parallel."""
-    import os
-
-    sl = [slice(s0, min(n, s0 + size)) for s0 in range(0, n, size)]
-    w = min(len(sl), int(workers) if workers else (os.cpu_count() or 1))
-    if w <= 1:
-        return sl, lambda f, it: list(map(f, it))
-    import concurrent.futures as cf
-
-    def run(f, it):
-        with cf.ThreadPoolExecutor(max_workers=w, thread_name_prefix="photojax-detect") as ex:
-            return list(ex.map(f, it))
-
-    return sl, run
-
-
 def refine_circles(image, circles, *, n_rays: int | None = None, width: float | None = None, levels=None,
                    passes: int = 2, radius_bounds=None, capture: bool = True, noise: float | None = None,
                    seed: int = 0, workers: int | None = None) -> RimFit:
@@ -438,7 +419,7 @@ def _refine_circles(image, circles, *, n_rays, width, levels, passes, radius_bou
                                              1.1 * rb[1], tol, u[sl_.start + m]))
             return out
 
-        blocks, run = _blocks(M, 64, workers)
+        blocks, run = disk_blocks(M, 64, workers, name="photojax-detect")
         for sl_, outs in zip(blocks, run(capture_block, blocks)):
             for i, o in zip(range(sl_.start, sl_.stop), outs):
                 if o is None:
@@ -446,7 +427,7 @@ def _refine_circles(image, circles, *, n_rays, width, levels, passes, radius_bou
                 else:
                     x[i], y[i], r[i] = o[:3]
     passes = max(int(passes), 1)
-    blocks, run = _blocks(M, max(64, -(-M // 4)), workers)
+    blocks, run = disk_blocks(M, max(64, -(-M // 4)), workers, name="photojax-detect")
     for it in range(passes):
         if width is not None:
             w_in = w_out = float(width)

@@ -11,8 +11,9 @@ for a batch of independent problems at once (``vmap`` over the leading axis of
 marks residuals that count (the others must be 0). ``params`` is a flat (n,) vector.
 
 Uncertainties: ``cov = s^2 (J^T J)^{-1}`` with ``s^2 = 2 cost / (m_valid - n_free)`` evaluated at
-the solution; ``stderr = sqrt(diag(cov))``. Parameters flagged inactive by ``param_mask``
-(e.g. padded null-space directions) get zero step, zero covariance.
+the solution; ``stderr = sqrt(diag(cov))`` (the ``"lm"`` engine reuses the normal matrix of its
+last accepted point, the solution: no extra linearisation). Parameters flagged inactive by
+``param_mask`` (e.g. padded null-space directions) get zero step, zero covariance.
 
 Status codes (per problem, never an exception under vmap): see :class:`Status`.
 """
@@ -112,15 +113,21 @@ def covariance(fn, params, args, param_mask=None):
     r, valid = _residual(fn, params, args)
     J = jax.jacfwd(lambda p: _residual(fn, p, args)[0])(params)
     J = jnp.where(pm[None, :], J, 0.0)
-    JTJ = J.T @ J
+    return _covariance(J.T @ J, jnp.sum(r * r), jnp.sum(valid), pm)
+
+
+def _covariance(JTJ, rss, n_valid, pm):
+    """``s^2 (J^T J)^{-1}`` from the normal matrix (n, n) of the masked Jacobian, the residual
+    sum of squares and the count of valid residuals; zero rows / columns where ``~pm``."""
+    n = pm.shape[0]
     eye = jnp.eye(n, dtype=JTJ.dtype)
     inactive = ~pm
     A = jnp.where(inactive[:, None] | inactive[None, :], eye, JTJ)
     scale = jnp.sqrt(jnp.maximum(jnp.diag(A), jnp.finfo(A.dtype).tiny))
     An = A / scale[:, None] / scale[None, :]
     Ainv = jnp.linalg.pinv(An, rtol=1e3 * jnp.finfo(A.dtype).eps) / scale[:, None] / scale[None, :]
-    dof = jnp.sum(valid) - jnp.sum(pm)
-    s2 = jnp.where(dof > 0, jnp.sum(r * r) / jnp.maximum(dof, 1), jnp.inf)
+    dof = n_valid - jnp.sum(pm)
+    s2 = jnp.where(dof > 0, rss / jnp.maximum(dof, 1), jnp.inf)
     cov = jnp.where(inactive[:, None] | inactive[None, :], 0.0, Ainv * s2)
     return cov, jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0)), dof
 
@@ -129,61 +136,75 @@ def covariance(fn, params, args, param_mask=None):
 
 
 def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
-    """Levenberg-Marquardt (Marquardt scaling, Nielsen damping update) for one problem."""
+    """Levenberg-Marquardt (Marquardt scaling, Nielsen damping update) for one problem.
+
+    One linearisation per loop pass: pass 0 evaluates ``p0``, pass j the j-th step; each pass
+    then forms ``J^T J`` and the next step at the accepted point, so the residual and its
+    Jacobian are traced once (not for the start, the loop and the covariance: a third of the
+    compile) and the covariance reuses the final ``J^T J``.
+
+    Returns ``(p, cost, status, iterations, (J^T J, n_valid))`` at the accepted point."""
     dtype = p0.dtype
+    n = p0.shape[0]
 
     def lin(p):
-        r, _ = _residual(fn, p, args)
+        r, valid = _residual(fn, p, args)
         J = jax.jacfwd(lambda q: _residual(fn, q, args)[0])(p)
-        return r, jnp.where(pm[None, :], J, 0.0)
+        return r, jnp.where(pm[None, :], J, 0.0), jnp.sum(valid)
 
-    r0, J0 = lin(p0)
-    c0 = 0.5 * jnp.sum(r0 * r0)
-    # state: p, r, J, cost, lam, nu, it, done, status
-    init = (p0, r0, J0, c0, jnp.asarray(lam0, dtype), jnp.asarray(2.0, dtype), 0, ~jnp.isfinite(c0),
-            jnp.where(jnp.isfinite(c0), Status.MAX_STEPS, Status.DIVERGED))
+    r_sd, J_sd, v_sd = jax.eval_shape(lin, p0)
+    zero = lambda sd: jnp.zeros(sd.shape, sd.dtype)
+    inf = jnp.asarray(jnp.inf, dtype)
+    # state: p, r, J, n_valid, cost, lam, nu, passes, done, status, step, pred, JTJ
+    init = (p0, zero(r_sd), zero(J_sd), zero(v_sd), inf, jnp.asarray(lam0, dtype), jnp.asarray(2.0, dtype), 0,
+            jnp.asarray(False), jnp.asarray(Status.MAX_STEPS), jnp.zeros_like(p0), jnp.zeros((), dtype),
+            jnp.zeros((n, n), dtype))
 
     def cond(s):
-        return (~s[7]) & (s[6] < max_steps)
+        return (~s[8]) & (s[7] < max_steps + 1)
 
     def body(s):
-        p, r, J, c, lam, nu, it, done, status = s
-        g = J.T @ r
-        JTJ = J.T @ J
-        d = jnp.maximum(jnp.diag(JTJ), 1e-12 * jnp.max(jnp.diag(JTJ)) + jnp.finfo(dtype).tiny)
-        A = JTJ + lam * jnp.diag(d) + jnp.diag(jnp.where(pm, 0.0, 1.0))
-        step = -jnp.linalg.solve(A, g)
-        step = jnp.where(pm & jnp.isfinite(step), step, 0.0)
-        pn = p + step
-        rn, Jn = lin(pn)
+        p, r, J, nv, c, lam, nu, it, done, status, step, pred, _ = s
+        first = it == 0
+        pn = p + step  # pass 0: step = 0
+        rn, Jn, nvn = lin(pn)
         cn = 0.5 * jnp.sum(rn * rn)
-        pred = -(g @ step) - 0.5 * step @ (JTJ @ step)  # predicted decrease (> 0)
+        ok = jnp.isfinite(cn) & ((cn < c) | first)
         rho = (c - cn) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
-        ok = jnp.isfinite(cn) & (cn < c)
         lam_ok = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
         p2 = jnp.where(ok, pn, p)
         r2 = jnp.where(ok, rn, r)
         J2 = jnp.where(ok, Jn, J)
+        nv2 = jnp.where(ok, nvn, nv)
         c2 = jnp.where(ok, cn, c)
-        lam2 = jnp.where(ok, lam_ok, lam * nu)
-        nu2 = jnp.where(ok, 2.0, nu * 2.0)
+        lam2 = jnp.where(first, lam, jnp.where(ok, lam_ok, lam * nu))
+        nu2 = jnp.where(first | ok, 2.0, nu * 2.0)
+        # gradient, normal matrix and the next step at the accepted point
+        g = J2.T @ r2
+        JTJ = J2.T @ J2
+        d = jnp.maximum(jnp.diag(JTJ), 1e-12 * jnp.max(jnp.diag(JTJ)) + jnp.finfo(dtype).tiny)
+        A = JTJ + lam2 * jnp.diag(d) + jnp.diag(jnp.where(pm, 0.0, 1.0))
+        step2 = -jnp.linalg.solve(A, g)
+        step2 = jnp.where(pm & jnp.isfinite(step2), step2, 0.0)
+        pred2 = -(g @ step2) - 0.5 * step2 @ (JTJ @ step2)  # predicted decrease (> 0)
+        # convergence tests of the step just evaluated (none on pass 0)
         small_step = jnp.sqrt(step @ step) <= tol * (jnp.sqrt(p @ p) + tol)
         small_dec = ok & ((c - cn) <= tol * c)
         tiny_cost = c2 <= jnp.finfo(dtype).tiny * 1e3
-        grad_small = jnp.max(jnp.abs(J2.T @ r2)) <= tol * 1e-3 * (1.0 + c2)
+        grad_small = jnp.max(jnp.abs(g)) <= tol * 1e-3 * (1.0 + c2)
         # MINPACK's ftol test: actual and predicted relative reductions both below tol, whether
         # or not the step was taken (at the float32 floor every step is rejected), while the
         # damping is light (a heavily damped step predicts little anywhere)
         flat = (jnp.abs(c - cn) <= tol * c) & (pred <= tol * c) & (lam <= 1.0)
-        conv = small_dec | flat | (small_step & ok) | tiny_cost | grad_small | (small_step & (lam > 1e8))
+        conv = ~first & (small_dec | flat | (small_step & ok) | tiny_cost | grad_small | (small_step & (lam > 1e8)))
         blown = (lam2 > 1e16) | ~jnp.isfinite(c2)
         # a damping blow-up at a stationary point counts as converged
         status2 = jnp.where(conv, Status.CONVERGED, jnp.where(blown, Status.DIVERGED, status))
         done2 = conv | blown
-        return (p2, r2, J2, c2, lam2, nu2, it + 1, done2, status2)
+        return (p2, r2, J2, nv2, c2, lam2, nu2, it + 1, done2, status2, step2, pred2, JTJ)
 
-    p, r, J, c, lam, nu, it, done, status = jax.lax.while_loop(cond, body, init)
-    return p, c, status, it
+    p, r, J, nv, c, lam, nu, it, done, status, step, pred, JTJ = jax.lax.while_loop(cond, body, init)
+    return p, c, status, jnp.maximum(it - 1, 0), (JTJ, nv)
 
 
 def _jaxopt_single(fn, p0, args, pm, max_steps, tol, lam0):
@@ -228,11 +249,14 @@ def _solve(fn, params0, args, param_mask, *, engine, max_steps, tol, lam0, with_
     single = ENGINES[engine]
 
     def one(p0, a, pm):
-        p, c, st, it = single(fn, p0, a, pm, max_steps, tol, lam0)
+        p, c, st, it, *normal = single(fn, p0, a, pm, max_steps, tol, lam0)
         bad = ~jnp.all(jnp.isfinite(p))
         p = jnp.where(bad, p0, p)
         st = jnp.where(bad, Status.DIVERGED, st)
-        if with_cov:
+        if with_cov and normal:  # the LM's normal matrix at p: no extra linearisation
+            JTJ, nv = normal[0]
+            cov, se, dof = _covariance(JTJ, 2.0 * c, nv, pm)
+        elif with_cov:
             cov, se, dof = covariance(fn, p, a, pm)
         else:
             n = p.shape[0]

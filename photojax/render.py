@@ -60,7 +60,7 @@ def crop_side(rmax: float, pad: float = 0.0, margin: int = 0) -> int:
 
 
 def disk_pixels(disks: Disks, shape: tuple[int, int], pad: float = 0.0, layout: str = "list",
-                margin: int = 0) -> PixelSet:
+                margin: int = 0, rmax: float | None = None) -> PixelSet:
     """Host-side pixel sets of every disk.
 
     All disks share one template of integer offsets around their rounded centres
@@ -73,13 +73,18 @@ def disk_pixels(disks: Disks, shape: tuple[int, int], pad: float = 0.0, layout: 
       layout: ``"list"`` (template disk, padded to the largest radius) or ``"crop"``
         (square, row-major, side ``S``; every in-image pixel of the crop is valid).
       margin: extra crop border (px) for ``layout="crop"`` (e.g. for blur).
+      rmax: template radius (default: the largest radius); a subset of a frame's disks given
+        the frame's gets exactly its rows of the frame's sets.
     """
     if layout not in ("list", "crop"):
         raise ValueError(f"layout must be 'list' or 'crop', got {layout!r}")
     c = np.asarray(disks.centers, float)
     r = np.asarray(disks.radii, float)
     H, W = shape
-    rmax = float(r.max()) if len(r) else 1.0
+    if rmax is None:
+        rmax = float(r.max()) if len(r) else 1.0
+    elif len(r) and float(r.max()) > rmax:
+        raise ValueError(f"rmax = {rmax} is below the largest radius {float(r.max())}")
     t = pixel_template(rmax, pad, max(margin, 1) if layout == "crop" else 0)
     ci = np.rint(c).astype(np.int64)
     cols = ci[:, None, 0] + t[None, :, 0]

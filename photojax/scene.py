@@ -192,6 +192,27 @@ def pad_contacts(betas: Sequence[Sequence[float]], partners: Sequence[Sequence[i
     return contacts, (Forces(f, alpha) if forces is not None else None)
 
 
+def disk_blocks(n: int, size: int, workers: int | None = None, name: str = "photojax"):
+    """Host-side work over blocks of disks: ``(slices of at most size, run)``, where
+    ``run(f, items)`` maps ``f`` over ``items`` (the slices or their indices) in a thread pool
+    of ``workers`` threads (default: the CPU count), in order. NumPy releases the GIL in its
+    array loops, so disjoint blocks run in parallel, and a block's (size, P) temporaries stay
+    in cache."""
+    import os
+
+    sl = [slice(s0, min(n, s0 + size)) for s0 in range(0, n, size)]
+    w = min(len(sl), int(workers) if workers else (os.cpu_count() or 1))
+    if w <= 1:
+        return sl, lambda f, it: list(map(f, it))
+    import concurrent.futures as cf
+
+    def run(f, it):
+        with cf.ThreadPoolExecutor(max_workers=w, thread_name_prefix=name) as ex:
+            return list(ex.map(f, it))
+
+    return sl, run
+
+
 # --------------------------------------------------------------------------- conversions
 
 

@@ -47,7 +47,9 @@ same shape, so a batch no longer waits for its slowest disk. The compiled kernel
 chunk shape are traced and compiled ahead in a worker thread as soon as the frame's shapes are
 known (``PHOTOJAX_PRECOMPILE=0``: on first use); the guess stage's, before the pixel lists are
 built, from the few largest disks (:func:`_early_bucket`; lists and checkerboard fits). A chunk
-whose LM is still compiling waits while the next chunks' guess stages run.
+whose LM is still compiling waits while the next chunks' guess stages run. The host-side pixel
+work (pixel lists, masks, noise and brightness estimates, compaction) runs per block of
+``_HOST_BLOCK`` disks on threads, cache-sized and bit-identical to one whole-frame pass.
 
 Newton's third law mode (``newton3=True``): every disk-disk contact carries one Cartesian
 force shared (equal and opposite) by both disks, walls are one-sided, and the whole frame
@@ -72,13 +74,15 @@ from . import fit as _fit
 from .fit import Status
 from .optics import cos_sqrt, fast_cos
 from .render import crop_side, disk_pixels, gaussian_blur
-from .scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
+from .scene import Contacts, Disks, Forces, Optics, balance_matrix, disk_blocks, from_fnft, nullspace_basis
 from .scene import validate_contacts, validate_disks, validate_optics
 
 #: compile each chunk shape's kernels in a worker thread ahead of use (``PHOTOJAX_PRECOMPILE=0``: off)
 _PRECOMPILE = os.environ.get("PHOTOJAX_PRECOMPILE", "1") != "0"
 #: contact classes merge while the chunk work grows by at most this fraction (see _contact_classes)
 _CLASS_MERGE_TOLERANCE = 0.1
+#: disks per block of the host-side pixel work (cache-sized (n_b, P) temporaries)
+_HOST_BLOCK = 128
 
 __all__ = ["FitResult", "fit_forces", "condition_on_zero", "contact_table", "fringe_scale"]
 
@@ -910,41 +914,85 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             for Kc in classes:
                 submit_starts(Kc, P_early)
 
-    # ---- pixel sets
-    pix = disk_pixels(disks, (H, W), layout="crop", margin=margin) if exact_blur else \
-        disk_pixels(disks, (H, W), layout="list")
-    rows, cols = pix.rows, pix.cols  # int32 (PixelSet): no copies of the (N, P) lists
-    rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
-    inimg, px, py, r2, near_ex, near_ex1, use = _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, (H, W),
-                                                                 blur)
-    inside = r2 < (R * R)[:, None]
-    yv = imgf[rc, cc]
-    # saturation
-    if isinstance(saturation, str):
-        if saturation != "auto":
-            raise ValueError(f"saturation must be a number, 'auto' or None, got {saturation!r}")
-        vals = yv[use]
-        top = float(vals.max()) if vals.size else 0.0
-        sat = top if vals.size and np.sum(vals >= top) > max(10, 1e-3 * vals.size) else None
-    else:
-        sat = None if saturation is None else float(saturation)
-    censor = sat is not None and bool(np.any(yv[use] >= sat))
-    sub = _subsample_mask(rows, cols, int(subsample))
-    w_fit = use & sub
-    # G^2 / noise pixels: interior, away from contacts, not saturated
-    gmask = use & (r2 <= _sq(R - rim - 1.5)[:, None]) & ~near_ex1
-    if censor:
-        gmask &= yv < sat
-    gm_lat = gmask & sub if lattice else gmask  # (the lattice: see above)
+    # ---- pixel sets, the fit's per-pixel data and the per-disk statistics, built per block of
+    # disks (each block's (n_b, P) temporaries stay in cache; blocks run on threads, as NumPy
+    # releases the GIL in its array loops) in three phases separated by the frame-wide values
+    # they need (saturation level, pixel bucket); every operation is per disk, so the arrays are
+    # those of one whole-frame pass
+    if isinstance(saturation, str) and saturation != "auto":
+        raise ValueError(f"saturation must be a number, 'auto' or None, got {saturation!r}")
+    rmax = float(R.max()) if n else 1.0
+    blocks, run_blocks = disk_blocks(n, _HOST_BLOCK, name="photojax-pixels")
+    bl, counts = [], np.ones((1, 2), int)
+    sat = None if saturation is None or isinstance(saturation, str) else float(saturation)
+    censor = False
+    if blocks:
+        import concurrent.futures as cf
+
+        with cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-maps") as ex:
+            # the frame's G^2 and noise maps, while the first phase runs
+            fut = {"g2": ex.submit(_g2_map, imgf), "nz": ex.submit(_noise_map, imgf) if noise is None else None}
+
+            def pixel_block(sl):
+                """Phase 1: pixel lists, geometry, values; the block's saturation statistics."""
+                d = Disks(C[sl], R[sl])
+                pix = disk_pixels(d, (H, W), layout="crop", margin=margin, rmax=rmax) if exact_blur else \
+                    disk_pixels(d, (H, W), layout="list", rmax=rmax)
+                rows, cols = pix.rows, pix.cols  # int32 (PixelSet): no copies of the (N, P) lists
+                rc, cc = np.clip(rows, 0, H - 1), np.clip(cols, 0, W - 1)
+                _, px, py, r2, _, near_ex1, use = _pixel_geometry(rows, cols, C[sl], R[sl], rim, excl[sl], pkx[sl],
+                                                                  pky[sl], kmask[sl], (H, W), blur)
+                yv = imgf[rc, cc]
+                vals = yv[use]
+                top = float(vals.max()) if vals.size else -np.inf
+                b = dict(rows=rows, cols=cols, rc=rc, cc=cc, px=px, py=py, r2=r2, near_ex1=near_ex1, use=use, yv=yv)
+                return b, (top, int(np.sum(vals >= top)) if vals.size else 0, int(vals.size))
+
+            bl, st = zip(*run_blocks(pixel_block, blocks))
+            bl = list(bl)
+            tops = np.array([t[0] for t in st])
+            # saturation: the frame's top value, when more than 0.1 % of the disks' pixels sit there
+            if isinstance(saturation, str):
+                size = sum(t[2] for t in st)
+                top = float(tops.max()) if size else 0.0
+                at_top = sum(t[1] for t in st if t[0] == top)
+                sat = top if size and at_top > max(10, 1e-3 * size) else None
+            censor = sat is not None and bool(np.any(tops >= sat))
+
+            def mask_block(i):
+                """Phase 2: fitted / G^2 pixel masks, noise, brightness and G^2 per disk."""
+                b, sl = bl[i], blocks[i]
+                sub = _subsample_mask(b["rows"], b["cols"], int(subsample))
+                use = b["use"]
+                b["inside"] = b["r2"] < (R[sl] * R[sl])[:, None]
+                b["w_fit"] = use & sub
+                # G^2 / noise pixels: interior, away from contacts, not saturated
+                gmask = use & (b["r2"] <= _sq(R[sl] - rim - 1.5)[:, None]) & ~b["near_ex1"]
+                if censor:
+                    gmask &= b["yv"] < sat
+                b["gmask"] = gm_lat = gmask & sub if lattice else gmask  # (the lattice: see above)
+                b["keep"] = b["w_fit"] | gm_lat
+                rc, cc = b["rc"], b["cc"]
+                g2 = fut["g2"].result()[rc, cc]
+                if noise is None:
+                    sg = 1.4826 * _masked_quantiles(np.abs(fut["nz"].result()[rc, cc]), gmask, [0.5])[0]
+                else:
+                    sg = np.full(len(rc), float(noise))
+                b["g2c"] = g2 - sg[:, None] ** 2  # remove the noise floor of central differences
+                b["sig"] = sg
+                b["lo"], b["hi"] = _masked_quantiles(b["yv"], gmask, [0.01, 0.99])
+                return int(b["keep"].sum(1).max()), int(b["w_fit"].sum(1).max())
+
+            counts = np.array(run_blocks(mask_block, range(len(blocks))))
+    sig, lo, hi = (np.concatenate([b[k] for b in bl]) if n else np.zeros(0) for k in ("sig", "lo", "hi"))
     if side == 0:
-        keep = w_fit | gm_lat
-        P = _bucket(max(int(keep.sum(1).max()) if n else 1, 1))
+        P = _bucket(max(int(counts[:, 0].max()), 1))
     else:
-        P = px.shape[1]
+        P = bl[0]["px"].shape[1] if n else 1
     cfg = (dark, blur, side, censor, bool(bounds), float(mu), balance == "penalty")
     fn = _residual_fn(cfg)
     # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
-    Pl_frame = min(_bucket(int(w_fit.sum(1).max()) if n else 1), P)
+    Pl_frame = min(_bucket(int(counts[:, 1].max())), P)
     if pool is not None:
         Pl = Pl_frame if side == 0 else P
         gi_av = i_av(bs, Pl) if side == 0 else None
@@ -971,53 +1019,54 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
             warnings.warn(f"photojax: kernel {key} was compiled ahead for other shapes (a photojax bug; "
                           "it costs one more compilation, the results are unaffected)")
 
-    g2 = _g2_map(imgf)[rc, cc]
-    nz = _noise_map(imgf)[rc, cc]
-    if noise is None:
-        sig = 1.4826 * _masked_quantiles(np.abs(nz), gmask, [0.5])[0]
-    else:
-        sig = np.full(n, float(noise))
-    g2c = g2 - sig[:, None] ** 2  # remove the noise floor of central differences
-    lo, hi = _masked_quantiles(yv, gmask, [0.01, 0.99])
     I0est = np.maximum(hi - lo - 2 * sig, 1e-3 * max(np.abs(imgf).max(), 1e-12))
     if not fit_I0:
         I0est = I0_opt.copy()
-    gmask = gm_lat
 
-    # compact (list layout) to the pixels actually used, bucketed size
-    if side == 0:
-        Pn = P
-        order = np.argsort(~keep, axis=1, kind="stable")[:, :Pn]
-        if order.shape[1] < Pn:
-            order = np.concatenate([order, np.repeat(order[:, -1:], Pn - order.shape[1], 1)], 1)
-        tk = lambda a: np.take_along_axis(a, order, 1)
-        valid_slot = tk(keep)
-        if keep.shape[1] < Pn:
-            valid_slot[:, keep.shape[1]:] = False
-        # duplicated padding slots must not count
-        slot_ok = np.ones_like(valid_slot)
-        if order.shape[1] > keep.shape[1]:
-            slot_ok[:, keep.shape[1]:] = False
-        px, py, yv, g2c = tk(px), tk(py), tk(yv), tk(g2c)
-        w_fit = tk(w_fit) & slot_ok
-        gmask = tk(gmask) & slot_ok
-        inside = tk(inside)
-    P = px.shape[1]
     # per-contact near-field pixel lists (local Flamant match): up to Pn pixels per contact
     Pn = n_near
+    inner = np.maximum(excl, 0.2 * R)
+    names = ("px", "py", "yv", "g2c", "w_fit", "gmask", "inside")
+    fields = {k: np.empty((n, P), np.float64 if k in ("px", "py", "yv", "g2c") else bool) for k in names}
     near_idx = np.zeros((n, K, Pn), np.int64)
     near_ok = np.zeros((n, K, Pn), bool)
-    inner = np.maximum(excl, 0.2 * R)
-    for k in range(K):
-        dk2 = np.square(px - pkx[:, k:k + 1]) + np.square(py - pky[:, k:k + 1])
-        cand = gmask & (dk2 > _sq(inner)[:, None]) & (dk2 < _sq(inner + 0.3 * R)[:, None]) & kmask[:, k:k + 1]
-        cnt = cand.sum(1)
-        order = np.argsort(~cand, axis=1, kind="stable")
-        # evenly strided choice among the candidates
-        pick = (np.arange(Pn)[None, :] * np.maximum(cnt, 1)[:, None] / Pn).astype(np.int64)
-        pick = np.minimum(pick, np.maximum(cnt - 1, 0)[:, None])
-        near_idx[:, k] = np.take_along_axis(order, pick, 1)
-        near_ok[:, k] = (cnt > 0)[:, None] & ((np.arange(Pn)[None, :] < cnt[:, None]) | (cnt[:, None] >= Pn))
+
+    def compact_block(i):
+        """Phase 3: (list layout) the pixels used, compacted to the bucket P; the near field."""
+        b, sl = bl[i], blocks[i]
+        if side == 0:
+            keep = b["keep"]
+            order = np.argsort(~keep, axis=1, kind="stable")[:, :P]
+            if order.shape[1] < P:
+                order = np.concatenate([order, np.repeat(order[:, -1:], P - order.shape[1], 1)], 1)
+            tk = lambda a: np.take_along_axis(a, order, 1)
+            # duplicated padding slots must not count
+            slot_ok = np.ones(order.shape, bool)
+            if order.shape[1] > keep.shape[1]:
+                slot_ok[:, keep.shape[1]:] = False
+            for k in ("px", "py", "yv", "g2c", "inside"):
+                fields[k][sl] = tk(b[k])
+            fields["w_fit"][sl] = tk(b["w_fit"]) & slot_ok
+            fields["gmask"][sl] = tk(b["gmask"]) & slot_ok
+        else:
+            for k in names:
+                fields[k][sl] = b[k]
+        bl[i] = None  # the block's full-template arrays are done with
+        px, py, gmask = fields["px"][sl], fields["py"][sl], fields["gmask"][sl]
+        Rb, inb = R[sl], inner[sl]
+        for k in range(K):
+            dk2 = np.square(px - pkx[sl, k:k + 1]) + np.square(py - pky[sl, k:k + 1])
+            cand = gmask & (dk2 > _sq(inb)[:, None]) & (dk2 < _sq(inb + 0.3 * Rb)[:, None]) & kmask[sl, k:k + 1]
+            cnt = cand.sum(1)
+            order = np.argsort(~cand, axis=1, kind="stable")
+            # evenly strided choice among the candidates
+            pick = (np.arange(Pn)[None, :] * np.maximum(cnt, 1)[:, None] / Pn).astype(np.int64)
+            pick = np.minimum(pick, np.maximum(cnt - 1, 0)[:, None])
+            near_idx[sl, k] = np.take_along_axis(order, pick, 1)
+            near_ok[sl, k] = (cnt > 0)[:, None] & ((np.arange(Pn)[None, :] < cnt[:, None]) | (cnt[:, None] >= Pn))
+
+    run_blocks(compact_block, range(len(blocks)))
+    px, py, yv, g2c, w_fit, gmask, inside = (fields[k] for k in names)
 
     # ---- null space
     def basis(beta, kmask):

@@ -42,6 +42,31 @@ def test_linear_covariance_matches_ols():
     assert np.all(lo < beta) and np.all(beta < hi)
 
 
+def _expo_valid(p, args):
+    x, y = args
+    valid = x < 4.5  # residuals past x = 4.5 do not count
+    return jnp.where(valid, expo(x, p) - y, 0.0), valid
+
+
+def test_lm_covariance_is_the_covariance_at_the_solution():
+    """The LM reuses its last normal matrix for the covariance: equal to fit.covariance (a
+    fresh Jacobian) at the returned parameters, with masked residuals and an inactive
+    parameter."""
+    x = np.linspace(0, 5, 60)
+    rng = np.random.default_rng(3)
+    y = np.stack([expo(x, np.array([2.0, 0.7, 0.3])), expo(x, np.array([1.0, 1.3, -0.2]))]) + \
+        0.01 * rng.normal(size=(2, 60))
+    args = (jnp.asarray(np.tile(x, (2, 1))), jnp.asarray(y))
+    pm = jnp.array([[True, True, True], [True, False, True]])
+    r = fit.least_squares(_expo_valid, jnp.array([[1.0, 1.0, 0.0], [1.0, 1.3, 0.0]]), args, param_mask=pm)
+    assert np.all(np.asarray(r.status) == fit.Status.CONVERGED)
+    for b in range(2):
+        cov, se, dof = fit.covariance(_expo_valid, r.params[b], (args[0][b], args[1][b]), pm[b])
+        np.testing.assert_allclose(np.asarray(r.covariance[b]), np.asarray(cov), rtol=1e-7, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(r.stderr[b]), np.asarray(se), rtol=1e-7)
+        assert int(r.dof[b]) == int(dof) == 54 - int(np.asarray(pm[b]).sum())
+
+
 def test_intervals_cover_truth():
     """95 % intervals contain the truth in >= 90 % of seeded trials."""
     trials = 200

@@ -239,6 +239,27 @@ def test_saturated_pixels():
     assert np.allclose(np.median(res.I0), 1.15, rtol=0.03)
 
 
+def test_host_blocks_change_nothing(monkeypatch):
+    """The host-side pixel work runs per block of disks on threads (frame-wide saturation level
+    and pixel bucket combined from the blocks): any block size gives bit-identical fits."""
+    import photojax.solve as S
+
+    rng, shape, disks, contacts, forces = _hard(18)
+    img = np.minimum(_image(rng, shape, disks, contacts, forces, I0=np.full(8, 1.15)), 1.0)
+    opt_b = OPT._replace(blur_sigma_px=1.0)
+    # pixel lists (saturated: the clip level is frame-wide) and blurred square crops (every
+    # block's crops the frame's size)
+    for opt, kw in ((OPT, {}), (opt_b, {"blur_model": "exact", "n_sweeps": 1, "max_steps": 8})):
+        out = []
+        for size in (10 ** 6, 3):  # one block; blocks of 3, 3 and 2 disks on threads
+            monkeypatch.setattr(S, "_HOST_BLOCK", size)
+            out.append(fit_forces(img, disks, contacts, opt, **kw))
+        a, b = out
+        assert np.asarray(a.status).size == 8
+        for f in ("fn", "ft", "stderr_fn", "rms", "noise", "I0", "background", "n_pixels"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
 def test_zero_contacts():
     rng, shape, disks, contacts, forces = _hard(19)
     zero = np.array([1, 5])
