@@ -138,8 +138,9 @@ def _covariance(JTJ, rss, n_valid, pm):
 def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
     """Levenberg-Marquardt (Marquardt scaling, Nielsen damping update) for one problem.
 
-    One linearisation per loop pass: pass 0 evaluates ``p0``, pass j the j-th step; each pass
-    then forms ``J^T J`` and the next step at the accepted point. The residual and its
+    One linearisation per loop pass: pass 0 evaluates ``p0``, pass j the j-th step; the loop
+    keeps ``J^T r`` and ``J^T J`` (n, n) of the accepted point, not the (m, n) Jacobian, and
+    forms the next step from them. The residual and its
     Jacobian are traced once, not three times (start, loop, covariance): the photojax LM
     kernel compiles in 2.5 s of CPU instead of 4.3 s, and the covariance reuses the final
     ``J^T J``.
@@ -153,19 +154,17 @@ def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
         J = jax.jacfwd(lambda q: _residual(fn, q, args)[0])(p)
         return r, jnp.where(pm[None, :], J, 0.0), jnp.sum(valid)
 
-    r_sd, J_sd, v_sd = jax.eval_shape(lin, p0)
-    zero = lambda sd: jnp.zeros(sd.shape, sd.dtype)
-    inf = jnp.asarray(jnp.inf, dtype)
-    # state: p, r, J, n_valid, cost, lam, nu, passes, done, status, step, pred, JTJ
-    init = (p0, zero(r_sd), zero(J_sd), zero(v_sd), inf, jnp.asarray(lam0, dtype), jnp.asarray(2.0, dtype), 0,
-            jnp.asarray(False), jnp.asarray(Status.MAX_STEPS), jnp.zeros_like(p0), jnp.zeros((), dtype),
-            jnp.zeros((n, n), dtype))
+    nv0 = jnp.zeros((), jax.eval_shape(lin, p0)[2].dtype)
+    # state: p, g = J^T r, J^T J, n_valid (at p), cost, lam, nu, passes, done, status, step, pred
+    init = (p0, jnp.zeros_like(p0), jnp.zeros((n, n), dtype), nv0, jnp.asarray(jnp.inf, dtype),
+            jnp.asarray(lam0, dtype), jnp.asarray(2.0, dtype), 0, jnp.asarray(False), jnp.asarray(Status.MAX_STEPS),
+            jnp.zeros_like(p0), jnp.zeros((), dtype))
 
     def cond(s):
         return (~s[8]) & (s[7] < max_steps + 1)
 
     def body(s):
-        p, r, J, nv, c, lam, nu, it, done, status, step, pred, _ = s
+        p, g, JTJ, nv, c, lam, nu, it, done, status, step, pred = s
         first = it == 0
         pn = p + step  # pass 0: step = 0
         rn, Jn, nvn = lin(pn)
@@ -173,26 +172,25 @@ def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
         ok = jnp.isfinite(cn) & ((cn < c) | first)
         rho = (c - cn) / jnp.maximum(pred, jnp.finfo(dtype).tiny)
         lam_ok = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+        # gradient and normal matrix at the accepted point
         p2 = jnp.where(ok, pn, p)
-        r2 = jnp.where(ok, rn, r)
-        J2 = jnp.where(ok, Jn, J)
+        g2 = jnp.where(ok, Jn.T @ rn, g)
+        JTJ2 = jnp.where(ok, Jn.T @ Jn, JTJ)
         nv2 = jnp.where(ok, nvn, nv)
         c2 = jnp.where(ok, cn, c)
         lam2 = jnp.where(first, lam, jnp.where(ok, lam_ok, lam * nu))
         nu2 = jnp.where(first | ok, 2.0, nu * 2.0)
-        # gradient, normal matrix and the next step at the accepted point
-        g = J2.T @ r2
-        JTJ = J2.T @ J2
-        d = jnp.maximum(jnp.diag(JTJ), 1e-12 * jnp.max(jnp.diag(JTJ)) + jnp.finfo(dtype).tiny)
-        A = JTJ + lam2 * jnp.diag(d) + jnp.diag(jnp.where(pm, 0.0, 1.0))
-        step2 = -jnp.linalg.solve(A, g)
+        # the next step
+        d = jnp.maximum(jnp.diag(JTJ2), 1e-12 * jnp.max(jnp.diag(JTJ2)) + jnp.finfo(dtype).tiny)
+        A = JTJ2 + lam2 * jnp.diag(d) + jnp.diag(jnp.where(pm, 0.0, 1.0))
+        step2 = -jnp.linalg.solve(A, g2)
         step2 = jnp.where(pm & jnp.isfinite(step2), step2, 0.0)
-        pred2 = -(g @ step2) - 0.5 * step2 @ (JTJ @ step2)  # predicted decrease (> 0)
+        pred2 = -(g2 @ step2) - 0.5 * step2 @ (JTJ2 @ step2)  # predicted decrease (> 0)
         # convergence tests of the step just evaluated (none on pass 0)
         small_step = jnp.sqrt(step @ step) <= tol * (jnp.sqrt(p @ p) + tol)
         small_dec = ok & ((c - cn) <= tol * c)
         tiny_cost = c2 <= jnp.finfo(dtype).tiny * 1e3
-        grad_small = jnp.max(jnp.abs(g)) <= tol * 1e-3 * (1.0 + c2)
+        grad_small = jnp.max(jnp.abs(g2)) <= tol * 1e-3 * (1.0 + c2)
         # MINPACK's ftol test: actual and predicted relative reductions both below tol, whether
         # or not the step was taken (at the float32 floor every step is rejected), while the
         # damping is light (a heavily damped step predicts little anywhere)
@@ -202,9 +200,9 @@ def _lm_single(fn, p0, args, pm, max_steps, tol, lam0):
         # a damping blow-up at a stationary point counts as converged
         status2 = jnp.where(conv, Status.CONVERGED, jnp.where(blown, Status.DIVERGED, status))
         done2 = conv | blown
-        return (p2, r2, J2, nv2, c2, lam2, nu2, it + 1, done2, status2, step2, pred2, JTJ)
+        return (p2, g2, JTJ2, nv2, c2, lam2, nu2, it + 1, done2, status2, step2, pred2)
 
-    p, r, J, nv, c, lam, nu, it, done, status, step, pred, JTJ = jax.lax.while_loop(cond, body, init)
+    p, g, JTJ, nv, c, lam, nu, it, done, status, step, pred = jax.lax.while_loop(cond, body, init)
     return p, c, status, jnp.maximum(it - 1, 0), (JTJ, nv)
 
 
