@@ -789,6 +789,8 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
         raise ValueError("newton3=True models blur exactly: use blur_model='auto' or 'exact'")
     if n_starts < 1 or n_scales < 1 or span < 1:
         raise ValueError("n_starts and n_scales must be >= 1 and span >= 1")
+    if isinstance(saturation, str) and saturation != "auto":
+        raise ValueError(f"saturation must be a number, 'auto' or None, got {saturation!r}")
     jax_float = jax.dtypes.canonicalize_dtype(np.float64)  # JAX's default float (no array created)
     if dtype is None:
         dtype = img.dtype if img.dtype in (np.float32, np.float64) and (
@@ -919,8 +921,6 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     # releases the GIL in its array loops) in three phases separated by the frame-wide values
     # they need (saturation level, pixel bucket); every operation is per disk, so the arrays are
     # those of one whole-frame pass
-    if isinstance(saturation, str) and saturation != "auto":
-        raise ValueError(f"saturation must be a number, 'auto' or None, got {saturation!r}")
     rmax = float(R.max()) if n else 1.0
     blocks, run_blocks = disk_blocks(n, _HOST_BLOCK, name="photojax-pixels")
     bl, counts = [], np.ones((1, 2), int)

@@ -341,6 +341,8 @@ def test_validation_errors():
     with pytest.raises(ValueError, match="partner"):
         c = scene.Contacts(contacts.beta, contacts.mask, np.where(contacts.mask, 1, scene.NONE))
         fit_forces(img, disks, c, OPT, newton3=True)
+    with pytest.raises(ValueError, match="saturation"):
+        fit_forces(img, disks, contacts, OPT, saturation="bright")
 
 
 def test_float32():
