@@ -276,7 +276,8 @@ def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
     if not good.any():
         return None
     cen, rr = cen[good], rr[good]
-    res = np.abs(np.hypot(px[None] - cen[:, :1], py[None] - cen[:, 1:]) - rr[:, None])  # (T, P)
+    dx, dy = px[None] - cen[:, :1], py[None] - cen[:, 1:]
+    res = np.abs(np.sqrt(dx * dx + dy * dy) - rr[:, None])  # (T, P)
     hit = res < tol
     nray = int(ray.max()) + 1
     sup = np.zeros((len(rr), nray), bool)
@@ -285,6 +286,57 @@ def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
     score = sup.sum(1) + 1e-3 * np.sum(np.where(hit, tol - res, 0.0), 1) / max(tol, 1e-9)
     b = int(np.argmax(score))
     return float(cen[b, 0]), float(cen[b, 1]), float(rr[b]), int(sup[b].sum())
+
+
+def _consensus_circles(PX, PY, ok, x0, y0, r0, rlo, rhi, tol, u, *, sub: int = 16):
+    """:func:`_consensus_circle` for m disks at once: candidate rim points ``PX, PY``
+    (m, nr, K) (``ok``: a candidate), starts ``x0, y0, r0`` (m,), ``tol`` (m,) px, uniforms
+    ``u`` (m, trials, 3). Each disk's points are compacted in ray order (as the scalar
+    version's ``PX[m][ok[m]]``), padded to the block's longest list; ``sub`` disks are scored
+    at a time ((sub, trials, P) temporaries). Returns ``x, y, r`` (m,), ``support`` (m,) int
+    and ``found`` (m,) bool."""
+    m, nr, K = PX.shape
+    out = (np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m, np.int64), np.zeros(m, bool))
+    flat = ok.reshape(m, -1)
+    Pn = flat.sum(1)
+    elig = (Pn >= 6) & (ok.any(-1).sum(1) >= 6)
+    for b0 in range(0, m, sub):
+        sl = slice(b0, min(b0 + sub, m))
+        P = max(int(Pn[sl].max()), 1)
+        order = np.argsort(~flat[sl], axis=1, kind="stable")[:, :P]  # the points, in ray order
+        px = np.take_along_axis(PX[sl].reshape(-1, nr * K), order, 1)
+        py = np.take_along_axis(PY[sl].reshape(-1, nr * K), order, 1)
+        ray = order // K
+        valid = np.arange(P)[None] < Pn[sl, None]
+        n_ = np.maximum(Pn[sl], 1)[:, None, None]
+        idx = np.minimum((u[sl] * n_).astype(np.int64), n_ - 1)  # (s, T, 3)
+        g = lambda v, j: np.take_along_axis(v, idx[..., j], 1)
+        q = [np.stack([g(px, j), g(py, j)], -1) for j in range(3)]
+        cen, rr = _circle3(*q)  # (s, T, 2), (s, T)
+        r3 = [g(ray, j) for j in range(3)]
+        distinct = (r3[0] != r3[1]) & (r3[1] != r3[2]) & (r3[0] != r3[2])
+        with np.errstate(all="ignore"):
+            good = distinct & np.isfinite(rr) & (rr >= rlo) & (rr <= rhi) & \
+                (np.hypot(cen[..., 0] - x0[sl, None], cen[..., 1] - y0[sl, None]) <= 0.45 * r0[sl, None])
+            dx, dy = px[:, None] - cen[..., :1], py[:, None] - cen[..., 1:]
+            res = np.abs(np.sqrt(dx * dx + dy * dy) - rr[..., None])  # (np.hypot: ~10x slower)
+        tl = tol[sl, None, None]
+        hit = (res < tl) & valid[:, None]  # (s, T, P)
+        # rays supporting a trial: a hit that no earlier candidate of its ray (contiguous,
+        # at most K of them) has hit already
+        first = hit.copy()
+        for k in range(1, min(K, P)):
+            same = np.zeros(ray.shape, bool)
+            same[:, k:] = ray[:, k:] == ray[:, :-k]
+            first[..., k:] &= ~(hit[..., :-k] & same[:, None, k:])
+        sup = first.sum(-1)
+        score = sup + 1e-3 * np.sum(np.where(hit, tl - res, 0.0), -1) / np.maximum(tl[..., 0], 1e-9)
+        bt = np.argmax(np.where(good, score, -np.inf), 1)
+        at = lambda v: np.take_along_axis(v, bt[:, None], 1)[:, 0]
+        out[0][sl], out[1][sl], out[2][sl] = at(cen[..., 0]), at(cen[..., 1]), at(rr)
+        out[3][sl] = at(sup)
+        out[4][sl] = elig[sl] & good.any(1)
+    return out
 
 
 def _robust_circle_fit(px, py, ok, x, y, r, *, iters: int = 4, k: float = 2.5, floor: float = 0.35):
@@ -410,22 +462,13 @@ def _refine_circles(image, circles, *, n_rays, width, levels, passes, radius_bou
             Rr = rs[:, None, None] + rho[0] + pos * step  # (m, nr, K) radius along the ray
             PX = xs[:, None, None] + Rr * ct[None, :, None]
             PY = ys[:, None, None] + Rr * st[None, :, None]
-            out = []
-            for m in range(len(xs)):
-                sel = okk[m]
-                ray = np.nonzero(sel)[0]
-                tol = max(1.5, 0.012 * rs[m])
-                out.append(_consensus_circle(PX[m][sel], PY[m][sel], ray, xs[m], ys[m], rs[m], 0.9 * rb[0],
-                                             1.1 * rb[1], tol, u[sl_.start + m]))
-            return out
+            tol = np.maximum(1.5, 0.012 * rs)
+            return _consensus_circles(PX, PY, okk, xs, ys, rs, 0.9 * rb[0], 1.1 * rb[1], tol, u[sl_])
 
         blocks, run = disk_blocks(M, 64, workers, name="photojax-detect")
-        for sl_, outs in zip(blocks, run(capture_block, blocks)):
-            for i, o in zip(range(sl_.start, sl_.stop), outs):
-                if o is None:
-                    found[i] = False
-                else:
-                    x[i], y[i], r[i] = o[:3]
+        for sl_, (xc, yc, rc, _, fc) in zip(blocks, run(capture_block, blocks)):
+            found[sl_] = fc
+            x[sl_], y[sl_], r[sl_] = np.where(fc, xc, x[sl_]), np.where(fc, yc, y[sl_]), np.where(fc, rc, r[sl_])
     passes = max(int(passes), 1)
     blocks, run = disk_blocks(M, max(64, -(-M // 4)), workers, name="photojax-detect")
     for it in range(passes):

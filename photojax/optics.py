@@ -19,16 +19,18 @@ _COS_TAYLOR = [(-1) ** n / math.factorial(2 * n) for n in range(12)]
 
 
 def fast_cos(t):
-    """``cos(t)``: range reduction to [-pi/2, pi/2] + a degree-22 Taylor polynomial
-    (|error| < 1e-16 on the reduced range). Vectorises on CPU, where XLA's ``cos`` costs
-    ~18 ns per element; exact derivative ``-sin`` up to the same error."""
+    """``cos(t)``: range reduction to [-pi/2, pi/2] + a Taylor polynomial of degree 22
+    (|error| < 1e-16 on the reduced range) for float64 and of degree 14 for float32
+    (|error| < 1e-10, below float32's round-off). Vectorises on CPU, where XLA's ``cos``
+    costs ~18 ns per element; exact derivative ``-sin`` up to the same error."""
     r = t - (2 * math.pi) * jnp.round(t * (1 / (2 * math.pi)))
     a = jnp.abs(r)
     flip = a > math.pi / 2
     y = jnp.where(flip, math.pi - a, r)
     y2 = y * y
-    p = _COS_TAYLOR[-1]
-    for c in _COS_TAYLOR[-2::-1]:
+    coef = _COS_TAYLOR if jnp.result_type(t) == jnp.float64 else _COS_TAYLOR[:8]
+    p = coef[-1]
+    for c in coef[-2::-1]:
         p = p * y2 + c
     return jnp.where(flip, -p, p)
 

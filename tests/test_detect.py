@@ -163,3 +163,41 @@ def test_edge_candidates_matches_sliding_window_reference():
             & np.isfinite(inner)
     assert ref.sum() > 20
     np.testing.assert_array_equal(got, ref)
+
+
+def test_consensus_circles_equal_the_per_disk_ransac():
+    """The block-vectorised RANSAC capture returns, disk by disk, the circle, support and
+    'found' of the per-disk reference (:func:`_consensus_circle`): rims with outliers, missing
+    rays, several candidates per ray and disks with too few points to try."""
+    from photojax.detect import _consensus_circle, _consensus_circles
+
+    rng = np.random.default_rng(5)
+    m, nr, K, T = 23, 60, 4, 300
+    th = np.linspace(0, 2 * np.pi, nr, endpoint=False)
+    x0, y0 = rng.uniform(100, 200, m), rng.uniform(100, 200, m)
+    r0 = rng.uniform(20, 50, m)
+    xt, yt = x0 + rng.normal(0, 3, m), y0 + rng.normal(0, 3, m)
+    # candidates per ray: the true rim (+ noise) in slot 0, spurious edges (fringes) inside
+    R = np.concatenate([r0[:, None, None] + rng.normal(0, 0.3, (m, nr, 1)),
+                        r0[:, None, None] * rng.uniform(0.6, 0.95, (m, nr, K - 1))], -1)
+    PX = xt[:, None, None] + R * np.cos(th)[None, :, None]
+    PY = yt[:, None, None] + R * np.sin(th)[None, :, None]
+    ok = rng.random((m, nr, K)) < np.array([0.85, 0.4, 0.2, 0.1])
+    ok[3] = False  # no candidate at all
+    ok[4, 5:] = False  # too few rays
+    ok[5, :, 1:] = True  # every slot used
+    tol = np.maximum(1.5, 0.012 * r0)
+    u = rng.random((m, T, 3))
+    rlo, rhi = 0.9 * 20, 1.1 * 50
+    got = _consensus_circles(PX, PY, ok, x0, y0, r0, rlo, rhi, tol, u, sub=8)
+    n_found = 0
+    for i in range(m):
+        ray = np.nonzero(ok[i])[0]
+        ref = _consensus_circle(PX[i][ok[i]], PY[i][ok[i]], ray, x0[i], y0[i], r0[i], rlo, rhi, tol[i], u[i])
+        assert got[4][i] == (ref is not None), i
+        if ref is not None:
+            n_found += 1
+            np.testing.assert_allclose([got[0][i], got[1][i], got[2][i]], ref[:3], rtol=0, atol=1e-9)
+            assert got[3][i] == ref[3]
+            assert np.hypot(got[0][i] - xt[i], got[1][i] - yt[i]) < 1.0  # the true rim wins
+    assert n_found == m - 2
