@@ -883,6 +883,26 @@ def disk_brightness(fringe, disks_df: pd.DataFrame) -> np.ndarray:
     return np.maximum(out, 1e-6)
 
 
+def _image_g2_stats(fringe, disks_df: pd.DataFrame, background_mask, radius: float):
+    """:func:`validate_contacts`'s image statistics: the G^2 image, the background mask (no
+    disk within 3 px; given or drawn), the background's patch G^2 median and robust std, and
+    each disk's brightness."""
+    g2 = g2_image(fringe)
+    H, W = g2.shape
+    x, y, r = (disks_df[k].to_numpy(float) for k in ("x", "y", "r"))
+    if background_mask is None:
+        import cv2
+
+        cover = np.zeros((H, W), np.uint8)
+        for xi, yi, ri in zip(x, y, r):
+            cv2.circle(cover, (int(round(xi * 16)), int(round(yi * 16))), int(round((ri + 3) * 16)), 1, -1, shift=4)
+        background_mask = cover == 0
+    rmed = float(np.median(r)) if len(r) else 30.0
+    nmed, nstd = noise_g2_stats(g2, background_mask, rmed, radius)
+    I0 = disk_brightness(fringe, disks_df) if len(r) else np.zeros(0)
+    return g2, background_mask, nmed, nstd, I0
+
+
 def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: Optics, *, background_mask=None,
                       k_sigma: float = 5.0, min_force_fringes: float = 0.01, depth: float = 0.2,
                       radius: float = 0.12) -> ContactSignal:
@@ -900,26 +920,23 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     """
     from .synthetic import fringe_force
 
-    g2 = g2_image(fringe)
-    H, W = g2.shape
     x, y, r = (disks_df[k].to_numpy(float) for k in ("x", "y", "r"))
     C = len(cand.i)
     n = len(x)
-    if background_mask is None:
-        import cv2
+    rvs = np.unique(np.round(r))
+    # the forward-model calibration (a render: compiled on a fresh process's first frame) runs
+    # on a thread while the image statistics below are measured
+    import concurrent.futures as cf
 
-        cover = np.zeros((H, W), np.uint8)
-        for xi, yi, ri in zip(x, y, r):
-            cv2.circle(cover, (int(round(xi * 16)), int(round(yi * 16))), int(round((ri + 3) * 16)), 1, -1, shift=4)
-        background_mask = cover == 0
+    with cf.ThreadPoolExecutor(1, thread_name_prefix="photojax-g2cal") as ex:
+        cal = ex.submit(g2_calibration, rvs, optics, depth=depth, radius=radius)
+        g2, background_mask, nmed, nstd, I0 = _image_g2_stats(fringe, disks_df, background_mask, radius)
+        cal = cal.result()
     rmed = float(np.median(r)) if n else 30.0
-    nmed, nstd = noise_g2_stats(g2, background_mask, rmed, radius)
     noise_thr = nmed + k_sigma * max(nstd, 1e-12)
-    I0 = disk_brightness(fringe, disks_df) if n else np.zeros(0)
     # model threshold per disk
     thr_model = np.zeros(n)
-    rvs = np.unique(np.round(r))
-    for rv, (fs, gs) in zip(rvs, g2_calibration(rvs, optics, depth=depth, radius=radius)):  # one render
+    for rv, (fs, gs) in zip(rvs, cal):  # one render
         sel = np.round(r) == rv
         f_min = min_force_fringes * fringe_force(rv, optics.f_sigma, optics.m_per_px)
         thr_model[sel] = np.interp(f_min, fs, np.maximum.accumulate(gs)) * I0[sel] ** 2

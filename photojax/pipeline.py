@@ -315,6 +315,34 @@ def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) 
     return [[0.85 * ci, 1.15 * ci] for ci in c]
 
 
+#: modules the frame pipeline imports on first use (detection, analysis, the overlay)
+_LAZY_IMPORTS = ("scipy.ndimage", "scipy.spatial", "matplotlib.pyplot")
+
+
+def _preimport():
+    """Import :data:`_LAZY_IMPORTS` on a daemon thread, while the image decodes (OpenCV and
+    NumPy release the GIL): ~0.5 s of a fresh process's first frame (measured: scipy.ndimage
+    0.11 s, scipy.spatial 0.07 s, matplotlib.pyplot 0.32 s). Importing selects no
+    matplotlib backend. Python's import locks make a concurrent import by the main thread
+    wait for this one."""
+    todo = [m for m in _LAZY_IMPORTS if m not in sys.modules]
+    if not todo:
+        return
+
+    def run():
+        import importlib
+
+        for m in todo:
+            try:
+                importlib.import_module(m)
+            except Exception:  # the main thread's own import reports it, where it is needed
+                pass
+
+    import threading
+
+    threading.Thread(target=run, name="photojax-imports", daemon=True).start()
+
+
 def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=None, centers=None,
                 disk_image=None, **overrides) -> FrameResult:
     """Solve one photograph (path or array).
@@ -340,6 +368,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         cfg.setdefault(sec, {})[key] = v
     cfg = validate_config(cfg)
     t0 = time.perf_counter()
+    _preimport()
     timings = {}
     ic = cfg["image"]
 
@@ -485,9 +514,13 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         "alpha": np.asarray(forces.alpha)[ii, kk], "stderr_fn": res.stderr_fn[ii, kk],
         "stderr_ft": res.stderr_ft[ii, kk]})
     bg_out = float(np.median(res.background)) if n else 0.0
-    fitted = np.asarray(render((H, W), disks, contacts, forces, optics._replace(background=bg_out),
-                               I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
-    corr = fit_correlation(fr.fringe_image, fitted, disks_det)
+    import concurrent.futures as cf
+
+    with cf.ThreadPoolExecutor(1, thread_name_prefix="photojax-analysis") as ex:
+        interior = ex.submit(_disk_interior, disks_det, (H, W))  # while the fit is rendered
+        fitted = np.asarray(render((H, W), disks, contacts, forces, optics._replace(background=bg_out),
+                                   I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
+        corr = fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
     t = stage("analysis", t)
     n_disk_contacts = int((cj >= 0).sum())
     summary = {
@@ -617,13 +650,18 @@ def _two_sided(res, slots, ci, cj):
     return two_sided_stats(v[0, :2, ok], v[1, :2, ok])
 
 
-def fit_correlation(observed, fitted, disks: Disks) -> float:
-    """Pearson correlation of the observed and fitted images over the disks' pixels."""
+def _disk_interior(disks: Disks, shape):
+    """Row and column indices (int32, (n_px,)) of the pixels 1 px inside the disks' rims."""
     from .render import disk_pixels
 
-    H, W = np.shape(observed)
-    pix = disk_pixels(disks, (H, W), pad=-1.0)
-    rows, cols = pix.rows[pix.valid], pix.cols[pix.valid]
+    pix = disk_pixels(disks, tuple(shape), pad=-1.0)
+    return pix.rows[pix.valid], pix.cols[pix.valid]
+
+
+def fit_correlation(observed, fitted, disks: Disks, *, interior=None) -> float:
+    """Pearson correlation of the observed and fitted images over the disks' pixels
+    (``interior``: their indices from :func:`_disk_interior`, if already known)."""
+    rows, cols = _disk_interior(disks, np.shape(observed)) if interior is None else interior
     a = np.asarray(observed)[rows, cols].astype(float)  # gathered first: no full-frame float64 copies
     b = np.asarray(fitted)[rows, cols].astype(float)
     if a.size < 3 or a.std() == 0 or b.std() == 0:
