@@ -35,8 +35,8 @@ def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: floa
                        wall_color="tab:blue", show_disks: bool = True, walls=None):
     """Force chains on ``ax``: one segment per contact from centre to centre (walls: from the
     centre to the contact point), width ~ |F| (largest force = ``max_width`` points)."""
-    from matplotlib.collections import LineCollection, PatchCollection
-    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.collections import EllipseCollection, LineCollection
+    from matplotlib.patches import Rectangle
 
     if image is not None:
         ax.imshow(image, cmap="gray", interpolation="nearest")
@@ -44,9 +44,11 @@ def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: floa
     y = disks_df["y"].to_numpy(float)
     r = disks_df["r"].to_numpy(float)
     if show_disks:
-        # one collection (per-patch add_patch updates the data limits 1000s of times)
-        ax.add_collection(PatchCollection([Circle((xi, yi), ri) for xi, yi, ri in zip(x, y, r)],
-                                          facecolor="none", edgecolor="0.6", linewidths=0.4))
+        # one collection of circles in data units (a Circle patch per disk costs ~0.1 ms each
+        # to create; per-patch add_patch updates the data limits 1000s of times)
+        ax.add_collection(EllipseCollection(2 * r, 2 * r, np.zeros_like(r), units="xy", offsets=np.stack([x, y], -1),
+                                            offset_transform=ax.transData, facecolors="none", edgecolors="0.6",
+                                            linewidths=0.4))
     if walls is not None:
         x0, y0, x1, y1 = walls
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=0.8, ec=wall_color, ls="--"))
