@@ -651,19 +651,22 @@ def _two_sided(res, slots, ci, cj):
 
 
 def _disk_interior(disks: Disks, shape):
-    """Row and column indices (int32, (n_px,)) of the pixels 1 px inside the disks' rims."""
+    """Flat indices (int64, (n_px,)) into an image of ``shape`` of the pixels 1 px inside the
+    disks' rims."""
     from .render import disk_pixels
 
     pix = disk_pixels(disks, tuple(shape), pad=-1.0)
-    return pix.rows[pix.valid], pix.cols[pix.valid]
+    return pix.rows[pix.valid].astype(np.int64) * int(shape[1]) + pix.cols[pix.valid]
 
 
 def fit_correlation(observed, fitted, disks: Disks, *, interior=None) -> float:
     """Pearson correlation of the observed and fitted images over the disks' pixels
-    (``interior``: their indices from :func:`_disk_interior`, if already known)."""
-    rows, cols = _disk_interior(disks, np.shape(observed)) if interior is None else interior
-    a = np.asarray(observed)[rows, cols].astype(float)  # gathered first: no full-frame float64 copies
-    b = np.asarray(fitted)[rows, cols].astype(float)
+    (``interior``: their flat indices from :func:`_disk_interior`, if already known)."""
+    idx = _disk_interior(disks, np.shape(observed)) if interior is None else interior
+    # gathered first (flat takes: several times faster than 2-D fancy indexing), no
+    # full-frame float64 copies
+    a = np.asarray(observed).ravel().take(idx).astype(float)
+    b = np.asarray(fitted).ravel().take(idx).astype(float)
     if a.size < 3 or a.std() == 0 or b.std() == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
