@@ -262,7 +262,8 @@ def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
     """The circle through three candidate rim points (``px, py`` (P,), on rays ``ray``)
     that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
     and centre within 0.45 r0 of the start: RANSAC over the triples drawn by the uniforms
-    ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None."""
+    ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None. The per-disk
+    reference of :func:`_consensus_circles`, which the rim capture uses."""
     P = len(px)
     if P < 6 or len(np.unique(ray)) < 6:
         return None
@@ -402,7 +403,7 @@ def refine_circles(image, circles, *, n_rays: int | None = None, width: float | 
     Rim points are falling edges along rays from the centre (:func:`_edge_candidates`) at
     sub-pixel precision (:func:`_subpixel_edges`). ``capture``: first, every falling edge
     within -35 % / +25 % of the radius is a candidate and the circle most rays support is
-    found by RANSAC (:func:`_consensus_circle`, radius within ``radius_bounds`` +- 10 %), so a
+    found by RANSAC (:func:`_consensus_circles`, radius within ``radius_bounds`` +- 10 %), so a
     start ~0.3 r off converges and fringes, walls and neighbours do not pull the fit. Then
     ``passes`` robust least-squares fits on the edge nearest to the circle in bands of
     +-max(5 px, 6 % r) and +-5 px. Disks are refined in blocks on ``workers`` threads
