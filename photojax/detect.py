@@ -258,44 +258,17 @@ def _circle3(p1, p2, p3):
     return np.stack([ux, uy], -1), rr
 
 
-def _consensus_circle(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
-    """The circle through three candidate rim points (``px, py`` (P,), on rays ``ray``)
-    that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
-    and centre within 0.45 r0 of the start: RANSAC over the triples drawn by the uniforms
-    ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None. The per-disk
-    reference of :func:`_consensus_circles`, which the rim capture uses."""
-    P = len(px)
-    if P < 6 or len(np.unique(ray)) < 6:
-        return None
-    idx = np.minimum((u * P).astype(np.int64), P - 1)
-    q = np.stack([px, py], -1)
-    cen, rr = _circle3(q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]])
-    r3 = ray[idx]
-    distinct = (r3[:, 0] != r3[:, 1]) & (r3[:, 1] != r3[:, 2]) & (r3[:, 0] != r3[:, 2])
-    good = distinct & np.isfinite(rr) & (rr >= rlo) & (rr <= rhi) & \
-        (np.hypot(cen[:, 0] - x0, cen[:, 1] - y0) <= 0.45 * r0)
-    if not good.any():
-        return None
-    cen, rr = cen[good], rr[good]
-    dx, dy = px[None] - cen[:, :1], py[None] - cen[:, 1:]
-    res = np.abs(np.sqrt(dx * dx + dy * dy) - rr[:, None])  # (T, P)
-    hit = res < tol
-    nray = int(ray.max()) + 1
-    sup = np.zeros((len(rr), nray), bool)
-    t_i, p_i = np.nonzero(hit)
-    sup[t_i, ray[p_i]] = True
-    score = sup.sum(1) + 1e-3 * np.sum(np.where(hit, tol - res, 0.0), 1) / max(tol, 1e-9)
-    b = int(np.argmax(score))
-    return float(cen[b, 0]), float(cen[b, 1]), float(rr[b]), int(sup[b].sum())
-
-
 def _consensus_circles(PX, PY, ok, x0, y0, r0, rlo, rhi, tol, u, *, sub: int = 16):
-    """:func:`_consensus_circle` for m disks at once: candidate rim points ``PX, PY``
-    (m, nr, K) (``ok``: a candidate), starts ``x0, y0, r0`` (m,), ``tol`` (m,) px, uniforms
-    ``u`` (m, trials, 3). Each disk's points are compacted in ray order (as the scalar
-    version's ``PX[m][ok[m]]``), padded to the block's longest list; ``sub`` disks are scored
-    at a time ((sub, trials, P) temporaries). Returns ``x, y, r`` (m,), ``support`` (m,) int
-    and ``found`` (m,) bool."""
+    """RANSAC rim capture of m disks at once: for each disk, the circle through three of its
+    candidate rim points that the most rays support (a candidate within ``tol`` px), radius
+    in ``[rlo, rhi]`` and centre within 0.45 r0 of the start, over the triples drawn by the
+    uniforms ``u`` (m, trials, 3) in [0, 1) (ties broken by the candidates' closeness, then by
+    the first trial). Candidates ``PX, PY`` (m, nr, K) px on nr rays (``ok``: a candidate), starts
+    ``x0, y0, r0`` (m,), ``tol`` (m,) px. Each disk's points are compacted in ray order
+    (``PX[m][ok[m]]``), padded to the block's longest list; ``sub`` disks are scored at a
+    time ((sub, trials, P) temporaries). A disk with fewer than 6 points or 6 rays, or no
+    admissible triple, is not found. Returns ``x, y, r`` (m,), ``support`` (m,) int (rays)
+    and ``found`` (m,) bool. ``tests/test_detect.py`` checks it against a per-disk loop."""
     m, nr, K = PX.shape
     out = (np.zeros(m), np.zeros(m), np.zeros(m), np.zeros(m, np.int64), np.zeros(m, bool))
     flat = ok.reshape(m, -1)

@@ -165,11 +165,43 @@ def test_edge_candidates_matches_sliding_window_reference():
     np.testing.assert_array_equal(got, ref)
 
 
+def _consensus_circle_reference(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
+    """The circle through three candidate rim points (``px, py`` (P,), on rays ``ray``)
+    that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
+    and centre within 0.45 r0 of the start: RANSAC over the triples drawn by the uniforms
+    ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None. The per-disk
+    reference of :func:`photojax.detect._consensus_circles` (the rim capture's loop over
+    disks before it was vectorised)."""
+    P = len(px)
+    if P < 6 or len(np.unique(ray)) < 6:
+        return None
+    idx = np.minimum((u * P).astype(np.int64), P - 1)
+    q = np.stack([px, py], -1)
+    cen, rr = D._circle3(q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]])
+    r3 = ray[idx]
+    distinct = (r3[:, 0] != r3[:, 1]) & (r3[:, 1] != r3[:, 2]) & (r3[:, 0] != r3[:, 2])
+    good = distinct & np.isfinite(rr) & (rr >= rlo) & (rr <= rhi) & \
+        (np.hypot(cen[:, 0] - x0, cen[:, 1] - y0) <= 0.45 * r0)
+    if not good.any():
+        return None
+    cen, rr = cen[good], rr[good]
+    dx, dy = px[None] - cen[:, :1], py[None] - cen[:, 1:]
+    res = np.abs(np.sqrt(dx * dx + dy * dy) - rr[:, None])  # (T, P)
+    hit = res < tol
+    nray = int(ray.max()) + 1
+    sup = np.zeros((len(rr), nray), bool)
+    t_i, p_i = np.nonzero(hit)
+    sup[t_i, ray[p_i]] = True
+    score = sup.sum(1) + 1e-3 * np.sum(np.where(hit, tol - res, 0.0), 1) / max(tol, 1e-9)
+    b = int(np.argmax(score))
+    return float(cen[b, 0]), float(cen[b, 1]), float(rr[b]), int(sup[b].sum())
+
+
 def test_consensus_circles_equal_the_per_disk_ransac():
     """The block-vectorised RANSAC capture returns, disk by disk, the circle, support and
-    'found' of the per-disk reference (:func:`_consensus_circle`): rims with outliers, missing
-    rays, several candidates per ray and disks with too few points to try."""
-    from photojax.detect import _consensus_circle, _consensus_circles
+    'found' of the per-disk reference (:func:`_consensus_circle_reference`): rims with
+    outliers, missing rays, several candidates per ray and disks with too few points to try."""
+    from photojax.detect import _consensus_circles
 
     rng = np.random.default_rng(5)
     m, nr, K, T = 23, 60, 4, 300
@@ -193,7 +225,8 @@ def test_consensus_circles_equal_the_per_disk_ransac():
     n_found = 0
     for i in range(m):
         ray = np.nonzero(ok[i])[0]
-        ref = _consensus_circle(PX[i][ok[i]], PY[i][ok[i]], ray, x0[i], y0[i], r0[i], rlo, rhi, tol[i], u[i])
+        ref = _consensus_circle_reference(PX[i][ok[i]], PY[i][ok[i]], ray, x0[i], y0[i], r0[i], rlo, rhi, tol[i],
+                                          u[i])
         assert got[4][i] == (ref is not None), i
         if ref is not None:
             n_found += 1
