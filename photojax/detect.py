@@ -857,10 +857,10 @@ def disk_brightness(fringe, disks_df: pd.DataFrame) -> np.ndarray:
     return np.maximum(out, 1e-6)
 
 
-def _image_g2_stats(fringe, disks_df: pd.DataFrame, background_mask, radius: float):
+def _image_g2_stats(fringe, disks_df: pd.DataFrame, rmed: float, background_mask, radius: float):
     """:func:`validate_contacts`'s image statistics: the G^2 image, the background mask (no
-    disk within 3 px; given or drawn), the background's patch G^2 median and robust std, and
-    each disk's brightness."""
+    disk within 3 px; given or drawn), the background's patch G^2 median and robust std (for
+    patches of the median radius ``rmed``), and each disk's brightness."""
     g2 = g2_image(fringe)
     H, W = g2.shape
     x, y, r = (disks_df[k].to_numpy(float) for k in ("x", "y", "r"))
@@ -871,7 +871,6 @@ def _image_g2_stats(fringe, disks_df: pd.DataFrame, background_mask, radius: flo
         for xi, yi, ri in zip(x, y, r):
             cv2.circle(cover, (int(round(xi * 16)), int(round(yi * 16))), int(round((ri + 3) * 16)), 1, -1, shift=4)
         background_mask = cover == 0
-    rmed = float(np.median(r)) if len(r) else 30.0
     nmed, nstd = noise_g2_stats(g2, background_mask, rmed, radius)
     I0 = disk_brightness(fringe, disks_df) if len(r) else np.zeros(0)
     return g2, background_mask, nmed, nstd, I0
@@ -898,15 +897,15 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     C = len(cand.i)
     n = len(x)
     rvs = np.unique(np.round(r))
+    rmed = float(np.median(r)) if n else 30.0
     # the forward-model calibration (a render: compiled on a fresh process's first frame) runs
     # on a thread while the image statistics below are measured
     import concurrent.futures as cf
 
     with cf.ThreadPoolExecutor(1, thread_name_prefix="photojax-g2cal") as ex:
         cal = ex.submit(g2_calibration, rvs, optics, depth=depth, radius=radius)
-        g2, background_mask, nmed, nstd, I0 = _image_g2_stats(fringe, disks_df, background_mask, radius)
+        g2, background_mask, nmed, nstd, I0 = _image_g2_stats(fringe, disks_df, rmed, background_mask, radius)
         cal = cal.result()
-    rmed = float(np.median(r)) if n else 30.0
     noise_thr = nmed + k_sigma * max(nstd, 1e-12)
     # model threshold per disk
     thr_model = np.zeros(n)
