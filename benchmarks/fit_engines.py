@@ -1,9 +1,9 @@
 """Least-squares engines on the same force problems: photojax's batched LM ('lm') vs
 jaxopt.LevenbergMarquardt vs optimistix.LevenbergMarquardt, all under vmap through
-``photojax.fit.least_squares`` (via ``fit_forces(engine=...)``, same starts, same pixels).
+``photojax.inverse.lsq.least_squares`` (via ``fit_forces(engine=...)``, same starts, same pixels).
 
 Writes ``benchmarks/results/fit_engines.json``: wall time (second call, compiled) and
-accuracy per engine, and the winner (set as ``photojax.fit.DEFAULT_ENGINE``).
+accuracy per engine, and the winner (set as ``photojax.inverse.lsq.DEFAULT_ENGINE``).
 
     python benchmarks/fit_engines.py [--quick]
 """
@@ -21,9 +21,10 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from photojax import scene, synthetic  # noqa: E402
-from photojax.fit import Status  # noqa: E402
-from photojax.render import render  # noqa: E402
-from photojax.solve import fit_forces  # noqa: E402
+from photojax.inverse.lsq import Status  # noqa: E402
+from photojax.forward.render import render  # noqa: E402
+from photojax.inverse.settings import SolveSettings
+from photojax.inverse.solve import fit_forces  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results" / "fit_engines.json"
 
@@ -44,10 +45,10 @@ def main(argv=None):
     for engine in ("lm", "jaxopt", "optimistix"):
         try:
             t = time.perf_counter()
-            fit_forces(img, disks, contacts, opt, engine=engine)
+            fit_forces(img, disks, contacts, opt, SolveSettings(engine=engine))
             t_first = time.perf_counter() - t
             t = time.perf_counter()
-            res = fit_forces(img, disks, contacts, opt, engine=engine)
+            res = fit_forces(img, disks, contacts, opt, SolveSettings(engine=engine))
             dt = time.perf_counter() - t
         except Exception as e:  # an engine that fails is recorded, not fatal
             rows.append(dict(engine=engine, error=repr(e)))
@@ -64,7 +65,7 @@ def main(argv=None):
     winner = min(ok, key=lambda r: r["seconds"])["engine"] if ok else "lm"
     out = dict(problem=f"{n} disks R=40 px, 3-5 contacts, 2-10 fringes at 0.1 R, noise 0.02, float64",
                machine=f"{os.cpu_count()} CPU cores (shared)", results=rows, winner=winner,
-               note="photojax.fit.DEFAULT_ENGINE is set to the winner")
+               note="photojax.inverse.lsq.DEFAULT_ENGINE is set to the winner")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=2))
     print("winner:", winner)

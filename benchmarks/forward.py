@@ -1,4 +1,4 @@
-"""Forward-model throughput: ``photojax.render`` for 1, 100 and 1200 disks (R = 40 px, 4-6
+"""Forward-model throughput: ``photojax.forward.render`` for 1, 100 and 1200 disks (R = 40 px, 4-6
 contacts), float32 and float64, compile time separate from run time.
 
 Writes ``benchmarks/results/forward.json``. Usage: ``python benchmarks/forward.py [--quick]``.
@@ -22,7 +22,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
-from photojax.render import disk_pixels, render  # noqa: E402
+from photojax.forward.render import disk_pixels, render  # noqa: E402
 from photojax.scene import Optics  # noqa: E402
 from photojax.synthetic import grid_of_disks  # noqa: E402
 
@@ -47,7 +47,7 @@ def bench_render(n, dtype, repeats, supersample=1):
         render(shape, disks, contacts, forces, optics, dtype=dtype, supersample=supersample).block_until_ready()
         times.append(time.perf_counter() - t0)
     # device part only (one compiled kernel: all loops over disks and the paste), no host checks
-    from photojax.render import _render_inputs, _render_jit
+    from photojax.forward.render import _render_inputs, _render_jit
     args, kw = _render_inputs(tuple(shape), disks, contacts, forces, optics, None, None, supersample, 0.0, dtype)
     compiled = _render_jit.lower(*args, **kw).compile()
     # XLA's cost analysis does not multiply through the loops over disks: count by hand what

@@ -112,10 +112,10 @@ def synthetic_case(n, seed=0, config_extra=None):
 _SOLVE_CODE = """
 import json, pickle, sys, time
 from pathlib import Path
-from photojax.cli import enable_compilation_cache, tune_malloc
+from photojax.runtime import enable_compilation_cache, tune_malloc
 tune_malloc()  # as the command line does (PHOTOJAX_MALLOC=default: glibc's own settings)
 enable_compilation_cache()
-from photojax.pipeline import solve_image, write_frame
+from photojax.pipeline.frame import solve_image, write_frame
 png, cfg, out, runs, res = sys.argv[1], json.loads(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 timings = []
 for r in range(runs):
@@ -131,16 +131,17 @@ with open(res, "wb") as f:
 
 
 def real_cases(quick, extra=None):
-    from photojax.detect import find_disks
-    from photojax.io import load_frame, read_adjacency, read_centers
-    from photojax.pipeline import forces_correlation, optics_from_config, pegs_forces, solve_image, validate_config
+    from photojax.image.detect import find_disks
+    from photojax.image.io import load_frame, read_adjacency, read_centers
+    from photojax.pipeline.config import validate_config
+    from photojax.pipeline.frame import forces_correlation, pegs_forces, solve_image
 
     out = []
     if not REAL.is_dir():
         return out
     adj = read_adjacency(REAL / "step09" / "pegs2_reference" / "Adjacency_list.txt")
     pos = read_centers(REAL / "step09" / "particle_positions.txt")
-    opt = optics_from_config(validate_config(None))
+    opt = validate_config(None).optics.optics()
     for n3 in (False, True):
         t = time.perf_counter()
         fr = solve_image(REAL / "step09" / "Step09-0001.tif", {"detect": {"radius_ranges": [[45, 56], [68, 80]]},
@@ -185,12 +186,12 @@ def main(argv=None):
     out = Path(a.out or ROOT / "benchmarks" / "results" / ("frame_quick.json" if a.quick else "frame.json"))
     # a fresh, empty persistent compilation cache: the first solve below is a true cold start
     os.environ["PHOTOJAX_CACHE_DIR"] = tempfile.mkdtemp(prefix="photojax_jaxcache_")
-    from photojax.cli import enable_compilation_cache
+    from photojax.runtime import enable_compilation_cache
 
     enable_compilation_cache()
     import jax
 
-    from photojax.io import write_json_atomic
+    from photojax.files import write_json_atomic
 
     res = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
                        "device": str(jax.devices()[0]), "load_avg_at_start": os.getloadavg()},

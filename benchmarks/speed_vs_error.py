@@ -31,10 +31,11 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from photojax import scene, synthetic  # noqa: E402
-from photojax.fit import Status  # noqa: E402
+from photojax.inverse.lsq import Status  # noqa: E402
 from photojax.plot import speed_vs_error_plot  # noqa: E402
-from photojax.render import render  # noqa: E402
-from photojax.solve import fit_forces  # noqa: E402
+from photojax.forward.render import render  # noqa: E402
+from photojax.inverse.settings import SolveSettings  # noqa: E402
+from photojax.inverse.solve import fit_forces  # noqa: E402
 
 RES = Path(__file__).resolve().parent / "results"
 OPT = scene.Optics()
@@ -67,9 +68,10 @@ def run_setting(frames, label, **kw):
     rel_all, da_all, conv, per = [], [], [], {}
     for name, img, disks, contacts, forces in frames:
         im = img.astype(dtype)
-        fit_forces(im, disks, contacts, OPT, dtype=dtype, **kw)  # compile
+        st = SolveSettings(dtype=np.dtype(dtype).name, **kw)
+        fit_forces(im, disks, contacts, OPT, st)  # compile
         t = time.perf_counter()
-        res = fit_forces(im, disks, contacts, OPT, dtype=dtype, **kw)
+        res = fit_forces(im, disks, contacts, OPT, st)
         dt = time.perf_counter() - t
         rel, da = errors(res, forces, contacts)
         tot_t += dt
@@ -140,11 +142,11 @@ def pepe_block(n, seed=5):
         t_pj = (time.perf_counter() - t) / nn
         rel, da = errors(res, forces, contacts)
         # photojax at the frame benchmark's fast setting (float32, checkerboard pixels, one start)
-        fast = dict(dtype=np.float32, subsample=2, n_starts=1)
+        fast = dict(dtype="float32", subsample=2, n_starts=1)
         img32 = img.astype(np.float32)
-        fit_forces(img32, disks, contacts, OPT, **fast)
+        fit_forces(img32, disks, contacts, OPT, SolveSettings(**fast))
         t = time.perf_counter()
-        res_f = fit_forces(img32, disks, contacts, OPT, **fast)
+        res_f = fit_forces(img32, disks, contacts, OPT, SolveSettings(**fast))
         t_fast = (time.perf_counter() - t) / nn
         rel_f, da_f = errors(res_f, forces, contacts)
         # pepe, its own defaults; guess: each disk's mean force on every contact, alpha = 0,
@@ -195,10 +197,11 @@ def big_frame(n=1200, **kw):
                                                             fringes=(r2s(1.5), r2s(4.0)), K=5)
     img = (np.asarray(render(shape, disks, contacts, forces, OPT)) + rng.normal(0, 0.02, shape)).astype(np.float32)
     t = time.perf_counter()
-    fit_forces(img, disks, contacts, OPT, dtype=np.float32, **kw)
+    st = SolveSettings(dtype="float32", **kw)
+    fit_forces(img, disks, contacts, OPT, st)
     t_first = time.perf_counter() - t
     t = time.perf_counter()
-    res = fit_forces(img, disks, contacts, OPT, dtype=np.float32, **kw)
+    res = fit_forces(img, disks, contacts, OPT, st)
     dt = time.perf_counter() - t
     rel, da = errors(res, forces, contacts)
     row = dict(n_disks=n, image_shape=list(shape), seconds=dt, seconds_first_call_incl_compile=t_first,

@@ -30,7 +30,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 import photojax as pj  # noqa: E402
-from photojax.synthetic import fringe_force, grid_of_disks  # noqa: E402
+from photojax.forward.stress import fringe_force  # noqa: E402
+from photojax.synthetic import grid_of_disks  # noqa: E402
 
 SMALL = os.environ.get("PHOTOJAX_SMALL", "0") == "1"  # the test suite runs notebooks small
 MPP, FS = 0.007 / 160, 140.0  # PeGS2 defaults: m per px, N/m

@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import photojax as pj  # noqa: E402
-from photojax.solve import fit_forces  # noqa: E402
+from photojax.inverse.solve import fit_forces  # noqa: E402
 from photojax.synthetic import grid_of_disks  # noqa: E402
 
 SMALL = os.environ.get("PHOTOJAX_SMALL", "0") == "1"

@@ -27,7 +27,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from photojax.pipeline import solve_image
+from photojax.pipeline.frame import solve_image
 from photojax.plot import frame_overlay
 
 SMALL = os.environ.get("PHOTOJAX_SMALL", "0") == "1"
@@ -63,7 +63,7 @@ frame_overlay(res.observed, res.fitted, res.disks, res.contacts, walls=res.walls
 plt.show()
 
 # %% [markdown]
-# ## Contacts table (PeGS2 users: `photojax.io.write_adjacency` writes their format)
+# ## Contacts table (PeGS2 users: `photojax.image.io.write_adjacency` writes their format)
 
 # %%
 res.contacts.head(10)

@@ -47,7 +47,7 @@ print("phi_c per seed:", [round(s.phi_c, 5) for s in sweeps])
 df[["seed", "phi", "dphi", "Z", "Z_nr", "P", "P_cauchy", "rattler_fraction", "converged"]].head(12)
 
 # %% [markdown]
-# ## Power laws, Henkes-Chakraborty, rattlers (all fits through `photojax.fit`)
+# ## Power laws, Henkes-Chakraborty, rattlers (all fits through `photojax.inverse.lsq`)
 
 # %%
 summary = jm.fit_summary(df, dphi_min=5e-5)

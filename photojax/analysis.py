@@ -6,7 +6,7 @@ stress and fabric tensors, virial and wall pressures, and the paper's fits (Majm
 scan of Table S-I, phi_c by the paper's two criteria, the Henkes-Chakraborty relation,
 exponential rattler decay and the bulk modulus ``B = phi dP/dphi``.
 
-Every fit goes through :func:`photojax.fit.least_squares` and returns a :class:`FitReport`
+Every fit goes through :func:`photojax.inverse.lsq.least_squares` and returns a :class:`FitReport`
 whose ``ok`` is False (with a ``message``) when the solver did not converge or the result
 fails sanity checks (non-finite values or intervals, exponent out of range, phi_c outside the
 data, too few points): failure is reported, never garbage.
@@ -21,8 +21,8 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .fit import Status, least_squares
-from .scene import NONE, WALL, Contacts, Disks, Forces, to_vectors
+from photojax.inverse.lsq import Status, least_squares
+from photojax.scene import NONE, WALL, Contacts, Disks, Forces, to_vectors
 
 # --------------------------------------------------------------------------- contacts and Z
 
@@ -319,7 +319,7 @@ class FitReport(NamedTuple):
       ci: dict of (low, high) 95 % (or ``level``) Student-t intervals.
       rmse: root mean squared residual (in the fitted space: log10 for ``log=True`` fits).
       n: number of data points used.
-      status: :class:`photojax.fit.Status` code of the solver.
+      status: :class:`photojax.inverse.lsq.Status` code of the solver.
       ok: solver converged and all sanity checks passed.
       message: "" or why the fit is not ok.
       extra: dict of model-specific information (e.g. the Henkes-Chakraborty bound).

@@ -4,7 +4,7 @@
    bidisperse mixture) and decompress it through phi_c;
 2. render each selected state as a pair of photographs: an unpolarised disk image and the
    dark-field photoelastic image (per-disk brightness variations, blur, noise);
-3. run the full image pipeline on the images alone (:func:`photojax.pipeline.solve_image`:
+3. run the full image pipeline on the images alone (:func:`photojax.pipeline.frame.solve_image`:
    detect disks, detect contacts, solve forces);
 4. compute Z (with and without rattlers) and P per frame, fit the power laws, and compare
    every recovered quantity with the simulation's truth.
@@ -28,28 +28,12 @@ SIZES = {
 }
 
 
-def cli_arguments_demo(p):
-    p.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
-    p.add_argument("--size", choices=sorted(SIZES), default="small",
-                   help="small: ~100 disks, a few minutes on 2 CPU cores; large: the paper's ~1200 disks")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-progress", action="store_true")
-
-
-def cli_demo(args) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # the simulation needs float64; the solver uses float32
-    run_demo(size=args.size, out=args.out, seed=args.seed, progress=not args.no_progress)
-    return 0
-
-
 def _camera(rs, rng, *, noise=0.01, blur=0.8, I0_spread=0.08):
     """Turn a rendered state into the two photographs a camera would take."""
     import jax.numpy as jnp
 
-    from .render import gaussian_blur, render
-    from .synthetic import _disk_coverage
+    from photojax.forward.render import gaussian_blur, render
+    from photojax.synthetic import _disk_coverage
 
     disks, contacts, forces, optics = rs["disks"], rs["contacts"], rs["forces"], rs["optics"]
     n = len(np.asarray(disks.radii))
@@ -78,7 +62,7 @@ def _truth_tables(rs):
 
 
 def _pressure(disks, contacts, forces, bounds, m_per_px):
-    from . import analysis as A
+    from photojax import analysis as A
 
     cen = np.asarray(disks.centers, float)
     lo = np.array(bounds[:2]) + 1e-6
@@ -91,7 +75,7 @@ def _compare(rs, res, m_per_px, min_contacts=3):
     """Match recovered disks/contacts to the truth; Z, P and force errors."""
     from scipy.spatial import cKDTree
 
-    from . import analysis as A
+    from photojax import analysis as A
 
     t = _truth_tables(rs)
     d = res.disks
@@ -158,9 +142,9 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from . import analysis as A
-    from . import jamming as jm
-    from .pipeline import solve_image
+    from photojax import analysis as A
+    from photojax import jamming as jm
+    from photojax.pipeline.frame import solve_image
 
     if size not in SIZES:
         raise ValueError(f"size must be one of {sorted(SIZES)}, got {size!r}")
@@ -253,13 +237,13 @@ def _print_table(df, fits, summary):
 
 
 def _figures(out, df, fits, first):
-    from .plot import _mpl, save_figure
+    from photojax.plot import _mpl, save_figure
 
     plt = _mpl()
 
     paths = []
     if first is not None:
-        from .plot import frame_overlay
+        from photojax.plot import frame_overlay
 
         res = first[0]
         p = out / "frame_overlay.png"

@@ -21,7 +21,7 @@ def _mpl():
 def save_figure(fig, path, dpi=None, *, tight: bool = True, compress_level: int = 6):
     """Lay out (``tight``: ``tight_layout``, which draws the figure once more), write ``fig``
     to ``path`` atomically (PNG, zlib ``compress_level`` 0-9) and close it; returns the path."""
-    from .io import atomic_path
+    from photojax.files import atomic_path
 
     if tight:
         fig.tight_layout()
@@ -187,7 +187,7 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
     ax[0].plot(d.Z_nr, d.P, "o", ms=3, label="data")
     p = par("henkes_chakraborty")
     if p:
-        from .analysis import henkes_chakraborty
+        from photojax.analysis import henkes_chakraborty
 
         zz = np.linspace(d.Z_nr.min(), d.Z_nr.max(), 200)
         ok = summary["henkes_chakraborty"].get("ok")

@@ -22,6 +22,11 @@ from typing import NamedTuple, Sequence
 import jax.numpy as jnp
 import numpy as np
 
+#: PeGS2's default material fringe value for its sample images (N/m)
+PEGS2_F_SIGMA = 140.0
+#: PeGS2's default image scale for its sample images (m per px)
+PEGS2_M_PER_PX = 0.007 / 160
+
 WALL = -1  #: ``Contacts.partner`` code for a wall contact
 NONE = -2  #: ``Contacts.partner`` code for a padded (absent) contact
 
@@ -76,8 +81,8 @@ class Optics(NamedTuple):
       blur_sigma_px: Gaussian point-spread-function width, px (0 = none).
     """
 
-    f_sigma: float = 140.0
-    m_per_px: float = 0.007 / 160
+    f_sigma: float = PEGS2_F_SIGMA
+    m_per_px: float = PEGS2_M_PER_PX
     polariscope: str = "dark"
     I0: float = 1.0
     background: float = 0.0
@@ -190,27 +195,6 @@ def pad_contacts(betas: Sequence[Sequence[float]], partners: Sequence[Sequence[i
             f[i, :k], alpha[i, :k] = fa[:, 0], fa[:, 1]
     contacts = Contacts(beta, mask, partner)
     return contacts, (Forces(f, alpha) if forces is not None else None)
-
-
-def disk_blocks(n: int, size: int, workers: int | None = None, name: str = "photojax"):
-    """Host-side work over blocks of disks: ``(slices of at most size, run)``, where
-    ``run(f, items)`` maps ``f`` over ``items`` (the slices or their indices) in a thread pool
-    of ``workers`` threads (default: the CPU count), in order. NumPy releases the GIL in its
-    array loops, so disjoint blocks run in parallel, and a block's (size, P) temporaries stay
-    in cache."""
-    import os
-
-    sl = [slice(s0, min(n, s0 + size)) for s0 in range(0, n, size)]
-    w = min(len(sl), int(workers) if workers else (os.cpu_count() or 1))
-    if w <= 1:
-        return sl, lambda f, it: list(map(f, it))
-    import concurrent.futures as cf
-
-    def run(f, it):
-        with cf.ThreadPoolExecutor(max_workers=w, thread_name_prefix=name) as ex:
-            return list(ex.map(f, it))
-
-    return sl, run
 
 
 # --------------------------------------------------------------------------- conversions

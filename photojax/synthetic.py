@@ -5,13 +5,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .scene import WALL, Contacts, Disks, Forces, nullspace_basis, pad_contacts
-
-
-def fringe_force(radius_px: float, f_sigma: float, m_per_px: float) -> float:
-    """Diametral load (N) that puts one fringe at the centre of a Brazilian disk:
-    ``8 F / (pi D) = f_sigma``."""
-    return np.pi * (2 * radius_px * m_per_px) * f_sigma / 8.0
+from photojax.forward.stress import fringe_force
+from photojax.scene import PEGS2_F_SIGMA, PEGS2_M_PER_PX, WALL, Contacts, Disks, Forces, nullspace_basis, pad_contacts
 
 
 def random_betas(rng: np.random.Generator, k: int, min_sep: float = 0.5, max_gap: float = 0.9 * np.pi) -> np.ndarray:
@@ -107,7 +102,7 @@ def random_balanced_forces(rng: np.random.Generator, beta, mask, *, scale: float
 
 
 def single_disk_scene(rng: np.random.Generator, *, radius: float = 40.0, k: int = 4, fringes: float = 3.0,
-                      f_sigma: float = 140.0, m_per_px: float = 0.007 / 160, mu: float = 0.85,
+                      f_sigma: float = PEGS2_F_SIGMA, m_per_px: float = PEGS2_M_PER_PX, mu: float = 0.85,
                       min_sep: float = 0.5, K: int | None = None):
     """One balanced disk centred in its own image. ``fringes`` sets the mean force as a
     multiple of :func:`fringe_force`. Returns ``(shape, Disks, Contacts, Forces)``."""
@@ -121,7 +116,7 @@ def single_disk_scene(rng: np.random.Generator, *, radius: float = 40.0, k: int 
 
 
 def grid_of_disks(rng: np.random.Generator, n: int, *, radius: float = 40.0, kmin: int = 4, kmax: int = 6,
-                  fringes: tuple[float, float] = (1.0, 4.0), f_sigma: float = 140.0, m_per_px: float = 0.007 / 160,
+                  fringes: tuple[float, float] = (1.0, 4.0), f_sigma: float = PEGS2_F_SIGMA, m_per_px: float = PEGS2_M_PER_PX,
                   gap: float = 4.0, K: int | None = None):
     """``n`` independent balanced disks on a square grid (no shared contacts): the
     throughput/accuracy benchmark scene. Returns ``(shape, Disks, Contacts, Forces)``."""
@@ -334,7 +329,7 @@ def _disk_coverage(shape, centers, radii, ss: int = 4):
 
 def packing_frame(rng: np.random.Generator, n: int = 250, *, r_small: float = 28.0, size_ratio: float = 0.74,
                   frac_small: float = 0.5, aspect: float = 4 / 3, phi: float = 0.86, fringes: float = 1.5,
-                  mu: float = 0.5, f_sigma: float = 140.0, m_per_px: float = 0.007 / 160, noise: float = 0.01,
+                  mu: float = 0.5, f_sigma: float = PEGS2_F_SIGMA, m_per_px: float = PEGS2_M_PER_PX, noise: float = 0.01,
                   blur_sigma_px: float = 0.8, vignetting: float = 0.15, cut_px: float | None = None,
                   margin_px: float = 8.0, I0: float = 0.8, background: float = 0.04, disk_level: float = 0.75,
                   supersample: int = 2, K: int | None = None, dtype=np.float64) -> PackingFrame:
@@ -351,8 +346,8 @@ def packing_frame(rng: np.random.Generator, n: int = 250, *, r_small: float = 28
     """
     import jax.numpy as jnp
 
-    from .render import gaussian_blur, render
-    from .scene import Optics
+    from photojax.forward.render import gaussian_blur, render
+    from photojax.scene import Optics
 
     r_large = r_small / size_ratio
     ns = int(round(frac_small * n))
@@ -433,7 +428,7 @@ def match_frame(frame, disks_df, contacts_df) -> dict:
 
     Args:
       frame: the truth.
-      disks_df, contacts_df: :class:`photojax.pipeline.FrameResult` tables (``x, y, r`` and
+      disks_df, contacts_df: :class:`photojax.pipeline.frame.FrameResult` tables (``x, y, r`` and
         ``id1, id2, beta, fn, ft``).
 
     Returns:
@@ -544,7 +539,7 @@ def random_frame(rng: np.random.Generator, n: int, *, radii=(30.0, 60.0), k=(2, 
     diametral, and :func:`sample_balanced`). Returns ``(shape, Disks, Contacts, Forces)``
     with partners ``WALL``.
     """
-    from .scene import from_fnft
+    from photojax.scene import from_fnft
 
     rlo, rhi = (radii, radii) if np.isscalar(radii) else radii
     kk = (k, k) if np.isscalar(k) else k
@@ -581,8 +576,8 @@ def random_frame(rng: np.random.Generator, n: int, *, radii=(30.0, 60.0), k=(2, 
                 break
         else:
             raise RuntimeError(f"could not draw admissible forces for disk {i}")
-        scale = rng.uniform(*fringes) * fringe_force(R[i], 140.0, 0.007 / 160) if not np.isscalar(fringes) else \
-            fringes * fringe_force(R[i], 140.0, 0.007 / 160)
+        scale = rng.uniform(*fringes) * fringe_force(R[i], PEGS2_F_SIGMA, PEGS2_M_PER_PX) if not np.isscalar(fringes) else \
+            fringes * fringe_force(R[i], PEGS2_F_SIGMA, PEGS2_M_PER_PX)
         beta[i], mask[i] = bb, mm
         fn[i], ft[i] = out[0][:Kw] * scale, out[1][:Kw] * scale
     forces = from_fnft(fn, ft)
@@ -602,7 +597,7 @@ def lattice_frame(rng: np.random.Generator, rows: int = 4, cols: int = 4, *, rad
     ``fringes`` x :func:`fringe_force`. Returns ``(shape, Disks, Contacts, Forces)``, K = 4."""
     import scipy.linalg
 
-    from .scene import from_fnft
+    from photojax.scene import from_fnft
 
     n = rows * cols
     idx = lambda r, c: r * cols + c
@@ -662,7 +657,7 @@ def lattice_frame(rng: np.random.Generator, rows: int = 4, cols: int = 4, *, rad
             break
     z = z0 + spread * lo * d
     zfn, zft = z[0::2], z[1::2]
-    F1 = fringe_force(radius, 140.0, 0.007 / 160)
+    F1 = fringe_force(radius, PEGS2_F_SIGMA, PEGS2_M_PER_PX)
     s = fringes * F1 / np.hypot(zfn, zft).mean()
     fn = zfn[cid] * s
     ft = zft[cid] * s
@@ -673,6 +668,6 @@ def lattice_frame(rng: np.random.Generator, rows: int = 4, cols: int = 4, *, rad
 
 
 def balance_matrix_np(beta, mask):
-    from .scene import balance_matrix
+    from photojax.scene import balance_matrix
 
     return balance_matrix(beta, mask)

@@ -5,11 +5,11 @@ import pytest
 import tifffile
 
 from photojax import cli
-from photojax.calibration import calibrate, diametral_load, fit_linear_law, fit_power_law
-from photojax.pipeline import load_config
-from photojax.render import render
+from photojax.image.calibration import calibrate, diametral_load, fit_linear_law, fit_power_law
+from photojax.pipeline.config import load_config
+from photojax.forward.render import render
 from photojax.scene import Disks, Optics
-from photojax.synthetic import fringe_force
+from photojax.forward.stress import fringe_force
 
 TRUE = Optics(f_sigma=140.0, blur_sigma_px=0.9, I0=0.7, background=0.05)
 
@@ -68,7 +68,7 @@ def test_cli_calibrate_writes_config_solve_reads(tmp_path):
     assert cli.main(["calibrate", str(p), "--load", str(F), "--angle", "90", "--config", str(start),
                      "--out", str(out)]) == 0
     cfg = load_config(out)  # solve reads it
-    assert cfg["optics"]["f_sigma"] == pytest.approx(140.0, rel=0.01)
-    assert cfg["detect"]["radius_ranges"] == [[25.0, 35.0]]
+    assert cfg.optics.f_sigma == pytest.approx(140.0, rel=0.01)
+    assert cfg.detect.radius_ranges == ((25.0, 35.0),)
     assert cli.main(["calibrate", str(p), "--load", "-1", "--out", str(tmp_path / "x.toml")]) == 2
     assert not (tmp_path / "x.toml").exists()

@@ -45,7 +45,7 @@ def test_bad_argument_is_a_clear_error_and_writes_nothing(tmp_path, capsys):
 _REFAULT = """
 import os, resource, sys
 import numpy as np
-from photojax.cli import tune_malloc
+from photojax.runtime import tune_malloc
 applied = tune_malloc()
 flt = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 a = np.ones(8 << 20); del a  # 64 MB, freed

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from photojax import detect as D
-from photojax.io import load_frame
-from photojax.pipeline import estimate_radius_ranges
+from photojax.image import detect as D
+from photojax.image.io import load_frame
+from photojax.pipeline.frame import estimate_radius_ranges
 from photojax.synthetic import packing_frame
 
 RANGES = [(17.0, 23.0), (23.0, 31.0)]
@@ -137,7 +137,7 @@ def test_edge_candidates_matches_sliding_window_reference():
     missing (NaN) samples included."""
     import warnings
 
-    from photojax.detect import _edge_candidates
+    from photojax.image.detect import _edge_candidates
 
     rng = np.random.default_rng(2)
     M, R, S, d = 7, 16, 30, 3
@@ -170,7 +170,7 @@ def _consensus_circle_reference(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
     that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
     and centre within 0.45 r0 of the start: RANSAC over the triples drawn by the uniforms
     ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None. The per-disk
-    reference of :func:`photojax.detect._consensus_circles` (the rim capture's loop over
+    reference of :func:`photojax.image.detect._consensus_circles` (the rim capture's loop over
     disks before it was vectorised)."""
     P = len(px)
     if P < 6 or len(np.unique(ray)) < 6:
@@ -201,7 +201,7 @@ def test_consensus_circles_equal_the_per_disk_ransac():
     """The block-vectorised RANSAC capture returns, disk by disk, the circle, support and
     'found' of the per-disk reference (:func:`_consensus_circle_reference`): rims with
     outliers, missing rays, several candidates per ray and disks with too few points to try."""
-    from photojax.detect import _consensus_circles
+    from photojax.image.detect import _consensus_circles
 
     rng = np.random.default_rng(5)
     m, nr, K, T = 23, 60, 4, 300

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from photojax import fit
+from photojax.inverse import lsq as fit
 
 
 def expo(x, p):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import photojax as pj
-from photojax.optics import cos_sqrt
-from photojax.render import disk_intensity, exclusion_mask
+from photojax.forward.optics import cos_sqrt
+from photojax.forward.render import disk_intensity, exclusion_mask
 from photojax.scene import Contacts, Disks, Forces, Optics, nullspace_basis, pad_contacts
-from photojax.stress import stress, stress_batched
+from photojax.forward.stress import stress, stress_batched
 from photojax.synthetic import random_balanced_forces, random_betas
 
 MPP = 0.007 / 160
@@ -352,7 +352,8 @@ def test_bad_input_raises_value_error(case):
 
 
 def test_rim_fringe_scale_matches_forward_model():
-    from photojax.synthetic import fringe_force, rim_fringes_to_scale
+    from photojax.forward.stress import fringe_force
+    from photojax.synthetic import rim_fringes_to_scale
 
     R = 40.0
     F1 = fringe_force(R, FS, MPP)

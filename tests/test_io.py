@@ -1,4 +1,4 @@
-"""photojax.io: images (8/16 bit, gray/RGB, PNG/TIFF/JPEG), channels, flat field, PeGS files,
+"""photojax.image.io: images (8/16 bit, gray/RGB, PNG/TIFF/JPEG), channels, flat field, PeGS files,
 atomic writes."""
 import os
 
@@ -8,7 +8,8 @@ import pandas as pd
 import pytest
 import tifffile
 
-from photojax import io
+from photojax import files
+from photojax.image import io
 
 
 def _rgb(dtype=np.uint8, shape=(20, 30)):
@@ -120,9 +121,9 @@ def test_adjacency_roundtrip(tmp_path):
 
 def test_atomic_write_never_half_written(tmp_path):
     p = tmp_path / "a.json"
-    io.write_json_atomic(p, {"a": 1})
+    files.write_json_atomic(p, {"a": 1})
     with pytest.raises(RuntimeError):
-        with io.atomic_path(p) as tmp:
+        with files.atomic_path(p) as tmp:
             tmp.write_text("partial")
             raise RuntimeError("crash")
     assert p.read_text().strip().startswith("{") and "partial" not in p.read_text()
@@ -150,7 +151,7 @@ def test_atomic_writes_use_the_umask_mode(tmp_path):
     """Atomic writes go through mkstemp (mode 0600); the result must have the usual mode."""
     import os
 
-    from photojax.io import current_umask, write_json_atomic
+    from photojax.files import current_umask, write_json_atomic
 
     p = write_json_atomic(tmp_path / "a.json", {"x": 1})
     assert (os.stat(p).st_mode & 0o777) == (0o666 & ~current_umask())

@@ -165,7 +165,7 @@ def test_observables_fit_summary_and_state_io(small_sweep, tmp_path):
 
 
 def test_render_state_scales(small_sweep):
-    from photojax.synthetic import fringe_force
+    from photojax.forward.stress import fringe_force
 
     _, sw = small_sweep
     st = max(sw.states, key=lambda x: x.pressure)

@@ -9,7 +9,8 @@ import pytest
 import tifffile
 
 from photojax import cli
-from photojax.pipeline import DEFAULTS, load_config, solve_image, validate_config
+from photojax.pipeline.config import DEFAULTS, Config, load_config, validate_config
+from photojax.pipeline.frame import solve_image
 from photojax.synthetic import match_frame, packing_frame
 
 FAST = {"solver": {"subsample": 8}}
@@ -59,17 +60,17 @@ def test_synthetic_frame_disks_contacts_forces_Z(solved):
 
 def test_config_defaults_and_errors(tmp_path):
     cfg = validate_config(None)
-    assert cfg == DEFAULTS and cfg is not DEFAULTS
+    assert cfg == Config() and cfg.to_mapping() == DEFAULTS
     t = tmp_path / "c.toml"
     t.write_text('[optics]\nf_sigma = 120\n[detect]\nradius_ranges = [[10, 12], [14, 16]]\n')
     c = load_config(t)
-    assert c["optics"]["f_sigma"] == 120.0 and c["detect"]["radius_ranges"] == [[10.0, 12.0], [14.0, 16.0]]
+    assert c.optics.f_sigma == 120.0 and c.detect.radius_ranges == ((10.0, 12.0), (14.0, 16.0))
     y = tmp_path / "c.yaml"
     y.write_text("solver:\n  newton3: false\n")
-    assert load_config(y)["solver"]["newton3"] is False
+    assert load_config(y).solver.newton3 is False
     bad = {"[optic]\nf_sigma = 1\n": "unknown config section",
            "[optics]\nfsigma = 1\n": "unknown config key optics.fsigma",
-           "[optics]\nf_sigma = -1\n": "optics.f_sigma must be > 0",
+           "[optics]\nf_sigma = -1\n": "optics.f_sigma must be a finite number in",
            "[optics]\nf_sigma = 'a'\n": "optics.f_sigma must be a finite number",
            "[detect]\nradius_ranges = [[5, 2]]\n": "detect.radius_ranges",
            "[image]\nfringe_channel = 'purple'\n": "image.fringe_channel",

@@ -7,9 +7,10 @@ import pytest
 from scipy.spatial import cKDTree
 
 from photojax import cli
-from photojax.detect import find_disks
-from photojax.io import load_frame, read_adjacency, read_centers
-from photojax.pipeline import forces_correlation, optics_from_config, pegs_forces, solve_image, validate_config
+from photojax.image.detect import find_disks
+from photojax.image.io import load_frame, read_adjacency, read_centers
+from photojax.pipeline.config import validate_config
+from photojax.pipeline.frame import forces_correlation, pegs_forces, solve_image
 
 pytestmark = pytest.mark.real
 S9 = [[45, 56], [68, 80]]
@@ -87,7 +88,7 @@ def test_step09_fit_beats_pegs2_forces(real_data, step09_frame1):
     _, res = step09_frame1
     adj = read_adjacency(real_data / "step09" / "pegs2_reference" / "Adjacency_list.txt")
     pos = read_centers(real_data / "step09" / "particle_positions.txt")
-    opt = optics_from_config(validate_config(None))  # PeGS2 defaults: 0.007/160 m/px, 140 N/m
+    opt = validate_config(None).optics.optics()  # PeGS2 defaults: 0.007/160 m/px, 140 N/m
     for n3, fr in res.items():
         disks, contacts = fr.geometry
         ours = forces_correlation(fr.observed, disks, contacts, fr.fit.forces, opt)

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 
 from photojax import scene, synthetic
-from photojax.fit import Status
-from photojax.render import render
-from photojax.solve import contact_table, fit_forces
+from photojax.inverse.lsq import Status
+from photojax.forward.render import render
+from photojax.inverse.settings import SolveSettings
+from photojax.inverse.solve import contact_table, fit_forces
 
 OPT = scene.Optics()
 SIG = 0.02
@@ -164,7 +165,7 @@ def test_friction_limit():
     fn_t, ft_t = scene.to_fnft(forces)
     m = contacts.mask
     assert np.any(np.isclose(np.abs(ft_t[m]), 0.85 * fn_t[m], rtol=1e-6))
-    res = fit_forces(img, disks, contacts, OPT, bounds=True, mu=0.85)
+    res = fit_forces(img, disks, contacts, OPT, SolveSettings(bounds=True, mu=0.85))
     rel, da, _ = _errors(res, forces, contacts)
     _no_nan(res)
     assert np.mean(res.status == Status.CONVERGED) >= 7 / 8
@@ -242,7 +243,8 @@ def test_saturated_pixels():
 def test_host_blocks_change_nothing(monkeypatch):
     """The host-side pixel work runs per block of disks on threads (frame-wide saturation level
     and pixel bucket combined from the blocks): any block size gives bit-identical fits."""
-    import photojax.solve as S
+    import photojax.inverse.solve as S
+    from photojax import runtime
 
     rng, shape, disks, contacts, forces = _hard(18)
     img = np.minimum(_image(rng, shape, disks, contacts, forces, I0=np.full(8, 1.15)), 1.0)
@@ -253,7 +255,7 @@ def test_host_blocks_change_nothing(monkeypatch):
         out = []
         for size in (10 ** 6, 3):  # one block; blocks of 3, 3 and 2 disks on threads
             monkeypatch.setattr(S, "_HOST_BLOCK", size)
-            out.append(fit_forces(img, disks, contacts, opt, **kw))
+            out.append(fit_forces(img, disks, contacts, opt, SolveSettings(**kw)))
         a, b = out
         assert np.asarray(a.status).size == 8
         for f in ("fn", "ft", "stderr_fn", "rms", "noise", "I0", "background", "n_pixels"):
@@ -283,7 +285,7 @@ def test_newton3_frame():
     shape, disks, contacts, forces = synthetic.lattice_frame(rng, 4, 4, radius=32.0, fringes=0.6)
     img = _image(rng, shape, disks, contacts, forces, noise=0.05)
     ind = fit_forces(img, disks, contacts, OPT)
-    n3 = fit_forces(img, disks, contacts, OPT, newton3=True)
+    n3 = fit_forces(img, disks, contacts, OPT, SolveSettings(newton3=True))
     _no_nan(n3)
     assert n3.mode == "newton3-exact"
     assert len(n3.pairs) == 24  # 4x4 lattice: 2 * 4 * 3 shared contacts, each once
@@ -308,7 +310,7 @@ def test_local_blur_model_nan_free_at_zero_phase():
     isochromatic zeros): value and Jacobian finite, and equal to the sharp model there."""
     import jax
 
-    from photojax.solve import _model
+    from photojax.inverse.solve import _model
 
     rng = np.random.default_rng(3)
     P, M = 50, 5
@@ -340,15 +342,15 @@ def test_validation_errors():
         fit_forces(img.astype(complex), disks, contacts, OPT)
     with pytest.raises(ValueError, match="partner"):
         c = scene.Contacts(contacts.beta, contacts.mask, np.where(contacts.mask, 1, scene.NONE))
-        fit_forces(img, disks, c, OPT, newton3=True)
+        fit_forces(img, disks, c, OPT, SolveSettings(newton3=True))
     with pytest.raises(ValueError, match="saturation"):
-        fit_forces(img, disks, contacts, OPT, saturation="bright")
+        fit_forces(img, disks, contacts, OPT, SolveSettings(saturation="bright"))
 
 
 def test_float32():
     rng, shape, disks, contacts, forces = _hard(22)
     img = _image(rng, shape, disks, contacts, forces).astype(np.float32)
-    res = fit_forces(img, disks, contacts, OPT, dtype=np.float32)
+    res = fit_forces(img, disks, contacts, OPT, SolveSettings(dtype="float32"))
     _no_nan(res)
     rel, da, _ = _errors(res, forces, contacts)
     assert np.mean(np.isin(res.status, [Status.CONVERGED, Status.MAX_STEPS])) >= 7 / 8
@@ -358,7 +360,7 @@ def test_float32():
 def test_condition_on_zero_matches_refit():
     """Dropping a contact whose fitted force is ~0 by conditioning the fit's Gaussian on zero
     force there agrees with a fresh fit without it, and stays balanced."""
-    from photojax.solve import condition_on_zero
+    from photojax.inverse.solve import condition_on_zero
 
     rng, shape, disks, contacts, forces = _hard(21, k=(3, 4))
     img = _image(rng, shape, disks, contacts, forces)
@@ -388,8 +390,8 @@ def test_near_contacts_matches_direct():
     """The patch-wise contact neighbourhoods equal the direct all-pixel distances (disks cut
     by the image border, a disk without active contacts, contacts on the rim, thresholds
     that are negative for some disks)."""
-    from photojax.render import disk_pixels, pixel_template
-    from photojax.solve import _near_contacts
+    from photojax.forward.render import disk_pixels, pixel_template
+    from photojax.inverse.solve import _near_contacts
 
     rng = np.random.default_rng(5)
     n, K = 37, 4
@@ -429,7 +431,8 @@ def test_compile_ahead(moderate, monkeypatch):
 
     import jax
 
-    import photojax.solve as S
+    import photojax.inverse.solve as S
+    from photojax import runtime
 
     img, disks, contacts, _, _ = moderate
     recs = []
@@ -449,7 +452,7 @@ def test_compile_ahead(moderate, monkeypatch):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # "compiled ahead for other shapes" would raise
-            r1 = fit_forces(img, disks, contacts, OPT, **kw)
+            r1 = fit_forces(img, disks, contacts, OPT, SolveSettings(**kw))
     finally:
         jax.config.update("jax_log_compiles", old)
         logging.getLogger("jax").removeHandler(h)
@@ -457,8 +460,8 @@ def test_compile_ahead(moderate, monkeypatch):
     assert kinds.count("jit(_starts)") >= 2  # several contact classes
     assert all(t.startswith("photojax-compile") for t, _ in recs), recs
     assert kinds.count("jit(_solve)") == kinds.count("jit(_starts)")
-    monkeypatch.setattr(S, "_PRECOMPILE", False)
-    r2 = fit_forces(img, disks, contacts, OPT, **kw)
+    monkeypatch.setattr(runtime, "PRECOMPILE", False)
+    r2 = fit_forces(img, disks, contacts, OPT, SolveSettings(**kw))
     assert np.array_equal(r1.fn, r2.fn) and np.array_equal(r1.ft, r2.ft) and np.array_equal(r1.status, r2.status)
 
 
@@ -466,8 +469,8 @@ def test_early_bucket_is_the_frame_bucket():
     """The guess stage's pixel bucket found from a few disks before the pixel lists are built
     (solve._early_bucket) equals the bucket of the full lists, for disks cut by the border,
     contacts, blur and both lattices; with too few disks allowed it answers None or the same."""
-    from photojax.render import disk_pixels
-    from photojax.solve import _bucket, _early_bucket, _pixel_geometry, _subsample_mask
+    from photojax.forward.render import disk_pixels
+    from photojax.inverse.solve import _bucket, _early_bucket, _pixel_geometry, _subsample_mask
 
     rng = np.random.default_rng(3)
     H, W = 300, 420
@@ -496,7 +499,7 @@ def test_early_bucket_is_the_frame_bucket():
 def test_contact_classes():
     """Chunk classes: a class under one chunk joins the next larger one; classes merge while
     the chunk work sum(8 + M) grows by at most the tolerance."""
-    from photojax.solve import _contact_classes
+    from photojax.inverse.solve import _contact_classes
 
     md = lambda Kc: max(2 * Kc - 3, 1)
 

@@ -2,9 +2,9 @@
 
 Stages (timed separately): load (channels, flat field), detect (Hough + sub-pixel rim fit,
 or user centres), contacts (geometric candidates validated by G^2, thresholds from the
-image and the forward model), solve (:func:`photojax.solve.fit_forces`; the model-based
+image and the forward model), solve (:func:`photojax.inverse.solve.fit_forces`; the model-based
 check drops contacts whose fitted force is zero within its standard error and conditions
-each disk's fit on zero force there, :func:`photojax.solve.condition_on_zero`; Newton's-
+each disk's fit on zero force there, :func:`photojax.inverse.solve.condition_on_zero`; Newton's-
 third-law mode refits the frame), the fit's radii grown by half the median gap of touching
 disks (``contacts.gap_correction``),
 analysis (Z, rattlers, per-disk stress and pressure via :mod:`photojax.analysis`).
@@ -27,7 +27,6 @@ a default, unknown keys and bad values raise ``ValueError`` naming the key.
 """
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
@@ -41,218 +40,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
-from .scene import WALL, Contacts, Disks, Forces, Optics
-
-# --------------------------------------------------------------------------- configuration
-
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "image": {
-        "disk_channel": "red",  # channel spec for disk detection (see io.channel_weights)
-        "fringe_channel": "green - 0.5*red",  # channel spec of the photoelastic image
-        "centers_image": "",  # optional separate unpolarised image for the centres
-        "centers_channel": "",  # its channel (default: disk_channel)
-        "flat_field": "",  # "", "auto" (lighting from the disk image) or a flat-field image
-        "normalise": "dtype",  # "dtype" or "percentile"
-    },
-    "detect": {
-        "radius_ranges": "auto",  # [[rmin, rmax], ...] px per size class, or "auto"
-        "centers": "",  # user centres file (CSV x,y,r 0-based, or a PeGS x,y,r,edge file)
-        "refine_centers": True,  # sub-pixel rim fit of user centres
-        "sensitivity": 10.0,  # Hough accumulator threshold (lower finds more candidates)
-        "walls": "auto",  # "auto" (disk cloud's extent), "none", or [xmin, ymin, xmax, ymax] px
-        "edge_tol": 2.0,  # px: disks this close to a wall / the image border get edge codes
-        "max_overlap": 0.15,  # duplicates: overlap above this fraction of the smaller diameter
-        "hough_px": 24.0,  # Hough runs downscaled so the smallest radius is ~this many px
-        "min_contrast": 0.2,  # disk rim-outside contrast, fraction of the image's contrast
-    },
-    "contacts": {
-        "tol": 0.1,  # candidates: centre distance within (r1 + r2)(1 +- tol)
-        "k_sigma": 5.0,  # G^2 noise threshold: mean + k_sigma std of the background patch G^2
-        "min_force_fringes": 0.01,  # smallest force considered, in fringe forces (forward model)
-        "significance": 3.0,  # model-based check: keep contacts with fn > significance * stderr
-        "recheck": True,  # run the model-based check (drop contacts with zero force within stderr)
-        "walls": True,  # look for wall contacts
-        "gap_correction": True,  # contact points where touching disks meet (median contact gap / 2 added to the radii)
-    },
-    "optics": {
-        "f_sigma": 140.0,  # N/m
-        "m_per_px": 0.007 / 160,  # m per px
-        "polariscope": "dark",
-        "blur_sigma_px": 0.0,
-    },
-    "solver": {
-        "newton3": False,  # true: one force per shared contact (joint frame fit after the independent one)
-        "blur_model": "auto",  # "local" (plane-wave PSF attenuation, fast), "exact" (blurred crops), "auto"
-        "subsample": 2,
-        "n_starts": 1,
-        "n_scales": 8,
-        "max_steps": 40,
-        "bounds": False,
-        "mu": 0.85,
-        "dtype": "float32",
-        "batch_size": 128,
-    },
-    "analysis": {
-        "rattler_min_contacts": 2,  # the paper's frictional definition
-    },
-    "output": {
-        "overlay": True,
-        "adjacency_name": "adjacency.txt",
-    },
-}
-
-_CHOICES = {("image", "normalise"): ("dtype", "percentile"), ("optics", "polariscope"): ("dark", "bright"),
-            ("solver", "blur_model"): ("auto", "local", "exact"),
-            ("solver", "dtype"): ("float32", "float64")}
-_POSITIVE = {("detect", "hough_px"), ("detect", "min_contrast"), ("optics", "f_sigma"), ("optics", "m_per_px"), ("detect", "sensitivity"), ("contacts", "k_sigma"),
-             ("solver", "mu")}
-_NONNEG = {("optics", "blur_sigma_px"), ("detect", "edge_tol"), ("contacts", "min_force_fringes"),
-           ("contacts", "significance")}
-_INT_MIN1 = {("solver", "subsample"), ("solver", "n_starts"), ("solver", "n_scales"), ("solver", "max_steps"),
-             ("solver", "batch_size")}
-
-
-def _check_value(sec, key, v):
-    name = f"{sec}.{key}"
-    d = DEFAULTS[sec][key]
-    if isinstance(d, bool):
-        if not isinstance(v, bool):
-            raise ValueError(f"config {name} must be true or false, got {v!r}")
-        return v
-    if (sec, key) in _INT_MIN1:
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-            raise ValueError(f"config {name} must be an integer >= 1, got {v!r}")
-        return int(v)
-    if key == "rattler_min_contacts":
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise ValueError(f"config {name} must be an integer >= 0, got {v!r}")
-        return v
-    if isinstance(d, float):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise ValueError(f"config {name} must be a finite number, got {v!r}")
-        v = float(v)
-        if (sec, key) in _POSITIVE and v <= 0:
-            raise ValueError(f"config {name} must be > 0, got {v}")
-        if (sec, key) in _NONNEG and v < 0:
-            raise ValueError(f"config {name} must be >= 0, got {v}")
-        if (sec, key) == ("contacts", "tol") and not 0 < v <= 0.5:
-            raise ValueError(f"config {name} must be in (0, 0.5], got {v}")
-        if (sec, key) == ("detect", "max_overlap") and not 0 < v < 1:
-            raise ValueError(f"config {name} must be in (0, 1), got {v}")
-        return v
-    if (sec, key) == ("detect", "radius_ranges"):
-        if v == "auto":
-            return v
-        try:
-            rr = [tuple(float(a) for a in pair) for pair in v]
-        except (TypeError, ValueError):
-            rr = None
-        if not rr or any(len(p) != 2 or not (0 < p[0] <= p[1]) for p in rr):
-            raise ValueError(f"config {name} must be 'auto' or a list of [rmin, rmax] pairs with "
-                             f"0 < rmin <= rmax, got {v!r}")
-        return [list(p) for p in rr]
-    if (sec, key) == ("detect", "walls"):
-        if v in ("auto", "none", ""):
-            return v or "none"
-        try:
-            w = [float(a) for a in v]
-        except (TypeError, ValueError):
-            w = None
-        if not w or len(w) != 4 or not (w[2] > w[0] and w[3] > w[1]):
-            raise ValueError(f"config {name} must be 'auto', 'none' or [xmin, ymin, xmax, ymax] px, got {v!r}")
-        return w
-    if key in ("disk_channel", "fringe_channel", "centers_channel"):
-        from .io import channel_weights
-
-        if key == "centers_channel" and v == "":
-            return v
-        try:
-            channel_weights(v)
-        except ValueError as e:
-            raise ValueError(f"config {name}: {e}") from None
-        return v
-    if isinstance(d, str):
-        if not isinstance(v, str):
-            raise ValueError(f"config {name} must be a string, got {v!r}")
-        ch = _CHOICES.get((sec, key))
-        if ch and v not in ch:
-            raise ValueError(f"config {name} must be one of {', '.join(ch)}, got {v!r}")
-        return v
-    return v
-
-
-def validate_config(cfg: dict | None) -> dict:
-    """Merge ``cfg`` (nested dict) into :data:`DEFAULTS`, rejecting unknown keys and bad values."""
-    out = copy.deepcopy(DEFAULTS)
-    if cfg is None:
-        return out
-    if not isinstance(cfg, dict):
-        raise ValueError(f"config must be a table of sections, got {type(cfg).__name__}")
-    for sec, vals in cfg.items():
-        if sec not in DEFAULTS:
-            raise ValueError(f"unknown config section [{sec}] (known: {', '.join(DEFAULTS)})")
-        if not isinstance(vals, dict):
-            raise ValueError(f"config section [{sec}] must be a table, got {vals!r}")
-        for key, v in vals.items():
-            if key not in DEFAULTS[sec]:
-                raise ValueError(f"unknown config key {sec}.{key} (known in [{sec}]: {', '.join(DEFAULTS[sec])})")
-            out[sec][key] = _check_value(sec, key, v)
-    return out
-
-
-def load_config(path) -> dict:
-    """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) config and validate it."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"config file not found: {path}")
-    text = path.read_text()
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text) or {}
-        else:
-            import tomllib
-
-            data = tomllib.loads(text)
-    except Exception as e:  # parse errors of either format
-        raise ValueError(f"could not parse config {path}: {e}") from None
-    try:
-        return validate_config(data)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
-
-
-def _toml_value(v):
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(a) for a in v) + "]"
-    raise TypeError(type(v))
-
-
-def dump_config(cfg: dict, *, only_changed: bool = False) -> str:
-    """TOML text of a (validated) config."""
-    lines = []
-    for sec, vals in cfg.items():
-        items = [(k, v) for k, v in vals.items() if not only_changed or DEFAULTS.get(sec, {}).get(k) != v]
-        if not items:
-            continue
-        lines.append(f"[{sec}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in items]
-        lines.append("")
-    return "\n".join(lines)
-
-
-def optics_from_config(cfg: dict) -> Optics:
-    o = cfg["optics"]
-    return Optics(f_sigma=o["f_sigma"], m_per_px=o["m_per_px"], polariscope=o["polariscope"],
-                  blur_sigma_px=o["blur_sigma_px"])
-
+from photojax import runtime
+from photojax.pipeline.config import Config, load_config, validate_config
+from photojax.scene import WALL, Contacts, Disks, Forces, Optics
 
 # --------------------------------------------------------------------------- results
 
@@ -266,7 +56,7 @@ class FrameResult(NamedTuple):
       observed: (H, W) the fringe image the forces were fitted to.
       summary: dict (counts, Z, P, timings, settings, agreement measures).
       walls: (xmin, ymin, xmax, ymax) or None.
-      fit: the final :class:`photojax.solve.FitResult`; geometry: ``(Disks, Contacts)``.
+      fit: the final :class:`photojax.inverse.solve.FitResult`; geometry: ``(Disks, Contacts)``.
     """
 
     disks: pd.DataFrame
@@ -285,7 +75,7 @@ def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) 
     ``levels``: the image's ``(background, foreground)`` if known (:func:`detect.image_levels`)."""
     import cv2
 
-    from .detect import image_levels
+    from photojax.image.detect import image_levels
 
     a = np.asarray(disk_image, np.float32)
     bg, fg = image_levels(a) if levels is None else levels
@@ -315,34 +105,6 @@ def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) 
     return [[0.85 * ci, 1.15 * ci] for ci in c]
 
 
-#: modules the frame pipeline imports on first use (detection, analysis, the overlay)
-_LAZY_IMPORTS = ("scipy.ndimage", "scipy.spatial", "matplotlib.pyplot")
-
-
-def _preimport():
-    """Import :data:`_LAZY_IMPORTS` on a daemon thread, while the image decodes (OpenCV and
-    NumPy release the GIL): ~0.5 s of a fresh process's first frame (measured: scipy.ndimage
-    0.11 s, scipy.spatial 0.07 s, matplotlib.pyplot 0.32 s). Importing selects no
-    matplotlib backend. Python's import locks make a concurrent import by the main thread
-    wait for this one."""
-    todo = [m for m in _LAZY_IMPORTS if m not in sys.modules]
-    if not todo:
-        return
-
-    def run():
-        import importlib
-
-        for m in todo:
-            try:
-                importlib.import_module(m)
-            except Exception:  # the main thread's own import reports it, where it is needed
-                pass
-
-    import threading
-
-    threading.Thread(target=run, name="photojax-imports", daemon=True).start()
-
-
 def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=None, centers=None,
                 disk_image=None, **overrides) -> FrameResult:
     """Solve one photograph (path or array).
@@ -358,19 +120,20 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         (overrides ``image.centers_image``).
       overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
     """
-    from . import detect as D
-    from .io import load_frame, read_centers
-    from .solve import condition_on_zero, fit_forces
+    from photojax.image import detect as D
+    from photojax.image.io import load_frame, read_centers
+    from photojax.inverse.solve import condition_on_zero, fit_forces
 
-    cfg = copy.deepcopy(config) if config is not None else {}
+    cfg = validate_config(config)
+    changes: dict = {}
     for k, v in overrides.items():
         sec, _, key = k.partition("__")
-        cfg.setdefault(sec, {})[key] = v
-    cfg = validate_config(cfg)
+        changes.setdefault(sec, {})[key] = v
+    cfg = cfg.replace(**changes) if changes else cfg
     t0 = time.perf_counter()
-    _preimport()
+    runtime.preimport()
     timings = {}
-    ic = cfg["image"]
+    ic = cfg.image
 
     def stage(name, t):
         timings[name] = time.perf_counter() - t
@@ -378,67 +141,65 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
             progress.set_postfix_str(name)
         return time.perf_counter()
 
-    fr = load_frame(image, disk_channel=ic["disk_channel"], fringe_channel=ic["fringe_channel"],
-                    centers_image=disk_image if disk_image is not None else (ic["centers_image"] or None), centers_channel=ic["centers_channel"] or None,
-                    flat_field=ic["flat_field"] or None, normalise_mode=ic["normalise"])
+    fr = load_frame(image, disk_channel=ic.disk_channel, fringe_channel=ic.fringe_channel,
+                    centers_image=disk_image if disk_image is not None else (ic.centers_image or None), centers_channel=ic.centers_channel or None,
+                    flat_field=ic.flat_field or None, normalise_mode=ic.normalise)
     H, W = fr.fringe_image.shape
     t = stage("load", t0)
 
     # ---- disks
-    dc = cfg["detect"]
-    if centers is None and dc["centers"]:
-        centers = read_centers(dc["centers"], frame=None)
+    dc = cfg.detect
+    if centers is None and dc.centers:
+        centers = read_centers(dc.centers, frame=None)
     if centers is not None:
-        ddf = D.user_disks(centers, fr.disk_image, refine=dc["refine_centers"], shape=(H, W), edge_tol=dc["edge_tol"])
+        ddf = D.user_disks(centers, fr.disk_image, refine=dc.refine_centers, shape=(H, W), edge_tol=dc.edge_tol)
         ranges = None
     else:
-        ranges = dc["radius_ranges"]
+        ranges = dc.radius_ranges
         levels = D.image_levels(fr.disk_image)
         if ranges == "auto":
             ranges = estimate_radius_ranges(fr.disk_image, levels=levels)
-        ddf = D.find_disks(fr.disk_image, ranges, sensitivity=dc["sensitivity"], edge_tol=dc["edge_tol"],
-                           max_overlap=dc["max_overlap"], hough_px=dc["hough_px"], min_contrast=dc["min_contrast"],
+        ddf = D.find_disks(fr.disk_image, ranges, sensitivity=dc.sensitivity, edge_tol=dc.edge_tol,
+                           max_overlap=dc.max_overlap, hough_px=dc.hough_px, min_contrast=dc.min_contrast,
                            levels=levels)
     if len(ddf) == 0:
         raise ValueError(f"no disks found in {fr.path or 'the image'}: check detect.radius_ranges and "
                          f"image.disk_channel (the disks must be brighter than the background)")
     walls = None
-    if isinstance(dc["walls"], list):
-        walls = tuple(dc["walls"])
-    elif dc["walls"] == "auto":
+    if isinstance(dc.walls, tuple):
+        walls = tuple(dc.walls)
+    elif dc.walls == "auto":
         walls = D.walls_from_disks(ddf)
     # edge codes: against the walls when given (PeGS), else the image border
     ddf = ddf.copy()
-    border = D.edge_codes(ddf.x, ddf.y, ddf.r, (0.0, 0.0, W - 1.0, H - 1.0), dc["edge_tol"])
-    ddf["edge"] = D.edge_codes(ddf.x, ddf.y, ddf.r, walls, dc["edge_tol"]) if walls is not None else border
+    border = D.edge_codes(ddf.x, ddf.y, ddf.r, (0.0, 0.0, W - 1.0, H - 1.0), dc.edge_tol)
+    ddf["edge"] = D.edge_codes(ddf.x, ddf.y, ddf.r, walls, dc.edge_tol) if walls is not None else border
     ddf["cut"] = border != 0
     t = stage("detect", t)
 
     # ---- contacts
-    cc = cfg["contacts"]
-    optics = optics_from_config(cfg)
+    cc = cfg.contacts
+    optics = cfg.optics.optics()
     n = len(ddf)
-    cand = D.contact_candidates(ddf.x, ddf.y, ddf.r, tol=cc["tol"], walls=walls if cc["walls"] else None)
-    sig = D.validate_contacts(fr.fringe_image, ddf, cand, optics, k_sigma=cc["k_sigma"],
-                              min_force_fringes=cc["min_force_fringes"])
+    cand = D.contact_candidates(ddf.x, ddf.y, ddf.r, tol=cc.tol, walls=walls if cc.walls else None)
+    sig = D.validate_contacts(fr.fringe_image, ddf, cand, optics, k_sigma=cc.k_sigma,
+                              min_force_fringes=cc.min_force_fringes)
     keep = sig.valid
     ci, cj, cb = cand.i[keep], cand.j[keep], cand.beta[keep]
-    dr = contact_gap_correction(ddf, ci, cj) if cc["gap_correction"] else 0.0
+    dr = contact_gap_correction(ddf, ci, cj) if cc.gap_correction else 0.0
     t = stage("contacts", t)
 
     # ---- solve
-    sc = cfg["solver"]
-    dtype = np.float32 if sc["dtype"] == "float32" else np.float64
+    sc = cfg.solver
+    # "auto": the fringe image's dtype (float32 from load_frame)
+    dtype = fr.fringe_image.dtype if sc.dtype == "auto" else np.dtype(sc.dtype)
     img = fr.fringe_image.astype(dtype)
     disks_det = Disks(ddf[["x", "y"]].to_numpy(dtype), ddf["r"].to_numpy(dtype))
     # the fit's disks: radii grown by the contact-gap correction (contact points where the
     # disks touch), the fitted pixel domain unchanged (the rim band grows by the same amount)
     disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
-    kw = dict(subsample=sc["subsample"], rim_px=1.0 + dr, n_starts=sc["n_starts"], n_scales=sc["n_scales"],
-              max_steps=sc["max_steps"], bounds=sc["bounds"], mu=sc["mu"], batch_size=sc["batch_size"],
-              blur_model=sc["blur_model"],
-              dtype=dtype)
-    z = cc["significance"]
+    solver = sc.replace(rim_px=sc.rim_px + dr)
+    z = cc.significance
     n_dropped = 0
 
     def build(ci, cj, cb):
@@ -450,11 +211,11 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
 
     def fit(ci, cj, cb, newton3):
         contacts, slots = build(ci, cj, cb)
-        res = fit_forces(img, disks, contacts, optics, newton3=newton3, **kw)
+        res = fit_forces(img, disks, contacts, optics, solver.replace(newton3=newton3))
         return contacts, slots, res
 
     contacts, slots, res_ind = fit(ci, cj, cb, False)
-    if cc["recheck"] and len(ci):
+    if cc.recheck and len(ci):
         keep2 = _check(res_ind, slots, ci, cj, z)
         n_dropped += int((~keep2).sum())
         if not keep2.all():
@@ -472,10 +233,10 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
     two_sided = _two_sided(res_ind, slots, ci, cj)
     res = res_ind
     mode = "independent"
-    if sc["newton3"] and len(ci):
+    if sc.newton3 and len(ci):
         contacts, slots, res = fit(ci, cj, cb, True)
         mode = res.mode
-        if cc["recheck"]:
+        if cc.recheck:
             keep3 = _check(res, slots, ci, cj, z)
             if not keep3.all():
                 n_dropped += int((~keep3).sum())
@@ -484,13 +245,13 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
     t = stage("solve", t)
 
     # ---- analysis and tables
-    from . import analysis as A
-    from .render import render
+    from photojax import analysis as A
+    from photojax.forward.render import render
 
     forces = res.forces
     mask = np.asarray(contacts.mask, bool)
     Z = A.contact_counts(contacts)
-    rat = A.rattlers(contacts, min_contacts=cfg["analysis"]["rattler_min_contacts"])
+    rat = A.rattlers(contacts, min_contacts=cfg.analysis.rattler_min_contacts)
     bnd = walls if walls is not None else (0.0, 0.0, W - 1.0, H - 1.0)
     cen = np.asarray(disks.centers, float)
     lo = np.array(bnd[:2]) + 1e-6
@@ -514,9 +275,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         "alpha": np.asarray(forces.alpha)[ii, kk], "stderr_fn": res.stderr_fn[ii, kk],
         "stderr_ft": res.stderr_ft[ii, kk]})
     bg_out = float(np.median(res.background)) if n else 0.0
-    import concurrent.futures as cf
-
-    with cf.ThreadPoolExecutor(1, thread_name_prefix="photojax-analysis") as ex:
+    with runtime.worker("analysis") as ex:
         interior = ex.submit(_disk_interior, disks_det, (H, W))  # while the fit is rendered
         fitted = np.asarray(render((H, W), disks, contacts, forces, optics._replace(background=bg_out),
                                    I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
@@ -529,7 +288,7 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         "n_wall_contacts": int((cj < 0).sum()), "n_candidates": int(len(cand.i)),
         "n_rejected_g2": int((~sig.valid).sum()), "n_dropped_model_check": n_dropped,
         "Z": float(A.coordination(contacts)), "Z_no_rattlers": float(A.coordination(
-            contacts, exclude_rattlers=True, min_contacts=cfg["analysis"]["rattler_min_contacts"])),
+            contacts, exclude_rattlers=True, min_contacts=cfg.analysis.rattler_min_contacts)),
         "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
         "fit_correlation": corr, "two_sided_disagreement": two_sided, "mode": mode,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
@@ -537,14 +296,14 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
         "contact_gap_correction_px": float(dr),
         "g2_noise": sig.noise_g2, "g2_threshold_force_N": sig.f_threshold,
-        "timings_s": timings, "settings": cfg, "version": _version(),
+        "timings_s": timings, "settings": cfg.to_mapping(), "version": _version(),
     }
     timings["total"] = time.perf_counter() - t0
     return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, res, (disks, contacts))
 
 
 def _version():
-    from . import __version__
+    from photojax import __version__
 
     return __version__
 
@@ -653,7 +412,7 @@ def _two_sided(res, slots, ci, cj):
 def _disk_interior(disks: Disks, shape):
     """Flat indices (int64, (n_px,)) into an image of ``shape`` of the pixels 1 px inside the
     disks' rims."""
-    from .render import disk_pixels
+    from photojax.forward.render import disk_pixels
 
     pix = disk_pixels(disks, tuple(shape), pad=-1.0)
     return pix.rows[pix.valid].astype(np.int64) * int(shape[1]) + pix.cols[pix.valid]
@@ -687,7 +446,8 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
     """Write one frame's outputs into ``folder`` atomically: everything is written into a
     temporary sibling folder that then replaces ``folder`` in one rename, so a crash never
     leaves a half-written frame (``summary.json`` present means the frame is complete)."""
-    from .io import current_umask, write_adjacency, write_csv_atomic, write_json_atomic
+    from photojax.files import current_umask, write_csv_atomic, write_json_atomic
+    from photojax.image.io import write_adjacency
 
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -698,7 +458,7 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
         write_csv_atomic(tmp / "disks.csv", result.disks, float_format="%.10g")
         write_adjacency(tmp / adjacency_name, result.contacts)
         if overlay:
-            from .plot import frame_overlay
+            from photojax.plot import frame_overlay
 
             frame_overlay(result.observed, result.fitted, result.disks, result.contacts, tmp / "overlay.png",
                           title=f"{Path(str(result.summary.get('image') or 'frame')).name}: "
@@ -707,7 +467,7 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
         os.chmod(tmp, 0o777 & ~current_umask())  # mkdtemp creates 0700: use the usual mode
         summary = dict(result.summary)
         summary["timings_s"] = dict(summary["timings_s"], write=time.perf_counter() - t, **(extra_timings or {}))
-        write_json_atomic(tmp / "summary.json", _jsonable(summary))
+        write_json_atomic(tmp / "summary.json", summary)
         old = None
         if folder.exists():
             old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
@@ -721,75 +481,8 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
     return folder
 
 
-def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating, float)):
-        v = float(o)
-        return v if math.isfinite(v) else None
-    if isinstance(o, np.ndarray):
-        return _jsonable(o.tolist())
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    return o
-
-
 def is_done(folder) -> bool:
     return (Path(folder) / "summary.json").is_file()
-
-
-def cli_arguments_solve(p):
-    p.add_argument("images", nargs="+", help="image files or folders of frames (PNG/TIFF/JPEG)")
-    p.add_argument("--out", required=True, help="output folder (one sub-folder per frame)")
-    p.add_argument("--config", help="TOML or YAML config (defaults for everything not given)")
-    p.add_argument("--force", action="store_true", help="redo frames already solved")
-    p.add_argument("--centers", help="disk centres file (CSV x,y,r 0-based, or PeGS x,y,r,edge 1-based)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def cli_solve(args) -> int:
-    from tqdm import tqdm
-
-    from .io import find_images, read_centers
-
-    cfg = load_config(args.config) if args.config else validate_config(None)
-    paths = find_images(args.images)
-    if not paths:
-        raise ValueError("no images given (folders contain no PNG/TIFF/JPEG files)")
-    missing = [str(p) for p in paths if not Path(p).is_file()]
-    if missing:
-        raise FileNotFoundError(f"image file(s) not found: {', '.join(missing)}")
-    centers = read_centers(args.centers) if args.centers else None
-    out = Path(args.out)
-    failures = []
-    bar = tqdm(paths, desc="frames", unit="frame", disable=args.quiet, file=sys.stderr)
-    for k, path in enumerate(bar, start=1):
-        folder = frame_dir(out, path)
-        if is_done(folder) and not args.force:
-            bar.write(f"{path}: already solved in {folder} (use --force to redo)")
-            continue
-        try:
-            c = centers
-            if c is not None and "frame" in c:
-                c = c[c.frame == k]
-            res = solve_image(path, cfg, frame=k, progress=bar, centers=c)
-            write_frame(res, folder, overlay=cfg["output"]["overlay"], adjacency_name=cfg["output"]["adjacency_name"])
-            s = res.summary
-            bar.write(f"{path}: {s['n_disks']} disks, {s['n_contacts']} contacts, Z = {s['Z']:.3f}, "
-                      f"P = {s['P']:.4g} N/m, fit correlation {s['fit_correlation']:.3f} -> {folder}")
-        except (ValueError, OSError) as e:
-            failures.append(f"{path}: {e}")
-            bar.write(f"photojax solve: error: {path}: {e}")
-    bar.close()
-    if failures:
-        print(f"photojax solve: {len(failures)} of {len(paths)} frame(s) failed; nothing was written for them",
-              file=sys.stderr)
-        return 2
-    return 0
 
 
 def forces_correlation(observed, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics) -> float:
@@ -797,7 +490,7 @@ def forces_correlation(observed, disks: Disks, contacts: Contacts, forces: Force
     forward model, with each disk's brightness and background fitted linearly (the most
     favourable I0 / background for those forces): a fair score for comparing force sets
     (e.g. photojax's against PeGS2's) on the same photograph."""
-    from .render import disk_pixels, render
+    from photojax.forward.render import disk_pixels, render
 
     H, W = np.shape(observed)
     unit = np.asarray(render((H, W), disks, contacts, forces, optics._replace(I0=1.0, background=0.0)))
@@ -820,12 +513,12 @@ def forces_correlation(observed, disks: Disks, contacts: Contacts, forces: Force
 def pegs_forces(adjacency: pd.DataFrame, positions: pd.DataFrame, disks_df: pd.DataFrame, frame: int):
     """PeGS2 solved forces of one frame mapped onto detected disks: ``(Contacts, Forces,
     two_sided)``, ``two_sided`` the :func:`two_sided_stats` of the contacts PeGS2 fitted from
-    both sides. ``adjacency``: :func:`photojax.io.read_adjacency` (0-based ids);
+    both sides. ``adjacency``: :func:`photojax.image.io.read_adjacency` (0-based ids);
     ``positions``: tracked centres (``frame, id, x, y, r, edge``, 0-based) whose ids the
     adjacency refers to. Wall contacts point to the wall given by the disk's edge code."""
     from scipy.spatial import cKDTree
 
-    from .scene import pad_contacts
+    from photojax.scene import pad_contacts
 
     pos = positions[positions.frame == frame].set_index("id")
     adj = adjacency[adjacency.frame == frame]

@@ -19,7 +19,6 @@ Status codes (per problem, never an exception under vmap): see :class:`Status`.
 """
 from __future__ import annotations
 
-import os
 from functools import partial
 from typing import Any, Callable, NamedTuple
 
@@ -27,25 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-
-def _jit_options() -> dict:
-    """XLA options for photojax's batched solver kernels (``jax.jit(compiler_options=...)``).
-
-    jaxlib 0.10's XLA:CPU hands reduction/dot fusions to YNNPACK; on these kernels (many small
-    per-disk reductions inside ``lax.map`` / ``while`` loops) that ran 2x slower: guess stage
-    0.75 -> 0.37 s per 128-disk chunk, LM 4.8 -> 4.0 s on the 1200-disk frame, identical
-    results. The option is ignored on GPUs; ``PHOTOJAX_YNN=1`` keeps YNNPACK."""
-    if os.environ.get("PHOTOJAX_YNN", "0") == "1" or tuple(jax.__version_info__[:2]) < (0, 10):
-        return {}
-    return {"xla_cpu_experimental_ynn_fusion_type": ""}
-
-
-JIT_OPTIONS = _jit_options()
-#: the guess-stage kernel (``photojax.solve._starts``) also without XLA:CPU's new fusion
-#: emitters: measured on a 128-disk chunk of the 1200-disk frame, its compile 2.0-2.2 s ->
-#: 1.6 s (compile CPU 4.2 -> 3.4 s), execution 0.51 -> 0.48 s, answers equal to float32
-#: round-off; the LM kernel is left as is (it compiles faster too but runs ~5 % slower)
-JIT_OPTIONS_GUESS = {**JIT_OPTIONS, "xla_cpu_use_fusion_emitters": False} if JIT_OPTIONS else {}
+from photojax.runtime import JIT_OPTIONS
+from photojax.status import Status
 
 
 def to_device(a, dtype=None):
@@ -55,20 +37,6 @@ def to_device(a, dtype=None):
     if isinstance(a, jax.Array):
         return a if dtype is None or a.dtype == jnp.dtype(dtype) else a.astype(dtype)
     return jax.device_put(np.asarray(a, dtype))
-
-
-class Status:
-    """Per-problem result codes."""
-
-    CONVERGED = 0  #: relative cost decrease or step below tolerance
-    MAX_STEPS = 1  #: iteration budget exhausted
-    DIVERGED = 2  #: non-finite residuals/parameters or damping blew up
-    FAILED = 3  #: solver stopped but the fit is poor (e.g. residual rms far above the noise)
-    NAMES = {0: "converged", 1: "max_steps", 2: "diverged", 3: "failed"}
-
-    @staticmethod
-    def name(code) -> str:
-        return Status.NAMES.get(int(code), f"unknown({int(code)})")
 
 
 class LSQResult(NamedTuple):

@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .optics import photoelastic_intensity
-from .scene import Contacts, Disks, Forces, Optics, validate_scene
-from .stress import contact_geometry, stress_at
+from photojax.forward.optics import photoelastic_intensity
+from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
+from photojax.forward.stress import contact_geometry, stress_at
 
 
 class PixelSet(NamedTuple):
@@ -130,7 +130,7 @@ def _subsample_offsets(s: int):
 def _intensity_xy(x, y, radius_px, geo, mask, f_sigma, polariscope, I0, bg, supersample, exclusion_px,
                   clip_rim=True):
     """Intensity at points ``(x, y)`` (px from the centre; any broadcastable arrays) of one
-    disk with contact geometry ``geo`` (K, 5) (:func:`photojax.stress.contact_geometry`);
+    disk with contact geometry ``geo`` (K, 5) (:func:`photojax.forward.stress.contact_geometry`);
     samples with ``|x| >= R`` get ``bg`` (``clip_rim=False``: the caller masks them)."""
     acc = 0.0
     offs = _subsample_offsets(supersample) if supersample > 1 else np.zeros((1, 2))

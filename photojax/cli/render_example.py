@@ -6,18 +6,18 @@ from pathlib import Path
 import numpy as np
 
 
-def cli_arguments_render_example(p):
+def add_arguments(p):
     p.add_argument("--out", default="example.png", help="output PNG (default example.png)")
     p.add_argument("--n", type=int, default=16, help="number of disks (default 16)")
     p.add_argument("--seed", type=int, default=0)
 
 
-def cli_render_example(args) -> int:
+def run(args) -> int:
     import cv2
 
-    from .render import render
-    from .scene import Optics
-    from .synthetic import grid_of_disks
+    from photojax.forward.render import render
+    from photojax.scene import Optics
+    from photojax.synthetic import grid_of_disks
 
     if args.n < 1:
         raise ValueError(f"--n must be >= 1, got {args.n}")

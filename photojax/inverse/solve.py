@@ -22,7 +22,7 @@ locally plane waves: a Gaussian PSF of width s turns ``cos(phi)`` into
 ``cos(phi) exp(-s^2 |grad phi|^2 / 2)`` (exact for a phase linear over the PSF), with
 ``grad phi`` from the analytic spatial derivative of the phase basis, so blurred images are
 fitted on the same compact pixel lists as sharp ones. ``blur_model="exact"`` models each
-disk on a square crop blurred with :func:`photojax.render.gaussian_blur` (slower; used by the
+disk on a square crop blurred with :func:`photojax.forward.render.gaussian_blur` (slower; used by the
 Newton's-third-law mode).
 
 Initial guess (all vectorised over disks): the image's mean ``G^2 = |grad I|^2`` (central differences, noise floor
@@ -34,7 +34,7 @@ magnitude and direction chosen on a grid against its near-field pixels with the 
 contacts' fields included; projected on the null space. Multi-start: for each disk the cost
 (``I0``/``background`` eliminated linearly, variable projection) is evaluated on a grid of
 scale factors for several splits in one vectorised pass, and Levenberg-Marquardt
-(:func:`photojax.fit.least_squares`) starts from the best few; the lowest cost wins. Every
+(:func:`photojax.inverse.lsq.least_squares`) starts from the best few; the lowest cost wins. Every
 disk is an independent problem: its answer does not depend on the rest of the batch.
 
 Batching: disks are fitted in chunks of ``batch_size``. In independent mode they are sorted
@@ -61,7 +61,6 @@ residuals. It starts from the independent fit.
 from __future__ import annotations
 
 import math
-import os
 import warnings
 from functools import partial
 from typing import NamedTuple
@@ -70,15 +69,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import fit as _fit
-from .fit import Status
-from .optics import cos_sqrt, fast_cos
-from .render import crop_side, disk_pixels, gaussian_blur
-from .scene import Contacts, Disks, Forces, Optics, balance_matrix, disk_blocks, from_fnft, nullspace_basis
-from .scene import validate_contacts, validate_disks, validate_optics
+from photojax.inverse import lsq as _fit
+from photojax.inverse.lsq import Status
+from photojax.forward.optics import cos_sqrt, fast_cos
+from photojax.forward.stress import fringe_force
+from photojax.inverse.settings import SolveSettings
+from photojax.forward.render import crop_side, disk_pixels, gaussian_blur
+from photojax import runtime
+from photojax.runtime import disk_blocks
+from photojax.scene import Contacts, Disks, Forces, Optics, balance_matrix, from_fnft, nullspace_basis
+from photojax.scene import validate_contacts, validate_disks, validate_optics
 
-#: compile each chunk shape's kernels in a worker thread ahead of use (``PHOTOJAX_PRECOMPILE=0``: off)
-_PRECOMPILE = os.environ.get("PHOTOJAX_PRECOMPILE", "1") != "0"
 #: contact classes merge while the chunk work grows by at most this fraction (see _contact_classes)
 _CLASS_MERGE_TOLERANCE = 0.1
 #: disks per block of the host-side pixel work (cache-sized (n_b, P) temporaries)
@@ -94,7 +95,7 @@ class FitResult(NamedTuple):
       forces: :class:`Forces` (N, K) magnitude (N) and alpha (rad); 0 on masked contacts.
       fn, ft: (N, K) normal and tangential force, N.
       stderr_fn, stderr_ft: (N, K) one-sigma uncertainties, N (from the parameter covariance).
-      status: (N,) int, :class:`photojax.fit.Status` (``FAILED`` = rms far above the noise).
+      status: (N,) int, :class:`photojax.inverse.lsq.Status` (``FAILED`` = rms far above the noise).
       rms: (N,) root-mean-square intensity residual over the pixels used.
       noise: (N,) noise estimate from the image (or the user's ``noise``).
       I0, background: (N,) fitted (or fixed) brightness and background.
@@ -129,9 +130,9 @@ class FitResult(NamedTuple):
 
 
 def fringe_scale(radius_px, optics: Optics):
-    """Force unit of the fit per disk: ``pi D f_sigma m_per_px / 8`` (N), one fringe at the
-    centre of a diametrally loaded disk (``synthetic.fringe_force``)."""
-    return np.pi * 2.0 * np.asarray(radius_px, float) * optics.m_per_px * optics.f_sigma / 8.0
+    """Force unit of the fit per disk (N): one fringe at the centre of a diametrally loaded
+    disk, :func:`photojax.forward.stress.fringe_force`."""
+    return fringe_force(radius_px, optics.f_sigma, optics.m_per_px)
 
 
 # --------------------------------------------------------------------------- device kernels
@@ -278,7 +279,7 @@ def _vp_cost_clip(s2, y, w, I0lo, I0hi):
 
 
 @partial(jax.jit, static_argnames=("dark", "blur", "side", "n_scales", "span", "n_starts", "fix_I0", "fix_bg",
-                                   "want_full", "g2_stride"), compiler_options=_fit.JIT_OPTIONS_GUESS)
+                                   "want_full", "g2_stride"), compiler_options=runtime.JIT_OPTIONS_GUESS)
 def _starts(pts, R, beta, kmask, B, free, y, w, gmask, inside, g2d, I0est, excl, I0f, bgf, init_th, has_init,
             near_idx, near_ok, n_sweeps, *, dark, blur, side, n_scales, span, n_starts, fix_I0, fix_bg, want_full,
             g2_stride=2):
@@ -545,7 +546,7 @@ def _near_contacts(C, t, pkx, pky, kmask, thr2, within=None):
     """Pixels within given distances of their disk's active contact points.
 
     Every disk's pixel list is one template ``t`` (P, 2) of integer offsets (dx, dy) placed at
-    its rounded centre (:func:`photojax.render.disk_pixels`), so each contact's neighbourhood is
+    its rounded centre (:func:`photojax.forward.render.disk_pixels`), so each contact's neighbourhood is
     a small patch of template slots: the squared distances ``(x - pkx)^2 + (y - pky)^2`` (with
     ``x = col - c_x`` as the solver computes it) are evaluated there only.
 
@@ -709,71 +710,40 @@ def _contact_classes(kmask, bs: int, mdim, tolerance: float = 0.1):
     return kcls
 
 
-def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init: Forces | None = None,
-               fit_I0: bool = True, fit_background: bool = True, I0=None, background=None,
-               exclusion_px=None, rim_px: float = 1.0, subsample: int = 1, saturation="auto",
-               balance: str = "exact", balance_weight: float = 1.0, bounds: bool = False, mu: float = 0.85,
-               bound_weight: float = 1.0, n_sweeps: int = 2, rescue: int = 1, n_scales: int = 12, span: float = 3.0, n_starts: int = 2,
-               max_steps: int = 30, tol: float | None = None, engine: str | None = None,
-               max_fringe_density: float = 0.4, stage1_steps: int = 0, noise: float | None = None, fail_factor: float = 2.5, batch_size: int = 128,
-               newton3: bool = False, newton3_exact_max: int = 6000, newton3_steps: int = 30,
-               blur_model: str = "auto", dtype=None) -> FitResult:
+def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings: SolveSettings | None = None, *,
+               init: Forces | None = None, noise: float | None = None, I0=None, background=None) -> FitResult:
     """Fit the contact forces of every disk in ``image``.
 
     Args:
-      image: (H, W) photoelastic intensity (float or integer; the dtype of the fit follows
-        ``dtype`` or the image's float dtype or JAX's default float).
+      image: (H, W) photoelastic intensity (float or integer; with ``settings.dtype = "auto"``
+        the fit runs in the image's float dtype, else in JAX's default float).
       disks, contacts: geometry (px) and contacts padded to K (``partner``: disk index,
         ``WALL`` or ``NONE``).
       optics: ``f_sigma``, ``m_per_px``, polariscope and ``blur_sigma_px`` are used;
-        ``I0`` / ``background`` are the starting (or fixed) values when given.
+        ``I0`` / ``background`` are the starting (or fixed) values.
+      settings: :class:`SolveSettings` (default: its defaults, the ``"fast"`` preset).
       init: optional starting Forces (N, K); projected onto the balanced subspace and used
         as the first start (the multi-start grid is still searched).
-      fit_I0, fit_background: fit the per-disk brightness / background (else fixed at
-        ``I0`` / ``background`` or the optics' values).
-      exclusion_px: radius of the patch excluded around each contact (default
-        ``max(3, 0.12 R)`` px; blur adds ``2 sigma``); scalar or (N,).
-      rim_px: width of the rim band excluded (px).
-      max_fringe_density: after the initial guess, pixels nearer a contact than where its
-        estimated Flamant fringe density reaches this value (fringes / px) are excluded too.
-      subsample: use every q-th pixel (2 = checkerboard, 4 = every other row and column).
-      saturation: clip level: pixels ``>= saturation`` are fitted as clipped. ``"auto"``:
-        the image maximum when more than 0.1 % of the disks' pixels sit exactly there;
-        ``None``: no clipping model.
-      balance: ``"exact"`` (null-space parametrisation) or ``"penalty"`` (all 2K components
-        free, residuals ``balance_weight * sqrt(n_pixels) * A x`` in fringe-force units).
-      bounds: add penalty residuals for ``fn >= 0`` and ``|ft| <= mu fn`` (weight
-        ``bound_weight * sqrt(n_pixels)`` per fringe-force unit of violation).
-      n_sweeps: contact-by-contact refinement sweeps of the guess (each contact's magnitude x
-        direction on a grid over its near-field pixels, the other contacts' fields included),
-        run from two G^2-based starts, then projected on the balanced subspace.
-      rescue: extra rounds for disks whose rms stays above ``fail_factor * noise`` (the
-        refinement restarts from their current answer; the lower cost is kept).
-      n_scales, span: multi-start grid: ``n_scales`` factors in ``[1/span, span]`` around
-        the two G^2 splits' magnitudes, plus ``2 (n_scales // 4) + 1`` factors in
-        ``[1/1.3, 1.3]`` around each refined guess; all scored in one vectorised pass with
-        ``I0`` / background eliminated linearly.
-      n_starts: LM starts per disk (best candidates of the grid).
-      stage1_steps: optional LM steps with ``I0`` held at the image estimate before the
-        full fit (0 = off).
-      max_steps, tol, engine: passed to :func:`photojax.fit.least_squares` (default tol:
-        1e-8 in float64, 1e-5 in float32).
       noise: image noise sigma (default: estimated per disk from the image).
-      fail_factor: status ``FAILED`` when ``rms > fail_factor * noise``.
-      batch_size: disks per compiled chunk (memory ~ batch * pixels * 2 * M).
-      newton3: fit shared disk-disk contacts as one force each, jointly over the frame.
-      newton3_exact_max: largest number of frame force unknowns for the exact frame null
-        space; above it balance is a penalty.
-      newton3_steps: iterations of the joint blocked LM.
-      blur_model: how ``optics.blur_sigma_px > 0`` is modelled: ``"local"`` (plane-wave
-        contrast attenuation on pixel lists, see the module docstring), ``"exact"`` (blurred
-        square crops) or ``"auto"`` (local while blur <= median radius / 40, else exact;
-        exact in Newton's-third-law mode).
-      dtype: computation dtype.
+      I0, background: optional per-disk (N,) starting (or fixed) brightness and background
+        (default: the optics' values).
 
     Returns:
       :class:`FitResult`.
     """
+    s = SolveSettings() if settings is None else settings
+    if not isinstance(s, SolveSettings):
+        raise TypeError(f"settings must be a SolveSettings, got {type(s).__name__}")
+    fit_I0, fit_background, rim_px, subsample = s.fit_I0, s.fit_background, s.rim_px, s.subsample
+    exclusion_px = None if s.exclusion_px == "auto" else s.exclusion_px
+    saturation = "auto" if s.saturation == "auto" else (None if s.saturation == "none" else s.saturation)
+    balance, balance_weight, bounds, mu, bound_weight = s.balance, s.balance_weight, s.bounds, s.mu, s.bound_weight
+    n_sweeps, rescue, n_scales, span, n_starts = s.n_sweeps, s.rescue, s.n_scales, s.span, s.n_starts
+    max_steps, engine, max_fringe_density, stage1_steps = s.max_steps, s.engine, s.max_fringe_density, s.stage1_steps
+    tol = None if s.tol == "auto" else s.tol
+    fail_factor, batch_size, newton3 = s.fail_factor, s.batch_size, s.newton3
+    newton3_exact_max, newton3_steps, blur_model = s.newton3_exact_max, s.newton3_steps, s.blur_model
+    dtype = None if s.dtype == "auto" else s.dtype
     img = _validate_image(image)
     validate_disks(disks)
     n = int(np.asarray(disks.radii).shape[0])
@@ -893,14 +863,12 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     ahead: dict = {}
     pool = None
     classes = ()
-    if _PRECOMPILE and stage1_steps == 0 and n:
-        import concurrent.futures as cf
-
+    if runtime.PRECOMPILE and stage1_steps == 0 and n:
         order0 = np.argsort(kcls, kind="stable") if grouped else np.arange(n)  # run_pass's first-pass order
         classes = tuple(dict.fromkeys(chunk_class(order0[c:c + bs]) for c in range(0, n, bs)))
-        # one worker: XLA compiles one kernel at a time anyway, and a compile in flight also
-        # holds up any new small kernel of the main thread (none is left in the chunk loop)
-        pool = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-compile")
+        # a compile in flight also holds up any new small kernel of the main thread (none is
+        # left in the chunk loop)
+        pool = runtime.compile_pool()
 
     def submit_starts(Kc, P):
         """Compile the guess stage of class Kc for pixel bucket P ahead (once per shape)."""
@@ -927,9 +895,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, *, init:
     sat = None if saturation is None or isinstance(saturation, str) else float(saturation)
     censor = False
     if blocks:
-        import concurrent.futures as cf
-
-        with cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="photojax-maps") as ex:
+        with runtime.worker("maps") as ex:
             # the frame's G^2 and noise maps, while the first phase runs
             fut = {"g2": ex.submit(_g2_map, imgf), "nz": ex.submit(_noise_map, imgf) if noise is None else None}
 
@@ -1386,7 +1352,7 @@ def _pair_contacts(partner, kmask, beta):
     return np.asarray(pairs, np.int64).reshape(-1, 4)
 
 
-@partial(jax.jit, static_argnames=("cfg",), compiler_options=_fit.JIT_OPTIONS)
+@partial(jax.jit, static_argnames=("cfg",), compiler_options=runtime.JIT_OPTIONS)
 def _n3_blocks(params, S, y, w, inside, sat, cfg):
     """Per-disk residual, J^T J and J^T r w.r.t. (x [2K, fringe units], I0, bg)."""
 
@@ -1400,7 +1366,7 @@ def _n3_blocks(params, S, y, w, inside, sat, cfg):
     return jax.vmap(one)(params, S, y, w, inside, sat)
 
 
-@partial(jax.jit, static_argnames=("cfg",), compiler_options=_fit.JIT_OPTIONS)
+@partial(jax.jit, static_argnames=("cfg",), compiler_options=runtime.JIT_OPTIONS)
 def _n3_cost(params, S, y, w, inside, sat, cfg):
     def one(p, S, y, w, ins, s):
         args = {"S": S, "y": y, "w": w, "inside": ins, "sat": s}

@@ -19,7 +19,7 @@ Contacts (the paper's supplement): candidates are pairs whose centre distance is
 photoelastic signal ``G^2 = |grad I|^2`` averaged in a small patch just inside both rims.
 The threshold comes from the image itself (the patch-mean G^2 of the background, i.e. the
 noise floor, median + k sigma) and from the forward model (the patch G^2 that a contact of
-the smallest force considered produces, rendered through :func:`photojax.render.render` for
+the smallest force considered produces, rendered through :func:`photojax.forward.render.render` for
 the disk's radius, blur and measured brightness); the same model calibration converts the
 threshold into a detectable force and gives initial force guesses.
 After the force fit, the
@@ -35,7 +35,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import pandas as pd
 
-from .scene import WALL, Disks, Optics, disk_blocks, pad_contacts
+from photojax.runtime import disk_blocks
+from photojax.scene import WALL, Disks, Optics, pad_contacts
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -770,7 +771,7 @@ def model_patch_g2(radius_px, forces, optics: Optics, *, depth: float = 0.2, rad
                    I0: float = 1.0, background: float = 0.0) -> np.ndarray:
     """Forward-model calibration of :func:`patch_g2`: the patch G^2 next to one contact of a
     diametrally loaded disk of radius ``radius_px`` for each force in ``forces`` (N),
-    rendered (with the optics' blur) by :func:`photojax.render.render`.
+    rendered (with the optics' blur) by :func:`photojax.forward.render.render`.
 
     ``radius_px`` scalar -> (F,); (Q,) radii -> (Q, F), with ``forces`` (F,) or (Q, F). All
     disks are drawn on one canvas (one cell each, 6 px + the blur's reach apart), so one
@@ -778,8 +779,8 @@ def model_patch_g2(radius_px, forces, optics: Optics, *, depth: float = 0.2, rad
     power of two) so that frames with similar radii share it."""
     import jax.numpy as jnp
 
-    from .render import render
-    from .scene import Forces
+    from photojax.forward.render import render
+    from photojax.scene import Forces
 
     rq = np.atleast_1d(np.asarray(radius_px, float))
     fs = np.atleast_1d(np.asarray(forces, float))
@@ -841,7 +842,7 @@ def noise_g2_stats(g2, mask_background, radius_px: float, radius: float = 0.12) 
 
 def disk_brightness(fringe, disks_df: pd.DataFrame) -> np.ndarray:
     """Robust fringe brightness I0 per disk: 99th - 1st percentile of its pixels."""
-    from .render import disk_pixels
+    from photojax.forward.render import disk_pixels
 
     a = np.asarray(fringe, np.float32)
     d = Disks(disks_df[["x", "y"]].to_numpy(float), disks_df["r"].to_numpy(float))
@@ -891,7 +892,7 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     the other side / geometry. Initial forces: the model curve ``patch G^2(f)`` inverted
     at the observed G^2.
     """
-    from .synthetic import fringe_force
+    from photojax.forward.stress import fringe_force
 
     x, y, r = (disks_df[k].to_numpy(float) for k in ("x", "y", "r"))
     C = len(cand.i)
@@ -900,9 +901,9 @@ def validate_contacts(fringe, disks_df: pd.DataFrame, cand: Candidates, optics: 
     rmed = float(np.median(r)) if n else 30.0
     # the forward-model calibration (a render: compiled on a fresh process's first frame) runs
     # on a thread while the image statistics below are measured
-    import concurrent.futures as cf
+    from photojax import runtime
 
-    with cf.ThreadPoolExecutor(1, thread_name_prefix="photojax-g2cal") as ex:
+    with runtime.worker("g2cal") as ex:
         cal = ex.submit(g2_calibration, rvs, optics, depth=depth, radius=radius)
         g2, background_mask, nmed, nstd, I0 = _image_g2_stats(fringe, disks_df, rmed, background_mask, radius)
         cal = cal.result()
@@ -947,7 +948,7 @@ def g2_calibration(radius_px, optics: Optics, *, I0: float = 1.0, depth: float =
     """Forward-model curve ``f -> patch G^2`` (cached) from 0.02 to 3 fringe forces, for the
     radius rounded to 1 px: ``(forces (n,) N, patch G^2 (n,))``. For an array of radii, a list
     of those pairs; every radius not yet cached is rendered in one call (:func:`model_patch_g2`)."""
-    from .synthetic import fringe_force
+    from photojax.forward.stress import fringe_force
 
     key = lambda rv: (round(float(rv), 0), float(optics.f_sigma), float(optics.m_per_px),
                       float(optics.blur_sigma_px), optics.polariscope, round(float(I0), 2), depth, radius)

@@ -12,7 +12,7 @@ import math
 
 import jax.numpy as jnp
 
-from .stress import principal_difference_sq
+from photojax.forward.stress import principal_difference_sq
 
 
 _COS_TAYLOR = [(-1) ** n / math.factorial(2 * n) for n in range(12)]
@@ -59,6 +59,6 @@ def photoelastic_intensity(sxx, syy, sxy, f_sigma, I0=1.0, background=0.0, polar
 
 def fringe_order(sxx, syy, sxy, f_sigma):
     """Fringe order ``N = (sigma1 - sigma2) / f_sigma`` (dimensionless)."""
-    from .stress import principal_difference
+    from photojax.forward.stress import principal_difference
 
     return principal_difference(sxx, syy, sxy) / f_sigma

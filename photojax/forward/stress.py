@@ -15,6 +15,15 @@ import jax
 import jax.numpy as jnp
 
 
+def fringe_force(radius_px, f_sigma, m_per_px):
+    """Diametral load (N) that puts one fringe at the centre of a Brazilian disk of radius
+    ``radius_px``: the centre value of ``sigma1 - sigma2`` is ``8 F / (pi D)`` (N/m), so
+    ``F = pi D f_sigma / 8`` with ``D = 2 R m_per_px`` (m). Scalars or arrays (NumPy)."""
+    import numpy as np
+
+    return np.pi * (2.0 * np.asarray(radius_px, float) * m_per_px) * f_sigma / 8.0
+
+
 def contact_geometry(radius_px, f, alpha, beta, mask, m_per_px):
     """Per-contact constants of the Flamant sum, (..., K, 5): contact point ``(px, py)`` =
     ``R (cos beta, sin beta)`` (px), force direction ``(cx, cy) = -(cos(beta - alpha),

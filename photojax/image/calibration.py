@@ -3,13 +3,13 @@
 Only ``f / (f_sigma * m_per_px)`` is visible in an image, so absolute forces need a
 calibration. :func:`calibrate` fits ``f_sigma`` (and ``I0``, ``background`` and the blur
 width) to an image of one or more disks under known loads, through the same forward model
-and the shared least squares (:func:`photojax.fit.least_squares`), with intervals. The
+and the shared least squares (:func:`photojax.inverse.lsq.least_squares`), with intervals. The
 ``photojax calibrate`` subcommand writes the result into a config file ``photojax solve``
 reads.
 
 Force laws (the supplement's Fig. S1): :func:`fit_power_law` (``F = a delta^b``) and
 :func:`fit_linear_law` (``F = c (delta - delta0)``), with intervals, via
-:func:`photojax.fit.fit_curve`.
+:func:`photojax.inverse.lsq.fit_curve`.
 """
 from __future__ import annotations
 
@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .fit import confidence_interval, fit_curve, least_squares
-from .optics import photoelastic_intensity
-from .scene import Contacts, Disks, Forces, Optics, validate_scene
-from .stress import stress
+from photojax.inverse.lsq import confidence_interval, fit_curve, least_squares
+from photojax.forward.optics import photoelastic_intensity
+from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
+from photojax.forward.stress import stress
 
 PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px")
 _BLUR_RADIUS = 10  # px: kernel half-width of the differentiable blur (sigma <= ~3 px)
@@ -199,7 +199,7 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
 def diametral_load(n_disks: int, force, angle: float = np.pi / 2):
     """Contacts and Forces for a diametral load ``force`` (N, scalar or (N,)) along the
     axis at ``angle`` (rad, image coordinates; pi/2 = vertical) on every disk."""
-    from .scene import WALL, pad_contacts
+    from photojax.scene import WALL, pad_contacts
 
     F = np.broadcast_to(np.asarray(force, float), (n_disks,))
     betas = [[angle, angle + np.pi]] * n_disks
@@ -265,55 +265,3 @@ def fit_linear_law(delta, F, *, sigma=None, level: float = 0.95) -> LawFit:
     c, b = np.polyfit(d, f, 1)
     return _law(_linear_offset, ("c", "delta0"), d, f, [c, -b / c if c != 0 else 0.0], sigma, level)
 
-
-# --------------------------------------------------------------------------- CLI
-
-
-def cli_arguments_calibrate(p):
-    p.add_argument("image", help="image of disk(s) under a known diametral load")
-    p.add_argument("--load", type=float, required=True, help="diametral load on each disk, N")
-    p.add_argument("--angle", type=float, default=90.0,
-                   help="load axis in degrees (image coordinates: 0 = horizontal, 90 = vertical; default 90)")
-    p.add_argument("--config", help="config to start from (TOML/YAML); its optics are the starting values")
-    p.add_argument("--out", required=True, help="config file to write (TOML) with the calibrated optics")
-    p.add_argument("--centers", help="disk centres file (x, y, r) instead of detection")
-    p.add_argument("--fix", default="", help="comma-separated parameters to keep fixed (e.g. blur_sigma_px)")
-
-
-def cli_calibrate(args) -> int:
-    from .detect import find_disks, user_disks
-    from .io import load_frame, read_centers, write_text_atomic
-    from .pipeline import DEFAULTS, dump_config, estimate_radius_ranges, load_config, optics_from_config
-
-    cfg = load_config(args.config) if args.config else {k: dict(v) for k, v in DEFAULTS.items()}
-    if not math.isfinite(args.load) or args.load <= 0:
-        raise ValueError(f"--load must be a positive force in N, got {args.load}")
-    fix = {s.strip() for s in args.fix.split(",") if s.strip()}
-    if fix - set(PARAMS):
-        raise ValueError(f"--fix: unknown parameters {sorted(fix - set(PARAMS))}; choose from {PARAMS}")
-    ic = cfg["image"]
-    fr = load_frame(args.image, disk_channel=ic["disk_channel"], fringe_channel=ic["fringe_channel"],
-                    flat_field=ic["flat_field"] or None, normalise_mode=ic["normalise"])
-    if args.centers:
-        df = user_disks(read_centers(args.centers), fr.disk_image, refine=True)
-    else:
-        rr = cfg["detect"]["radius_ranges"]
-        df = find_disks(fr.disk_image, estimate_radius_ranges(fr.disk_image) if rr == "auto" else rr)
-    if len(df) == 0:
-        raise ValueError(f"no disks found in {args.image}")
-    disks = Disks(df[["x", "y"]].to_numpy(float), df["r"].to_numpy(float))
-    contacts, forces = diametral_load(len(df), args.load, math.radians(args.angle))
-    cal = calibrate(fr.fringe_image, disks, contacts, forces, optics_from_config(cfg),
-                    fit=tuple(p for p in PARAMS if p not in fix))
-    for k in PARAMS:
-        lo, hi = cal.interval[k]
-        print(f"{k:>14s} = {cal.values[k]:.6g}  +- {cal.stderr[k]:.3g}  ({int(cal.level * 100)}% [{lo:.6g}, {hi:.6g}])")
-    cfg["optics"]["f_sigma"] = float(cal.values["f_sigma"])
-    cfg["optics"]["blur_sigma_px"] = float(cal.optics.blur_sigma_px)
-    text = (f"# photojax calibrate {args.image} --load {args.load} --angle {args.angle}\n"
-            f"# f_sigma = {cal.values['f_sigma']:.6g} N/m, {int(cal.level * 100)}% interval "
-            f"[{cal.interval['f_sigma'][0]:.6g}, {cal.interval['f_sigma'][1]:.6g}], rms {cal.rms:.3g}\n"
-            + dump_config(cfg))
-    write_text_atomic(args.out, text)
-    print(f"wrote {args.out}")
-    return 0

@@ -1,0 +1,5 @@
+import sys
+
+from photojax.cli import main
+
+sys.exit(main())

@@ -1,0 +1,95 @@
+"""Settings of the force solve (:func:`photojax.inverse.fit_forces`, config ``[solver]``).
+
+The defaults are the ``"fast"`` preset; ``SolveSettings.preset("accurate")`` fits every pixel
+from two starts of a finer grid. Measured on the speed-vs-error suite
+(``benchmarks/speed_vs_error.py``: 200 disks, R 30-50 px, 2-6 contacts, noise 0.02 I0; half at
+1.5-4 fringes, half at 8-12) the two presets reach the same median force error at moderate
+loads (0.04 % and 0.03 %, far below what real photographs allow) while ``"fast"`` takes about
+a third of the time per disk; at 8-12 fringes ``"accurate"`` converges on a few more disks.
+``benchmarks/results/speed_vs_error.json`` holds the current figures.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from photojax.settings import Settings, setting
+
+__all__ = ["PRESETS", "SolveSettings"]
+
+
+@dataclass(frozen=True)
+class SolveSettings(Settings):
+    """How contact forces are fitted to the pixels of every disk.
+
+    The image model, the initial guess and the batched Levenberg-Marquardt solve are
+    described in :mod:`photojax.inverse`; each field below says which part it tunes.
+    """
+
+    section = "solver"
+    # ---- model and pixels
+    newton3: bool = setting(False, "one force per shared disk-disk contact, the frame fitted jointly (after the "
+                            "independent fit); otherwise each disk is fitted on its own")
+    blur_model: str = setting("auto", "camera blur model: 'local' (plane-wave contrast loss on pixel lists, "
+                              "fast), 'exact' (blurred square crops), 'auto' (local while blur <= R / 40; exact in "
+                              "Newton's-third-law mode)", choices=("auto", "local", "exact"))
+    fit_I0: bool = setting(True, "fit each disk's fringe brightness I0 (else fixed at the optics' value)")
+    fit_background: bool = setting(True, "fit each disk's background (else fixed at the optics' value)")
+    subsample: int = setting(1, "use every q-th pixel (2: checkerboard, 4: every other row and column)",
+                             lo=1, hi=16, integer=True)
+    exclusion_px: object = setting("auto", "radius of the patch excluded around each contact (the point-load "
+                                   "model fails there); 'auto': max(3, 0.12 R), plus 2 blur sigma", units="px",
+                                   lo=0.0, hi=1000.0, choices=("auto",))
+    rim_px: float = setting(1.0, "width of the rim band excluded", units="px", lo=0.0, hi=100.0)
+    max_fringe_density: float = setting(0.4, "pixels nearer a contact than where its estimated fringe density "
+                                        "reaches this are excluded (aliased fringes)", units="fringes/px",
+                                        lo=0.0, hi=10.0, open_lo=True)
+    saturation: object = setting("auto", "clip level: pixels at or above it are fitted as clipped; 'auto' (the "
+                                 "image maximum when > 0.1 % of the disk pixels sit there) or 'none'",
+                                 lo=-1e12, hi=1e12, choices=("auto", "none"))
+    # ---- balance and bounds
+    balance: str = setting("exact", "'exact' (forces in the null space of each disk's balance matrix) or "
+                           "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))
+    balance_weight: float = setting(1.0, "weight of the balance penalty residuals ('penalty' only), per "
+                                    "sqrt(pixel)", lo=0.0, hi=1e6)
+    bounds: bool = setting(False, "penalty residuals for fn >= 0 and |ft| <= mu fn")
+    mu: float = setting(0.85, "friction coefficient of the Coulomb bound", lo=0.0, hi=10.0)
+    bound_weight: float = setting(1.0, "weight of the bound residuals per sqrt(pixel) and fringe force",
+                                  lo=0.0, hi=1e6)
+    # ---- initial guess and multi-start
+    n_sweeps: int = setting(2, "contact-by-contact refinement sweeps of the initial guess", lo=0, hi=20,
+                            integer=True)
+    n_scales: int = setting(12, "multi-start grid: scale factors around the G^2 guesses", lo=1, hi=64,
+                            integer=True)
+    span: float = setting(3.0, "the scale factors cover [1/span, span]", lo=1.0, hi=100.0)
+    n_starts: int = setting(2, "Levenberg-Marquardt starts per disk (the best candidates of the grid)",
+                            lo=1, hi=16, integer=True)
+    rescue: int = setting(1, "extra rounds for disks whose residual stays far above the noise", lo=0, hi=10,
+                          integer=True)
+    stage1_steps: int = setting(0, "optional LM steps with I0 held at the image estimate before the full fit",
+                                lo=0, hi=1000, integer=True)
+    # ---- Levenberg-Marquardt
+    max_steps: int = setting(30, "iterations per disk", lo=1, hi=1000, integer=True)
+    tol: object = setting("auto", "relative tolerance on the cost decrease and the step ('auto': 1e-8 in "
+                          "float64, 1e-5 in float32)", lo=0.0, hi=0.1, open_lo=True, choices=("auto",))
+    engine: str = setting("lm", "least-squares engine: photojax's batched LM, jaxopt's or optimistix's",
+                          choices=("lm", "jaxopt", "optimistix"))
+    fail_factor: float = setting(2.5, "status 'failed' when the residual rms exceeds this many noise sigmas",
+                                 lo=1.0, hi=1000.0)
+    batch_size: int = setting(128, "disks per compiled chunk (memory ~ batch x pixels x parameters)",
+                              lo=1, hi=4096, integer=True)
+    dtype: str = setting("auto", "computation dtype; 'auto' follows the image (float32 or float64)",
+                         choices=("auto", "float32", "float64"))
+    # ---- Newton's third law
+    newton3_exact_max: int = setting(6000, "largest number of frame force unknowns for an exact frame null "
+                                     "space (above it, balance is a penalty)", lo=1, hi=1_000_000, integer=True)
+    newton3_steps: int = setting(30, "iterations of the joint blocked LM", lo=1, hi=1000, integer=True)
+
+    @staticmethod
+    def preset(name: str) -> "SolveSettings":
+        """A named preset: ``"fast"`` (the defaults) or ``"accurate"``."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown solver preset {name!r}; choose one of {', '.join(PRESETS)}")
+        return PRESETS[name]
+
+
+PRESETS = {"accurate": SolveSettings(), "fast": SolveSettings(subsample=2, n_starts=1, n_scales=8, max_steps=40)}
