@@ -131,8 +131,9 @@ with open(res, "wb") as f:
 
 
 def real_cases(quick, extra=None):
-    from photojax.image.detect import find_disks
-    from photojax.image.io import load_frame, read_adjacency, read_centers
+    from photojax.image.disks import find_disks
+    from photojax.image.io import load_frame
+    from photojax.image.pegs import read_adjacency, read_centers
     from photojax.pipeline.config import validate_config
     from photojax.pipeline.frame import forces_correlation, pegs_forces, solve_image
 

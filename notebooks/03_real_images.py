@@ -63,7 +63,7 @@ frame_overlay(res.observed, res.fitted, res.disks, res.contacts, walls=res.walls
 plt.show()
 
 # %% [markdown]
-# ## Contacts table (PeGS2 users: `photojax.image.io.write_adjacency` writes their format)
+# ## Contacts table (PeGS2 users: `photojax.image.pegs.write_adjacency` writes their format)
 
 # %%
 res.contacts.head(10)

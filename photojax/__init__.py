@@ -3,7 +3,8 @@ from photojax.scene import (NONE, WALL, Contacts, Disks, Forces, Optics, balance
                     nullspace_basis, pad_contacts, to_fnft, to_vectors)
 from photojax.forward.stress import principal_difference, stress, stress_batched
 from photojax.forward.optics import photoelastic_intensity
-from photojax.forward.render import PixelSet, disk_intensity, disk_pixels, gaussian_blur, render
+from photojax.forward.blur import gaussian_blur
+from photojax.forward.render import PixelSet, disk_intensity, disk_pixels, render
 from photojax.inverse.lsq import LSQResult, Status, least_squares
 from photojax.inverse.solve import FitResult, contact_table, fit_forces
 

@@ -32,7 +32,8 @@ def _camera(rs, rng, *, noise=0.01, blur=0.8, I0_spread=0.08):
     """Turn a rendered state into the two photographs a camera would take."""
     import jax.numpy as jnp
 
-    from photojax.forward.render import gaussian_blur, render
+    from photojax.forward.blur import gaussian_blur
+    from photojax.forward.render import render
     from photojax.synthetic import _disk_coverage
 
     disks, contacts, forces, optics = rs["disks"], rs["contacts"], rs["forces"], rs["optics"]

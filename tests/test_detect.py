@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from photojax.image import detect as D
+from photojax.image import contacts, disks as D, rim
+from photojax.image.disks import estimate_radius_ranges
 from photojax.image.io import load_frame
-from photojax.pipeline.frame import estimate_radius_ranges
 from photojax.synthetic import packing_frame
 
 RANGES = [(17.0, 23.0), (23.0, 31.0)]
@@ -49,7 +49,7 @@ def test_rim_fit_converges_from_offset_starts(frame):
     r = np.asarray(pf.disks.radii, float)
     ang = np.random.default_rng(1).uniform(0, 2 * np.pi, len(r))
     start = np.c_[c[:, 0] + 0.3 * r * np.cos(ang), c[:, 1] + 0.3 * r * np.sin(ang), 1.15 * r]
-    fit = D.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0))
+    fit = rim.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0))
     assert np.hypot(fit.x - c[:, 0], fit.y - c[:, 1]).max() < 0.5
     assert np.abs(fit.r - r).max() < 0.5
 
@@ -64,8 +64,8 @@ def test_rim_fit_threads_change_nothing(frame):
     r = np.asarray(pf.disks.radii, float)
     start = np.c_[c[:, 0] + 2.0, c[:, 1] - 1.5, 1.1 * r]
     before = list(warnings.filters)
-    one = D.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0), workers=1)
-    many = D.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0), workers=3)
+    one = rim.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0), workers=1)
+    many = rim.refine_circles(fr.disk_image, start, radius_bounds=(17.0, 31.0), workers=3)
     assert warnings.filters == before
     for a, b in zip(one, many):
         np.testing.assert_array_equal(a, b)
@@ -82,8 +82,8 @@ def test_radius_classes_from_the_image(frame):
 def test_contact_candidates_and_photoelastic_validation(frame):
     pf, fr, disks = frame
     d, k = _match(pf, disks)
-    cand = D.contact_candidates(disks.x, disks.y, disks.r, tol=0.1, walls=pf.walls)
-    sig = D.validate_contacts(fr.fringe_image, disks, cand, pf.optics)
+    cand = contacts.contact_candidates(disks.x, disks.y, disks.r, tol=0.1, walls=pf.walls)
+    sig = contacts.validate_candidates(fr.fringe_image, disks, cand, pf.optics)
     truth = {(min(i, j), max(i, j)) for i, j in pf.pairs if j >= 0}
     key = [(min(k[a], k[b]), max(k[a], k[b])) for a, b in zip(cand.i, cand.j) if b >= 0]
     dd = cand.j >= 0
@@ -99,20 +99,20 @@ def test_contact_candidates_and_photoelastic_validation(frame):
 
 def test_g2_model_calibration_rises_with_force(frame):
     pf, _, _ = frame
-    fs, g = D.g2_calibration(20.0, pf.optics)
+    fs, g = contacts.g2_calibration(20.0, pf.optics)
     assert g[0] < g[2] < g[4]  # small loads: G^2 grows with the force
-    f = D.initial_force_guess(np.array([g[3]]), np.array([20.0]), pf.optics)
+    f = contacts.initial_force_guess(np.array([g[3]]), np.array([20.0]), pf.optics)
     assert f[0] == pytest.approx(fs[3], rel=0.05)
     # several radii in one render (one canvas) match one render per radius
-    D._G2_CAL.clear()
-    both = D.g2_calibration(np.array([20.0, 31.0]), pf.optics)
-    g31 = D.model_patch_g2(31.0, both[1][0], pf.optics)
+    contacts.clear_g2_calibration()
+    both = contacts.g2_calibration(np.array([20.0, 31.0]), pf.optics)
+    g31 = contacts.model_patch_g2(31.0, both[1][0], pf.optics)
     np.testing.assert_allclose(both[0][1], g, rtol=1e-4)
     np.testing.assert_allclose(both[1][1], g31, rtol=1e-4)
 
 
 def test_model_based_check():
-    keep = D.significant_contacts(np.array([1.0, 1e-4, -1.0]), np.array([0.01, 1e-4, 0.01]), z=3)
+    keep = contacts.significant_contacts(np.array([1.0, 1e-4, -1.0]), np.array([0.01, 1e-4, 0.01]), z=3)
     assert list(keep) == [True, False, False]
 
 
@@ -137,14 +137,14 @@ def test_edge_candidates_matches_sliding_window_reference():
     missing (NaN) samples included."""
     import warnings
 
-    from photojax.image.detect import _edge_candidates
+    from photojax.image.rim import edge_candidates
 
     rng = np.random.default_rng(2)
     M, R, S, d = 7, 16, 30, 3
     ps = np.cumsum(rng.normal(0, 0.2, (M, R, S)), -1)[..., ::-1].copy()
     ps[rng.random(ps.shape) < 0.08] = np.nan
     I_out, tau = rng.uniform(-1, 0, M), rng.uniform(0.0, 0.3, M)
-    got = _edge_candidates(ps, I_out, tau, d)
+    got = edge_candidates(ps, I_out, tau, d)
     # reference: reduce explicit windows
     g = np.full_like(ps, np.nan)
     g[..., 1:-1] = ps[..., :-2] - ps[..., 2:]
@@ -170,14 +170,14 @@ def _consensus_circle_reference(px, py, ray, x0, y0, r0, rlo, rhi, tol, u):
     that the most rays support (a candidate within ``tol`` px), radius in ``[rlo, rhi]``
     and centre within 0.45 r0 of the start: RANSAC over the triples drawn by the uniforms
     ``u`` (trials, 3) in [0, 1). Returns ``(x, y, r, support)`` or None. The per-disk
-    reference of :func:`photojax.image.detect._consensus_circles` (the rim capture's loop over
+    reference of :func:`photojax.image.rim.consensus_circles` (the rim capture's loop over
     disks before it was vectorised)."""
     P = len(px)
     if P < 6 or len(np.unique(ray)) < 6:
         return None
     idx = np.minimum((u * P).astype(np.int64), P - 1)
     q = np.stack([px, py], -1)
-    cen, rr = D._circle3(q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]])
+    cen, rr = rim.circle3(q[idx[:, 0]], q[idx[:, 1]], q[idx[:, 2]])
     r3 = ray[idx]
     distinct = (r3[:, 0] != r3[:, 1]) & (r3[:, 1] != r3[:, 2]) & (r3[:, 0] != r3[:, 2])
     good = distinct & np.isfinite(rr) & (rr >= rlo) & (rr <= rhi) & \
@@ -201,7 +201,7 @@ def test_consensus_circles_equal_the_per_disk_ransac():
     """The block-vectorised RANSAC capture returns, disk by disk, the circle, support and
     'found' of the per-disk reference (:func:`_consensus_circle_reference`): rims with
     outliers, missing rays, several candidates per ray and disks with too few points to try."""
-    from photojax.image.detect import _consensus_circles
+    from photojax.image.rim import Circles, RimPoints, consensus_circles
 
     rng = np.random.default_rng(5)
     m, nr, K, T = 23, 60, 4, 300
@@ -221,7 +221,7 @@ def test_consensus_circles_equal_the_per_disk_ransac():
     tol = np.maximum(1.5, 0.012 * r0)
     u = rng.random((m, T, 3))
     rlo, rhi = 0.9 * 20, 1.1 * 50
-    got = _consensus_circles(PX, PY, ok, x0, y0, r0, rlo, rhi, tol, u, sub=8)
+    got = consensus_circles(RimPoints(PX, PY, ok), Circles(x0, y0, r0), rlo, rhi, tol, u, sub=8)
     n_found = 0
     for i in range(m):
         ray = np.nonzero(ok[i])[0]

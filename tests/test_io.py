@@ -1,5 +1,5 @@
-"""photojax.image.io: images (8/16 bit, gray/RGB, PNG/TIFF/JPEG), channels, flat field, PeGS files,
-atomic writes."""
+"""photojax.image.io and photojax.image.pegs: images (8/16 bit, gray/RGB, PNG/TIFF/JPEG), channels, flat field,
+PeGS files, atomic writes."""
 import os
 
 import cv2
@@ -9,7 +9,7 @@ import pytest
 import tifffile
 
 from photojax import files
-from photojax.image import io
+from photojax.image import io, pegs
 
 
 def _rgb(dtype=np.uint8, shape=(20, 30)):
@@ -90,19 +90,19 @@ def test_load_frame_pegs_channels_and_flat_field():
 def test_pegs_centres_are_one_based(tmp_path):
     p = tmp_path / "c.txt"
     p.write_text("11.5,21.25,50,-1\n101,201,73,0\n")
-    df = io.read_centers(p)
+    df = pegs.read_centers(p)
     np.testing.assert_allclose(df[["x", "y"]].to_numpy(), [[10.5, 20.25], [100, 200]])
     assert list(df.edge) == [-1, 0]
     q = tmp_path / "out.txt"
-    io.write_centers(q, df)
-    np.testing.assert_allclose(io.read_centers(q)[["x", "y", "r"]].to_numpy(), df[["x", "y", "r"]].to_numpy())
+    pegs.write_centers(q, df)
+    np.testing.assert_allclose(pegs.read_centers(q)[["x", "y", "r"]].to_numpy(), df[["x", "y", "r"]].to_numpy())
     u = tmp_path / "user.csv"
     u.write_text("x,y,r\n10,20,30\n")
-    du = io.read_centers(u)  # a plain user CSV is 0-based
+    du = pegs.read_centers(u)  # a plain user CSV is 0-based
     assert du.x[0] == 10 and du.y[0] == 20 and du.edge[0] == 0
     t = tmp_path / "tracked.txt"
     t.write_text("frame,particleID,x,y,r,edge'\n1,1,5,6,7,0\n2,1,8,9,7,1\n")
-    dt = io.read_centers(t, frame=2)
+    dt = pegs.read_centers(t, frame=2)
     assert len(dt) == 1 and dt.x[0] == 7 and dt.id[0] == 0 and dt.edge[0] == 1
 
 
@@ -110,11 +110,11 @@ def test_adjacency_roundtrip(tmp_path):
     c = pd.DataFrame({"frame": [1, 1, 2], "id1": [0, 4, 2], "id2": [3, -1, 0], "ft": [0.1, -0.2, 0.0],
                       "fn": [1.5, 2.5, 3.5]})
     p = tmp_path / "adj.txt"
-    io.write_adjacency(p, c)
+    pegs.write_adjacency(p, c)
     first = p.read_text().splitlines()[0].split(",")
     assert first[:3] == ["1", "1", "4"]  # 1-based ids in the file, like PeGS2
     assert p.read_text().splitlines()[1].split(",")[2] == "-1"  # walls stay -1
-    back = io.read_adjacency(p)
+    back = pegs.read_adjacency(p)
     pd.testing.assert_frame_equal(back[["frame", "id1", "id2"]], c[["frame", "id1", "id2"]])
     np.testing.assert_allclose(back[["ft", "fn"]].to_numpy(), c[["ft", "fn"]].to_numpy())
 

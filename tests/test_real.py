@@ -7,8 +7,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from photojax import cli
-from photojax.image.detect import find_disks
-from photojax.image.io import load_frame, read_adjacency, read_centers
+from photojax.image.disks import find_disks
+from photojax.image.io import load_frame
+from photojax.image.pegs import read_adjacency, read_centers
 from photojax.pipeline.config import validate_config
 from photojax.pipeline.frame import forces_correlation, pegs_forces, solve_image
 

@@ -17,12 +17,12 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from photojax.image.calibration import PARAMS, calibrate, diametral_load
-    from photojax.image.detect import find_disks, user_disks
     from photojax.files import write_text_atomic
-    from photojax.image.io import load_frame, read_centers
+    from photojax.image.calibration import PARAMS, calibrate, diametral_load
+    from photojax.image.disks import estimate_radius_ranges, find_disks, user_disks
+    from photojax.image.io import load_frame
+    from photojax.image.pegs import read_centers
     from photojax.pipeline.config import dump_config, load_config, validate_config
-    from photojax.pipeline.frame import estimate_radius_ranges
     from photojax.scene import Disks
 
     cfg = load_config(args.config) if args.config else validate_config(None)
@@ -44,7 +44,7 @@ def run(args) -> int:
     disks = Disks(df[["x", "y"]].to_numpy(float), df["r"].to_numpy(float))
     contacts, forces = diametral_load(len(df), args.load, math.radians(args.angle))
     cal = calibrate(fr.fringe_image, disks, contacts, forces, cfg.optics.optics(),
-                    fit=tuple(p for p in PARAMS if p not in fix))
+                    cfg.calibrate.replace(fit=tuple(p for p in PARAMS if p not in fix)))
     for k in PARAMS:
         lo, hi = cal.interval[k]
         print(f"{k:>14s} = {cal.values[k]:.6g}  +- {cal.stderr[k]:.3g}  ({int(cal.level * 100)}% [{lo:.6g}, {hi:.6g}])")

@@ -17,7 +17,8 @@ def add_arguments(p):
 def run(args) -> int:
     from tqdm import tqdm
 
-    from photojax.image.io import find_images, read_centers
+    from photojax.image.io import find_images
+    from photojax.image.pegs import read_centers
     from photojax.pipeline.config import load_config, validate_config
     from photojax.pipeline.frame import frame_dir, is_done, solve_image, write_frame
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from photojax.forward.blur import gaussian_blur
 from photojax.forward.optics import photoelastic_intensity
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
 from photojax.forward.stress import contact_geometry, stress_at
@@ -226,33 +227,9 @@ def _group_by_contacts(mask):
     return order, slots, tuple(int(k) for k in groups), bounds
 
 
-def gaussian_kernel1d(sigma_px: float, dtype=jnp.float32):
-    """Normalised 1-D Gaussian, radius ceil(4 sigma)."""
-    rad = max(int(math.ceil(4 * sigma_px)), 1)
-    x = np.arange(-rad, rad + 1)
-    k = np.exp(-0.5 * (x / sigma_px) ** 2)
-    return jnp.asarray(k / k.sum(), dtype)
-
-
-def gaussian_blur(image, sigma_px: float):
-    """Separable Gaussian blur of (..., H, W) with edge padding (a camera's PSF)."""
-    if sigma_px <= 0:
-        return image
-    k = gaussian_kernel1d(sigma_px, image.dtype)
-    rad = (k.shape[0] - 1) // 2
-    pad = [(0, 0)] * (image.ndim - 2) + [(rad, rad), (rad, rad)]
-    x = jnp.pad(image, pad, mode="edge")
-    lead = x.shape[:-2]
-    x = x.reshape((-1, 1) + x.shape[-2:])
-    dn = ("NCHW", "OIHW", "NCHW")
-    x = jax.lax.conv_general_dilated(x, k.reshape(1, 1, -1, 1), (1, 1), "VALID", dimension_numbers=dn)
-    x = jax.lax.conv_general_dilated(x, k.reshape(1, 1, 1, -1), (1, 1), "VALID", dimension_numbers=dn)
-    return x.reshape(lead + x.shape[-2:])
-
-
 # one compiled kernel per image shape (op by op, the blur's pad, reshapes and two
 # convolutions each compiled, and looked up in the persistent cache, separately)
-_blur_jit = jax.jit(gaussian_blur, static_argnames=("sigma_px",))
+_blur_jit = jax.jit(gaussian_blur, static_argnames=("sigma_px", "radius_px"))
 
 
 def _render_inputs(shape, disks, contacts, forces, optics, I0, background, supersample, exclusion_px, dtype):

@@ -21,13 +21,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from photojax.inverse.lsq import confidence_interval, fit_curve, least_squares
+from photojax.forward.blur import gaussian_blur
 from photojax.forward.optics import photoelastic_intensity
-from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
 from photojax.forward.stress import stress
+from photojax.image.settings import CALIBRATION_PARAMS, CalibrationSettings
+from photojax.inverse.lsq import confidence_interval, fit_curve, least_squares
+from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
 
-PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px")
+PARAMS = CALIBRATION_PARAMS
 _BLUR_RADIUS = 10  # px: kernel half-width of the differentiable blur (sigma <= ~3 px)
+_MIN_BLUR = 0.05  # px: the blur width is held above this (the kernel stays finite)
 
 
 class Calibration(NamedTuple):
@@ -53,22 +56,6 @@ class Calibration(NamedTuple):
     optics: Optics
 
 
-def _blur_kernel(sigma, dtype):
-    x = jnp.arange(-_BLUR_RADIUS, _BLUR_RADIUS + 1, dtype=dtype)
-    s = jnp.maximum(sigma, 0.05)
-    k = jnp.exp(-0.5 * (x / s) ** 2)
-    return k / k.sum()
-
-
-def _blur(img, sigma):
-    k = _blur_kernel(sigma, img.dtype)
-    p = _BLUR_RADIUS
-    x = jnp.pad(img, ((p, p), (p, p)), mode="edge")
-    x = jax.vmap(lambda row: jnp.convolve(row, k, mode="valid"))(x)
-    x = jax.vmap(lambda col: jnp.convolve(col, k, mode="valid"), in_axes=1, out_axes=1)(x)
-    return x
-
-
 def _model_image(theta, args, cfg):
     """theta = [log f_sigma, I0, background, blur]; model of the crop (h, w)."""
     polariscope, use_blur, m_per_px = cfg
@@ -87,7 +74,7 @@ def _model_image(theta, args, cfg):
     img = I0 * img + bg
     img = img.reshape(shape.shape)
     if use_blur:
-        img = _blur(img, theta[3])
+        img = gaussian_blur(img, jnp.maximum(theta[3], _MIN_BLUR), _BLUR_RADIUS)
     return img.reshape(-1)
 
 
@@ -96,29 +83,56 @@ def _residual(cfg, theta, args):
     return jnp.where(args["use"], m - args["y"], 0.0), args["use"]
 
 
-def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics | None = None, *,
-              fit=("f_sigma", "I0", "background", "blur_sigma_px"), exclusion_px: float | None = None,
-              level: float = 0.95, max_steps: int = 100, grid: int = 41, span: float = 6.0) -> Calibration:
+def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics | None = None,
+              settings: CalibrationSettings = CalibrationSettings()) -> Calibration:
     """Fit ``f_sigma`` (and ``I0``, ``background``, blur) to disks under known loads.
+
+    The model, on a crop around the disks, is ``I = I0 * s(x; f_sigma) + background``
+    blurred by a Gaussian of width ``blur_sigma_px``, where ``s`` is the photoelastic
+    intensity (:func:`photojax.forward.optics.photoelastic_intensity`) of the Flamant stress
+    of the known loads; pixels near the rims and the contacts are left out.
 
     Args:
       image: (H, W) photoelastic intensity.
       disks, contacts, forces: the loaded disks and their known contact forces (N).
       optics: starting values (``f_sigma`` is also the centre of the start grid),
         ``m_per_px`` and polariscope.
-      fit: parameters to fit, a subset of ``f_sigma, I0, background, blur_sigma_px``.
-      exclusion_px: radius excluded around each contact (default ``max(3, 0.12 R)``).
-      grid, span: the start for ``f_sigma`` is the best of ``grid`` values in
-        ``[f_sigma / span, f_sigma * span]`` (I0 and background solved linearly).
+      settings: ``fit`` (parameters to fit, a subset of ``f_sigma, I0, background,
+        blur_sigma_px``), ``exclusion_px`` (radius excluded around each contact, ``"auto"``:
+        ``max(3, 0.12 R)``), ``level``, ``max_steps``, and the start: the best of ``grid``
+        values of ``f_sigma`` in ``[f_sigma / span, f_sigma * span]`` (I0 and background
+        solved linearly) (:class:`CalibrationSettings`).
+
+    Returns:
+      :class:`Calibration`.
     """
     optics = optics or Optics()
     validate_scene(disks, contacts, forces, optics)
-    bad = set(fit) - set(PARAMS)
-    if bad:
-        raise ValueError(f"unknown calibration parameters {sorted(bad)}; choose from {PARAMS}")
+    fit = settings.fit
     img = np.asarray(image, np.float64)
     if img.ndim != 2 or img.size == 0:
         raise ValueError(f"image must be a non-empty 2-D array, got shape {img.shape}")
+    dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
+    exclusion = None if settings.exclusion_px == "auto" else settings.exclusion_px
+    args, use, y = _crop_problem(img, disks, contacts, forces, exclusion, dt)
+    use_blur = "blur_sigma_px" in fit or optics.blur_sigma_px > 0
+    cfg = (optics.polariscope, bool(use_blur), float(optics.m_per_px))
+    blur0 = max(optics.blur_sigma_px, 0.5) if use_blur else 0.0
+    best = _start_grid(jax.jit(partial(_model_image, cfg=cfg)), args, y, use, optics, settings, blur0)
+    theta0 = np.array([math.log(best[1]), best[2] if "I0" in fit else optics.I0,
+                       best[3] if "background" in fit else optics.background, blur0])
+    pm = np.array(["f_sigma" in fit, "I0" in fit, "background" in fit, "blur_sigma_px" in fit and use_blur])
+    res = least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
+                        jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
+                        max_steps=settings.max_steps)
+    return _calibration(res, pm, int(use.sum()), optics, settings.level, use_blur)
+
+
+def _crop_problem(img, disks: Disks, contacts: Contacts, forces: Forces, exclusion_px, dt):
+    """The fit's data on a crop around the disks: the model's arguments (pixel offsets from
+    each centre, loads, pixel owners, observed intensities, the fitted pixels) and the
+    fitted-pixel mask ``use`` (P,): inside a disk away from its rim and contacts, plus a
+    background ring; and the crop's intensities (P,) float64."""
     c = np.asarray(disks.centers, float)
     R = np.asarray(disks.radii, float)
     H, W = img.shape
@@ -147,23 +161,22 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
             px = c[i, 0] + R[i] * np.cos(beta[i, k])
             py = c[i, 1] + R[i] * np.sin(beta[i, k])
             near |= np.hypot(xx - px, yy - py) < ex[i] + 2.0
-    # fit pixels: inside a disk away from its rim and contacts, plus a background ring
     rim_ok = np.min(np.abs(rr - R[:, None]), 0) > 2.0
     use = rim_ok & ~near & (owner >= 0)
     use |= (owner < 0) & (np.min(rr - R[:, None], 0) < 8.0) & rim_ok
-    dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
     args = {"pts": jnp.asarray(np.stack([dx, dy], -1), dt), "R": jnp.asarray(R, dt),
             "f": jnp.asarray(forces.f, dt), "alpha": jnp.asarray(forces.alpha, dt), "beta": jnp.asarray(beta, dt),
             "mask": jnp.asarray(mask), "owner": jnp.asarray(owner), "shape": jnp.zeros(crop.shape, dt),
             "y": jnp.asarray(crop.ravel(), dt), "use": jnp.asarray(use)}
-    use_blur = "blur_sigma_px" in fit or optics.blur_sigma_px > 0
-    cfg = (optics.polariscope, bool(use_blur), float(optics.m_per_px))
-    # ---- start: grid over f_sigma with I0 / background linear
-    fs_grid = optics.f_sigma * np.geomspace(1 / span, span, grid)
-    y = crop.ravel()
+    return args, use, crop.ravel()
+
+
+def _start_grid(model_fn, args, y, use, optics: Optics, settings: CalibrationSettings, blur0: float):
+    """The start of the fit: ``(cost, f_sigma, I0, background)`` of the best of
+    ``settings.grid`` log-spaced ``f_sigma`` values, I0 and background solved linearly."""
+    dt = args["y"].dtype
+    fs_grid = optics.f_sigma * np.geomspace(1 / settings.span, settings.span, settings.grid)
     best = (np.inf, optics.f_sigma, 1.0, 0.0)
-    blur0 = max(optics.blur_sigma_px, 0.5) if use_blur else 0.0
-    model_fn = jax.jit(partial(_model_image, cfg=cfg))
     for fs in fs_grid:
         s2 = np.asarray(model_fn(jnp.asarray([math.log(fs), 1.0, 0.0, blur0], dt), args))
         A = np.stack([s2[use], np.ones(use.sum())], -1)
@@ -171,12 +184,12 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
         cost = float(np.sum((A @ sol - y[use]) ** 2))
         if cost < best[0] and sol[0] > 0:
             best = (cost, fs, float(sol[0]), float(sol[1]))
-    theta0 = np.array([math.log(best[1]), best[2] if "I0" in fit else optics.I0,
-                       best[3] if "background" in fit else optics.background, blur0])
-    pm = np.array(["f_sigma" in fit, "I0" in fit, "background" in fit, "blur_sigma_px" in fit and use_blur])
-    res = least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
-                        jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
-                        max_steps=max_steps)
+    return best
+
+
+def _calibration(res, pm, npx: int, optics: Optics, level: float, use_blur: bool) -> Calibration:
+    """:class:`Calibration` from the least-squares result ``res`` (parameters ``[log f_sigma,
+    I0, background, blur]``, ``pm`` the fitted ones, ``npx`` pixels)."""
     p = np.asarray(res.params[0], float)
     se = np.asarray(res.stderr[0], float)
     lo, hi = confidence_interval(res, level)
@@ -189,7 +202,6 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
         if not on:
             stderr[k] = 0.0
             interval[k] = (vals[k], vals[k])
-    npx = int(use.sum())
     rms = float(np.sqrt(2 * float(res.cost[0]) / max(npx, 1)))
     new = optics._replace(f_sigma=vals["f_sigma"], blur_sigma_px=vals["blur_sigma_px"] if use_blur else
                           optics.blur_sigma_px)

@@ -95,6 +95,12 @@ class DetectSettings(Settings):
                               units="px", lo=4.0, hi=200.0)
     min_contrast: float = setting(0.2, "smallest rim-to-outside contrast, as a fraction of the image's",
                                   lo=0.0, hi=1.0, open_lo=True)
+    min_valid_fraction: float = setting(0.25, "smallest fraction of a disk's rays (inside the image) that "
+                                        "find its rim", lo=0.0, hi=1.0)
+    hough_method: str = setting("std", "OpenCV Hough variant: 'std' (HOUGH_GRADIENT) or 'alt' "
+                                "(HOUGH_GRADIENT_ALT)", choices=("std", "alt"))
+    refine_rims: bool = setting(True, "sub-pixel rim fit of the Hough circles (off: the raw Hough circles)")
+    second_pass: bool = setting(True, "look for disks the Hough pass missed in the foreground left uncovered")
 
 
 @dataclass(frozen=True)

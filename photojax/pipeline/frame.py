@@ -75,7 +75,7 @@ def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) 
     ``levels``: the image's ``(background, foreground)`` if known (:func:`detect.image_levels`)."""
     import cv2
 
-    from photojax.image.detect import image_levels
+    from photojax.image.pixels import image_levels
 
     a = np.asarray(disk_image, np.float32)
     bg, fg = image_levels(a) if levels is None else levels
@@ -121,7 +121,8 @@ def solve_image(image, config: dict | None = None, *, frame: int = 1, progress=N
       overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
     """
     from photojax.image import detect as D
-    from photojax.image.io import load_frame, read_centers
+    from photojax.image.io import load_frame
+    from photojax.image.pegs import read_centers
     from photojax.inverse.solve import condition_on_zero, fit_forces
 
     cfg = validate_config(config)
@@ -447,7 +448,7 @@ def write_frame(result: FrameResult, folder, *, overlay: bool = True, adjacency_
     temporary sibling folder that then replaces ``folder`` in one rename, so a crash never
     leaves a half-written frame (``summary.json`` present means the frame is complete)."""
     from photojax.files import current_umask, write_csv_atomic, write_json_atomic
-    from photojax.image.io import write_adjacency
+    from photojax.image.pegs import write_adjacency
 
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)

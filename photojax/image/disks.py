@@ -1,0 +1,326 @@
+"""Disks in a disk image: Hough candidates per size class refined on the rim, duplicates
+resolved, size classes estimated, user centres, walls and PeGS edge codes.
+
+OpenCV Hough circles (one pass per size class, on a downscaled copy) are refined to
+sub-pixel precision by fitting a circle to the rim (:func:`photojax.image.rim.refine_circles`).
+Duplicates / overlapping detections are resolved by the rim-fit score; foreground the
+detections leave uncovered seeds a second pass; disks cut by the image border are kept and
+get PeGS edge codes (-1/+1 left/right, -2/+2 top/bottom).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import pandas as pd
+
+from photojax.image.pixels import image_levels, image_noise, to_uint8
+from photojax.image.rim import refine_circles
+from photojax.image.settings import DetectSettings
+
+__all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
+           "find_disks", "hough_circles", "image_levels", "resolve_overlaps", "sort_disks", "user_disks",
+           "walls_from_disks"]
+
+EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
+
+
+def hough_circles(image, radius_range: tuple[float, float], *, scale: float | None = None, sensitivity: float = 10.0,
+                  min_dist: float | None = None, method: str = "std", levels=None) -> np.ndarray:
+    """Hough circle candidates ``(M, 3)`` = ``x, y, r`` (px, full resolution) for radii in
+    ``radius_range``. The image is padded (so disks cut by the border can be found) and
+    downscaled so that the smallest radius is ~16 px (speed)."""
+    import cv2
+
+    rmin, rmax = float(radius_range[0]), float(radius_range[1])
+    if not (0 < rmin <= rmax):
+        raise ValueError(f"radius range must satisfy 0 < rmin <= rmax, got {radius_range}")
+    s = scale if scale is not None else min(1.0, 16.0 / rmin)
+    bg, fg = levels if levels is not None else image_levels(image)
+    u8 = to_uint8(image, bg - 0.1 * (fg - bg), fg + 0.3 * (fg - bg))
+    pad = int(math.ceil(rmax * 0.6)) + 2
+    u8 = cv2.copyMakeBorder(u8, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=int(to_uint8(
+        np.array([bg]), bg - 0.1 * (fg - bg), fg + 0.3 * (fg - bg))[0]))
+    if s != 1.0:
+        u8 = cv2.resize(u8, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    md = (min_dist if min_dist is not None else 1.4 * rmin) * s
+    lo_r = max(int(math.floor(rmin * s * 0.93)), 3)
+    hi_r = int(math.ceil(rmax * s * 1.07)) + 1
+    if method == "alt":
+        c = cv2.HoughCircles(cv2.GaussianBlur(u8, (0, 0), 1.0), cv2.HOUGH_GRADIENT_ALT, dp=1.5, minDist=md,
+                             param1=120, param2=sensitivity, minRadius=lo_r, maxRadius=hi_r)
+    else:
+        c = cv2.HoughCircles(cv2.GaussianBlur(u8, (0, 0), 1.5), cv2.HOUGH_GRADIENT, dp=1.0, minDist=md,
+                             param1=100, param2=max(10.0, sensitivity), minRadius=lo_r, maxRadius=hi_r)
+    if c is None:
+        return np.zeros((0, 3))
+    c = np.asarray(c, float).reshape(-1, 3) / s
+    c[:, :2] -= pad
+    return c
+
+
+def edge_codes(x, y, r, bounds, tol: float = 1.0) -> np.ndarray:
+    """PeGS edge codes: -1/+1 left/right, -2/+2 top/bottom for disks within ``tol`` px of
+    (or cut by) the bounds ``(xmin, ymin, xmax, ymax)``; the largest penetration wins."""
+    x, y, r = (np.asarray(v, float) for v in (x, y, r))
+    xmin, ymin, xmax, ymax = bounds
+    pen = np.stack([xmin - (x - r), (x + r) - xmax, ymin - (y - r), (y + r) - ymax], -1)
+    codes = np.array([EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM])
+    if pen.size == 0:
+        return np.zeros(0, int)
+    k = np.argmax(pen, 1)
+    return np.where(pen.max(1) > -tol, codes[k], 0).astype(int)
+
+
+def resolve_overlaps(x, y, r, score, max_overlap: float = 0.15) -> np.ndarray:
+    """Indices kept after removing duplicates: of two circles overlapping by more than
+    ``max_overlap`` of the smaller diameter, the one with the lower score goes."""
+    from scipy.spatial import cKDTree
+
+    n = len(x)
+    if n == 0:
+        return np.zeros(0, int)
+    c = np.stack([x, y], -1)
+    order = np.argsort(-np.asarray(score), kind="stable")
+    tree = cKDTree(c)
+    keep = np.ones(n, bool)
+    rmax = float(np.max(r))
+    for i in order:
+        if not keep[i]:
+            continue
+        for j in tree.query_ball_point(c[i], r[i] + rmax):
+            if j == i or not keep[j]:
+                continue
+            d = np.hypot(*(c[i] - c[j]))
+            ov = r[i] + r[j] - d
+            if ov > max_overlap * 2 * min(r[i], r[j]):
+                keep[j] = False
+    return np.flatnonzero(keep)
+
+
+class _Found(NamedTuple):
+    """Detections: centre, radius (px), rim-fit score, rim rms (px) and rim rays, (M,) each."""
+
+    x: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+    score: np.ndarray
+    rms: np.ndarray
+    rays: np.ndarray
+
+
+class _Accept(NamedTuple):
+    """What a rim fit must meet to be a disk."""
+
+    min_fraction: float  #: rays with a rim / rays inside the image
+    min_contrast: float  #: rim-to-outside contrast / image contrast
+    lo: float  #: smallest radius, px
+    hi: float  #: largest radius, px
+
+
+def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], settings: DetectSettings = DetectSettings(),
+               *, levels=None, bounds=None) -> pd.DataFrame:
+    """Detect disks: Hough per size class, sub-pixel rim fit, duplicates resolved.
+
+    Args:
+      disk_image: (H, W) float, bright disks on a darker background.
+      radius_ranges: list of ``(rmin, rmax)`` px, one per size class (bidisperse: two);
+        ``settings.radius_ranges`` is not read (``"auto"``: :func:`estimate_radius_ranges`).
+      settings: Hough sensitivity and method, ``hough_px`` (the Hough transform runs on a
+        copy downscaled so that the smallest radius is about this many pixels), the rim
+        acceptance (``min_valid_fraction``, ``min_contrast``: a disk's rim-outside level
+        difference must exceed this fraction of the image's contrast and 8 noise sigmas;
+        where one channel carries the disks and the fringes the bright fringes set the
+        image's contrast and the rim of a dark, unloaded disk is ~0.25 of it, the PeGS
+        hopper image), ``max_overlap``, ``edge_tol`` (:class:`DetectSettings`).
+      levels: ``(background, foreground)`` of the image if already known
+        (:func:`image_levels`).
+      bounds: ``(xmin, ymin, xmax, ymax)`` for edge codes (default the image frame).
+    Returns:
+      DataFrame ``x, y, r, edge, rim_rms, rim_rays, score`` sorted by (y, x), index = id.
+    """
+    a = np.asarray(disk_image, np.float32)
+    if a.ndim != 2:
+        raise ValueError(f"disk image must be 2-D (one channel), got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError("disk image is empty")
+    ranges = [tuple(map(float, rr)) for rr in radius_ranges]
+    if not ranges:
+        raise ValueError("radius_ranges must hold at least one (rmin, rmax) pair")
+    levels = image_levels(a) if levels is None else tuple(map(float, levels))
+    noise = image_noise(a)
+    s = settings
+    cand = _hough_candidates(a, ranges, s, levels)
+    if len(cand) == 0:
+        return _empty_disks()
+    rb = (min(rr[0] for rr in ranges), max(rr[1] for rr in ranges))
+    acc = _Accept(s.min_valid_fraction, max(s.min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12)),
+                  rb[0] * 0.85, rb[1] * 1.15)
+    if s.refine_rims:
+        fit = refine_circles(a, cand, levels=levels, radius_bounds=rb, noise=noise)
+        good, score = _rim_quality(fit, acc)
+        det = _Found(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
+    else:
+        x, y, r = cand.T
+        good = np.ones(len(x), bool)
+        det = _Found(x, y, r, np.ones(len(x)), np.zeros(len(x)), np.zeros(len(x), int))
+    # centre inside the image (disks may be cut by the border)
+    good &= _centre_inside(det.x, det.y, det.r, a.shape)
+    idx = np.flatnonzero(good)
+    keep = idx[resolve_overlaps(det.x[idx], det.y[idx], det.r[idx], det.score[idx], s.max_overlap)]
+    det = _Found(*(v[keep] for v in det))
+    if s.refine_rims and s.second_pass:
+        det = _second_pass(a, det, levels, noise, rb, acc, s.max_overlap)
+    H, W = a.shape
+    b = bounds if bounds is not None else (0.0, 0.0, W - 1.0, H - 1.0)
+    df = pd.DataFrame({"x": det.x, "y": det.y, "r": det.r})
+    df["edge"] = edge_codes(df.x, df.y, df.r, b, s.edge_tol)
+    df["rim_rms"] = det.rms
+    df["rim_rays"] = det.rays
+    df["score"] = det.score
+    return sort_disks(df)
+
+
+def _hough_candidates(a, ranges, settings: DetectSettings, levels) -> np.ndarray:
+    """Hough circles ``(M, 3)`` of every size class, radii clipped to the class's range."""
+    cand = []
+    for rr in ranges:
+        c = hough_circles(a, rr, sensitivity=settings.sensitivity, method=settings.hough_method,
+                          scale=min(1.0, settings.hough_px / rr[0]), levels=levels)
+        c[:, 2] = np.clip(c[:, 2], rr[0], rr[1])  # a radius at the Hough's search bound is no estimate
+        cand.append(c)
+    return np.concatenate(cand) if cand else np.zeros((0, 3))
+
+
+def _rim_quality(fit, acc: _Accept):
+    """``(good, score)`` of rim fits: enough rays, contrast and a radius in range; score
+    ``rays fraction * contrast / (1 + rms)``."""
+    frac = fit.n_valid / np.maximum(fit.n_inside, 1)
+    good = (frac >= acc.min_fraction) & (fit.contrast > acc.min_contrast) & (fit.r >= acc.lo) & (fit.r <= acc.hi)
+    return good, frac * fit.contrast / (1.0 + fit.rms)
+
+
+def _centre_inside(x, y, r, shape):
+    """Centres inside the image, or at most half a radius outside (disks cut by the border)."""
+    H, W = shape
+    return (x >= -0.5 * r) & (x <= W - 1 + 0.5 * r) & (y >= -0.5 * r) & (y <= H - 1 + 0.5 * r)
+
+
+def _second_pass(a, det: _Found, levels, noise, rb, acc: _Accept, max_overlap: float) -> _Found:
+    """Disks Hough missed: uncovered foreground blobs, seeded at their distance-transform
+    maxima, refined and merged with ``det`` (the first pass's disks win ties: score + 1)."""
+    seeds = _uncovered_seeds(a, levels, det.x, det.y, det.r, acc.lo, acc.hi)
+    if not len(seeds):
+        return det
+    f2 = refine_circles(a, seeds, levels=levels, radius_bounds=rb, noise=noise)
+    good2, score2 = _rim_quality(f2, acc)
+    good2 &= _centre_inside(f2.x, f2.y, f2.r, a.shape)
+    new = _Found(f2.x, f2.y, f2.r, score2, f2.rms, f2.n_valid)
+    det = _Found(*(np.concatenate([v, w[good2]]) for v, w in zip(det._replace(score=det.score + 1.0), new)))
+    keep = resolve_overlaps(det.x, det.y, det.r, det.score, max_overlap)
+    return _Found(*(v[keep] for v in det))
+
+
+def _uncovered_seeds(a, levels, x, y, r, rmin, rmax):
+    """Circle seeds (M, 3) for bright blobs not covered by the disks found so far."""
+    import cv2
+
+    bg, fg = levels
+    fgm = (a > 0.5 * (bg + fg)).astype(np.uint8)
+    cover = np.zeros_like(fgm)
+    for xi, yi, ri in zip(x, y, r):
+        cv2.circle(cover, (int(round(xi * 16)), int(round(yi * 16))), int(round((ri + 1.5) * 16)), 1, -1,
+                   lineType=cv2.LINE_8, shift=4)
+    rest = fgm & (1 - cover)
+    rest = cv2.morphologyEx(rest, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    rest = cv2.copyMakeBorder(rest, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=1)  # border-cut disks
+    dt = cv2.distanceTransform(rest, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(rest[1:-1, 1:-1], connectivity=8)
+    out = []
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] < 0.25 * np.pi * rmin ** 2:
+            continue
+        m = lab == k
+        d = np.where(m, dt, 0)
+        while True:  # several disks in one blob: peel off one DT maximum at a time
+            iy, ix = np.unravel_index(np.argmax(d), d.shape)
+            v = float(d[iy, ix])
+            if v < 0.6 * rmin:
+                break
+            rr = float(np.clip(v + 1.0, rmin, rmax))
+            out.append((ix, iy, rr))
+            yy, xx = np.ogrid[:d.shape[0], :d.shape[1]]
+            d[(xx - ix) ** 2 + (yy - iy) ** 2 <= (1.2 * rr) ** 2] = 0
+    return np.asarray(out, float).reshape(-1, 3)
+
+
+def _empty_disks():
+    return pd.DataFrame({k: pd.Series(dtype=t) for k, t in
+                         (("x", float), ("y", float), ("r", float), ("edge", int), ("rim_rms", float),
+                          ("rim_rays", int), ("score", float))})
+
+
+def sort_disks(df: pd.DataFrame) -> pd.DataFrame:
+    """Stable reading order (rows of disks top to bottom, then left to right)."""
+    if df.empty:
+        return df.reset_index(drop=True)
+    band = np.floor(df["y"].to_numpy() / max(float(df["r"].median()), 1.0))
+    order = np.lexsort((df["x"].to_numpy(), band))
+    return df.iloc[order].reset_index(drop=True)
+
+
+def user_disks(centers: pd.DataFrame, disk_image=None, *, refine: bool = False, bounds=None, shape=None,
+               edge_tol: float = 2.0) -> pd.DataFrame:
+    """Disks from a user table ``x, y, r`` (0-based px), optionally refined on the image."""
+    df = centers[["x", "y", "r"]].astype(float).reset_index(drop=True)
+    if refine and disk_image is not None and len(df):
+        fit = refine_circles(disk_image, df.to_numpy())
+        ok = fit.n_valid >= 6
+        df.loc[ok, "x"], df.loc[ok, "y"], df.loc[ok, "r"] = fit.x[ok], fit.y[ok], fit.r[ok]
+    if bounds is None and shape is not None:
+        bounds = (0.0, 0.0, shape[1] - 1.0, shape[0] - 1.0)
+    df["edge"] = edge_codes(df.x, df.y, df.r, bounds, edge_tol) if bounds is not None else \
+        (centers["edge"].astype(int).to_numpy() if "edge" in centers else 0)
+    return df
+
+
+def walls_from_disks(df: pd.DataFrame, margin: float = 0.0) -> tuple[float, float, float, float]:
+    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``."""
+    x, y, r = df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy()
+    return (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
+            float((y + r).max() + margin))
+
+
+def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) -> list[list[float]]:
+    """Size classes from the image itself: maxima of the distance transform of the bright
+    (disk) pixels, clustered into one or two classes (bidisperse when two clear groups).
+    ``levels``: the image's ``(background, foreground)`` if known (:func:`image_levels`)."""
+    import cv2
+
+    a = np.asarray(disk_image, np.float32)
+    bg, fg = image_levels(a) if levels is None else levels
+    m = (a > 0.5 * (bg + fg)).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+    k = max(int(min_radius), 3)
+    mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
+    peaks = dt[(dt >= mx - 1e-6) & (dt >= min_radius)]
+    if peaks.size < 3:
+        raise ValueError("could not estimate disk sizes (no disks found in the disk image); set "
+                         "detect.radius_ranges = [[rmin, rmax], ...] in the config")
+    lo, hi = np.percentile(peaks, [5, 97])
+    v = peaks[(peaks >= lo) & (peaks <= hi)]
+    # two classes if a 2-means split separates them well
+    t = np.median(v)
+    for _ in range(20):
+        a1, a2 = v[v <= t], v[v > t]
+        if len(a1) == 0 or len(a2) == 0:
+            break
+        t = 0.5 * (a1.mean() + a2.mean())
+    a1, a2 = v[v <= t], v[v > t]
+    if len(a1) > 0.1 * len(v) and len(a2) > 0.1 * len(v) and a2.mean() > 1.2 * a1.mean():
+        c = [np.median(a1) + 1.0, np.median(a2) + 1.0]
+    else:
+        c = [np.median(v) + 1.0]
+    return [[0.85 * ci, 1.15 * ci] for ci in c]
