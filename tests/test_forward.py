@@ -306,6 +306,20 @@ def test_bright_field_is_complement_and_exclusion_and_blur():
     np.testing.assert_allclose(var, 1.5**2, rtol=2e-3)
 
 
+def test_blur_is_differentiable_in_sigma():
+    """With a static radius the blur takes a traced sigma: its gradient matches central
+    differences, and a traced sigma blurs as a concrete one does."""
+    img = jnp.zeros((21, 21)).at[10, 10].set(1.0)
+    f = lambda s: pj.gaussian_blur(img, s, 6)[10, 10]
+    g = float(jax.grad(f)(1.2))
+    h = 1e-3
+    np.testing.assert_allclose(g, (float(f(1.2 + h)) - float(f(1.2 - h))) / (2 * h), rtol=1e-3)
+    traced = jax.jit(lambda s: pj.gaussian_blur(img, s, 6))(1.5)
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(pj.gaussian_blur(img, 1.5)), atol=1e-6)
+    with pytest.raises(ValueError, match="radius_px"):
+        jax.jit(lambda s: pj.gaussian_blur(img, s))(1.0)
+
+
 def test_nullspace_dimensions():
     rng = np.random.default_rng(0)
     betas = [[], [0.3], [0.3, 0.3 + np.pi], list(random_betas(rng, 4, 0.5)), list(random_betas(rng, 6, 0.5))]
