@@ -96,6 +96,8 @@ def _fit_circles(px, py, w, x0, y0, r0, iters: int = 6):
 
 
 class RimFit(NamedTuple):
+    """Result of :func:`refine_circles`, (M,) arrays: the circles (px) and their rim quality."""
+
     x: np.ndarray
     y: np.ndarray
     r: np.ndarray
