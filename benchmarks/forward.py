@@ -48,18 +48,18 @@ def bench_render(n, dtype, repeats, supersample=1):
         times.append(time.perf_counter() - t0)
     # device part only (one compiled kernel: all loops over disks and the paste), no host checks
     from photojax.forward.render import _render_inputs, _render_jit
-    args, kw = _render_inputs(tuple(shape), disks, contacts, forces, optics, None, None, supersample, 0.0, dtype)
-    compiled = _render_jit.lower(*args, **kw).compile()
+    data, spec = _render_inputs(tuple(shape), disks, contacts, forces, optics, None, None, supersample, 0.0, dtype)
+    compiled = _render_jit.lower(data, spec=spec).compile()
     # XLA's cost analysis does not multiply through the loops over disks: count by hand what
     # is evaluated (the whole (S, S) crop, each disk's active contacts): 21 flops per
     # pixel-contact (difference, |d|^2, reciprocal, dot, weight, 3 products, 3 sums) and ~45
     # per pixel (inside test, principal difference, sqrt, reduced cos polynomial, I0, bg).
-    S = 2 * kw["half"] + 1
+    S = 2 * spec.half + 1
     flops = float(np.sum(S * S * supersample**2 * (21 * contacts.mask.sum(1) + 45)))
     kt = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        compiled(*args).block_until_ready()
+        compiled(data).block_until_ready()
         kt.append(time.perf_counter() - t0)
     run = float(np.median(times))
     krun = float(np.median(kt))

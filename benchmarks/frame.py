@@ -115,7 +115,8 @@ from pathlib import Path
 from photojax.runtime import enable_compilation_cache, tune_malloc
 tune_malloc()  # as the command line does (PHOTOJAX_MALLOC=default: glibc's own settings)
 enable_compilation_cache()
-from photojax.pipeline.frame import solve_image, write_frame
+from photojax.pipeline.frame import solve_image
+from photojax.pipeline.outputs import write_frame
 png, cfg, out, runs, res = sys.argv[1], json.loads(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 timings = []
 for r in range(runs):
@@ -135,7 +136,8 @@ def real_cases(quick, extra=None):
     from photojax.image.io import load_frame
     from photojax.image.pegs import read_adjacency, read_centers
     from photojax.pipeline.config import validate_config
-    from photojax.pipeline.frame import forces_correlation, pegs_forces, solve_image
+    from photojax.pipeline.compare import forces_correlation, pegs_forces
+    from photojax.pipeline.frame import solve_image
 
     out = []
     if not REAL.is_dir():

@@ -11,7 +11,8 @@ from photojax.image.disks import find_disks
 from photojax.image.io import load_frame
 from photojax.image.pegs import read_adjacency, read_centers
 from photojax.pipeline.config import validate_config
-from photojax.pipeline.frame import forces_correlation, pegs_forces, solve_image
+from photojax.pipeline.compare import forces_correlation, pegs_forces
+from photojax.pipeline.frame import solve_image
 
 pytestmark = pytest.mark.real
 S9 = [[45, 56], [68, 80]]

@@ -243,8 +243,7 @@ def test_saturated_pixels():
 def test_host_blocks_change_nothing(monkeypatch):
     """The host-side pixel work runs per block of disks on threads (frame-wide saturation level
     and pixel bucket combined from the blocks): any block size gives bit-identical fits."""
-    import photojax.inverse.solve as S
-    from photojax import runtime
+    import photojax.inverse.pixels as S
 
     rng, shape, disks, contacts, forces = _hard(18)
     img = np.minimum(_image(rng, shape, disks, contacts, forces, I0=np.full(8, 1.15)), 1.0)
@@ -254,7 +253,7 @@ def test_host_blocks_change_nothing(monkeypatch):
     for opt, kw in ((OPT, {}), (opt_b, {"blur_model": "exact", "n_sweeps": 1, "max_steps": 8})):
         out = []
         for size in (10 ** 6, 3):  # one block; blocks of 3, 3 and 2 disks on threads
-            monkeypatch.setattr(S, "_HOST_BLOCK", size)
+            monkeypatch.setattr(S, "HOST_BLOCK", size)
             out.append(fit_forces(img, disks, contacts, opt, SolveSettings(**kw)))
         a, b = out
         assert np.asarray(a.status).size == 8
@@ -310,13 +309,13 @@ def test_local_blur_model_nan_free_at_zero_phase():
     isochromatic zeros): value and Jacobian finite, and equal to the sharp model there."""
     import jax
 
-    from photojax.inverse.solve import _model
+    from photojax.inverse.model import ModelSpec, model_intensity as _model
 
     rng = np.random.default_rng(3)
     P, M = 50, 5
     args = {k: jnp.asarray(rng.normal(size=(P, 2, M))) for k in ("S", "Sx", "Sy")}
     args["inside"] = jnp.ones(P, bool)
-    sharp, blurred = (True, 0.0, 0, False), (True, 0.8, 0, False)
+    sharp, blurred = ModelSpec(True, 0.0, 0, False), ModelSpec(True, 0.8, 0, False)
     for th in (np.zeros(M), np.r_[1e-9, np.zeros(M - 1)], rng.normal(size=M)):
         p = jnp.asarray(np.r_[th, 0.9, 0.05])
         for cfg in (sharp, blurred):
@@ -391,7 +390,7 @@ def test_near_contacts_matches_direct():
     by the image border, a disk without active contacts, contacts on the rim, thresholds
     that are negative for some disks)."""
     from photojax.forward.render import disk_pixels, pixel_template
-    from photojax.inverse.solve import _near_contacts
+    from photojax.inverse.pixels import near_contacts as _near_contacts
 
     rng = np.random.default_rng(5)
     n, K = 37, 4
@@ -431,7 +430,7 @@ def test_compile_ahead(moderate, monkeypatch):
 
     import jax
 
-    import photojax.inverse.solve as S
+    import photojax.inverse.plan as S
     from photojax import runtime
 
     img, disks, contacts, _, _ = moderate
@@ -440,7 +439,7 @@ def test_compile_ahead(moderate, monkeypatch):
     class Grab(logging.Handler):
         def emit(self, r):
             m = r.getMessage()
-            if m.startswith("Finished XLA compilation of jit(") and ("_starts" in m or "_solve" in m):
+            if m.startswith("Finished XLA compilation of jit(") and ("jit(starts)" in m or "jit(_solve)" in m):
                 recs.append((r.threadName, m.split()[4]))
 
     h = Grab()
@@ -448,7 +447,7 @@ def test_compile_ahead(moderate, monkeypatch):
     old = jax.config.jax_log_compiles
     jax.config.update("jax_log_compiles", True)
     kw = dict(batch_size=8, n_scales=7)  # unusual static settings: kernels not compiled yet
-    monkeypatch.setattr(S, "_CLASS_MERGE_TOLERANCE", -1.0)  # keep every contact class of >= 1 chunk
+    monkeypatch.setattr(S, "CLASS_MERGE_TOLERANCE", -1.0)  # keep every contact class of >= 1 chunk
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # "compiled ahead for other shapes" would raise
@@ -457,9 +456,9 @@ def test_compile_ahead(moderate, monkeypatch):
         jax.config.update("jax_log_compiles", old)
         logging.getLogger("jax").removeHandler(h)
     kinds = [k for _, k in recs]
-    assert kinds.count("jit(_starts)") >= 2  # several contact classes
+    assert kinds.count("jit(starts)") >= 2  # several contact classes
     assert all(t.startswith("photojax-compile") for t, _ in recs), recs
-    assert kinds.count("jit(_solve)") == kinds.count("jit(_starts)")
+    assert kinds.count("jit(_solve)") == kinds.count("jit(starts)")
     monkeypatch.setattr(runtime, "PRECOMPILE", False)
     r2 = fit_forces(img, disks, contacts, OPT, SolveSettings(**kw))
     assert np.array_equal(r1.fn, r2.fn) and np.array_equal(r1.ft, r2.ft) and np.array_equal(r1.status, r2.status)
@@ -467,10 +466,12 @@ def test_compile_ahead(moderate, monkeypatch):
 
 def test_early_bucket_is_the_frame_bucket():
     """The guess stage's pixel bucket found from a few disks before the pixel lists are built
-    (solve._early_bucket) equals the bucket of the full lists, for disks cut by the border,
+    (pixels.early_bucket) equals the bucket of the full lists, for disks cut by the border,
     contacts, blur and both lattices; with too few disks allowed it answers None or the same."""
     from photojax.forward.render import disk_pixels
-    from photojax.inverse.solve import _bucket, _early_bucket, _pixel_geometry, _subsample_mask
+    from photojax.inverse.pixels import bucket as _bucket, early_bucket as _early_bucket
+    from photojax.inverse.pixels import PixelGeometry, pixel_geometry as _pixel_geometry
+    from photojax.inverse.pixels import subsample_mask as _subsample_mask
 
     rng = np.random.default_rng(3)
     H, W = 300, 420
@@ -486,11 +487,12 @@ def test_early_bucket_is_the_frame_bucket():
     for blur, rim, q in [(0.0, 1.0, 1), (0.0, 1.0, 2), (0.8, 3.4, 2), (1.5, 2.0, 1)]:
         pix = disk_pixels(scene.Disks(C, R), (H, W), layout="list")
         rows, cols = pix.rows.astype(np.int32), pix.cols.astype(np.int32)
-        use = _pixel_geometry(rows, cols, C, R, rim, excl, pkx, pky, kmask, (H, W), blur)[-1]
+        g = PixelGeometry(C, R, rim, excl, pkx, pky, kmask, (H, W), blur)
+        use = _pixel_geometry(rows, cols, g)[-1]
         full = _bucket(max(int((use & _subsample_mask(rows, cols, q)).sum(1).max()), 1))
-        assert _early_bucket(C, R, rim, excl, pkx, pky, kmask, (H, W), blur, q) == full
+        assert _early_bucket(g, q) == full
         for batch, most in [(1, 1), (2, 4), (7, 14)]:
-            got = _early_bucket(C, R, rim, excl, pkx, pky, kmask, (H, W), blur, q, batch=batch, max_disks=most)
+            got = _early_bucket(g, q, batch=batch, max_disks=most)
             assert got in (None, full)
             seen.add(got is None)
     assert seen == {True, False}  # both outcomes exercised
@@ -499,7 +501,7 @@ def test_early_bucket_is_the_frame_bucket():
 def test_contact_classes():
     """Chunk classes: a class under one chunk joins the next larger one; classes merge while
     the chunk work sum(8 + M) grows by at most the tolerance."""
-    from photojax.inverse.solve import _contact_classes
+    from photojax.inverse.chunks import contact_classes as _contact_classes
 
     md = lambda Kc: max(2 * Kc - 3, 1)
 

@@ -20,7 +20,8 @@ def run(args) -> int:
     from photojax.image.io import find_images
     from photojax.image.pegs import read_centers
     from photojax.pipeline.config import load_config, validate_config
-    from photojax.pipeline.frame import frame_dir, is_done, solve_image, write_frame
+    from photojax.pipeline.frame import solve_image
+    from photojax.pipeline.outputs import frame_dir, is_done, write_frame
 
     cfg = load_config(args.config) if args.config else validate_config(None)
     paths = find_images(args.images)

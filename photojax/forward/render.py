@@ -128,11 +128,23 @@ def _subsample_offsets(s: int):
     return np.stack([ox.ravel(), oy.ravel()], -1)  # (s*s, 2)
 
 
-def _intensity_xy(x, y, radius_px, geo, mask, f_sigma, polariscope, I0, bg, supersample, exclusion_px,
-                  clip_rim=True):
+class _Light(NamedTuple):
+    """Static light settings of the pixel model: fringe value (N/m), polariscope, s x s
+    sub-pixel samples and the contact exclusion radius (px)."""
+
+    f_sigma: object
+    polariscope: str
+    supersample: int
+    exclusion_px: float
+
+
+def _intensity_xy(x, y, disk, light: _Light, clip_rim=True):
     """Intensity at points ``(x, y)`` (px from the centre; any broadcastable arrays) of one
-    disk with contact geometry ``geo`` (K, 5) (:func:`photojax.forward.stress.contact_geometry`);
-    samples with ``|x| >= R`` get ``bg`` (``clip_rim=False``: the caller masks them)."""
+    disk ``disk = (radius_px, geo, mask, I0, bg)`` with contact geometry ``geo`` (K, 5)
+    (:func:`photojax.forward.stress.contact_geometry`); samples with ``|x| >= R`` get ``bg``
+    (``clip_rim=False``: the caller masks them)."""
+    radius_px, geo, mask, I0, bg = disk
+    f_sigma, polariscope, supersample, exclusion_px = light
     acc = 0.0
     offs = _subsample_offsets(supersample) if supersample > 1 else np.zeros((1, 2))
     for ox, oy in offs:  # static s x s sub-pixel grid, averaged
@@ -148,29 +160,57 @@ def _intensity_xy(x, y, radius_px, geo, mask, f_sigma, polariscope, I0, bg, supe
     return I
 
 
-def disk_intensity(points, radius_px, f, alpha, beta, mask, optics: Optics, I0=None, background=None,
-                   supersample: int = 1, exclusion_px: float = 0.0):
+def disk_intensity(points, radius_px, f, alpha, beta, mask, optics: Optics, supersample: int = 1,
+                   exclusion_px: float = 0.0):
     """Intensity of one disk at points (P, 2) px relative to its centre.
 
     Points outside the disk (``|x| >= R``) get ``background``; with ``supersample = s`` each
     point is the mean over an s x s grid of sub-pixel samples (anti-aliasing). Points
     within ``exclusion_px`` of a contact are set to ``background`` (the point-load model
-    is invalid there). ``I0`` / ``background`` default to the optics' values.
+    is invalid there). Brightness and background: ``optics.I0`` / ``optics.background``.
 
     Returns:
       (P,) intensity, image units.
     """
-    I0 = optics.I0 if I0 is None else I0
-    bg = optics.background if background is None else background
     pts = jnp.asarray(points)
     geo = contact_geometry(radius_px, f, alpha, beta, mask, optics.m_per_px)
-    return _intensity_xy(pts[:, 0], pts[:, 1], radius_px, geo, mask, optics.f_sigma, optics.polariscope, I0, bg,
-                         int(supersample), float(exclusion_px))
+    light = _Light(optics.f_sigma, optics.polariscope, int(supersample), float(exclusion_px))
+    return _intensity_xy(pts[:, 0], pts[:, 1], (radius_px, geo, mask, optics.I0, optics.background), light)
 
 
-@partial(jax.jit, static_argnames=("shape", "half", "polariscope", "supersample", "exclusion_px", "pad", "groups"))
-def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, *, shape, half,
-                polariscope, supersample, exclusion_px, pad, groups):
+class _RenderData(NamedTuple):
+    """The traced inputs of :func:`_render_jit`, disks grouped by contact count: centres
+    (N, 2), radii (N,), f, alpha, beta, mask (N, K), f_sigma, m_per_px, per-disk I0 and
+    background (N,), the background outside disks and the group boundaries."""
+
+    centers: object
+    radii: object
+    f: object
+    alpha: object
+    beta: object
+    mask: object
+    f_sigma: object
+    m_per_px: object
+    I0: object
+    bg: object
+    bg_out: object
+    bounds: object
+
+
+class _RenderSpec(NamedTuple):
+    """The static inputs of :func:`_render_jit` (one compiled kernel per value)."""
+
+    shape: tuple
+    half: int
+    polariscope: str
+    supersample: int
+    exclusion_px: float
+    pad: float
+    groups: tuple
+
+
+@partial(jax.jit, static_argnames=("spec",))
+def _render_jit(data: _RenderData, *, spec: _RenderSpec):
     """Evaluate each disk on its (S, S) crop, S = 2 half + 1, and paste it into the image
     (``dynamic_update_slice``), in one loop over the disks of each contact count.
 
@@ -183,8 +223,11 @@ def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg,
     column x row broadcast run 2.2x faster than per-disk point lists; a loop is 3x faster
     than one big vmap followed by pasting (the per-disk working set stays in cache) and
     ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
+    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds = data
+    shape, half, polariscope, supersample, exclusion_px, pad, groups = spec
     H, W = shape
     S = 2 * half + 1
+    light = _Light(f_sigma, polariscope, supersample, exclusion_px)
     ci = jnp.round(centers).astype(jnp.int32)
     geo = contact_geometry(radii, f, alpha, beta, mask, m_per_px)  # (N, K, 5)
     idx = jnp.arange(S, dtype=jnp.int32)
@@ -202,8 +245,7 @@ def _render_jit(centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg,
     def paste(k, i, im):
         x, y = dx[i][None, :], dy[i][:, None]
         # one sample per pixel: pixels with |x| >= R keep the background (one test, here)
-        vals = _intensity_xy(x, y, radii[i], geo[i, :k], mask[i, :k], f_sigma, polariscope, I0[i], bg[i],
-                             supersample, exclusion_px, clip_rim=not single)
+        vals = _intensity_xy(x, y, (radii[i], geo[i, :k], mask[i, :k], I0[i], bg[i]), light, clip_rim=not single)
         d2 = x * x + y * y
         inside = d2 < radii[i] ** 2 if single else d2 <= (radii[i] + pad) ** 2
         old = jax.lax.dynamic_slice(im, (r0[i], c0[i]), (S, S))
@@ -241,15 +283,14 @@ def _render_inputs(shape, disks, contacts, forces, optics, I0, background, super
     dt = np.dtype(dtype)  # numpy inputs go to the compiled kernel without extra dispatches
     per_contact = lambda x: np.take_along_axis(np.asarray(x)[order], slots, 1).astype(dt)
     per_disk = lambda x: np.broadcast_to(np.asarray(x, float), (n,))[order].astype(dt)
-    args = (np.asarray(disks.centers)[order].astype(dt), per_disk(disks.radii), per_contact(forces.f),
-            per_contact(forces.alpha), per_contact(contacts.beta),
-            np.take_along_axis(np.asarray(contacts.mask, bool)[order], slots, 1),
-            np.asarray(optics.f_sigma, dt), np.asarray(optics.m_per_px, dt),
-            per_disk(optics.I0 if I0 is None else I0), per_disk(optics.background if background is None else background),
-            np.asarray(optics.background, dt), bounds)
-    kw = dict(shape=tuple(shape), half=half, polariscope=optics.polariscope, supersample=int(supersample),
-              exclusion_px=float(exclusion_px), pad=pad, groups=groups)
-    return args, kw
+    data = _RenderData(np.asarray(disks.centers)[order].astype(dt), per_disk(disks.radii), per_contact(forces.f),
+                       per_contact(forces.alpha), per_contact(contacts.beta),
+                       np.take_along_axis(np.asarray(contacts.mask, bool)[order], slots, 1),
+                       np.asarray(optics.f_sigma, dt), np.asarray(optics.m_per_px, dt),
+                       per_disk(optics.I0 if I0 is None else I0), per_disk(optics.background if background is None else background),
+                       np.asarray(optics.background, dt), bounds)
+    spec = _RenderSpec(tuple(shape), half, optics.polariscope, int(supersample), float(exclusion_px), pad, groups)
+    return data, spec
 
 
 def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics, *, I0=None,
@@ -279,8 +320,8 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
     n = int(np.asarray(disks.radii).shape[0])
     if n == 0:
         return gaussian_blur(jnp.full((H, W), optics.background, dtype), float(optics.blur_sigma_px))
-    args, kw = _render_inputs((H, W), disks, contacts, forces, optics, I0, background, supersample, exclusion_px,
-                              dtype)
-    img = _render_jit(*args, **kw)
+    data, spec = _render_inputs((H, W), disks, contacts, forces, optics, I0, background, supersample, exclusion_px,
+                                dtype)
+    img = _render_jit(data, spec=spec)
     blur = float(optics.blur_sigma_px)
     return _blur_jit(img, sigma_px=blur) if blur > 0 else img

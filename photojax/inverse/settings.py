@@ -1,12 +1,21 @@
 """Settings of the force solve (:func:`photojax.inverse.fit_forces`, config ``[solver]``).
 
-The defaults are the ``"fast"`` preset; ``SolveSettings.preset("accurate")`` fits every pixel
-from two starts of a finer grid. Measured on the speed-vs-error suite
-(``benchmarks/speed_vs_error.py``: 200 disks, R 30-50 px, 2-6 contacts, noise 0.02 I0; half at
-1.5-4 fringes, half at 8-12) the two presets reach the same median force error at moderate
-loads (0.04 % and 0.03 %, far below what real photographs allow) while ``"fast"`` takes about
-a third of the time per disk; at 8-12 fringes ``"accurate"`` converges on a few more disks.
-``benchmarks/results/speed_vs_error.json`` holds the current figures.
+One set of defaults serves the Python API, the config file and the command line. They were
+chosen on the speed-vs-error suite (``benchmarks/speed_vs_error.py``: 200 disks, R 30-50 px,
+2-6 contacts, noise 0.02 I0; half at 1.5-4 fringes, half at 8-12; results in
+``benchmarks/results/speed_vs_error.json``) and on the solver tests' hard cases:
+
+* one Levenberg-Marquardt start per disk: two starts gave the same median and p95 force
+  errors and the same convergence at both loads, at 1.5x the time;
+* every pixel (``subsample = 1``): the checkerboard (``subsample = 2``) is 1.3-1.8x faster and
+  as accurate on whole disks at moderate loads (0.04 % against 0.03 % median error), but
+  converges on fewer disks at 8-12 fringes (77 % against 84 %) and, on disks cut by the image
+  border (a third of their area missing), misses the forces (3.1 % median error against
+  0.4 %): a photograph always has such disks.
+
+The ``"fast"`` preset (``SolveSettings.preset("fast")``, or ``preset = "fast"`` in a config's
+``[solver]`` section) is the checkerboard with a coarser multi-start grid, for large series
+where speed matters more than the hard disks.
 """
 from __future__ import annotations
 
@@ -61,14 +70,14 @@ class SolveSettings(Settings):
     n_scales: int = setting(12, "multi-start grid: scale factors around the G^2 guesses", lo=1, hi=64,
                             integer=True)
     span: float = setting(3.0, "the scale factors cover [1/span, span]", lo=1.0, hi=100.0)
-    n_starts: int = setting(2, "Levenberg-Marquardt starts per disk (the best candidates of the grid)",
+    n_starts: int = setting(1, "Levenberg-Marquardt starts per disk (the best candidates of the grid)",
                             lo=1, hi=16, integer=True)
     rescue: int = setting(1, "extra rounds for disks whose residual stays far above the noise", lo=0, hi=10,
                           integer=True)
     stage1_steps: int = setting(0, "optional LM steps with I0 held at the image estimate before the full fit",
                                 lo=0, hi=1000, integer=True)
     # ---- Levenberg-Marquardt
-    max_steps: int = setting(30, "iterations per disk", lo=1, hi=1000, integer=True)
+    max_steps: int = setting(40, "iterations per disk", lo=1, hi=1000, integer=True)
     tol: object = setting("auto", "relative tolerance on the cost decrease and the step ('auto': 1e-8 in "
                           "float64, 1e-5 in float32)", lo=0.0, hi=0.1, open_lo=True, choices=("auto",))
     engine: str = setting("lm", "least-squares engine: photojax's batched LM, jaxopt's or optimistix's",
@@ -86,10 +95,11 @@ class SolveSettings(Settings):
 
     @staticmethod
     def preset(name: str) -> "SolveSettings":
-        """A named preset: ``"fast"`` (the defaults) or ``"accurate"``."""
+        """A named preset: ``"default"`` (the defaults) or ``"fast"`` (checkerboard pixels,
+        8 scales: see the module docstring)."""
         if name not in PRESETS:
             raise ValueError(f"unknown solver preset {name!r}; choose one of {', '.join(PRESETS)}")
         return PRESETS[name]
 
 
-PRESETS = {"accurate": SolveSettings(), "fast": SolveSettings(subsample=2, n_starts=1, n_scales=8, max_steps=40)}
+PRESETS = {"default": SolveSettings(), "fast": SolveSettings(subsample=2, n_scales=8)}

@@ -86,7 +86,7 @@ class Config:
     detect: DetectSettings = field(default_factory=DetectSettings)
     contacts: ContactSettings = field(default_factory=ContactSettings)
     optics: OpticsSettings = field(default_factory=OpticsSettings)
-    solver: SolveSettings = field(default_factory=lambda: SolveSettings.preset("fast"))
+    solver: SolveSettings = field(default_factory=SolveSettings)
     analysis: AnalysisSettings = field(default_factory=AnalysisSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     calibrate: CalibrationSettings = field(default_factory=CalibrationSettings)
@@ -97,7 +97,11 @@ class Config:
         for sec, v in sections.items():
             if sec not in SECTIONS:
                 raise ValueError(f"unknown config section [{sec}] (known: {', '.join(SECTIONS)})")
-            changes[sec] = v if isinstance(v, Settings) else SECTIONS[sec].from_mapping(v, getattr(self, sec))
+            base = getattr(self, sec)
+            if sec == "solver" and isinstance(v, dict) and "preset" in v:  # a named preset, then its keys
+                v = dict(v)
+                base = SolveSettings.preset(v.pop("preset"))
+            changes[sec] = v if isinstance(v, Settings) else SECTIONS[sec].from_mapping(v, base)
         return dataclasses.replace(self, **changes)
 
     def to_mapping(self) -> dict:

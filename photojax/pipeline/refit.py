@@ -1,0 +1,125 @@
+"""The solve stage of the frame pipeline: the independent fit, the model-based check of the
+contacts, and Newton's third law.
+
+The model-based check drops the contacts whose normal force, combined over both sides, is
+not positive beyond ``contacts.significance`` standard errors, and conditions each disk's fit
+on zero force there (:func:`photojax.inverse.condition_on_zero`, a first-order refit balanced
+on the remaining contacts) instead of fitting those disks again. Newton's third law mode
+(``solver.newton3``) then refits the frame jointly with one force per shared contact.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from photojax.image.contacts import build_contacts
+from photojax.inverse.solve import condition_on_zero, fit_forces
+from photojax.pipeline.compare import per_contact, two_sided
+from photojax.scene import Forces
+
+__all__ = ["Solved", "contact_slots", "relayout", "significant", "solve_contacts"]
+
+
+class Solved(NamedTuple):
+    """The solve stage's outcome: final contacts (padded), their slots (C, 2), the fit, the
+    kept contact list ``(ci, cj, cb)``, the independent fit's two-sided disagreement, the
+    mode and how many contacts the model check dropped."""
+
+    contacts: object
+    slots: np.ndarray
+    fit: object
+    cand: tuple
+    two_sided: dict
+    mode: str
+    n_dropped: int
+
+
+def _build(n, ci, cj, cb, dtype):
+    """Padded contacts: slots padded to an even number (>= 4) so frames share compiled solver
+    shapes (every padded slot costs a phase-basis column and two null-space dimensions)."""
+    cnt = np.bincount(np.concatenate([ci, cj[cj >= 0]]), minlength=n) if len(ci) else np.zeros(n, int)
+    K = max(4, int(math.ceil(max(int(cnt.max()) if n else 1, 1) / 2.0)) * 2)
+    return build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
+
+
+def _checked_independent(fit, n, cand, z, dtype):
+    """The independent fit after the model check: ``(contacts, slots, res, cand, dropped)``."""
+    ci, cj, cb = cand
+    contacts, slots = _build(n, ci, cj, cb, dtype)
+    res = fit(contacts, False)
+    if z is None or not len(ci):
+        return contacts, slots, res, cand, 0
+    keep = significant(res, slots, ci, cj, z)
+    if keep.all():
+        return contacts, slots, res, cand, 0
+    drop = np.zeros(np.asarray(contacts.mask).shape, bool)
+    drop[contact_slots(ci[~keep], cj[~keep], slots[~keep])] = True
+    res = condition_on_zero(res, contacts, drop)
+    disk, old = contact_slots(ci[keep], cj[keep], slots[keep])
+    ci, cj, cb = ci[keep], cj[keep], cb[keep]
+    contacts, slots = _build(n, ci, cj, cb, dtype)
+    res = relayout(res, disk, old, contact_slots(ci, cj, slots)[1], np.asarray(contacts.mask).shape[1])
+    return contacts, slots, res, (ci, cj, cb), int((~keep).sum())
+
+
+def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
+    """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
+    WALL, beta of the first side) with the config's solver and contact checks."""
+    n = len(np.asarray(disks.radii))
+    solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
+    fit = lambda contacts, n3: fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3))
+    contacts, slots, res, cand, dropped = _checked_independent(fit, n, cand, z, img.dtype)
+    ci, cj, cb = cand
+    two = two_sided(res, slots, ci, cj)
+    mode = "independent"
+    if solver.newton3 and len(ci):
+        contacts, slots = _build(n, ci, cj, cb, img.dtype)
+        res = fit(contacts, True)
+        mode = res.mode
+        if z is not None:
+            keep = significant(res, slots, ci, cj, z)
+            if not keep.all():
+                dropped += int((~keep).sum())
+                ci, cj, cb = ci[keep], cj[keep], cb[keep]
+                contacts, slots = _build(n, ci, cj, cb, img.dtype)
+                res = fit(contacts, True)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped)
+
+
+def contact_slots(ci, cj, slots):
+    """(disk, slot) index arrays of every side of the contacts ``ci, cj`` (walls: one side),
+    for indexing (N, K) per-contact arrays."""
+    w = cj >= 0
+    return np.concatenate([ci, cj[w]]), np.concatenate([slots[:, 0], slots[w, 1]])
+
+
+def relayout(res, disk, old_slot, new_slot, K):
+    """``res`` with each per-contact entry moved from ``(disk, old_slot)`` to
+    ``(disk, new_slot)`` of a layout K slots wide (the other slots zero)."""
+    n, Ko = np.asarray(res.fn).shape
+
+    def mv(a):
+        out = np.zeros((n, K))
+        out[disk, new_slot] = np.asarray(a, float)[disk, old_slot]
+        return out
+
+    src = np.full((n, 2 * K), -1)  # new x coordinate -> old one
+    src[disk, new_slot], src[disk, K + new_slot] = old_slot, Ko + old_slot
+    ok = src >= 0
+    s0 = np.where(ok, src, 0)
+    cov = np.take_along_axis(np.take_along_axis(np.asarray(res.cov_x, float), s0[:, :, None], 1), s0[:, None, :], 2)
+    return res._replace(forces=Forces(mv(res.forces.f), mv(res.forces.alpha)), fn=mv(res.fn), ft=mv(res.ft),
+                        stderr_fn=mv(res.stderr_fn), stderr_ft=mv(res.stderr_ft),
+                        cov_x=np.where(ok[:, :, None] & ok[:, None, :], cov, 0.0))
+
+
+def significant(res, slots, ci, cj, z):
+    """Model-based check: keep a contact when its normal force, combined over both sides,
+    is positive beyond ``z`` standard errors."""
+    v = per_contact(res, slots, ci, cj)
+    fn = np.nanmean(v[:, 0], 0)
+    n_sides = np.sum(np.isfinite(v[:, 0]), 0)
+    se = np.sqrt(np.nansum(v[:, 2] ** 2, 0)) / np.maximum(n_sides, 1)
+    return fn > z * se
