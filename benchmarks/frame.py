@@ -57,7 +57,7 @@ def evaluate(pf, fr):
 def synthetic_case(n, seed=0, config_extra=None):
     import cv2
 
-    from photojax.synthetic import packing_frame
+    from photojax.synthetic import Camera, PackingSpec, packing_frame
 
     ratio = 0.74 / 0.86
     # the paper's frame: 3264 x 2448 px for 1200 disks; R_small from the packing fraction
@@ -65,8 +65,9 @@ def synthetic_case(n, seed=0, config_extra=None):
     area = 3264 * 2448 * (n / 1200)
     rs = np.sqrt(phi * area / (np.pi * n * (0.8 + 0.2 / ratio ** 2)))
     t = time.perf_counter()
-    pf = packing_frame(np.random.default_rng(seed), n, r_small=rs, size_ratio=ratio, frac_small=0.8, phi=phi,
-                       fringes=0.5, noise=0.01, blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32)
+    pf = packing_frame(np.random.default_rng(seed), n, packing=PackingSpec(r_small=rs, size_ratio=ratio, frac_small=0.8,
+                                                                           phi=phi),
+                       fringes=0.5, camera=Camera(noise=0.01, blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32))
     t_gen = time.perf_counter() - t
     tmp = Path(tempfile.mkdtemp(prefix="photojax_frame_"))
     png = tmp / f"synthetic_{n}.png"

@@ -33,7 +33,7 @@ def _camera(rs, rng, *, noise=0.01, blur=0.8, I0_spread=0.08):
     import jax.numpy as jnp
 
     from photojax.forward.render import gaussian_blur, render
-    from photojax.synthetic import _disk_coverage
+    from photojax.synthetic import disk_coverage
 
     disks, contacts, forces, optics = rs["disks"], rs["contacts"], rs["forces"], rs["optics"]
     n = len(np.asarray(disks.radii))
@@ -42,7 +42,7 @@ def _camera(rs, rng, *, noise=0.01, blur=0.8, I0_spread=0.08):
     opt = optics._replace(I0=0.8, background=0.02, blur_sigma_px=0.0)
     img = np.asarray(render(rs["shape"], disks, contacts, forces, opt, I0=jnp.asarray(I0), background=jnp.asarray(bg),
                             supersample=2))
-    cov = _disk_coverage(rs["shape"], np.asarray(disks.centers), np.asarray(disks.radii))
+    cov = disk_coverage(rs["shape"], np.asarray(disks.centers), np.asarray(disks.radii))
     dimg = 0.08 + 0.7 * cov
     out = []
     for a in (img, dimg):

@@ -7,15 +7,15 @@ from scipy.spatial import cKDTree
 from photojax.image import detect as D
 from photojax.image.io import load_frame
 from photojax.pipeline.frame import estimate_radius_ranges
-from photojax.synthetic import packing_frame
+from photojax.synthetic import Camera, PackingSpec, packing_frame
 
 RANGES = [(17.0, 23.0), (23.0, 31.0)]
 
 
 @pytest.fixture(scope="module")
 def frame():
-    pf = packing_frame(np.random.default_rng(7), 200, r_small=20.0, phi=0.845, fringes=0.5, noise=0.01,
-                       blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32)
+    pf = packing_frame(np.random.default_rng(7), 200, packing=PackingSpec(r_small=20.0, phi=0.845), fringes=0.5,
+                       camera=Camera(noise=0.01, blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32))
     fr = load_frame(pf.image, fringe_channel="gray", centers_image=pf.disk_image, flat_field="auto")
     disks = D.find_disks(fr.disk_image, RANGES)
     return pf, fr, disks

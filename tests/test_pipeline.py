@@ -11,15 +11,15 @@ import tifffile
 from photojax import cli
 from photojax.pipeline.config import DEFAULTS, Config, load_config, validate_config
 from photojax.pipeline.frame import solve_image
-from photojax.synthetic import match_frame, packing_frame
+from photojax.synthetic import Camera, PackingSpec, match_frame, packing_frame
 
 FAST = {"solver": {"subsample": 8}}
 
 
 @pytest.fixture(scope="module")
 def solved():
-    pf = packing_frame(np.random.default_rng(11), 200, r_small=20.0, phi=0.845, fringes=0.5, noise=0.01,
-                       blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32)
+    pf = packing_frame(np.random.default_rng(11), 200, packing=PackingSpec(r_small=20.0, phi=0.845), fringes=0.5,
+                       camera=Camera(noise=0.01, blur_sigma_px=0.8, vignetting=0.15, dtype=np.float32))
     cfg = {"image": {"fringe_channel": "gray", "flat_field": "auto"},
            "detect": {"walls": list(pf.walls), "radius_ranges": [[17, 23], [23, 31]]},
            "optics": {"f_sigma": pf.optics.f_sigma, "m_per_px": pf.optics.m_per_px,
@@ -85,8 +85,9 @@ def test_config_defaults_and_errors(tmp_path):
 
 @pytest.fixture(scope="module")
 def small_image(tmp_path_factory):
-    pf = packing_frame(np.random.default_rng(3), 24, r_small=20.0, phi=0.83, fringes=0.5, noise=0.005,
-                       blur_sigma_px=0.0, vignetting=0.0, margin_px=12.0, cut_px=-6.0, dtype=np.float32)
+    pf = packing_frame(np.random.default_rng(3), 24, packing=PackingSpec(r_small=20.0, phi=0.83), fringes=0.5,
+                       camera=Camera(noise=0.005, blur_sigma_px=0.0, vignetting=0.0, margin_px=12.0, cut_px=-6.0,
+                                     dtype=np.float32))
     d = tmp_path_factory.mktemp("small")
     rgb = np.stack([pf.disk_image, pf.image, np.zeros_like(pf.image)], -1)  # red: disks, green: fringes
     p = d / "frame_0001.tif"

@@ -140,7 +140,7 @@ def _close_pair(rng, k):
 
 
 def test_two_contacts_close_together():
-    rng, shape, disks, contacts, forces = _hard(11, k=(4, 5), betas_fn=_close_pair)
+    rng, shape, disks, contacts, forces = _hard(11, k=(4, 5), draw=synthetic.DiskDraw(betas_fn=_close_pair))
     res = fit_forces(_image(rng, shape, disks, contacts, forces), disks, contacts, OPT)
     rel, da, _ = _errors(res, forces, contacts)
     _no_nan(res)
@@ -150,7 +150,7 @@ def test_two_contacts_close_together():
 
 def test_weak_contact():
     weak = lambda fn, ft: np.hypot(fn, ft).min() < 0.1
-    rng, shape, disks, contacts, forces = _hard(12, k=(3, 5), accept=weak)
+    rng, shape, disks, contacts, forces = _hard(12, k=(3, 5), draw=synthetic.DiskDraw(accept=weak))
     res = fit_forces(_image(rng, shape, disks, contacts, forces), disks, contacts, OPT)
     _, _, vs_mean = _errors(res, forces, contacts)
     _no_nan(res)
@@ -160,7 +160,7 @@ def test_weak_contact():
 
 def test_friction_limit():
     lim = lambda rng, b, m: (lambda o: None if o is None else o[:2])(synthetic.friction_limit_forces(rng, b, m))
-    rng, shape, disks, contacts, forces = _hard(13, k=(3, 5), forces_fn=lim)
+    rng, shape, disks, contacts, forces = _hard(13, k=(3, 5), draw=synthetic.DiskDraw(forces_fn=lim))
     img = _image(rng, shape, disks, contacts, forces)
     fn_t, ft_t = scene.to_fnft(forces)
     m = contacts.mask
