@@ -121,7 +121,7 @@ def test_fit_pressure_coverage_log_and_linear():
         assert rf.ok, rf.message
         hits_pc += rf.ci["phi_c"][0] <= 0.84 <= rf.ci["phi_c"][1] and rf.ci["psi"][0] <= 1.1 <= rf.ci["psi"][1]
         Pl = 0.7 * (phi - 0.84) ** 1.5 + rng.normal(0, 2e-5, phi.size)
-        rl = an.fit_pressure(phi, Pl, phi_c=0.84, log=False, psi0=1.4)
+        rl = an.fit_pressure(phi, Pl, phi_c=0.84, model="linear", psi0=1.4)
         assert rl.ok, rl.message
         hits_lin += rl.ci["psi"][0] <= 1.5 <= rl.ci["psi"][1]
     assert hits_log / n >= 0.9 and hits_lin / n >= 0.9 and hits_pc / n >= 0.9, (hits_log, hits_lin, hits_pc)
