@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from photojax import scene, synthetic  # noqa: E402
 from photojax.inverse.lsq import Status  # noqa: E402
-from photojax.plot import speed_vs_error_plot  # noqa: E402
+from plots import speed_vs_error_plot  # noqa: E402
 from photojax.forward.render import render  # noqa: E402
 from photojax.inverse.settings import SolveSettings  # noqa: E402
 from photojax.inverse.solve import fit_forces  # noqa: E402

@@ -236,15 +236,32 @@ def _print_table(df, fits, summary):
           f"figures: {', '.join(summary['figures'])}")
 
 
+def _recovered_panel(ax, x, xs, df, fits, law: str):
+    """One panel of ``jamming_recovered.png``: truth and recovered Z - Zc (``law="Z"``) or P
+    (``law="P"``) against phi - phi_c, with their fitted power laws."""
+    for col, mk, lab in ((f"{law}_nr_true" if law == "Z" else "P_true", "o", "simulation truth"),
+                         (f"{law}_nr_rec" if law == "Z" else "P_rec", "x", "recovered from images")):
+        f = fits.get(col, {})
+        if law == "Z":
+            zc = f.get("params", {}).get("Zc", np.nan) if f.get("ok") else np.nan
+            ax.loglog(x, df[col][df.dphi > 0] - zc, mk, label=f"{lab} (Zc={zc:.2f})")
+        else:
+            ax.loglog(x, df[col][df.dphi > 0], mk, label=lab)
+        if f.get("ok"):
+            p = f["params"]
+            amp, ex, name = (p["a"], p["beta"], "beta") if law == "Z" else (p["b"], p["psi"], "psi")
+            ax.loglog(xs, amp * xs ** ex, "-", lw=1, label=f"fit {name}={ex:.2f}")
+    ax.set_xlabel("phi - phi_c")
+    ax.set_ylabel("Z - Zc (rattlers removed)" if law == "Z" else "P (N/m)")
+    ax.legend(fontsize=7)
+
+
 def _figures(out, df, fits, first):
-    from photojax.plot import _mpl, save_figure
+    from photojax.plot import frame_overlay, pyplot, save_figure
 
-    plt = _mpl()
-
+    plt = pyplot()
     paths = []
     if first is not None:
-        from photojax.plot import frame_overlay
-
         res = first[0]
         p = out / "frame_overlay.png"
         frame_overlay(res.observed, res.fitted, res.disks, res.contacts, p, walls=res.walls,
@@ -254,25 +271,8 @@ def _figures(out, df, fits, first):
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     x = df.dphi[jam].to_numpy()
     xs = np.geomspace(x.min(), x.max(), 50) if len(x) else x
-    for col, mk, lab in (("Z_nr_true", "o", "simulation truth"), ("Z_nr_rec", "x", "recovered from images")):
-        zc = fits.get(col, {}).get("params", {}).get("Zc", np.nan) if fits.get(col, {}).get("ok") else np.nan
-        ax[0].loglog(x, df[col][jam] - zc, mk, label=f"{lab} (Zc={zc:.2f})")
-        f = fits.get(col, {})
-        if f.get("ok"):
-            p = f["params"]
-            ax[0].loglog(xs, p["a"] * xs ** p["beta"], "-", lw=1, label=f"fit beta={p['beta']:.2f}")
-    ax[0].set_xlabel("phi - phi_c")
-    ax[0].set_ylabel("Z - Zc (rattlers removed)")
-    ax[0].legend(fontsize=7)
-    for col, mk, lab in (("P_true", "o", "simulation truth"), ("P_rec", "x", "recovered from images")):
-        ax[1].loglog(x, df[col][jam], mk, label=lab)
-        f = fits.get(col, {})
-        if f.get("ok"):
-            p = f["params"]
-            ax[1].loglog(xs, p["b"] * xs ** p["psi"], "-", lw=1, label=f"fit psi={p['psi']:.2f}")
-    ax[1].set_xlabel("phi - phi_c")
-    ax[1].set_ylabel("P (N/m)")
-    ax[1].legend(fontsize=7)
+    _recovered_panel(ax[0], x, xs, df, fits, "Z")
+    _recovered_panel(ax[1], x, xs, df, fits, "P")
     paths.append(save_figure(fig, out / "jamming_recovered.png", dpi=110).name)
     # speed vs error on the frames of this demo
     fig, ax = plt.subplots(figsize=(5, 4))

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def _mpl():
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend (unless a backend is already in use)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -27,7 +28,7 @@ def save_figure(fig, path, dpi=None, *, tight: bool = True, compress_level: int 
         fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi, pil_kwargs={"compress_level": int(compress_level)})
-    _mpl().close(fig)
+    pyplot().close(fig)
     return path
 
 
@@ -81,7 +82,7 @@ def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: 
                   dpi: int = 110, max_px: int = 1400):
     """Three panels: observed fringe image | fitted (rendered) image | force network drawn
     on the observed image. Saved to ``path`` (atomically) when given; returns the figure."""
-    plt = _mpl()
+    plt = pyplot()
     H, W = np.shape(observed)
     scale = min(1.0, max_px / max(H, W))
     fig_w = 3 * W * scale / dpi + 0.6
@@ -119,41 +120,30 @@ def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: 
     return fig
 
 
-# --------------------------------------------------------------------------- jamming (issue 5)
+# --------------------------------------------------------------------------- jamming
 
 
-def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi_max: float = 0.1) -> list:
-    """The paper's Fig. 2-4 from a sweep table (:func:`photojax.jamming.observables_table`)
-    and its :func:`photojax.jamming.fit_summary`; returns the written PNG paths.
+def _fit_params(summary: dict, key: str) -> dict:
+    """The fitted parameters of ``summary[key]`` ({} when absent)."""
+    return summary.get(key, {}).get("params", {})
 
-    * ``<prefix>_fig2.png``: Z - Zc and P vs phi - phi_c (log-log), with (stars) and without
-      (diamonds) rattlers, fits drawn;
-    * ``<prefix>_fig3.png``: mean overlap, P (virial and Cauchy/walls) and Z vs phi - phi_c;
-    * ``<prefix>_fig4.png``: P vs Z (no rattlers) with the Henkes-Chakraborty fit, and the
-      rattler fraction with its exponential fit.
-    """
-    from pathlib import Path
 
-    plt = _mpl()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    d = df[df.converged & (df.dphi > 0) & (df.dphi <= dphi_max)]
+def jamming_power_laws_figure(d, summary: dict, path):
+    """The paper's Fig. 2: Z - Zc and P against phi - phi_c (log-log), with (stars) and
+    without (diamonds) rattlers, the fitted power laws drawn; ``d``: the converged states
+    above phi_c. Writes ``path``; returns it."""
+    plt = pyplot()
     x = d.dphi.to_numpy()
     xs = np.geomspace(max(x.min(), 1e-7), x.max(), 100) if len(x) else np.geomspace(1e-5, 1e-1, 100)
-    paths = []
-
-    def par(key):
-        return summary.get(key, {}).get("params", {})
-
     fig, ax = plt.subplots(2, 1, figsize=(5, 7), sharex=True)
     for key, col, mk, lab in (("Z_with_rattlers", "Z", "*", "with rattlers"), ("Z_without_rattlers", "Z_nr", "D", "without rattlers")):
-        p = par(key)
+        p = _fit_params(summary, key)
         if p:
             ax[0].loglog(x, d[col] - p["Zc"], mk, ms=4, alpha=0.7, label=f"{lab}: Zc={p['Zc']:.3f}, beta={p['beta']:.3f}")
             ax[0].loglog(xs, p["a"] * xs ** p["beta"], "--" if col == "Z" else "-", color="k", lw=1)
     ax[0].set_ylabel("Z - Zc")
     ax[0].legend(fontsize=7)
-    p = par("P")
+    p = _fit_params(summary, "P")
     ax[1].loglog(x, d.P, "o", ms=3, label="P (virial)")
     if "P_cauchy" in d:
         ax[1].loglog(x, d.P_cauchy_disk, "x", ms=3, label="P (Cauchy, disk mean)")
@@ -163,9 +153,13 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
     ax[1].set_xlabel("phi - phi_c")
     ax[1].set_ylabel("P")
     ax[1].legend(fontsize=7)
-    paths.append(save_figure(fig, out / f"{prefix}_fig2.png", dpi=120))
+    return save_figure(fig, path, dpi=120)
 
-    dd = df[df.converged]
+
+def jamming_observables_figure(dd, path):
+    """The paper's Fig. 3: mean overlap, P (virial, Cauchy, walls) and Z against phi - phi_c;
+    ``dd``: the converged states. Writes ``path``; returns it."""
+    plt = pyplot()
     fig, ax = plt.subplots(3, 1, figsize=(5, 8), sharex=True)
     ax[0].plot(dd.dphi, dd.overlap, "o", ms=3)
     ax[0].set_ylabel("overlap per particle / <R>")
@@ -181,83 +175,63 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
     ax[2].set_ylabel("Z")
     ax[2].set_xlabel("phi - phi_c")
     ax[2].legend(fontsize=7)
-    paths.append(save_figure(fig, out / f"{prefix}_fig3.png", dpi=120))
+    return save_figure(fig, path, dpi=120)
 
-    fig, ax = plt.subplots(1, 2, figsize=(9, 4))
-    ax[0].plot(d.Z_nr, d.P, "o", ms=3, label="data")
-    p = par("henkes_chakraborty")
+
+def _henkes_chakraborty_panel(ax, d, summary: dict):
+    """P against Z (no rattlers) with the Henkes-Chakraborty fit and its bound P = 1.5 Pc."""
+    ax.plot(d.Z_nr, d.P, "o", ms=3, label="data")
+    p = _fit_params(summary, "henkes_chakraborty")
     if p:
         from photojax.analysis import henkes_chakraborty
 
         zz = np.linspace(d.Z_nr.min(), d.Z_nr.max(), 200)
         ok = summary["henkes_chakraborty"].get("ok")
-        ax[0].plot(zz, henkes_chakraborty(zz, p["Pc"], p["Zc"], p["C"]), "k-" if ok else "k:",
-                   label=f"H-C: Pc={p['Pc']:.2e}, Zc={p['Zc']:.2f}, C={p['C']:.2f}"
-                         + ("" if ok else f" (FAILED: {summary['henkes_chakraborty'].get('message', '')})"))
+        ax.plot(zz, henkes_chakraborty(zz, p["Pc"], p["Zc"], p["C"]), "k-" if ok else "k:",
+                label=f"H-C: Pc={p['Pc']:.2e}, Zc={p['Zc']:.2f}, C={p['C']:.2f}"
+                      + ("" if ok else f" (FAILED: {summary['henkes_chakraborty'].get('message', '')})"))
         if ok:
-            ax[0].axhline(1.5 * p["Pc"], color="gray", ls=":", label="bound P = 1.5 Pc ((P-Pc)/Pc <= 1/2)")
+            ax.axhline(1.5 * p["Pc"], color="gray", ls=":", label="bound P = 1.5 Pc ((P-Pc)/Pc <= 1/2)")
         if len(d):
-            ax[0].set_ylim(0, 1.15 * max(float(d.P.max()), 1.5 * p["Pc"] if ok else 0.0))
-    ax[0].set_xlabel("Z (no rattlers)")
-    ax[0].set_ylabel("P")
-    ax[0].legend(fontsize=7)
+            ax.set_ylim(0, 1.15 * max(float(d.P.max()), 1.5 * p["Pc"] if ok else 0.0))
+    ax.set_xlabel("Z (no rattlers)")
+    ax.set_ylabel("P")
+    ax.legend(fontsize=7)
+
+
+def jamming_pz_rattlers_figure(d, dd, summary: dict, path):
+    """The paper's Fig. 4: P against Z (no rattlers) with the Henkes-Chakraborty fit (``d``:
+    the converged states above phi_c), and the rattler fraction with its exponential fit
+    (``dd``: all converged states). Writes ``path``; returns it."""
+    plt = pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(9, 4))
+    _henkes_chakraborty_panel(ax[0], d, summary)
     ax[1].semilogy(dd.dphi, dd.rattler_fraction, "o", ms=3)
-    p = par("rattler_decay")
+    p = _fit_params(summary, "rattler_decay")
     if p:
         xx = np.linspace(0, dd.dphi.max(), 100)
         ax[1].semilogy(xx, p["A"] * np.exp(-xx / p["xi"]) + p.get("c", 0.0), "k-", label=f"xi = {p['xi']:.3g}")
         ax[1].legend(fontsize=7)
     ax[1].set_xlabel("phi - phi_c")
     ax[1].set_ylabel("rattler fraction")
-    paths.append(save_figure(fig, out / f"{prefix}_fig4.png", dpi=120))
-    return paths
+    return save_figure(fig, path, dpi=120)
 
 
-def speed_vs_error_plot(rows, path=None, *, pepe=None, title: str | None = None):
-    """Speed against error of the force fit (benchmarks/speed_vs_error.py).
+def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi_max: float = 0.1) -> list:
+    """The paper's Fig. 2-4 from a sweep table (:func:`photojax.jamming.observables_table`)
+    and its :func:`photojax.jamming.fit_summary`; returns the written PNG paths.
 
-    Args:
-      rows: list of dicts with ``label``, ``s_per_disk``, ``median_err``, ``p95_err``
-        (fractions) for photojax settings; the Pareto front (in median error) is drawn.
-      pepe: optional list of such dicts for pepe runs (drawn as crosses).
-      path: save the figure there (PNG) when given.
-
-    Returns:
-      the matplotlib Figure.
+    * ``<prefix>_fig2.png``: :func:`jamming_power_laws_figure`, on the converged states with
+      ``0 < phi - phi_c <= dphi_max``;
+    * ``<prefix>_fig3.png``: :func:`jamming_observables_figure`;
+    * ``<prefix>_fig4.png``: :func:`jamming_pz_rattlers_figure`.
     """
-    import matplotlib
+    from pathlib import Path
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), sharex=True)
-    for ax, key, name in zip(axes, ("median_err", "p95_err"), ("median", "95th percentile")):
-        t = np.array([r["s_per_disk"] for r in rows])
-        e = np.array([max(r[key], 1e-6) for r in rows])
-        ax.scatter(t, 100 * e, c="tab:blue", s=28, label="photojax settings", zorder=3)
-        for r, ti, ei in zip(rows, t, e):
-            ax.annotate(r["label"], (ti, 100 * ei), fontsize=6.5, xytext=(3, 3), textcoords="offset points")
-        order = np.argsort(t)
-        front, best = [], np.inf
-        for i in order:
-            if e[i] < best:
-                front.append(i)
-                best = e[i]
-        ax.plot(t[front], 100 * e[front], "-", c="tab:blue", lw=1, alpha=0.6, label="Pareto front")
-        if pepe:
-            for r in pepe:
-                ax.scatter([r["s_per_disk"]], [100 * max(r[key], 1e-6)], marker="x", s=60, c="tab:red", zorder=4)
-                ax.annotate(r["label"], (r["s_per_disk"], 100 * max(r[key], 1e-6)), fontsize=7, color="tab:red",
-                            xytext=(3, -9), textcoords="offset points")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("wall time per disk (s)")
-        ax.set_ylabel(f"{name} |F| error (%)")
-        ax.grid(True, which="both", alpha=0.25)
-    axes[0].legend(fontsize=8, loc="upper right")
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(path, dpi=130)
-    return fig
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    d = df[df.converged & (df.dphi > 0) & (df.dphi <= dphi_max)]
+    dd = df[df.converged]
+    return [jamming_power_laws_figure(d, summary, out / f"{prefix}_fig2.png"),
+            jamming_observables_figure(dd, out / f"{prefix}_fig3.png"),
+            jamming_pz_rattlers_figure(d, dd, summary, out / f"{prefix}_fig4.png")]

@@ -11,23 +11,26 @@ import numpy as np
 from photojax.scene import NONE, WALL, Contacts, Forces
 
 
-def live_contacts(contacts: Contacts):
+def live_contacts(contacts: Contacts, forces: Forces | None = None, min_force: float = 0.0,
+                  count_walls: bool = True):
     """Host-side ``(mask, partner)`` (N, K): ``mask`` True for real contacts (disk or wall;
-    not padded or masked), ``partner`` the partner index (``WALL`` for walls)."""
+    not padded or masked; with ``forces``, only those with ``f > min_force``; without walls
+    when ``count_walls=False``), ``partner`` the partner index (``WALL`` for walls)."""
     mask = np.asarray(contacts.mask, bool)
     partner = np.asarray(contacts.partner)
-    return mask & (partner != NONE), partner
+    m = mask & (partner != NONE)
+    if forces is not None:
+        m = m & (np.asarray(forces.f) > min_force)
+    if not count_walls:
+        m = m & (partner != WALL)
+    return m, partner
 
 
 def contact_counts(contacts: Contacts, n_disks: int | None = None, *, forces: Forces | None = None,
                    min_force: float = 0.0, count_walls: bool = True) -> np.ndarray:
     """Contacts per disk, (N,) int. Walls count (unless ``count_walls=False``); padded or
     masked entries do not; with ``forces``, contacts with ``f <= min_force`` do not."""
-    m, partner = live_contacts(contacts)
-    if forces is not None:
-        m = m & (np.asarray(forces.f) > min_force)
-    if not count_walls:
-        m = m & (partner != WALL)
+    m, _ = live_contacts(contacts, forces, min_force, count_walls)
     c = m.sum(1)
     if n_disks is not None and int(n_disks) != len(c):
         raise ValueError(f"n_disks={n_disks} but contacts have {len(c)} rows")
@@ -39,11 +42,7 @@ def rattlers(contacts: Contacts, min_contacts: int = 3, iterative: bool = True, 
     """Rattlers, (N,) bool: disks with fewer than ``min_contacts`` contacts (3 for frictionless
     mechanical stability, 2 as in the paper for frictional disks). With ``iterative=True``
     the contacts of removed disks are removed from their partners too, until nothing changes."""
-    m, partner = live_contacts(contacts)
-    if forces is not None:
-        m = m & (np.asarray(forces.f) > min_force)
-    if not count_walls:
-        m = m & (partner != WALL)
+    m, partner = live_contacts(contacts, forces, min_force, count_walls)
     n = m.shape[0]
     rat = np.zeros(n, bool)
     disk_partner = partner >= 0
@@ -63,11 +62,7 @@ def coordination(contacts: Contacts, *, exclude_rattlers: bool = False, min_cont
     """Mean contact number Z. Each disk-disk contact counts once per disk (so Z = 2 N_c / N for
     a periodic packing). With ``exclude_rattlers`` the mean is over non-rattlers, counting only
     contacts between non-rattlers (and walls)."""
-    m, partner = live_contacts(contacts)
-    if forces is not None:
-        m = m & (np.asarray(forces.f) > min_force)
-    if not count_walls:
-        m = m & (partner != WALL)
+    m, partner = live_contacts(contacts, forces, min_force, count_walls)
     n = m.shape[0]
     if n == 0:
         return float("nan")
@@ -91,9 +86,7 @@ def rattler_fraction(contacts: Contacts, min_contacts: int = 3, **kw) -> float:
 def fabric_tensor(contacts: Contacts, *, select=None, forces: Forces | None = None, min_force: float = 0.0) -> np.ndarray:
     """Contact fabric tensor ``<n n^T>`` over contacts (2, 2), trace 1 (NaN without contacts).
     ``select`` (N,) bool restricts to those disks (e.g. non-rattlers)."""
-    m, _ = live_contacts(contacts)
-    if forces is not None:
-        m = m & (np.asarray(forces.f) > min_force)
+    m, _ = live_contacts(contacts, forces, min_force)
     if select is not None:
         m = m & np.asarray(select, bool)[:, None]
     b = np.asarray(contacts.beta, float)[m]
