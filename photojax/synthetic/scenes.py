@@ -48,6 +48,7 @@ def grid_of_disks(rng: np.random.Generator, n: int, *, radius: float = 40.0, kmi
 
 
 def _two_contact_betas(rng):
+    """Two nearly diametral contact angles (rad): the second within +- 0.6 rad of opposite."""
     b0 = rng.uniform(-np.pi, np.pi)
     return np.array([b0, b0 + np.pi + rng.uniform(-0.6, 0.6)])
 
