@@ -62,6 +62,8 @@ def _truth_tables(rs):
 
 
 def _pressure(disks, contacts, forces, bounds, m_per_px):
+    """Frame pressure (N/m): the disk mean of the per-disk Cauchy pressure, Voronoi cells
+    clipped to ``bounds``."""
     from photojax import analysis as A
 
     cen = np.asarray(disks.centers, float)
@@ -121,6 +123,8 @@ def _compare(rs, res, m_per_px, min_contacts=3):
 
 
 def _select_states(sw, n_above, n_below):
+    """The states to photograph: ``n_above`` converged states spread logarithmically in
+    phi - phi_c (4e-3 to 0.035) and the ``n_below`` nearest below phi_c, sorted by phi."""
     phi_c = sw.phi_c
     st = [(s, tag) for s, tag in zip(sw.states, sw.tags) if s.converged]
     above = [(s.phi - phi_c, s) for s, _ in st if s.phi > phi_c + 1e-5]
@@ -142,7 +146,6 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from photojax import analysis as A
     from photojax import jamming as jm
     from photojax.pipeline.frame import solve_image
 
@@ -195,19 +198,7 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     df = pd.DataFrame(rows)
     df.to_csv(out / "demo_table.csv", index=False)
 
-    # power laws from the recovered data (phi_c from the simulation's bisection)
-    jam = df.dphi > 0
-    fits = {}
-    for name, col, fn in (("Z_nr_rec", "Z_nr_rec", A.fit_contact_number), ("Z_nr_true", "Z_nr_true", A.fit_contact_number),
-                          ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
-        try:
-            r = fn(df.dphi[jam].to_numpy(), df[col][jam].to_numpy(), phi_c=0.0)
-            fits[name] = {"params": r.params, "ci95": {k: list(v) for k, v in r.ci.items()}, "ok": r.ok,
-                          "message": r.message}
-        except Exception as e:  # noqa: BLE001 - a failed fit is reported, not fatal
-            fits[name] = {"ok": False, "message": f"{type(e).__name__}: {e}"}
-
-    # figures
+    fits = _fit_laws(df)
     figs = _figures(out, df, fits, first)
     summary = {"size": size, "n_disks": cfg["n"], "phi_c_simulation": sw.phi_c, "frames": len(df),
                "time_simulation_s": t_sim, "time_total_s": time.perf_counter() - t0,
@@ -218,7 +209,26 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     return summary
 
 
+def _fit_laws(df) -> dict:
+    """The Z and P power laws of the truth and of the recovered data, phi_c fixed at the
+    simulation's (``dphi = 0``); a failed fit is reported, not raised."""
+    from photojax import analysis as A
+
+    jam = df.dphi > 0
+    fits = {}
+    for name, col, fn in (("Z_nr_rec", "Z_nr_rec", A.fit_contact_number), ("Z_nr_true", "Z_nr_true", A.fit_contact_number),
+                          ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
+        try:
+            r = fn(df.dphi[jam].to_numpy(), df[col][jam].to_numpy(), phi_c=0.0)
+            fits[name] = {"params": r.params, "ci95": {k: list(v) for k, v in r.ci.items()}, "ok": r.ok,
+                          "message": r.message}
+        except Exception as e:  # noqa: BLE001 - a failed fit is reported, not fatal
+            fits[name] = {"ok": False, "message": f"{type(e).__name__}: {e}"}
+    return fits
+
+
 def _print_table(df, fits, summary):
+    """Print the per-frame truth / recovered table and the fits."""
     cols = ["phi", "Z_true", "Z_rec", "Z_nr_true", "Z_nr_rec", "P_true", "P_rec", "median_force_err", "time_s"]
     print()
     print(f"{'phi':>8s} {'Z true':>7s} {'Z rec':>7s} {'Znr tr':>7s} {'Znr rec':>7s} {'P true':>9s} {'P rec':>9s} "
@@ -257,6 +267,8 @@ def _recovered_panel(ax, x, xs, df, fits, law: str):
 
 
 def _figures(out, df, fits, first):
+    """Write ``frame_overlay.png`` (the first frame above phi_c), ``jamming_recovered.png`` and
+    ``speed_vs_error.png`` to ``out``; returns their names."""
     from photojax.plot import frame_overlay, pyplot, save_figure
 
     plt = pyplot()

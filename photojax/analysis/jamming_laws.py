@@ -17,6 +17,7 @@ def henkes_chakraborty(Z, Pc, Zc, C):
 
 
 def _hc_res(p, args):
+    """Residuals of the Henkes-Chakraborty relation, params (Pc, Zc, C)."""
     Z, y, w, valid = args
     pc, zc, c = p
     u = c * (Z - zc)
@@ -52,6 +53,7 @@ def fit_henkes_chakraborty(Z, P, *, Pc0=None, Zc0=None, C0=1.0, sigma=None, sele
 
 
 def _exp_res(p, args):
+    """Residuals of ``c + A exp(-(phi - phi_c)/xi)``, params (A, xi, phi_c, c)."""
     phi, y, w, valid = args
     a, xi, pc, c = p
     model = c + a * jnp.exp(-(phi - pc) / xi)
