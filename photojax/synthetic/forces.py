@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from photojax.scene import balance_matrix, nullspace_basis
+from photojax.scene import Forces, balance_matrix, nullspace_basis
 
 
 def random_betas(rng: np.random.Generator, k: int, min_sep: float = 0.5, max_gap: float = 0.9 * np.pi) -> np.ndarray:
