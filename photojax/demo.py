@@ -34,7 +34,7 @@ def _camera(rs, rng, *, noise=0.01, blur=0.8, I0_spread=0.08):
 
     from photojax.forward.blur import gaussian_blur
     from photojax.forward.render import render
-    from photojax.synthetic import _disk_coverage
+    from photojax.synthetic import disk_coverage
 
     disks, contacts, forces, optics = rs["disks"], rs["contacts"], rs["forces"], rs["optics"]
     n = len(np.asarray(disks.radii))
@@ -43,7 +43,7 @@ def _camera(rs, rng, *, noise=0.01, blur=0.8, I0_spread=0.08):
     opt = optics._replace(I0=0.8, background=0.02, blur_sigma_px=0.0)
     img = np.asarray(render(rs["shape"], disks, contacts, forces, opt, I0=jnp.asarray(I0), background=jnp.asarray(bg),
                             supersample=2))
-    cov = _disk_coverage(rs["shape"], np.asarray(disks.centers), np.asarray(disks.radii))
+    cov = disk_coverage(rs["shape"], np.asarray(disks.centers), np.asarray(disks.radii))
     dimg = 0.08 + 0.7 * cov
     out = []
     for a in (img, dimg):
@@ -63,6 +63,8 @@ def _truth_tables(rs):
 
 
 def _pressure(disks, contacts, forces, bounds, m_per_px):
+    """Frame pressure (N/m): the disk mean of the per-disk Cauchy pressure, Voronoi cells
+    clipped to ``bounds``."""
     from photojax import analysis as A
 
     cen = np.asarray(disks.centers, float)
@@ -122,6 +124,8 @@ def _compare(rs, res, m_per_px, min_contacts=3):
 
 
 def _select_states(sw, n_above, n_below):
+    """The states to photograph: ``n_above`` converged states spread logarithmically in
+    phi - phi_c (4e-3 to 0.035) and the ``n_below`` nearest below phi_c, sorted by phi."""
     phi_c = sw.phi_c
     st = [(s, tag) for s, tag in zip(sw.states, sw.tags) if s.converged]
     above = [(s.phi - phi_c, s) for s, _ in st if s.phi > phi_c + 1e-5]
@@ -143,7 +147,6 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     import pandas as pd
     from tqdm.auto import tqdm
 
-    from photojax import analysis as A
     from photojax import jamming as jm
     from photojax.pipeline.frame import solve_image
 
@@ -196,19 +199,7 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     df = pd.DataFrame(rows)
     df.to_csv(out / "demo_table.csv", index=False)
 
-    # power laws from the recovered data (phi_c from the simulation's bisection)
-    jam = df.dphi > 0
-    fits = {}
-    for name, col, fn in (("Z_nr_rec", "Z_nr_rec", A.fit_contact_number), ("Z_nr_true", "Z_nr_true", A.fit_contact_number),
-                          ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
-        try:
-            r = fn(df.dphi[jam].to_numpy(), df[col][jam].to_numpy(), phi_c=0.0)
-            fits[name] = {"params": r.params, "ci95": {k: list(v) for k, v in r.ci.items()}, "ok": r.ok,
-                          "message": r.message}
-        except Exception as e:  # noqa: BLE001 - a failed fit is reported, not fatal
-            fits[name] = {"ok": False, "message": f"{type(e).__name__}: {e}"}
-
-    # figures
+    fits = _fit_laws(df)
     figs = _figures(out, df, fits, first)
     summary = {"size": size, "n_disks": cfg["n"], "phi_c_simulation": sw.phi_c, "frames": len(df),
                "time_simulation_s": t_sim, "time_total_s": time.perf_counter() - t0,
@@ -219,7 +210,26 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     return summary
 
 
+def _fit_laws(df) -> dict:
+    """The Z and P power laws of the truth and of the recovered data, phi_c fixed at the
+    simulation's (``dphi = 0``); a failed fit is reported, not raised."""
+    from photojax import analysis as A
+
+    jam = df.dphi > 0
+    fits = {}
+    for name, col, fn in (("Z_nr_rec", "Z_nr_rec", A.fit_contact_number), ("Z_nr_true", "Z_nr_true", A.fit_contact_number),
+                          ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
+        try:
+            r = fn(df.dphi[jam].to_numpy(), df[col][jam].to_numpy(), phi_c=0.0)
+            fits[name] = {"params": r.params, "ci95": {k: list(v) for k, v in r.ci.items()}, "ok": r.ok,
+                          "message": r.message}
+        except Exception as e:  # noqa: BLE001 - a failed fit is reported, not fatal
+            fits[name] = {"ok": False, "message": f"{type(e).__name__}: {e}"}
+    return fits
+
+
 def _print_table(df, fits, summary):
+    """Print the per-frame truth / recovered table and the fits."""
     cols = ["phi", "Z_true", "Z_rec", "Z_nr_true", "Z_nr_rec", "P_true", "P_rec", "median_force_err", "time_s"]
     print()
     print(f"{'phi':>8s} {'Z true':>7s} {'Z rec':>7s} {'Znr tr':>7s} {'Znr rec':>7s} {'P true':>9s} {'P rec':>9s} "
@@ -237,15 +247,34 @@ def _print_table(df, fits, summary):
           f"figures: {', '.join(summary['figures'])}")
 
 
+def _recovered_panel(ax, x, xs, df, fits, law: str):
+    """One panel of ``jamming_recovered.png``: truth and recovered Z - Zc (``law="Z"``) or P
+    (``law="P"``) against phi - phi_c, with their fitted power laws."""
+    for col, mk, lab in ((f"{law}_nr_true" if law == "Z" else "P_true", "o", "simulation truth"),
+                         (f"{law}_nr_rec" if law == "Z" else "P_rec", "x", "recovered from images")):
+        f = fits.get(col, {})
+        if law == "Z":
+            zc = f.get("params", {}).get("Zc", np.nan) if f.get("ok") else np.nan
+            ax.loglog(x, df[col][df.dphi > 0] - zc, mk, label=f"{lab} (Zc={zc:.2f})")
+        else:
+            ax.loglog(x, df[col][df.dphi > 0], mk, label=lab)
+        if f.get("ok"):
+            p = f["params"]
+            amp, ex, name = (p["a"], p["beta"], "beta") if law == "Z" else (p["b"], p["psi"], "psi")
+            ax.loglog(xs, amp * xs ** ex, "-", lw=1, label=f"fit {name}={ex:.2f}")
+    ax.set_xlabel("phi - phi_c")
+    ax.set_ylabel("Z - Zc (rattlers removed)" if law == "Z" else "P (N/m)")
+    ax.legend(fontsize=7)
+
+
 def _figures(out, df, fits, first):
-    from photojax.plot import _mpl, save_figure
+    """Write ``frame_overlay.png`` (the first frame above phi_c), ``jamming_recovered.png`` and
+    ``speed_vs_error.png`` to ``out``; returns their names."""
+    from photojax.plot import frame_overlay, pyplot, save_figure
 
-    plt = _mpl()
-
+    plt = pyplot()
     paths = []
     if first is not None:
-        from photojax.plot import frame_overlay
-
         res = first[0]
         p = out / "frame_overlay.png"
         frame_overlay(res.observed, res.fitted, res.disks, res.contacts, p, walls=res.walls,
@@ -255,25 +284,8 @@ def _figures(out, df, fits, first):
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     x = df.dphi[jam].to_numpy()
     xs = np.geomspace(x.min(), x.max(), 50) if len(x) else x
-    for col, mk, lab in (("Z_nr_true", "o", "simulation truth"), ("Z_nr_rec", "x", "recovered from images")):
-        zc = fits.get(col, {}).get("params", {}).get("Zc", np.nan) if fits.get(col, {}).get("ok") else np.nan
-        ax[0].loglog(x, df[col][jam] - zc, mk, label=f"{lab} (Zc={zc:.2f})")
-        f = fits.get(col, {})
-        if f.get("ok"):
-            p = f["params"]
-            ax[0].loglog(xs, p["a"] * xs ** p["beta"], "-", lw=1, label=f"fit beta={p['beta']:.2f}")
-    ax[0].set_xlabel("phi - phi_c")
-    ax[0].set_ylabel("Z - Zc (rattlers removed)")
-    ax[0].legend(fontsize=7)
-    for col, mk, lab in (("P_true", "o", "simulation truth"), ("P_rec", "x", "recovered from images")):
-        ax[1].loglog(x, df[col][jam], mk, label=lab)
-        f = fits.get(col, {})
-        if f.get("ok"):
-            p = f["params"]
-            ax[1].loglog(xs, p["b"] * xs ** p["psi"], "-", lw=1, label=f"fit psi={p['psi']:.2f}")
-    ax[1].set_xlabel("phi - phi_c")
-    ax[1].set_ylabel("P (N/m)")
-    ax[1].legend(fontsize=7)
+    _recovered_panel(ax[0], x, xs, df, fits, "Z")
+    _recovered_panel(ax[1], x, xs, df, fits, "P")
     paths.append(save_figure(fig, out / "jamming_recovered.png", dpi=110).name)
     # speed vs error on the frames of this demo
     fig, ax = plt.subplots(figsize=(5, 4))
