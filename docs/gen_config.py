@@ -86,10 +86,14 @@ def _file_defaults(SECTIONS, DEFAULTS) -> str:
             parts.append(f"- `[{name}]`: {keys}")
     if not parts:
         return ""
+    from photojax.inverse.settings import PRESETS
+
+    fast = [name for name, p in PRESETS.items() if p.to_mapping() == DEFAULTS["solver"]]
+    preset = f" (for the solver: the `{fast[0]}` preset, `SolveSettings.preset({fast[0]!r})`)" if fast else ""
     return ("The *default* column gives each settings type's own default (what the Python API "
             "uses when a settings object is built directly). A config file, `photojax solve` and "
-            "`photojax.pipeline.config.Config()` start the following keys elsewhere (for the "
-            "solver: the `fast` preset, `SolveSettings.preset(\"fast\")`):\n\n" + "\n".join(parts) + "\n\n")
+            f"`photojax.pipeline.config.Config()` start the following keys elsewhere{preset}:\n\n"
+            + "\n".join(parts) + "\n\n")
 
 
 def _escape_cells(table: str, n_cols: int = 6) -> str:
