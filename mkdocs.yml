@@ -49,6 +49,8 @@ plugins:
             docstring_options:
               warn_missing_types: false
               warn_unknown_params: false
+              # a Returns: block is one description (continuation lines included)
+              returns_multiple_items: false
             show_source: false
             show_root_heading: true
             show_root_full_path: true

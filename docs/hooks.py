@@ -5,10 +5,15 @@
 * ``on_files``: the jupytext notebooks ``notebooks/*.py`` (outside ``docs/``) join the site as
   ``notebooks/<name>.py``; mkdocs-jupyter renders them without executing them (the test
   suite executes them). This runs before mkdocs-jupyter's own ``on_files``.
+* ``on_page_content``: the Sphinx roles of the docstrings (``:func:`name```, ``:class:`~a.B```)
+  are shown as plain code (the role and a leading ``~`` dropped), and the ``::`` that
+  introduces a literal block ends its paragraph as ``:``; mkdocstrings renders both literally
+  otherwise.
 """
 from __future__ import annotations
 
 import importlib.util
+import re
 import sys
 from pathlib import Path
 
@@ -17,6 +22,8 @@ from mkdocs.structure.files import File
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ROOT / "notebooks"
+#: a Sphinx role in front of the inline code it marks, as Markdown renders it
+_ROLE = re.compile(r":(?:func|class|mod|meth|attr|data|obj|exc):<code>~?")
 
 
 def _gen_config():
@@ -40,3 +47,7 @@ def on_files(files, config, **kwargs):
         files.append(File(f"notebooks/{nb.name}", src_dir=str(ROOT), dest_dir=config.site_dir,
                           use_directory_urls=config.use_directory_urls))
     return files
+
+
+def on_page_content(html, page, config, files, **kwargs):
+    return _ROLE.sub("<code>", html).replace("::</p>", ":</p>")

@@ -22,3 +22,14 @@ def test_docs_build_strict(tmp_path):
     assert "solver.subsample" in config_page
     for nb in sorted((ROOT / "notebooks").glob("*.py")):
         assert (site / "notebooks" / nb.stem / "index.html").is_file(), nb.name
+
+
+def test_committed_config_page_is_current():
+    """docs/config.md (committed, regenerated at every docs build) matches the settings types."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("photojax_docs_gen_config", ROOT / "docs" / "gen_config.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    assert (ROOT / "docs" / "config.md").read_text() == gen.render(), \
+        "docs/config.md is stale: run `python docs/gen_config.py` (or `mkdocs build`) and commit it"
