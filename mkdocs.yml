@@ -11,7 +11,6 @@ theme:
 
 # contributor notes and the build's own scripts are not pages
 exclude_docs: |
-  /DESIGN.md
   /hooks.py
   /gen_config.py
 
@@ -68,6 +67,7 @@ nav:
   - The model: model.md
   - Status codes: status.md
   - Configuration: config.md
+  - Architecture: architecture.md
   - Notebooks:
       - "01 Forward model": notebooks/01_forward_model.py
       - "02 Solving": notebooks/02_solving.py
@@ -77,5 +77,6 @@ nav:
       - Scene and settings: api/scene.md
       - Forward model: api/forward.md
       - Inverse problem: api/inverse.md
-      - Image settings: api/image.md
-      - Pipeline configuration: api/pipeline.md
+      - Image: api/image.md
+      - Pipeline: api/pipeline.md
+      - Analysis and synthetic data: api/analysis.md

@@ -154,3 +154,22 @@ def test_cli_bad_input(small_image, tmp_path, capsys):
     rc, err = run(img, "--config", bad)
     assert rc != 0 and "unknown config key solver.bogus" in err
     assert not out.exists() or os.listdir(out) == []  # nothing (partially) written
+
+
+def test_api_config_and_cli_share_one_set_of_solver_defaults(tmp_path):
+    """One defaults object: fit_forces without settings, Config() (what the CLI runs without
+    --config, and every config file starts from) and DEFAULTS are SolveSettings()."""
+    import inspect
+
+    from photojax.inverse import SolveSettings, fit_forces
+
+    assert inspect.signature(fit_forces).parameters["settings"].default is None  # -> SolveSettings()
+    assert Config().solver == SolveSettings() == SolveSettings.preset("default")
+    assert validate_config(None).solver is not None and validate_config(None) == Config()
+    assert DEFAULTS["solver"] == SolveSettings().to_mapping()
+    t = tmp_path / "c.toml"
+    t.write_text('[solver]\npreset = "fast"\nn_starts = 2\n')
+    assert load_config(t).solver == SolveSettings.preset("fast").replace(n_starts=2)
+    t.write_text('[solver]\npreset = "quick"\n')
+    with pytest.raises(ValueError, match="unknown solver preset 'quick'"):
+        load_config(t)
