@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from photojax import analysis as an  # noqa: E402
 from photojax import jamming as jm  # noqa: E402
+from photojax.files import jsonable  # noqa: E402
 from photojax.plot import jamming_figures  # noqa: E402
 
 OUT = Path(__file__).resolve().parent / "results"
@@ -97,9 +98,9 @@ def main(argv=None):
         "table_S1": json.loads(scan.to_json(orient="records")),
         "figures": [str(p.name) for p in figs],
     }
-    (a.out / f"{prefix}.json").write_text(json.dumps(jm._jsonable(res), indent=2))
+    (a.out / f"{prefix}.json").write_text(json.dumps(jsonable(res), indent=2))
     df.to_csv(a.out / f"{prefix}_observables.csv", index=False)
-    print(json.dumps(jm._jsonable({"measured": measured, "pass": verdict, "timings": res["timings"]}), indent=2))
+    print(json.dumps(jsonable({"measured": measured, "pass": verdict, "timings": res["timings"]}), indent=2))
     return 0
 
 

@@ -143,7 +143,7 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     from tqdm.auto import tqdm
 
     from photojax import analysis as A
-    from photojax import jamming as jm
+    from photojax.jamming import JammingSystem, default_offsets, render_state, sweep  # needs the jamming extra
     from photojax.pipeline.frame import solve_image
 
     if size not in SIZES:
@@ -155,9 +155,9 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     t0 = time.perf_counter()
 
     # 1. simulation: decompression through phi_c, walls, the experiment's size ratio
-    system = jm.JammingSystem(cfg["n"], dist="exp", potential="harmonic", seed=seed, periodic=False)
+    system = JammingSystem(cfg["n"], dist="exp", potential="harmonic", seed=seed, periodic=False)
     bar = tqdm(desc="simulate (decompress)", unit="state", disable=not progress)
-    sw = jm.sweep(system, protocol="decompress", offsets=jm.default_offsets(8, 1e-3, 5e-2),
+    sw = sweep(system, protocol="decompress", offsets=default_offsets(8, 1e-3, 5e-2),
                   progress=lambda s, tag: (bar.update(1), bar.set_postfix(phi=f"{s.phi:.4f}")))
     bar.close()
     t_sim = time.perf_counter() - t0
@@ -166,13 +166,13 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
     # 2-4. render, photograph, solve, compare
     # one force scale (N per simulation unit) for every frame, as one material and one camera
     # would give: the most compressed frame shows ~6 fringes in its most loaded disks
-    ref = jm.render_state(states[-1], radius_px=cfg["radius_px"], fringes=6.0, render=False)
+    ref = render_state(states[-1], radius_px=cfg["radius_px"], fringes=6.0, render=False)
     npu = ref["newton_per_unit"]
     rows = []
     first = None
     bar = tqdm(states, desc="frames (render + detect + solve)", unit="frame", disable=not progress)
     for k, st in enumerate(bar):
-        rs = jm.render_state(st, radius_px=cfg["radius_px"], fringes=4.0, render=False)
+        rs = render_state(st, radius_px=cfg["radius_px"], fringes=4.0, render=False)
         rs["forces"] = rs["forces"]._replace(f=np.asarray(rs["forces"].f) / rs["newton_per_unit"] * npu)
         rs["newton_per_unit"] = npu
         fringe, disk_img, optics = _camera(rs, rng)

@@ -1,5 +1,8 @@
 """photojax.jamming: contact law, minimisation, protocols, stress identities (float64)."""
+import json
 import math
+import subprocess
+import sys
 
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +15,7 @@ from photojax.scene import WALL, to_vectors
 
 def grid_system(potential, periodic=True):
     """16 disks on a 4 x 4 grid (spacing 1, box 4) at phi = 0.3: no contacts."""
+    pytest.importorskip("jax_md")
     s = jm.JammingSystem(16, "poly", potential, seed=1, periodic=periodic)
     g = np.stack(np.meshgrid(np.arange(4) + 0.5, np.arange(4) + 0.5), -1).reshape(-1, 2)
     return s, g
@@ -45,7 +49,7 @@ def test_two_overlapping_disks_energy_and_force_are_analytic(potential):
     # the analysed state reports the same contact force (output units: lengths / scale)
     st = s.state(R, phi)
     assert len(st.pairs) == 1 and tuple(st.pairs[0]) == (0, 1)
-    scale = s._scale(phi)
+    scale = s.scale(phi)
     assert st.normal_force[0] == pytest.approx(f_ref * scale, rel=1e-12)
     assert st.overlaps[0] == pytest.approx(delta / scale, rel=1e-10)
     v = np.asarray(to_vectors(st.contacts, st.forces))
@@ -72,6 +76,7 @@ def test_wall_potential_and_bad_input():
 
 
 def test_size_distributions():
+    pytest.importorskip("jax_md")
     d = jm.sample_diameters(1000, "exp", 0)
     assert np.isclose(d.max() / d.min(), 0.86 / 0.74) and (d == d.min()).sum() == 800
     d = jm.sample_diameters(1000, "bidisperse", 0)
@@ -82,6 +87,7 @@ def test_size_distributions():
 
 @pytest.fixture(scope="module")
 def small_sweep():
+    pytest.importorskip("jax_md")
     s = jm.JammingSystem(256, "poly", "harmonic", seed=3, ftol=1e-12, p_jam=1e-8)
     sw = jm.sweep(s, phi_max=0.87, coarse_step=0.02, offsets=jm.default_offsets(8, 1e-4, 1e-2), phi_tol=1e-4,
                   below=(1e-3, 1e-2))
@@ -108,7 +114,7 @@ def test_small_sweep_phi_c_and_Z_rises(small_sweep):
 def test_jammed_state_is_in_force_balance(small_sweep):
     s, sw = small_sweep
     st = max(sw.states, key=lambda x: x.pressure)
-    assert st.converged and st.max_force <= s.ftol * s._scale(st.phi) * 1.0001
+    assert st.converged and st.max_force <= s.ftol * s.scale(st.phi) * 1.0001
     # independently from the contact list: net force per disk << typical contact force
     v = np.asarray(to_vectors(st.contacts, st.forces))
     net = np.linalg.norm(v.sum(1), axis=-1)
@@ -135,6 +141,7 @@ def test_cauchy_pressure_equals_virial_periodic(small_sweep):
 
 
 def test_walls_box_wall_pressure_equals_cauchy():
+    pytest.importorskip("jax_md")
     s = jm.JammingSystem(64, "bidisperse", "harmonic", seed=0, periodic=False, ftol=1e-12)
     R, st = s.minimize(s.random_positions(0.88), 0.88)
     assert st.converged and st.pressure > 1e-3
@@ -181,8 +188,7 @@ def test_render_state_scales(small_sweep):
 
 
 def test_cli_writes_summary_states_and_figures(tmp_path):
-    import json
-
+    pytest.importorskip("jax_md")
     from photojax.cli import main
 
     out = tmp_path / "run"
@@ -197,3 +203,43 @@ def test_cli_writes_summary_states_and_figures(tmp_path):
     assert len(list((out / "states").glob("*.npz"))) == s["timings"]["states"]
     assert all((out / f"jamming_fig{k}.png").exists() for k in (2, 3, 4))
     assert (out / "table_S1.md").exists()
+
+
+_WITHOUT_JAX_MD = """
+import contextlib, io, json, sys
+sys.modules["jax_md"] = None  # `import jax_md` now raises ImportError
+import photojax, photojax.jamming.settings
+from photojax.jamming import ProtocolSettings, make_state
+from photojax.cli import main
+ProtocolSettings(n=64)
+out = {}
+try:
+    from photojax.jamming import sweep
+except ImportError as e:
+    out["import"] = str(e)
+for name, argv in (("jamming", ["jamming", "--n", "64", "--out", sys.argv[1]]), ("demo", ["demo", "--out", sys.argv[1]])):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        out[name] = [main(argv), err.getvalue()]
+with contextlib.redirect_stdout(io.StringIO()) as help_:
+    try:
+        main(["jamming", "--help"])
+    except SystemExit as e:
+        out["help"] = [e.code, "--phi-tol" in help_.getvalue()]
+print(json.dumps(out))
+"""
+
+
+def test_without_jax_md_the_message_names_the_extra(tmp_path):
+    """Without jax-md: photojax, the jamming settings and the CLI parser import; the
+    simulation, `photojax jamming` and `photojax demo` say which extra to install (exit 2)."""
+    msg = "the jamming simulation needs jax-md: pip install 'photojax[jamming]'"
+    r = subprocess.run([sys.executable, "-c", _WITHOUT_JAX_MD, str(tmp_path / "out")], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["import"] == msg
+    assert out["jamming"] == [2, f"photojax jamming: error: {msg}\n"]
+    assert out["demo"] == [2, f"photojax demo: error: {msg}\n"]
+    assert out["help"] == [0, True]
+    assert not (tmp_path / "out").exists()

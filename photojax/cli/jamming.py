@@ -2,54 +2,74 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from photojax.jamming import DISTRIBUTIONS, POTENTIALS
+from photojax.jamming.settings import ProtocolSettings
+
+# CLI option -> ProtocolSettings field (the parser is built from the settings alone, so it
+# works without the jamming extra)
+_FIELDS = {"n": "n", "dist": "dist", "poly_width": "poly_width", "potential": "potential", "seeds": "n_seeds",
+           "nphi": "n_fine", "protocol": "protocol", "phi_max": "phi_max", "phi_tol": "phi_tol",
+           "min_contacts": "min_contacts"}
+
+
+def _field(name: str):
+    return next(f for f in dataclasses.fields(ProtocolSettings) if f.name == name)
+
+
+def _help(name: str) -> str:
+    f = _field(name)
+    return f"{f.metadata['doc']} (default {f.default})"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--n", type=int, default=256, help="number of disks (default 256)")
-    p.add_argument("--dist", choices=DISTRIBUTIONS, default="poly",
-                   help="size distribution: exp (paper's 80/20, 0.74/0.86), bidisperse (50:50, 1.4), poly (uniform)")
-    p.add_argument("--poly-width", type=float, default=0.2, help="poly: diameters uniform in [1-w, 1+w]")
-    p.add_argument("--potential", choices=sorted(POTENTIALS), default="harmonic")
-    p.add_argument("--seeds", type=int, default=3, help="number of samples (seeds 0..S-1)")
+    d = ProtocolSettings()
+    p.add_argument("--n", type=int, default=d.n, help=_help("n"))
+    p.add_argument("--dist", choices=_field("dist").metadata["choices"], default=d.dist, help=_help("dist"))
+    p.add_argument("--poly-width", type=float, default=d.poly_width, help=_help("poly_width"))
+    p.add_argument("--potential", choices=_field("potential").metadata["choices"], default=d.potential)
+    p.add_argument("--seeds", type=int, default=d.n_seeds, help=_help("n_seeds"))
     p.add_argument("--out", type=Path, default=Path("jamming_out"), help="output directory")
-    p.add_argument("--nphi", type=int, default=20, help="fine phi values (log-spaced in phi - phi_c)")
-    p.add_argument("--protocol", choices=("decompress", "compress"), default="decompress")
+    p.add_argument("--nphi", type=int, default=d.n_fine, help=_help("n_fine"))
+    p.add_argument("--protocol", choices=_field("protocol").metadata["choices"], default=d.protocol)
     p.add_argument("--walls", action="store_true", help="box with walls instead of periodic")
-    p.add_argument("--phi-max", type=float, default=0.86,
-                   help="decompress: quench phi of the random start (phi_c depends on it: 0.86 -> ~0.841, 0.92 -> ~0.845)")
-    p.add_argument("--phi-tol", type=float, default=1e-5, help="bisection tolerance on phi_c")
-    p.add_argument("--ftol", type=float, default=None, help="FIRE force tolerance (eps/d)")
-    p.add_argument("--min-contacts", type=int, default=3, help="rattler threshold (3 frictionless, 2 paper)")
+    p.add_argument("--phi-max", type=float, default=d.phi_max, help=_help("phi_max"))
+    p.add_argument("--phi-tol", type=float, default=d.phi_tol, help=_help("phi_tol"))
+    p.add_argument("--ftol", type=float, default=None, help=_help("ftol"))
+    p.add_argument("--min-contacts", type=int, default=d.min_contacts, help=_help("min_contacts"))
     p.add_argument("--no-states", action="store_true", help="do not write the npz states")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def settings_of(args) -> ProtocolSettings:
+    """The :class:`ProtocolSettings` of parsed ``photojax jamming`` arguments (checked)."""
+    kw = {field: getattr(args, opt) for opt, field in _FIELDS.items()}
+    return ProtocolSettings(periodic=not args.walls, ftol="auto" if args.ftol is None else args.ftol, **kw)
 
 
 def run(args) -> int:
     import jax
 
     from photojax.files import jsonable
-    from photojax.jamming import default_offsets, fit_summary, observables_table, run_ensemble, save_state
+    from photojax.jamming import fit_summary, observables_table, run_ensemble, save_state
 
     jax.config.update("jax_enable_x64", True)
     if args.n < 16:
         raise ValueError(f"--n must be >= 16, got {args.n}")
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    s = settings_of(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    sweeps = run_ensemble(args.n, dist=args.dist, potential=args.potential, seeds=range(args.seeds),
-                          protocol=args.protocol, periodic=not args.walls, progress=not args.quiet,
-                          system_kw={"poly_width": args.poly_width, "ftol": args.ftol},
-                          offsets=default_offsets(args.nphi), phi_max=args.phi_max, phi_tol=args.phi_tol)
+    sweeps = run_ensemble(s.n, dist=s.dist, potential=s.potential, seeds=range(s.n_seeds), settings=s,
+                          progress=not args.quiet)
     t_sim = time.perf_counter() - t0
     if not args.no_states:
         sd = out / "states"
@@ -57,7 +77,7 @@ def run(args) -> int:
         for sw in sweeps:
             for i, st in enumerate(sw.states):
                 save_state(sd / f"seed{sw.seed}_{i:03d}_phi{st.phi:.6f}.npz", st)
-    df = observables_table(sweeps, min_contacts=args.min_contacts)
+    df = observables_table(sweeps, min_contacts=s.min_contacts)
     df.to_csv(out / "observables.csv", index=False)
     summary = fit_summary(df)
     from photojax import analysis as an
