@@ -11,6 +11,8 @@ NB = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]
 def test_notebook_executes(path, tmp_path):
     jupytext = pytest.importorskip("jupytext")
     nbclient = pytest.importorskip("nbclient")
+    if "jamming" in path.stem:
+        pytest.importorskip("jax_md")  # the optional extra photojax[jamming]
     nb = jupytext.read(path)
     os.environ["PHOTOJAX_SMALL"] = "1"
     os.environ.setdefault("MPLBACKEND", "Agg")

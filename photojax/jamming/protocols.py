@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from photojax.jamming.settings import PHI_CAP, ProtocolSettings
-from photojax.jamming.state import RelaxStatus
+from photojax.jamming.state import JammingState, RelaxStatus
 from photojax.jamming.system import JammingSystem, minimize_batch
 
 __all__ = ["Sweep", "default_offsets", "find_jamming", "run_ensemble", "sweep", "sweep_batch"]
@@ -331,7 +331,7 @@ def sweep_batch(systems, settings: ProtocolSettings | None = None, *, offsets=No
     return results
 
 
-def find_jamming(system: JammingSystem, *, protocol: str = "decompress", **kw) -> tuple[float, "JammingState"]:
+def find_jamming(system: JammingSystem, *, protocol: str = "decompress", **kw) -> tuple[float, JammingState]:
     """The sample's jamming point by the O'Hern-style bisection of :func:`sweep` with a
     coarse path only; returns ``(phi_c, the jammed state closest above it)``."""
     kw.setdefault("offsets", [2e-3, 5e-4])
