@@ -64,11 +64,12 @@ def suite(n, seed=0):
 
 def run_setting(frames, label, **kw):
     dtype = kw.pop("dtype", np.float64)
+    base = SolveSettings.preset(kw.pop("preset", "default"))
     tot_t, n_tot = 0.0, 0
     rel_all, da_all, conv, per = [], [], [], {}
     for name, img, disks, contacts, forces in frames:
         im = img.astype(dtype)
-        st = SolveSettings(dtype=np.dtype(dtype).name, **kw)
+        st = base.replace(dtype=np.dtype(dtype).name, **kw)
         fit_forces(im, disks, contacts, OPT, st)  # compile
         t = time.perf_counter()
         res = fit_forces(im, disks, contacts, OPT, st)
@@ -217,19 +218,27 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small suite and subsets")
     ap.add_argument("--no-pepe", action="store_true")
     ap.add_argument("--no-big", action="store_true")
+    ap.add_argument("--only", nargs="*", help="run only these settings labels")
     ap.add_argument("--out", default=str(RES / ("speed_vs_error_quick" if "--quick" in (argv or sys.argv) else "speed_vs_error")))
     a = ap.parse_args(argv)
     n = 48 if a.quick else 200
     frames = suite(n)
-    settings = [("default", {}), ("sub2", dict(subsample=2)), ("sub4", dict(subsample=4)),
-                ("1 start", dict(n_starts=1)), ("15 steps", dict(max_steps=15)),
-                ("f32", dict(dtype=np.float32)), ("f32 sub2 1 start", dict(dtype=np.float32, subsample=2, n_starts=1)),
-                ("no rescue", dict(rescue=0)), ("jaxopt", dict(engine="jaxopt"))]
+    settings = [("default", {}), ("fast preset", dict(preset="fast")), ("2 starts", dict(n_starts=2)),
+                ("sub2", dict(subsample=2)), ("f32", dict(dtype=np.float32)),
+                ("fast preset f32", dict(preset="fast", dtype=np.float32)), ("no rescue", dict(rescue=0)),
+                ("jaxopt", dict(engine="jaxopt"))]
     if a.quick:
-        settings = settings[:2] + settings[5:7]
+        settings = settings[:2] + settings[4:6]
+    if a.only:
+        settings = [s for s in settings if s[0] in a.only]
     rows = [run_setting(frames, lab, **kw) for lab, kw in settings]
     pepe = None if a.no_pepe else pepe_block(6 if a.quick else 24)
     big = None if a.no_big else big_frame(200 if a.quick else 1200, subsample=2, n_starts=1)
+    if pepe is None or big is None:  # keep the earlier blocks of a full run
+        old = Path(a.out + ".json")
+        prev = json.loads(old.read_text()) if old.exists() else {}
+        pepe = pepe if pepe is not None else prev.get("pepe")
+        big = big if big is not None else prev.get("big_frame")
     out = dict(suite=f"{n} disks (half moderate 1.5-4 fringes at 0.1 R, half high 8-12), R 30-50 px, 2-6 contacts, "
                      "noise 0.02 I0, seed 0", machine=f"{os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.2f} at the end",
                error_metric="|f_fit - f_true| / f_true per contact", settings=rows, pepe=pepe, big_frame=big)

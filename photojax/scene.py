@@ -1,6 +1,6 @@
 """Scene data: disks, contacts, forces and optics as immutable pytrees.
 
-Conventions (PeGS/PeGS2, see REFERENCE.md section 1):
+Conventions (those of PeGS/PeGS2; ``docs/conventions.md`` gives the details):
 
 * image coordinates: ``x`` = column (right), ``y`` = row (down), in pixels; the centre of
   pixel ``[row, col]`` is at ``(x, y) = (col, row)``;
