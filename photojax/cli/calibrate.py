@@ -33,7 +33,8 @@ def run(args) -> int:
         raise ValueError(f"--fix: unknown parameters {sorted(fix - set(PARAMS))}; choose from {PARAMS}")
     ic = cfg.image
     fr = load_frame(args.image, disk_channel=ic.disk_channel, fringe_channel=ic.fringe_channel,
-                    flat_field=ic.flat_field or None, normalise_mode=ic.normalise)
+                    flat_field=ic.flat_field or None, normalise_mode=ic.normalise,
+                    max_megapixels=ic.max_megapixels)
     if args.centers:
         df = user_disks(read_centers(args.centers), fr.disk_image, refine=True)
     else:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import threading
 from pathlib import Path
 from typing import NamedTuple
 
@@ -20,11 +21,60 @@ CHANNELS = {"red": 0, "r": 0, "green": 1, "g": 1, "blue": 2, "b": 2}
 # --------------------------------------------------------------------------- images
 
 
-def read_image(path) -> np.ndarray:
+#: default pixel limit of :func:`read_image` (Mpx), :attr:`ImageSettings.max_megapixels`'s default
+DEFAULT_MAX_MEGAPIXELS = 250.0
+_PIL_LOCK = threading.Lock()
+
+
+def header_pixels(path) -> int | None:
+    """The pixel count an image file's header claims (all pages of a TIFF series), read
+    without decoding; None when no header reader knows the format."""
+    path = Path(path)
+    if path.suffix.lower() in (".tif", ".tiff"):
+        try:
+            import tifffile
+
+            with tifffile.TiffFile(str(path)) as tif:
+                series = tif.series[0]
+                samples = max(int(getattr(series.keyframe, "samplesperpixel", 1) or 1), 1)
+                return int(np.prod(series.shape, dtype=np.float64) // samples)
+        except Exception:  # not a TIFF tifffile reads: try PIL
+            pass
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - pillow comes with matplotlib
+        return None
+    with _PIL_LOCK:  # PIL's own limit (a module global) is lifted while the header is read
+        saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        try:
+            with Image.open(path) as im:
+                w, h = im.size
+                return int(w) * int(h) * max(int(getattr(im, "n_frames", 1) or 1), 1)
+        except Exception:  # unknown to PIL: OpenCV decides (and has a limit of its own)
+            return None
+        finally:
+            Image.MAX_IMAGE_PIXELS = saved
+
+
+def check_image_size(path, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> None:
+    """Refuse (``ValueError``) an image file whose header claims more than ``max_megapixels``
+    million pixels, before anything is decoded."""
+    n = header_pixels(path)
+    if n is not None and n > float(max_megapixels) * 1e6:
+        raise ValueError(f"image {path} has {n / 1e6:.6g} Mpx, above the limit of {float(max_megapixels):g} Mpx; "
+                         f"raise image.max_megapixels in the config if the image is meant to be this large")
+
+
+def read_image(path, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> np.ndarray:
     """Read a grayscale or colour image file as stored (uint8/uint16/float), RGB order.
 
-    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for an unreadable
-    or empty one.
+    Args:
+      path: image file (PNG, TIFF, JPEG, BMP).
+      max_megapixels: largest image accepted (million pixels), checked on the file's header
+        before decoding (``image.max_megapixels``).
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for an unreadable,
+    empty or too large one.
     """
     path = Path(path)
     if not path.exists():
@@ -33,6 +83,7 @@ def read_image(path) -> np.ndarray:
         raise ValueError(f"{path} is a folder, not an image file")
     if path.stat().st_size == 0:
         raise ValueError(f"image file is empty (0 bytes): {path}")
+    check_image_size(path, max_megapixels)
     img = None
     if path.suffix.lower() in (".tif", ".tiff"):
         try:
@@ -42,13 +93,7 @@ def read_image(path) -> np.ndarray:
         except Exception:  # fall back to OpenCV
             img = None
     if img is None:
-        import cv2
-
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if img is None:
-            raise ValueError(f"could not read image {path}: not a readable PNG/TIFF/JPEG file")
-        if img.ndim == 3 and img.shape[2] in (3, 4):
-            img = img[..., [2, 1, 0] + ([3] if img.shape[2] == 4 else [])]
+        img = _read_cv2(path)
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[0] in (3, 4) and img.shape[2] not in (1, 3, 4):
         img = np.moveaxis(img, 0, -1)  # planar TIFF
@@ -56,6 +101,21 @@ def read_image(path) -> np.ndarray:
         img = img[..., 0]
     if img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 2:
         raise ValueError(f"image {path} is empty or has an unsupported shape {img.shape}")
+    return img
+
+
+def _read_cv2(path: Path) -> np.ndarray:
+    """OpenCV's decoding, BGR(A) -> RGB(A); its errors as ``ValueError`` naming the file."""
+    import cv2
+
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        raise ValueError(f"could not read image {path}: {str(e).strip().splitlines()[-1]}") from None
+    if img is None:
+        raise ValueError(f"could not read image {path}: not a readable PNG/TIFF/JPEG file")
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = img[..., [2, 1, 0] + ([3] if img.shape[2] == 4 else [])]
     return img
 
 
@@ -121,7 +181,11 @@ def channel_weights(spec) -> np.ndarray | None:
 
 
 def select_channel(img, spec) -> np.ndarray:
-    """Apply a channel spec to an (H, W) or (H, W, C) float image -> (H, W)."""
+    """Apply a channel spec to an (H, W) or (H, W, C) float image -> (H, W).
+
+    A grayscale (H, W) image accepts 'gray' and any single colour (the image itself); a
+    combination of colours raises ``ValueError`` (:func:`load_frame` reads it as the image).
+    """
     a = np.asarray(img)
     w = channel_weights(spec)
     if a.ndim == 2:
@@ -134,6 +198,28 @@ def select_channel(img, spec) -> np.ndarray:
     if w is None:
         return a[..., :3].mean(-1)
     return np.tensordot(a[..., :3], w.astype(a.dtype), axes=([2], [0]))
+
+
+def frame_channel(img, spec, key: str) -> np.ndarray:
+    """The channel ``spec`` (config key ``key``) of a photograph, for :func:`load_frame`.
+
+    On a grayscale (H, W) image every spec whose weights add up to a positive number
+    (``'red'``, the default fringe spec ``'green - 0.5*red'``, ...) reads the image itself:
+    a single-channel camera records one intensity, used for the disks and the fringes. A
+    spec whose weights add up to zero or less (``'green - red'``) has no meaning there and
+    raises ``ValueError`` naming ``key``.
+    """
+    a = np.asarray(img)
+    try:
+        w = channel_weights(spec)
+        if a.ndim == 2 and w is not None:
+            if not w.sum() > 0:
+                raise ValueError(f"{spec!r} does not apply to a single-channel image (its weights add up to "
+                                 f"{w.sum():g}); set {key} = 'gray'")
+            return a
+        return select_channel(a, spec)
+    except ValueError as e:
+        raise ValueError(f"{key}: {e}" if key not in str(e) else str(e)) from None
 
 
 def estimate_lighting(disk_image, mask=None, sigma: float | None = None) -> np.ndarray:
@@ -199,21 +285,27 @@ class Frame(NamedTuple):
 
 
 def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", centers_image=None,
-               centers_channel=None, flat_field=None, normalise_mode: str = "dtype") -> Frame:
+               centers_channel=None, flat_field=None, normalise_mode: str = "dtype",
+               max_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> Frame:
     """Load a photograph (path or array) into disk and fringe images.
 
     Args:
       image: path or array (H, W) / (H, W, 3) RGB.
-      disk_channel, fringe_channel: channel specs (see :func:`channel_weights`). For a
-        grayscale image both fall back to the single channel when given as a plain colour.
+      disk_channel, fringe_channel: channel specs (see :func:`channel_weights`). A grayscale
+        image is used as it is for both (any spec with positive total weight, the defaults
+        included: :func:`frame_channel`).
       centers_image: optional separate unpolarised image (path/array) for disk detection.
+      centers_channel: its channel spec (default ``disk_channel``).
       flat_field: None, ``"auto"`` (lighting estimated from the disk image and divided out
         of both images), a flat-field image path or an array.
+      normalise_mode: ``"dtype"`` or ``"percentile"`` (:func:`normalise`).
+      max_megapixels: largest image file accepted, checked before decoding
+        (``image.max_megapixels``).
     """
     path = None
     if isinstance(image, (str, os.PathLike)):
         path = str(image)
-        raw = read_image(image)
+        raw = read_image(image, max_megapixels)
     else:
         raw = np.asarray(image)
         if raw.size == 0 or raw.ndim not in (2, 3):
@@ -221,15 +313,17 @@ def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", c
     a = normalise(raw, normalise_mode)
     if a.ndim == 3 and a.shape[2] not in (3, 4):
         raise ValueError(f"expected a grayscale or RGB(A) image, got {a.shape[2]} channels (shape {a.shape})")
-    fringe = select_channel(a, fringe_channel)
+    fringe = frame_channel(a, fringe_channel, "image.fringe_channel")
     if centers_image is not None:
-        c = read_image(centers_image) if isinstance(centers_image, (str, os.PathLike)) else np.asarray(centers_image)
+        c = read_image(centers_image, max_megapixels) if isinstance(centers_image, (str, os.PathLike)) else \
+            np.asarray(centers_image)
         c = normalise(c, normalise_mode)
-        disk = select_channel(c, centers_channel or (disk_channel if c.ndim == 3 else "gray"))
+        key = "image.centers_channel" if centers_channel else "image.disk_channel"
+        disk = frame_channel(c, centers_channel or (disk_channel if c.ndim == 3 else "gray"), key)
         if disk.shape != fringe.shape:
             raise ValueError(f"centres image shape {disk.shape} differs from the image's {fringe.shape}")
     else:
-        disk = select_channel(a, disk_channel)
+        disk = frame_channel(a, disk_channel, "image.disk_channel")
     if not np.all(np.isfinite(fringe)) or not np.all(np.isfinite(disk)):
         raise ValueError(f"image {path or ''} contains non-finite values")
     L = None
@@ -237,7 +331,8 @@ def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", c
         if isinstance(flat_field, str) and flat_field == "auto":
             L = estimate_lighting(disk)
         else:
-            ff = read_image(flat_field) if isinstance(flat_field, (str, os.PathLike)) else np.asarray(flat_field)
+            ff = read_image(flat_field, max_megapixels) if isinstance(flat_field, (str, os.PathLike)) else \
+                np.asarray(flat_field)
             ff = normalise(ff)
             L = ff.mean(-1) if ff.ndim == 3 else ff
         disk = flat_field_correct(disk, L)

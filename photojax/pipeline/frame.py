@@ -88,7 +88,8 @@ def _load(image, cfg: Config, disk_image):
     centers_image = disk_image if disk_image is not None else (ic.centers_image or None)
     return load_frame(image, disk_channel=ic.disk_channel, fringe_channel=ic.fringe_channel,
                       centers_image=centers_image, centers_channel=ic.centers_channel or None,
-                      flat_field=ic.flat_field or None, normalise_mode=ic.normalise)
+                      flat_field=ic.flat_field or None, normalise_mode=ic.normalise,
+                      max_megapixels=ic.max_megapixels)
 
 
 def _detect(fr, cfg: Config, centers):
