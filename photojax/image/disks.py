@@ -20,7 +20,7 @@ from photojax.image.rim import refine_circles
 from photojax.image.settings import DetectSettings
 
 __all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
-           "find_disks", "hough_circles", "image_levels", "resolve_overlaps", "sort_disks", "user_disks",
+           "check_centers", "check_radius_ranges", "find_disks", "hough_circles", "image_levels", "resolve_overlaps", "sort_disks", "user_disks",
            "walls_from_disks"]
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
@@ -145,9 +145,7 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], settings: D
         raise ValueError(f"disk image must be 2-D (one channel), got shape {a.shape}")
     if a.size == 0:
         raise ValueError("disk image is empty")
-    ranges = [tuple(map(float, rr)) for rr in radius_ranges]
-    if not ranges:
-        raise ValueError("radius_ranges must hold at least one (rmin, rmax) pair")
+    ranges = check_radius_ranges(radius_ranges, a.shape)
     levels = image_levels(a) if levels is None else tuple(map(float, levels))
     noise = image_noise(a)
     s = settings
@@ -180,6 +178,53 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], settings: D
     df["rim_rays"] = det.rays
     df["score"] = det.score
     return sort_disks(df)
+
+
+def check_radius_ranges(radius_ranges, shape) -> list[tuple[float, float]]:
+    """``[(rmin, rmax), ...]`` checked against an image of ``shape`` (H, W): finite,
+    ``0 < rmin <= rmax <= max(H, W)`` (``ValueError`` naming ``detect.radius_ranges``)."""
+    side = max(int(shape[0]), int(shape[1]))
+    try:
+        ranges = [(float(a), float(b)) for a, b in radius_ranges]
+    except (TypeError, ValueError):
+        raise ValueError(f"detect.radius_ranges must be a list of [rmin, rmax] pairs, got {radius_ranges!r}") from None
+    if not ranges:
+        raise ValueError("detect.radius_ranges must hold at least one [rmin, rmax] pair")
+    for a, b in ranges:
+        if not (math.isfinite(a) and math.isfinite(b) and 0 < a <= b):
+            raise ValueError(f"detect.radius_ranges: [{a:g}, {b:g}] must satisfy 0 < rmin <= rmax (finite, px)")
+        if b > side:
+            raise ValueError(f"detect.radius_ranges: rmax = {b:g} px exceeds the image's larger side ({side} px); "
+                             f"set radius ranges of the disks in this image")
+    return ranges
+
+
+def check_centers(centers: pd.DataFrame, shape) -> pd.DataFrame:
+    """User centres ``x, y, r`` (0-based px) checked against an image of ``shape`` (H, W):
+    finite, ``0 < r <= max(H, W)`` and each disk at least partly inside the image
+    (``ValueError`` naming the row); returns the float table ``x, y, r``."""
+    if not isinstance(centers, pd.DataFrame):
+        raise ValueError(f"centres must be a DataFrame with columns x, y, r (px), got {type(centers).__name__}")
+    missing = [c for c in ("x", "y", "r") if c not in centers]
+    if missing:
+        raise ValueError(f"centres table lacks the column(s) {', '.join(missing)} (needs x, y, r in px)")
+    try:
+        df = centers[["x", "y", "r"]].astype(float).reset_index(drop=True)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"centres x, y, r must be numbers: {e}") from None
+    H, W = int(shape[0]), int(shape[1])
+    x, y, r = (df[c].to_numpy() for c in ("x", "y", "r"))
+    checks = ((~(np.isfinite(x) & np.isfinite(y) & np.isfinite(r)), "is not finite (NaN or inf)"),
+              (~(r > 0), "has a radius <= 0 px"),
+              (~(r <= max(H, W)), f"has a radius above the image's larger side ({max(H, W)} px)"),
+              (~((x + r >= 0) & (x - r <= W - 1) & (y + r >= 0) & (y - r <= H - 1)),
+               f"lies outside the {W} x {H} px image"))
+    for bad, what in checks:
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"centres row {i} (x = {x[i]:g}, y = {y[i]:g}, r = {r[i]:g}) {what}; "
+                             f"fix or remove that row of the centres ({int(bad.sum())} such row(s))")
+    return df
 
 
 def _hough_candidates(a, ranges, settings: DetectSettings, levels) -> np.ndarray:
@@ -272,8 +317,14 @@ def sort_disks(df: pd.DataFrame) -> pd.DataFrame:
 
 def user_disks(centers: pd.DataFrame, disk_image=None, *, refine: bool = False, bounds=None, shape=None,
                edge_tol: float = 2.0) -> pd.DataFrame:
-    """Disks from a user table ``x, y, r`` (0-based px), optionally refined on the image."""
-    df = centers[["x", "y", "r"]].astype(float).reset_index(drop=True)
+    """Disks from a user table ``x, y, r`` (0-based px), optionally refined on the image.
+
+    The rows are checked first (:func:`check_centers`) against the image (``disk_image`` or
+    ``shape``): ``ValueError`` naming the first bad row.
+    """
+    image_shape = shape if shape is not None else (np.asarray(disk_image).shape[:2] if disk_image is not None else None)
+    df = check_centers(centers, image_shape) if image_shape is not None else \
+        centers[["x", "y", "r"]].astype(float).reset_index(drop=True)
     if refine and disk_image is not None and len(df):
         fit = refine_circles(disk_image, df.to_numpy())
         ok = fit.n_valid >= 6

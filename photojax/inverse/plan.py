@@ -13,7 +13,7 @@ from photojax.forward.stress import fringe_force
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_contacts, validate_disks, validate_optics
 
-__all__ = ["FramePlan", "check_partners", "param_count", "plan_frame", "validate_image", "validate_inputs"]
+__all__ = ["FramePlan", "check_against_image", "check_blur", "check_partners", "param_count", "plan_frame", "validate_image", "validate_inputs"]
 
 #: near-field pixels per contact in the guess stage
 N_NEAR = 96
@@ -112,6 +112,7 @@ def validate_inputs(image, disks: Disks, contacts: Contacts, optics: Optics, set
     n = int(np.asarray(disks.radii).shape[0])
     validate_contacts(contacts, n)
     validate_optics(optics)
+    check_against_image(img, disks, contacts, optics)
     if settings.newton3 and settings.blur_model == "local" and float(optics.blur_sigma_px) > 0:
         raise ValueError("newton3=True models blur exactly: use blur_model='auto' or 'exact'")
     shape = np.asarray(contacts.beta).shape
@@ -123,6 +124,40 @@ def validate_inputs(image, disks: Disks, contacts: Contacts, optics: Optics, set
     if settings.newton3:
         check_partners(np.asarray(contacts.partner), np.asarray(contacts.mask, bool), n)
     return img
+
+
+def check_against_image(img, disks: Disks, contacts: Contacts, optics: Optics) -> None:
+    """The checks that depend on the data: at least one contact slot, radii within the
+    image's larger side, a blur below half the median radius (``ValueError`` naming the
+    input and the fix)."""
+    n = int(np.asarray(disks.radii).shape[0])
+    K = int(np.asarray(contacts.beta).shape[1])
+    if K == 0:
+        raise ValueError(f"Contacts have no contact slots (shape ({n}, 0)): pad them to K >= 1 "
+                         "(photojax.scene.pad_contacts; a disk without contacts has mask False everywhere)")
+    if n == 0:
+        return
+    R = np.asarray(disks.radii, float)
+    side = max(img.shape)
+    if R.max() > side:
+        i = int(np.argmax(R))
+        raise ValueError(f"Disks.radii[{i}] = {R[i]:g} px exceeds the image's larger side ({side} px); "
+                         "radii are in pixels of this image")
+    check_blur(R, optics.blur_sigma_px)
+
+
+def check_blur(radii, blur_sigma_px) -> None:
+    """The blur must stay below half the median radius ``radii`` (px): a wider point-spread
+    function washes out every fringe and leaves no pixel to fit (``ValueError`` naming
+    ``optics.blur_sigma_px``)."""
+    R = np.asarray(radii, float)
+    if R.size == 0:
+        return
+    blur, half = float(blur_sigma_px), 0.5 * float(np.median(R))
+    if blur >= half:
+        raise ValueError(f"Optics.blur_sigma_px = {blur:g} px must be below half the median disk radius "
+                         f"({half:g} px): the blur would wash out every fringe; set optics.blur_sigma_px "
+                         "(the camera's point-spread sigma, usually 0-2 px)")
 
 
 def check_partners(partner, kmask, n):

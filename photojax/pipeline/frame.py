@@ -232,6 +232,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
         (overrides ``image.centers_image``).
       overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
     """
+    from photojax.inverse.plan import check_blur
     from photojax.pipeline.refit import solve_contacts
 
     cfg = _config(config, overrides)
@@ -240,6 +241,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     fr = _load(image, cfg, disk_image)
     stage("load")
     ddf, ranges, walls = _detect(fr, cfg, centers)
+    check_blur(ddf["r"].to_numpy(float), cfg.optics.blur_sigma_px)  # before the contacts' forward model
     stage("detect")
     cand_kept, sig, cand, dr = _contacts(fr, ddf, cfg, walls)
     stage("contacts")
