@@ -87,6 +87,9 @@ def _check_field(name: str, f: dataclasses.Field, v):
             return m["check"](v)
         except ValueError as e:
             raise ValueError(f"{name} {e}") from None
+        except TypeError:  # a value of a type the check does not handle at all
+            raise ValueError(f"{name} got {v!r} ({type(v).__name__}), not a value of its kind ({m.get('kind')}): "
+                             f"see its documented admissible values") from None
     d = f.default
     if m.get("choices") and isinstance(v, str):
         if v not in m["choices"]:

@@ -141,8 +141,13 @@ CALIBRATION_PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px")
 
 
 def _params(v):
-    v = tuple(v) if not isinstance(v, str) else tuple(s.strip() for s in v.split(",") if s.strip())
-    bad = [p for p in v if p not in CALIBRATION_PARAMS]
+    if isinstance(v, str):
+        v = tuple(s.strip() for s in v.split(",") if s.strip())
+    elif isinstance(v, (list, tuple)):
+        v = tuple(v)
+    else:
+        raise ValueError(f"must be a list of parameters among {', '.join(CALIBRATION_PARAMS)}, got {v!r}")
+    bad = [p for p in v if not isinstance(p, str) or p not in CALIBRATION_PARAMS]
     if bad:
         raise ValueError(f"must name parameters among {', '.join(CALIBRATION_PARAMS)}, got {bad}")
     return v
