@@ -232,3 +232,26 @@ def test_grayscale_combinations_that_cannot_apply_name_the_key():
         io.load_frame(g, centers_image=g, centers_channel="red - blue")
     with pytest.raises(ValueError, match=r"image\.fringe_channel: expected a grayscale or RGB"):
         io.frame_channel(np.ones((4, 4, 2)), "red", "image.fringe_channel")
+
+
+def test_render_example_write_failure_leaves_nothing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(cv2, "imwrite", lambda *a, **k: False)  # e.g. a full disk
+    out = tmp_path / "new" / "sub" / "x.png"
+    assert cli.main(["render-example", "--out", str(out), "--n", "1"]) == 2
+    assert "could not write" in capsys.readouterr().err
+    assert _listing(tmp_path) == []  # the folders made for it are removed again
+
+
+def test_a_check_that_fails_on_the_type_is_a_value_error_naming_the_key():
+    import dataclasses
+
+    from photojax.settings import Settings, setting
+
+    @dataclasses.dataclass(frozen=True)
+    class Demo(Settings):
+        section = "demo"
+        sizes: tuple = setting((1, 2), "a list of sizes", check=lambda v: tuple(sorted(v)), kind="list")
+
+    assert Demo(sizes=[3, 1]).sizes == (1, 3)
+    with pytest.raises(ValueError, match=r"^demo\.sizes got 5 \(int\), not a value of its kind \(list\)"):
+        Demo(sizes=5)
