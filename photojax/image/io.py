@@ -3,6 +3,10 @@
 Images are returned as numpy arrays in RGB order (OpenCV's BGR is converted), values
 normalised to [0, 1] as float32/float64. Coordinates: 0-based pixel centres, ``x`` =
 column, ``y`` = row. The PeGS table formats are in :mod:`photojax.image.pegs`.
+
+A file is refused before decoding when its header claims more pixels than the limit
+(``image.max_megapixels``, :func:`check_image_size`). A grayscale photograph serves as both
+the disk image and the fringe image under the default channel specs (:func:`frame_channel`).
 """
 from __future__ import annotations
 
