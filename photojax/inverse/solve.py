@@ -61,6 +61,12 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
 
     Returns:
       :class:`FitResult`: forces (N), standard errors, per-disk status, residuals.
+
+    Raises:
+      ValueError: before any work, naming the input: non-finite pixels, centres or radii;
+        radii <= 0 or above the image's larger side; contacts without a slot (shape (N, 0):
+        pad to K >= 1, a disk without contacts has ``mask`` False everywhere); a blur of half
+        the median radius or more; inconsistent shapes.
     """
     s = SolveSettings() if settings is None else settings
     if not isinstance(s, SolveSettings):
