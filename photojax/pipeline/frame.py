@@ -88,7 +88,8 @@ def _load(image, cfg: Config, disk_image):
     centers_image = disk_image if disk_image is not None else (ic.centers_image or None)
     return load_frame(image, disk_channel=ic.disk_channel, fringe_channel=ic.fringe_channel,
                       centers_image=centers_image, centers_channel=ic.centers_channel or None,
-                      flat_field=ic.flat_field or None, normalise_mode=ic.normalise)
+                      flat_field=ic.flat_field or None, normalise_mode=ic.normalise,
+                      max_megapixels=ic.max_megapixels)
 
 
 def _detect(fr, cfg: Config, centers):
@@ -231,6 +232,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
         (overrides ``image.centers_image``).
       overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
     """
+    from photojax.inverse.plan import check_blur
     from photojax.pipeline.refit import solve_contacts
 
     cfg = _config(config, overrides)
@@ -239,6 +241,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     fr = _load(image, cfg, disk_image)
     stage("load")
     ddf, ranges, walls = _detect(fr, cfg, centers)
+    check_blur(ddf["r"].to_numpy(float), cfg.optics.blur_sigma_px)  # before the contacts' forward model
     stage("detect")
     cand_kept, sig, cand, dr = _contacts(fr, ddf, cfg, walls)
     stage("contacts")
