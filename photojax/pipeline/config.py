@@ -56,9 +56,10 @@ class AnalysisSettings(Settings):
 
 
 def _file_name(v):
-    if not isinstance(v, str) or not v or v in (".", "..") or "/" in v or "\\" in v or v.startswith("."):
+    if (not isinstance(v, str) or not v or v in (".", "..") or "/" in v or "\\" in v or v.startswith(".")
+            or not v.isprintable() or len(v.encode()) > 255):
         raise ValueError(f"must be a plain file name (no folders, not hidden), got {v!r}")
-    if v in OUTPUT_FILES:
+    if v.lower() in OUTPUT_FILES:
         raise ValueError(f"must differ from the frame's other outputs ({', '.join(OUTPUT_FILES)}), got {v!r}")
     return v
 
