@@ -119,7 +119,7 @@ def test_cli_solve_writes_skips_and_forces(small_image, tmp_path, capsys):
     assert "already solved" in cap.out + cap.err
     assert cli.main(["solve", str(img), "--out", str(out), "--config", str(cfg), "--quiet", "--force"]) == 0
     assert (fd / "summary.json").stat().st_mtime_ns != m
-    assert sorted(os.listdir(out)) == ["frame_0001"]  # no temporaries left
+    assert sorted(os.listdir(out)) == [".locks", "frame_0001", "run.json"]  # no temporaries left
 
 
 def test_cli_bad_input(small_image, tmp_path, capsys):
@@ -153,7 +153,10 @@ def test_cli_bad_input(small_image, tmp_path, capsys):
     bad.write_text("[solver]\nbogus = 1\n")
     rc, err = run(img, "--config", bad)
     assert rc != 0 and "unknown config key solver.bogus" in err
-    assert not out.exists() or os.listdir(out) == []  # nothing (partially) written
+    assert not out.exists() or set(os.listdir(out)) <= {".locks", "run.json"}  # nothing (partially) written
+    if (out / "run.json").exists():  # the run log holds the failures, nothing else
+        runs = json.loads((out / "run.json").read_text())["runs"]
+        assert all(f["status"] == "failed" and f["error"] for r in runs for f in r["frames"].values())
 
 
 def test_api_config_and_cli_share_one_set_of_solver_defaults(tmp_path):
