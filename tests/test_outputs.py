@@ -193,11 +193,12 @@ def test_sigkill_mid_run_then_rerun_solves_every_frame_once_without_litter(tiny,
 # (e) two runs into one --out
 
 
-def test_two_concurrent_runs_solve_every_frame_exactly_once(tiny, tmp_path):
+@pytest.mark.parametrize("force", [(), ("--force",)])
+def test_two_concurrent_runs_solve_every_frame_exactly_once(tiny, tmp_path, force):
     rgb, cfg = tiny
     imgs = [_write(tmp_path / f"f_{k:04d}.tif", np.roll(rgb, k, axis=0)) for k in (1, 2, 3)]
     out = tmp_path / "out"
-    ps = [subprocess.Popen(_solve_cmd(imgs, out, cfg), env=_env(), stdout=subprocess.PIPE,
+    ps = [subprocess.Popen(_solve_cmd(imgs, out, cfg, *force), env=_env(), stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True) for _ in range(2)]
     res = [p.communicate(timeout=600) for p in ps]
     assert [p.returncode for p in ps] == [0, 0], res

@@ -7,14 +7,16 @@ inputs sharing a stem, the path relative to their common parent with ``/`` writt
 the position in the sorted inputs); see :mod:`photojax.pipeline.run`. ``OUT/run.json`` logs
 every run: image -> frame number -> folder, and each frame's outcome. Frames already solved
 are skipped (``--force`` redoes them, replacing the folder without a moment where it is
-missing); frames another ``photojax solve`` is working on are skipped; a frame that fails is
-reported and the others are solved (exit code 2 at the end).
+missing); frames another ``photojax solve`` is working on, or has solved while this one
+runs, are skipped (so concurrent runs, ``--force`` or not, solve each frame once); a frame that
+fails is reported and the others are solved (exit code 2 at the end).
 """
 from __future__ import annotations
 
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 EPILOG = """\
@@ -107,29 +109,43 @@ def _solve(plan, folder: Path, cfg, centers, bar) -> dict:
     return {"status": "solved", "status_counts": s["status_counts"]}
 
 
-def _frame(plan, out: Path, cfg, centers, args, bar) -> dict:
-    """Claim, solve and write one frame; the run log's entry of the outcome."""
+def _skip(plan, folder: Path, force: bool, t_start: float) -> str | None:
+    """Why a claimed frame is not solved again (None: solve it): done before this run (and
+    no --force), or done by another run while this one was running (even with --force)."""
     from photojax.pipeline.outputs import is_done
+
+    if not is_done(folder):
+        return None
+    if (folder / "summary.json").stat().st_mtime >= t_start:
+        return f"solved by another run meanwhile, in {folder}"
+    if force:
+        return None
+    other = _other_image(folder, plan.path)
+    if other is not None:
+        raise ValueError(f"{folder} holds the results of another image ({other}): use another --out, "
+                         f"or --force to replace them")
+    return f"already solved in {folder} (use --force to redo)"
+
+
+def _frame(plan, out: Path, cfg, centers, args, bar, t_start: float) -> dict:
+    """Claim, solve and write one frame; the run log's entry of the outcome."""
     from photojax.pipeline.run import frame_lock
 
     folder = out / plan.folder
-    with frame_lock(out, plan.folder) as mine:
-        if not mine:
-            bar.write(f"{plan.path}: another run is solving it into {folder}; skipped")
-            return {"status": "busy"}
-        other = None if args.force or not is_done(folder) else _other_image(folder, plan.path)
-        try:
-            if other is not None:
-                raise ValueError(f"{folder} holds the results of another image ({other}): use another --out, "
-                                 f"or --force to replace them")
-            if is_done(folder) and not args.force:
-                bar.write(f"{plan.path}: already solved in {folder} (use --force to redo)")
+    try:
+        with frame_lock(out, plan.folder) as mine:
+            if not mine:
+                bar.write(f"{plan.path}: another run is solving it into {folder}; skipped")
+                return {"status": "busy"}
+            why = _skip(plan, folder, args.force, t_start)
+            if why is not None:
+                bar.write(f"{plan.path}: {why}")
                 return {"status": "skipped"}
             return _solve(plan, folder, cfg, centers, bar)
-        except Exception as e:  # any failure of one frame; the batch goes on (KeyboardInterrupt stops it)
-            msg = str(e) if isinstance(e, (ValueError, OSError)) else f"{type(e).__name__}: {e}"
-            bar.write(f"photojax solve: error: {plan.path}: {msg}", file=sys.stderr)
-            return {"status": "failed", "error": msg}
+    except Exception as e:  # any failure of one frame; the batch goes on (KeyboardInterrupt stops it)
+        msg = str(e) if isinstance(e, (ValueError, OSError)) else f"{type(e).__name__}: {e}"
+        bar.write(f"photojax solve: error: {plan.path}: {msg}", file=sys.stderr)
+        return {"status": "failed", "error": msg}
 
 
 def run(args) -> int:
@@ -137,6 +153,7 @@ def run(args) -> int:
 
     from photojax.pipeline.run import RunLog, clean_stale
 
+    t_start = time.time()
     cfg, plans, centers = _inputs(args)
     out = _writable(Path(args.out))
     clean_stale(out)
@@ -145,7 +162,7 @@ def run(args) -> int:
     bar = tqdm(plans, desc="frames", unit="frame", disable=args.quiet, file=sys.stderr)
     try:
         for plan in bar:
-            entry = _frame(plan, out, cfg, centers, args, bar)
+            entry = _frame(plan, out, cfg, centers, args, bar, t_start)
             log.update(plan.folder, **entry)
             if entry["status"] == "failed":
                 failed.append(plan)
