@@ -198,8 +198,9 @@ def test_two_concurrent_runs_solve_every_frame_exactly_once(tiny, tmp_path, forc
     rgb, cfg = tiny
     imgs = [_write(tmp_path / f"f_{k:04d}.tif", np.roll(rgb, k, axis=0)) for k in (1, 2, 3)]
     out = tmp_path / "out"
-    ps = [subprocess.Popen(_solve_cmd(imgs, out, cfg, *force), env=_env(), stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    # opposite orders: each run reaches frames the other one is solving or has just solved
+    ps = [subprocess.Popen(_solve_cmd(order, out, cfg, *force), env=_env(), stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True) for order in (imgs, imgs[::-1])]
     res = [p.communicate(timeout=600) for p in ps]
     assert [p.returncode for p in ps] == [0, 0], res
     assert _frames(out) == ["f_0001", "f_0002", "f_0003"] and not _litter(out)
