@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 EPILOG = """\
@@ -43,19 +42,20 @@ def add_arguments(p):
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _writable(out: Path) -> Path:
-    """``out``, created, after writing and removing a probe file in it."""
+def _writable(out: Path) -> float:
+    """Create ``out``, write and remove a probe file in it; the probe's modification time
+    (the file system's clock at the start of the run)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".~probe", dir=out)
         try:
             os.write(fd, b"photojax")
+            return os.fstat(fd).st_mtime
         finally:
             os.close(fd)
             os.unlink(probe)
     except OSError as e:
         raise OSError(f"--out {out} is not a writable folder ({e.strerror or e}): choose another --out") from None
-    return out
 
 
 def _inputs(args):
@@ -153,9 +153,9 @@ def run(args) -> int:
 
     from photojax.pipeline.run import RunLog, clean_stale
 
-    t_start = time.time()
     cfg, plans, centers = _inputs(args)
-    out = _writable(Path(args.out))
+    out = Path(args.out)
+    t_start = _writable(out)
     clean_stale(out)
     log = RunLog(out, plans, argv=sys.argv)
     failed, rc = [], 130
