@@ -17,7 +17,8 @@ class Status:
     MAX_STEPS = 1  #: iteration budget exhausted
     DIVERGED = 2  #: non-finite residuals/parameters or damping blew up
     FAILED = 3  #: solver stopped but the fit is poor (e.g. residual rms far above the noise)
-    NAMES = {0: "converged", 1: "max_steps", 2: "diverged", 3: "failed"}
+    NO_DATA = 4  #: nothing to fit: the problem has no data (e.g. a disk with no pixel in the image)
+    NAMES = {0: "converged", 1: "max_steps", 2: "diverged", 3: "failed", 4: "no_data"}
 
     @classmethod
     def name(cls, code) -> str:

@@ -31,6 +31,7 @@ from photojax.inverse.guess import GuessData, GuessSpec, starts
 from photojax.inverse.model import ModelSpec, residual_fn
 from photojax.inverse.pixels import early_bucket
 from photojax.inverse.plan import N_NEAR
+from photojax.inverse.result import free_forces, misfit
 from photojax.scene import balance_matrix, nullspace_basis
 from photojax.status import Status
 
@@ -217,7 +218,8 @@ class ChunkScheduler:
     def fit(self, pix, frame_basis, x_init, use_init: bool) -> Best:
         """First pass over every disk from ``x_init`` (N, 2K) (fringe units; used as a start
         where ``use_init``), then ``rescue`` rounds for the disks whose residual stays above
-        ``fail_factor`` noise sigmas, restarted from their current answer (the lower cost is
+        what noise and model error explain (:func:`~photojax.inverse.result.misfit`), restarted
+        from their current answer (the lower cost is
         kept). ``frame_basis``: ``(B, free, A)`` of the whole frame."""
         p, s = self.plan, self.s
         self.pix, self.frame_basis = pix, frame_basis
@@ -225,8 +227,9 @@ class ChunkScheduler:
         self.best = best = Best(p.n, p.K, pix.w_fit.sum(1).astype(float), G_shape)
         self._run_pass(np.arange(p.n), x_init, use_init)
         for _ in range(int(s.rescue)):
-            rms = np.sqrt(np.maximum(2.0 * best.cost, 0.0) / np.maximum(best.npix, 1))
-            bad = np.nonzero(~(rms <= s.fail_factor * np.maximum(pix.sig, 1e-12)) & (p.kmask.sum(1) >= 2))[0]
+            nfree = free_forces(p.kmask, s.balance)
+            I0m = np.minimum(np.abs(np.nan_to_num(best.I0)), pix.I0est)
+            bad = np.nonzero(misfit(s, best.cost, best.npix, nfree, pix.sig, I0m) & (nfree > 0))[0]
             if len(bad) == 0:
                 break
             self._run_pass(bad, best.x, True)  # the first pass's chunk size: no new compiled shape

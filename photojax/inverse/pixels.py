@@ -15,16 +15,27 @@ import math
 from typing import Callable, NamedTuple
 
 import numpy as np
+from scipy.special import erfinv
 
 from photojax import runtime
 from photojax.forward.render import disk_pixels
 from photojax.scene import Disks
 
-__all__ = ["FramePixels", "PixelGeometry", "bucket", "build_pixels", "early_bucket", "g2_map", "masked_quantiles", "near_contacts",
+__all__ = ["FramePixels", "PixelGeometry", "background_noise", "bucket", "build_pixels", "early_bucket", "g2_map", "masked_quantiles", "near_contacts",
            "noise_map", "pixel_geometry", "quad_residual_kernel", "sq", "subsample_mask"]
 
 #: disks per block of the host-side pixel work (cache-sized (n_b, P) temporaries)
 HOST_BLOCK = 128
+
+#: quantile of |noise filter response| over a disk's interior pixels that estimates its noise
+#: (divided by the same quantile of |N(0, 1)|, 0.1257). Fringes add to the response, and for
+#: any symmetric unimodal noise they can only raise its low quantiles (Anderson's inequality),
+#: so a low quantile is a conservative estimate robust to 90 % contaminated pixels. At 8-20
+#: fringe forces (R = 40 px, sigma = 0.01) the median read the fine fringes as noise (0.08-0.12);
+#: the 10 % quantile stays within ~1.5x of the true sigma there and unbiased on plain noise.
+NOISE_QUANTILE = 0.1
+#: fewest background pixels (outside every disk) for a frame-level noise estimate
+MIN_BACKGROUND_PIXELS = 500
 
 
 class FramePixels(NamedTuple):
@@ -318,6 +329,33 @@ def _saturation(saturation, stats):
     return sat, sat is not None and bool(np.any(tops >= sat))
 
 
+_HALF_NORMAL_Q = math.sqrt(2.0) * float(erfinv(NOISE_QUANTILE))  # the quantile of |N(0, 1)|
+
+
+def background_noise(nz, C, R, margin: float):
+    """The frame's noise sigma from its background: ``1.4826 median |nz|`` over the pixels
+    farther than ``margin`` px outside every disk (None with fewer than
+    :data:`MIN_BACKGROUND_PIXELS` of them).
+
+    Inside a disk every pixel can carry fringes: at 8-20 fringe forces (R = 40 px, sigma 0.01 or
+    0.02) even the 2 % quantile of the filter response reads 3-8 sigma. The background between
+    the disks is fringe-free and gives sigma within 5 % on the same frames. ``nz``: the
+    :func:`noise_map` of the image; ``C`` (N, 2), ``R`` (N,) px."""
+    H, W = nz.shape
+    out = np.ones((H, W), bool)
+    for (cx, cy), r in zip(np.asarray(C, float), np.asarray(R, float) + margin):
+        y0, y1 = max(int(math.floor(cy - r)), 0), min(int(math.ceil(cy + r)) + 1, H)
+        x0, x1 = max(int(math.floor(cx - r)), 0), min(int(math.ceil(cx + r)) + 1, W)
+        if y0 >= y1 or x0 >= x1:
+            continue
+        yy, xx = np.ogrid[y0:y1, x0:x1]
+        out[y0:y1, x0:x1] &= (xx - cx) ** 2 + (yy - cy) ** 2 > r * r
+    out[:1], out[-1:], out[:, :1], out[:, -1:] = False, False, False, False  # the filter's edge rows
+    if int(out.sum()) < MIN_BACKGROUND_PIXELS:
+        return None
+    return 1.4826 * float(np.median(np.abs(nz[out])))
+
+
 def _block_masks(plan, b, sl, maps, noise, sat):
     """Phase 2 of a block: fitted / G^2 pixel masks, noise, brightness and G^2 per disk.
     Returns the block's largest kept and fitted pixel counts."""
@@ -335,7 +373,9 @@ def _block_masks(plan, b, sl, maps, noise, sat):
     rc, cc = b["rc"], b["cc"]
     g2 = maps["g2"].result()[rc, cc]
     if noise is None:
-        sg = 1.4826 * masked_quantiles(np.abs(maps["nz"].result()[rc, cc]), gmask, [0.5])[0]
+        sg = masked_quantiles(np.abs(maps["nz"].result()[rc, cc]), gmask, [NOISE_QUANTILE])[0] / _HALF_NORMAL_Q
+        if maps["bg"].result() is not None:
+            sg = np.minimum(sg, maps["bg"].result())
     else:
         sg = np.full(len(rc), float(noise))
     b["g2c"] = g2 - sg[:, None] ** 2  # remove the noise floor of central differences
@@ -388,7 +428,8 @@ def _block_near_field(plan, fields, sl, near_idx, near_ok):
 
 def build_pixels(plan, imgf, noise=None, n_near: int = 96, on_sizes: Callable | None = None) -> FramePixels:
     """The frame's :class:`FramePixels` (``imgf``: the image, float64). ``noise``: a known
-    sigma (else estimated per disk from the image). ``on_sizes(P, Pl, censor)`` is called as
+    sigma (else estimated per disk from the image: the low quantile :data:`NOISE_QUANTILE` of
+    the disk's interior filter response, at most the frame's :func:`background_noise`). ``on_sizes(P, Pl, censor)`` is called as
     soon as the pixel buckets are known, before the compaction (to start compiling)."""
     n, K = plan.n, plan.K
     blocks, run_blocks = runtime.disk_blocks(n, HOST_BLOCK, name="photojax-pixels")
@@ -396,6 +437,9 @@ def build_pixels(plan, imgf, noise=None, n_near: int = 96, on_sizes: Callable | 
     if blocks:
         with runtime.worker("maps") as ex:  # the frame's G^2 and noise maps, while phase 1 runs
             maps = {"g2": ex.submit(g2_map, imgf), "nz": ex.submit(noise_map, imgf) if noise is None else None}
+            if noise is None:
+                margin = 3.0 + 2.0 * plan.blur
+                maps["bg"] = ex.submit(lambda: background_noise(maps["nz"].result(), plan.C, plan.R, margin))
             bl, stats = zip(*run_blocks(lambda sl: _block_pixels(plan, imgf, sl), blocks))
             bl = list(bl)
             sat, censor = _saturation(plan.settings.saturation, stats)

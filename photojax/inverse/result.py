@@ -8,17 +8,19 @@ import numpy as np
 from photojax.scene import Contacts, Forces, balance_matrix, from_fnft
 from photojax.status import Status
 
-__all__ = ["FitResult", "condition_on_zero", "contact_table", "finalize"]
+__all__ = ["ZERO_FORCE_P", "FitResult", "condition_on_zero", "contact_table", "finalize", "free_forces", "misfit", "misfit_limit", "zero_force"]
 
 
 class FitResult(NamedTuple):
     """Result of :func:`fit_forces` (host numpy arrays; N disks, K contacts).
 
     Attributes:
-      forces: :class:`Forces` (N, K) magnitude (N) and alpha (rad); 0 on masked contacts.
+      forces: :class:`Forces` (N, K) magnitude (N) and alpha (rad); 0 on masked contacts, NaN
+        on the contacts of ``NO_DATA`` disks.
       fn, ft: (N, K) normal and tangential force, N.
       stderr_fn, stderr_ft: (N, K) one-sigma uncertainties, N (from the parameter covariance).
-      status: (N,) int, :class:`photojax.inverse.lsq.Status` (``FAILED`` = rms far above the noise).
+      status: (N,) int, :class:`photojax.status.Status` (``FAILED``: residual far above the noise
+        and model error; ``NO_DATA``: no pixel of the disk in the image, forces NaN).
       rms: (N,) root-mean-square intensity residual over the pixels used.
       noise: (N,) noise estimate from the image (or the user's ``noise``).
       I0, background: (N,) fitted (or fixed) brightness and background.
@@ -52,33 +54,99 @@ class FitResult(NamedTuple):
     cov_x: np.ndarray | None = None
 
 
+#: p-value of the zero-force test (:func:`zero_force`)
+ZERO_FORCE_P = 1e-6
+
+
+def misfit_limit(settings, noise, I0):
+    """The largest residual rms per degree of freedom of a fit that explains its pixels:
+    ``fail_factor sqrt(sigma^2 + (model_error I0)^2)`` (N,).
+
+    ``sigma`` is the image noise; ``model_error |I0|`` the model's own error on noiseless images
+    (it samples the fringe pattern at pixel centres, while a camera, and
+    ``render(..., supersample=2)``, average it over the pixel: 0.6 % of I0 rms at 0.5 fringe
+    forces, 1.1 % at 1 and up to 3 % at 2-4 on R = 40 px disks, growing with the fringe density).
+    A wrong fit leaves 15-35 % of I0 (fringes out of phase), with a fitted I0 that is small.
+    """
+    I0 = np.nan_to_num(np.abs(np.asarray(I0, float)))
+    return float(settings.fail_factor) * np.sqrt(np.square(np.maximum(noise, 1e-12)) +
+                                                  np.square(float(settings.model_error) * I0))
+
+
+def misfit(settings, cost, npix, n_free, noise, I0):
+    """Which fits leave far more residual than noise and model error explain: ``2 cost /
+    (n_pix - M) > misfit_limit^2`` (M fitted parameters: forces, I0, background), (N,) bool."""
+    dof = np.maximum(np.asarray(npix, float) - np.asarray(n_free, float) - 2.0, 1.0)
+    with np.errstate(invalid="ignore"):
+        return ~(np.maximum(2.0 * np.asarray(cost, float), 0.0) / dof <= np.square(misfit_limit(settings, noise, I0)))
+
+
+def free_forces(kmask, balance: str):
+    """Free force parameters per disk (N,): ``2 k - 3`` with exact balance, ``2 k`` with the
+    penalty, 0 for a disk with fewer than two active contacts (k of them)."""
+    k = np.asarray(kmask, bool).sum(1)
+    return np.where(k >= 2, 2 * k - 3 if balance == "exact" else 2 * k, 0)
+
+
+def zero_force(pix, cost, npix, n_free, noise):
+    """Disks whose fit explains their pixels no better than zero forces do (N,) bool.
+
+    Zero forces leave a flat disk (``I0 s2(0) + bg`` is a constant in either polariscope), so
+    the likelihood-ratio statistic is ``(2 cost_0 - 2 cost) / sigma^2`` with ``2 cost_0 = n_pix
+    var(y)`` over the disk's fitted pixels; below the chi^2 quantile ``1 - ZERO_FORCE_P`` of
+    the ``M + 1`` extra parameters (forces and I0) the forces are indistinguishable from zero.
+    On an unloaded disk in noise the fit otherwise trades I0 -> 0 against arbitrary forces
+    (measured: forces up to 17x the half fringe force reported ``converged``)."""
+    from scipy.stats import chi2
+
+    w = np.asarray(pix.w_fit, bool)
+    nw = np.maximum(w.sum(1), 1)
+    mean = np.where(w, pix.yv, 0.0).sum(1) / nw
+    var = np.where(w, np.square(pix.yv - mean[:, None]), 0.0).sum(1) / nw
+    gain = np.asarray(npix, float) * var - 2.0 * np.asarray(cost, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        stat = gain / np.square(np.maximum(noise, 1e-300))
+    return (np.asarray(n_free) > 0) & ~(stat >= chi2.ppf(1.0 - ZERO_FORCE_P, np.asarray(n_free) + 1))
+
+
 def finalize(plan, pix, fit, A) -> FitResult:
     """The :class:`FitResult` of a frame from its final fit ``fit`` = ``(fn, ft, I0, bg,
-    cost, status, iterations, cov_x, pairs, mode, npix)`` (N, K in N): non-finite values
-    flagged ``DIVERGED`` (and zeroed, stderr inf), the rms residual over the fitted pixels,
-    ``FAILED`` where it exceeds ``fail_factor`` noise sigmas, and the balance residual."""
+    cost, status, iterations, cov_x, pairs, mode, npix)`` (N, K in N).
+
+    Per disk: non-finite values are flagged ``DIVERGED`` (zeroed, stderr inf); a disk with no
+    fitted pixel is ``NO_DATA`` with NaN forces and stderr on its contacts; forces
+    indistinguishable from zero (:data:`ZERO_FORCE_P`) are reported as 0; ``FAILED`` where the
+    residual exceeds what noise and model error explain (:func:`misfit`). Also the rms
+    residual over the fitted pixels and the balance residual."""
     fnv, ftv, I0f, bgf, cost, status, it, covx, pairs, mode, npix = fit
     K, kmask = plan.K, plan.kmask
     kk = np.concatenate([kmask, kmask], -1)
     covx = np.nan_to_num(np.where(kk[:, :, None] & kk[:, None, :], covx, 0.0), nan=np.inf)
-    se = np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0))
     # zero-contact (K <= 1 active) disks have no free force parameter
-    nact = kmask.sum(1)
-    fnv = np.where(kmask, fnv, 0.0)
-    ftv = np.where(kmask, ftv, 0.0)
-    se_fn = np.where(kmask, se[:, :K], 0.0)
-    se_ft = np.where(kmask, se[:, K:], 0.0)
+    nfree = free_forces(kmask, plan.settings.balance)
+    fnv, ftv = np.where(kmask, fnv, 0.0), np.where(kmask, ftv, 0.0)
     # data residual rms over the fitted pixels (penalties excluded)
     rms = np.sqrt(np.maximum(2.0 * cost, 0.0) / np.maximum(npix, 1))
     status = status.copy()
     bad = ~(np.all(np.isfinite(fnv), 1) & np.all(np.isfinite(ftv), 1) & np.isfinite(rms))
     fnv, ftv = np.nan_to_num(fnv), np.nan_to_num(ftv)
-    se_fn, se_ft = np.nan_to_num(se_fn, nan=np.inf), np.nan_to_num(se_ft, nan=np.inf)
     status[bad] = Status.DIVERGED
     rms = np.nan_to_num(rms, nan=np.inf)
-    failed = (rms > plan.settings.fail_factor * np.maximum(pix.sig, 1e-12)) & (status != Status.DIVERGED)
+    I0m = np.minimum(np.abs(np.nan_to_num(I0f)), pix.I0est)  # the fit's I0, at most the image's
+    zero = zero_force(pix, cost, npix, nfree, misfit_limit(plan.settings, pix.sig, I0m) / plan.settings.fail_factor)
+    zero &= ~bad
+    fnv, ftv = np.where(zero[:, None], 0.0, fnv), np.where(zero[:, None], 0.0, ftv)
+    status[zero] = Status.CONVERGED
+    failed = misfit(plan.settings, cost, npix, nfree, pix.sig, I0m) & (status != Status.DIVERGED)
     status[failed] = Status.FAILED
-    status[npix == 0] = np.where(nact[npix == 0] <= 1, Status.CONVERGED, Status.FAILED)
+    se = np.nan_to_num(np.sqrt(np.maximum(np.diagonal(covx, axis1=1, axis2=2), 0.0)), nan=np.inf)
+    se_fn, se_ft = np.where(kmask, se[:, :K], 0.0), np.where(kmask, se[:, K:], 0.0)
+    # no data: nothing measured, nothing reported
+    none = np.asarray(npix) == 0
+    status[none] = Status.NO_DATA
+    nan_k = none[:, None] & kmask
+    fnv, ftv, se_fn, se_ft = (np.where(nan_k, np.nan, a) for a in (fnv, ftv, se_fn, se_ft))
+    covx = np.where(none[:, None, None] & kk[:, :, None] & kk[:, None, :], np.nan, covx)
     forces = from_fnft(fnv, ftv)  # NumPy in, NumPy out: no device kernels
     forces = Forces(forces.f, np.where(kmask, forces.alpha, 0.0))
     bal = np.einsum("nij,nj->ni", A, np.concatenate([fnv, ftv], -1))

@@ -82,8 +82,10 @@ class SolveSettings(Settings):
                           "float64, 1e-5 in float32)", lo=0.0, hi=0.1, open_lo=True, choices=("auto",))
     engine: str = setting("lm", "least-squares engine: photojax's batched LM, jaxopt's or optimistix's",
                           choices=("lm", "jaxopt", "optimistix"))
-    fail_factor: float = setting(2.5, "status 'failed' when the residual rms exceeds this many noise sigmas",
-                                 lo=1.0, hi=1000.0)
+    fail_factor: float = setting(2.5, "status 'failed' when the residual rms exceeds this many times the "
+                                 "expected misfit sqrt(noise^2 + (model_error I0)^2)", lo=1.0, hi=1000.0)
+    model_error: float = setting(0.02, "the model's own rms error per pixel, relative to I0, allowed in the "
+                                 "misfit test (point samples against pixel-averaged fringes)", lo=0.0, hi=1.0)
     batch_size: int = setting(128, "disks per compiled chunk (memory ~ batch x pixels x parameters)",
                               lo=1, hi=4096, integer=True)
     dtype: str = setting("auto", "computation dtype; 'auto' follows the image (float32 or float64)",
