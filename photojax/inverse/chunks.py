@@ -298,8 +298,8 @@ class ChunkScheduler:
                                  (pix.px[pad], pix.py[pad]))
         if s.newton3:
             self.best.G[idx] = np.asarray(outs[3])[:len(idx)]
-        npx = np.maximum(wv.sum(1), 1.0)
-        sw = np.sqrt(npx)
+        npx = wv.sum(1).astype(float)  # 0: no data (status NO_DATA)
+        sw = np.sqrt(np.maximum(npx, 1.0))
         gi = None
         if p.side == 0:
             # the LM sees only the fitted pixels (subsampled, outside the adaptive exclusion),

@@ -66,7 +66,9 @@ def misfit_limit(settings, noise, I0):
     (it samples the fringe pattern at pixel centres, while a camera, and
     ``render(..., supersample=2)``, average it over the pixel: 0.6 % of I0 rms at 0.5 fringe
     forces, 1.1 % at 1 and up to 3 % at 2-4 on R = 40 px disks, growing with the fringe density).
-    A wrong fit leaves 15-35 % of I0 (fringes out of phase), with a fitted I0 that is small.
+    A wrong fit leaves 15-35 % of I0 (fringes out of phase). ``I0`` (N,) is the fitted
+    brightness, at most the image's estimate: a wrong fit can inflate its I0 (up to 24 x the
+    true one at 16 fringe forces) and must not widen its own tolerance with it.
     """
     I0 = np.nan_to_num(np.abs(np.asarray(I0, float)))
     return float(settings.fail_factor) * np.sqrt(np.square(np.maximum(noise, 1e-12)) +
@@ -148,7 +150,7 @@ def finalize(plan, pix, fit, A) -> FitResult:
     fnv, ftv, se_fn, se_ft = (np.where(nan_k, np.nan, a) for a in (fnv, ftv, se_fn, se_ft))
     covx = np.where(none[:, None, None] & kk[:, :, None] & kk[:, None, :], np.nan, covx)
     forces = from_fnft(fnv, ftv)  # NumPy in, NumPy out: no device kernels
-    forces = Forces(forces.f, np.where(kmask, forces.alpha, 0.0))
+    forces = Forces(np.where(nan_k, np.nan, forces.f), np.where(nan_k, np.nan, np.where(kmask, forces.alpha, 0.0)))
     bal = np.einsum("nij,nj->ni", A, np.concatenate([fnv, ftv], -1))
     return FitResult(forces, fnv, ftv, se_fn, se_ft, status, rms, pix.sig, np.nan_to_num(I0f), np.nan_to_num(bgf),
                      it, cost, npix, bal, pairs, mode, covx)

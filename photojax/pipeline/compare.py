@@ -57,9 +57,11 @@ def two_sided_stats(a, b) -> dict:
     * ``magnitude_median``, ``magnitude_p90``: of ``| |F_a| - |F_b| | / max(|F_a|, |F_b|)``,
       magnitudes only: the measure behind PeGS2's quoted 17-30 % on the Step09 sample
       (its solved forces give 25 / 17 / 30 / 23 % on frames 1-4);
-    * ``n``: contacts."""
+    * ``n``: contacts with both estimates finite (a side without data, NaN, is left out)."""
     a = np.asarray(a, float).reshape(-1, 2)
     b = np.asarray(b, float).reshape(-1, 2)
+    ok = np.all(np.isfinite(a), 1) & np.all(np.isfinite(b), 1)
+    a, b = a[ok], b[ok]
     if len(a) == 0:
         nan = float("nan")
         return {"median": nan, "p90": nan, "magnitude_median": nan, "magnitude_p90": nan, "n": 0}

@@ -31,7 +31,7 @@ import pandas as pd
 from photojax import runtime
 from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit_correlation
 from photojax.pipeline.config import Config, validate_config
-from photojax.scene import Disks
+from photojax.scene import Disks, Forces
 
 __all__ = ["FrameResult", "solve_image"]
 
@@ -183,7 +183,9 @@ def _fitted(fr, disks, disks_det, solved, optics):
     bg_out = float(np.median(res.background)) if len(res.background) else 0.0
     with runtime.worker("analysis") as ex:
         interior = ex.submit(disk_interior, disks_det, shape)  # while the fit is rendered
-        fitted = np.asarray(render(shape, disks, solved.contacts, res.forces, optics._replace(background=bg_out),
+        # disks with no data (NaN forces) render without fringes
+        forces = Forces(np.nan_to_num(res.forces.f), np.nan_to_num(res.forces.alpha))
+        fitted = np.asarray(render(shape, disks, solved.contacts, forces, optics._replace(background=bg_out),
                                    I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
 

@@ -117,9 +117,10 @@ def relayout(res, disk, old_slot, new_slot, K):
 
 def significant(res, slots, ci, cj, z):
     """Model-based check: keep a contact when its normal force, combined over both sides,
-    is positive beyond ``z`` standard errors."""
+    is positive beyond ``z`` standard errors (sides without data, NaN, do not count; a contact
+    with neither side measured is not kept)."""
     v = per_contact(res, slots, ci, cj)
-    fn = np.nanmean(v[:, 0], 0)
     n_sides = np.sum(np.isfinite(v[:, 0]), 0)
+    fn = np.nansum(v[:, 0], 0) / np.maximum(n_sides, 1)
     se = np.sqrt(np.nansum(v[:, 2] ** 2, 0)) / np.maximum(n_sides, 1)
-    return fn > z * se
+    return (n_sides > 0) & (fn > z * se)
