@@ -24,6 +24,7 @@ def run(args) -> int:
     from photojax.image.pegs import read_centers
     from photojax.pipeline.config import dump_config, load_config, validate_config
     from photojax.scene import Disks
+    from photojax.status import Status
 
     cfg = load_config(args.config) if args.config else validate_config(None)
     if not math.isfinite(args.load) or args.load <= 0:
@@ -42,9 +43,13 @@ def run(args) -> int:
     if len(df) == 0:
         raise ValueError(f"no disks found in {args.image}")
     disks = Disks(df[["x", "y"]].to_numpy(float), df["r"].to_numpy(float))
+    print(f"{len(df)} disk(s) used (x, y, r in px): "
+          + "; ".join(f"({x:.1f}, {y:.1f}, {r:.1f})" for x, y, r in df[["x", "y", "r"]].to_numpy(float)))
     contacts, forces = diametral_load(len(df), args.load, math.radians(args.angle))
     cal = calibrate(fr.fringe_image, disks, contacts, forces, cfg.optics.optics(),
                     cfg.calibrate.replace(fit=tuple(p for p in PARAMS if p not in fix)))
+    print(f"fit status: {Status.name(cal.status)} ({cal.n_pixels} pixels, rms {cal.rms:.3g}); fixed: "
+          f"{', '.join(sorted(fix)) or 'none'}")
     for k in PARAMS:
         lo, hi = cal.interval[k]
         print(f"{k:>14s} = {cal.values[k]:.6g}  +- {cal.stderr[k]:.3g}  ({int(cal.level * 100)}% [{lo:.6g}, {hi:.6g}])")

@@ -101,10 +101,17 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
         blur_sigma_px``), ``exclusion_px`` (radius excluded around each contact, ``"auto"``:
         ``max(3, 0.12 R)``), ``level``, ``max_steps``, and the start: the best of ``grid``
         values of ``f_sigma`` in ``[f_sigma / span, f_sigma * span]`` (I0 and background
-        solved linearly) (:class:`CalibrationSettings`).
+        solved linearly) (:class:`CalibrationSettings`). Parameters not in ``fit`` keep
+        their ``optics`` values exactly (a fixed ``f_sigma`` skips the start grid; a fitted
+        blur starts at ``max(blur_sigma_px, 0.5)`` px). With ``check`` (the default), the
+        result goes through :func:`check_calibration`.
 
     Returns:
       :class:`Calibration`.
+
+    Raises:
+      ValueError: bad inputs, no start with a positive ``I0``, or (``check``) a fit that is
+        refused by :func:`check_calibration`.
     """
     optics = optics or Optics()
     validate_scene(disks, contacts, forces, optics)
@@ -117,15 +124,19 @@ def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: O
     args, use, y = _crop_problem(img, disks, contacts, forces, exclusion, dt)
     use_blur = "blur_sigma_px" in fit or optics.blur_sigma_px > 0
     cfg = (optics.polariscope, bool(use_blur), float(optics.m_per_px))
-    blur0 = max(optics.blur_sigma_px, 0.5) if use_blur else 0.0
+    # a fitted blur starts at 0.5 px at least (a zero start has a zero gradient); a fixed one
+    # keeps its value
+    blur0 = (max(optics.blur_sigma_px, 0.5) if "blur_sigma_px" in fit else optics.blur_sigma_px) if use_blur else 0.0
     best = _start_grid(jax.jit(partial(_model_image, cfg=cfg)), args, y, use, optics, settings, blur0)
-    theta0 = np.array([math.log(best[1]), best[2] if "I0" in fit else optics.I0,
-                       best[3] if "background" in fit else optics.background, blur0])
+    theta0 = np.array([math.log(best[1]), best[2], best[3], blur0])
     pm = np.array(["f_sigma" in fit, "I0" in fit, "background" in fit, "blur_sigma_px" in fit and use_blur])
     res = least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
                         jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
                         max_steps=settings.max_steps)
-    return _calibration(res, pm, int(use.sum()), optics, settings.level, use_blur)
+    cal = _calibration(res, pm, int(use.sum()), optics, settings.level, use_blur)
+    if settings.check:
+        check_calibration(cal, disks, fit)
+    return cal
 
 
 def _crop_problem(img, disks: Disks, contacts: Contacts, forces: Forces, exclusion_px, dt):
@@ -173,18 +184,45 @@ def _crop_problem(img, disks: Disks, contacts: Contacts, forces: Forces, exclusi
 
 def _start_grid(model_fn, args, y, use, optics: Optics, settings: CalibrationSettings, blur0: float):
     """The start of the fit: ``(cost, f_sigma, I0, background)`` of the best of
-    ``settings.grid`` log-spaced ``f_sigma`` values, I0 and background solved linearly."""
+    ``settings.grid`` log-spaced ``f_sigma`` values (the start value alone when ``f_sigma`` is
+    held fixed), with the fitted ones of I0 and background solved linearly (the others held
+    at their start values).
+
+    Raises:
+      ValueError: no start value gives a positive ``I0`` (the model shows no fringes there).
+    """
     dt = args["y"].dtype
-    fs_grid = optics.f_sigma * np.geomspace(1 / settings.span, settings.span, settings.grid)
-    best = (np.inf, optics.f_sigma, 1.0, 0.0)
+    fit = settings.fit
+    fs_grid = (optics.f_sigma * np.geomspace(1 / settings.span, settings.span, settings.grid) if "f_sigma" in fit
+               else [optics.f_sigma])
+    best = (np.inf, optics.f_sigma, optics.I0, optics.background)
     for fs in fs_grid:
-        s2 = np.asarray(model_fn(jnp.asarray([math.log(fs), 1.0, 0.0, blur0], dt), args))
-        A = np.stack([s2[use], np.ones(use.sum())], -1)
-        sol, *_ = np.linalg.lstsq(A, y[use], rcond=None)
-        cost = float(np.sum((A @ sol - y[use]) ** 2))
-        if cost < best[0] and sol[0] > 0:
-            best = (cost, fs, float(sol[0]), float(sol[1]))
+        s2 = np.asarray(model_fn(jnp.asarray([math.log(fs), 1.0, 0.0, blur0], dt), args))[use]
+        I0, bg = _linear_start(s2, y[use], optics, fit)
+        cost = float(np.sum((I0 * s2 + bg - y[use]) ** 2))
+        if cost < best[0] and I0 > 0:
+            best = (cost, fs, I0, bg)
+    if not np.isfinite(best[0]):
+        raise ValueError(
+            f"calibration: no start f_sigma in [{fs_grid[0]:.4g}, {fs_grid[-1]:.4g}] N/m gives a model with a "
+            "positive I0 (the model image is flat or anti-correlated with the photograph); check the load "
+            "(--load, N) and its axis (--angle), the starting optics.f_sigma, or widen calibrate.span")
     return best
+
+
+def _linear_start(s, y, optics: Optics, fit):
+    """``(I0, background)`` minimising ``|I0 s + background - y|^2`` over the fitted ones of
+    the two (the others at their ``optics`` values); ``s``, ``y`` (P,)."""
+    I0, bg = optics.I0, optics.background
+    cols = [c for c, on in ((s, "I0" in fit), (np.ones_like(s), "background" in fit)) if on]
+    if not cols:
+        return I0, bg
+    rhs = y - (0.0 if "I0" in fit else I0 * s) - (0.0 if "background" in fit else bg)
+    sol, *_ = np.linalg.lstsq(np.stack(cols, -1), rhs, rcond=None)
+    sol = list(sol)
+    I0 = float(sol.pop(0)) if "I0" in fit else I0
+    bg = float(sol.pop(0)) if "background" in fit else bg
+    return I0, bg
 
 
 def _calibration(res, pm, npx: int, optics: Optics, level: float, use_blur: bool) -> Calibration:
@@ -198,14 +236,66 @@ def _calibration(res, pm, npx: int, optics: Optics, level: float, use_blur: bool
     stderr = {"f_sigma": math.exp(p[0]) * se[0], "I0": se[1], "background": se[2], "blur_sigma_px": se[3]}
     interval = {"f_sigma": (math.exp(lo[0]), math.exp(hi[0])), "I0": (lo[1], hi[1]), "background": (lo[2], hi[2]),
                 "blur_sigma_px": (lo[3], hi[3])}
+    start = {"f_sigma": optics.f_sigma, "I0": optics.I0, "background": optics.background,
+             "blur_sigma_px": optics.blur_sigma_px}
     for k, on in zip(PARAMS, pm):
-        if not on:
+        if not on:  # held fixed: the input value exactly (not its float32 round trip)
+            vals[k] = float(start[k])
             stderr[k] = 0.0
             interval[k] = (vals[k], vals[k])
     rms = float(np.sqrt(2 * float(res.cost[0]) / max(npx, 1)))
     new = optics._replace(f_sigma=vals["f_sigma"], blur_sigma_px=vals["blur_sigma_px"] if use_blur else
                           optics.blur_sigma_px)
     return Calibration(vals, stderr, interval, level, rms, npx, int(res.status[0]), new)
+
+
+def check_calibration(cal: Calibration, disks: Disks, fit=PARAMS) -> None:
+    """Refuse a calibration that cannot be trusted.
+
+    A calibration is refused when the fit did not converge, when a value is not finite, when
+    ``I0 <= 0``, when the blur width exceeds a quarter of the smallest disk radius ``R_min``,
+    when a fitted parameter's standard error is zero or not finite, or absurdly large
+    (``f_sigma``'s above ``f_sigma``, the blur's above ``R_min / 4``): the data do not
+    constrain it; or when the ``f_sigma`` interval does not contain the estimate. Settings
+    ``calibrate.check = false`` turns the check off.
+
+    Args:
+      cal: the result of :func:`calibrate`.
+      disks: the disks it was fitted to (radii in px).
+      fit: the names of the fitted parameters (the others were held fixed).
+
+    Raises:
+      ValueError: naming the cause and what to change.
+    """
+    from photojax.status import Status
+
+    hint = ("check the load (--load, N) and its axis (--angle), the disks used (--centers), and the "
+            "starting optics")
+    v, se = cal.values, cal.stderr
+    if cal.status != Status.CONVERGED:
+        raise ValueError(f"calibration refused: the fit did not converge (status {Status.name(cal.status)}); raise "
+                         f"calibrate.max_steps or {hint}")
+    bad = [k for k in PARAMS if not math.isfinite(v[k])]
+    if bad:
+        raise ValueError(f"calibration refused: non-finite fitted values {bad}; {hint}")
+    if v["I0"] <= 0:
+        raise ValueError(f"calibration refused: the fitted I0 = {v['I0']:.4g} is not positive; {hint}")
+    r_min = float(np.min(np.asarray(disks.radii, float)))
+    if v["blur_sigma_px"] > r_min / 4:
+        raise ValueError(f"calibration refused: the fitted blur_sigma_px = {v['blur_sigma_px']:.4g} px exceeds a "
+                         f"quarter of the smallest disk radius ({r_min:.4g} px / 4): the model does not match the "
+                         f"photograph; "
+                         f"{hint}, or hold the blur fixed (--fix blur_sigma_px)")
+    bad = [k for k in PARAMS if k in fit and not (math.isfinite(se[k]) and se[k] > 0)]
+    too_big = {"f_sigma": se["f_sigma"] > v["f_sigma"], "blur_sigma_px": se["blur_sigma_px"] > r_min / 4}
+    bad += [k for k, big in too_big.items() if k in fit and k not in bad and big]
+    if bad:
+        raise ValueError(f"calibration refused: the data do not constrain {bad} (standard error "
+                         f"{', '.join(f'{se[k]:.3g}' for k in bad)}); {hint}, or hold them fixed (--fix)")
+    lo, hi = cal.interval["f_sigma"]
+    if "f_sigma" in fit and not lo < v["f_sigma"] < hi:
+        raise ValueError(f"calibration refused: the f_sigma interval [{lo:.6g}, {hi:.6g}] does not contain the "
+                         f"estimate {v['f_sigma']:.6g}; {hint}")
 
 
 def diametral_load(n_disks: int, force, angle: float = np.pi / 2):

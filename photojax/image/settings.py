@@ -135,6 +135,8 @@ class CalibrationSettings(Settings):
     max_steps: int = setting(100, "Levenberg-Marquardt iterations", lo=1, hi=2000, integer=True)
     grid: int = setting(41, "starting values of f_sigma searched (log-spaced)", lo=3, hi=1000, integer=True)
     span: float = setting(6.0, "the start grid covers [f_sigma / span, f_sigma * span]", lo=1.0, hi=1e4)
+    check: bool = setting(True, "refuse a fit that did not converge or whose values are absurd (blur over R / 4, "
+                          "I0 <= 0, a fitted parameter with zero or non-finite stderr)")
 
 
 CALIBRATION_PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px")
