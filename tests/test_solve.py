@@ -86,6 +86,19 @@ def test_moderate_loads(moderate):
     assert 0.3 < np.median(np.abs(z)) / 0.674 < 3.0
 
 
+def test_stderr_zscore_independent(moderate):
+    # the standard errors have the scale of the actual errors: the z-scores of the ~240
+    # contacts have unit spread (a sqrt(2) error in the stderr moves it to 0.7 or 1.4)
+    img, disks, contacts, forces, res = moderate
+    m = np.asarray(contacts.mask)
+    fn_t, ft_t = scene.to_fnft(forces)
+    assert m.sum() >= 200
+    for fit, truth, se in ((res.fn, fn_t, res.stderr_fn), (res.ft, ft_t, res.stderr_ft)):
+        z = (fit - truth)[m] / se[m]
+        assert 0.75 <= np.std(z) <= 1.33, np.std(z)
+        assert abs(np.mean(z)) < 0.25, np.mean(z)
+
+
 def test_answer_independent_of_batch(moderate):
     img, disks, contacts, forces, res = moderate
     sel = np.array([3, 10, 11, 40])
@@ -299,6 +312,26 @@ def test_newton3_frame():
     assert np.median(e_n3) <= np.median(e_ind) * 1.05
     assert np.median(e_n3) <= 0.005
     assert np.all(n3.status == Status.CONVERGED)
+
+
+def test_newton3_stderr_zscore():
+    # Newton's-third-law uncertainties have the scale of the errors, in both modes: z-scores
+    # (fit - truth) / stderr over the fn and ft of every contact, 4 noise seeds
+    pooled = {False: [], True: []}
+    for seed in (20, 21, 22, 23):
+        rng = np.random.default_rng(seed)
+        shape, disks, contacts, forces = synthetic.lattice_frame(rng, 4, 4, radius=32.0, fringes=0.6)
+        img = _image(rng, shape, disks, contacts, forces, noise=0.05)
+        fn_t, ft_t = scene.to_fnft(forces)
+        m = np.asarray(contacts.mask)
+        for newton3 in (False, True):
+            r = fit_forces(img, disks, contacts, OPT, SolveSettings(newton3=newton3))
+            assert r.mode == ("newton3-exact" if newton3 else "independent")
+            z = np.concatenate([(r.fn - fn_t)[m] / r.stderr_fn[m], (r.ft - ft_t)[m] / r.stderr_ft[m]])
+            assert 0.7 <= np.std(z) <= 1.4, (seed, newton3, np.std(z))
+            pooled[newton3].append(z)
+    for newton3, zs in pooled.items():
+        assert 0.8 <= np.std(np.concatenate(zs)) <= 1.25, (newton3, np.std(np.concatenate(zs)))
 
 
 # --------------------------------------------------------------------------- API
