@@ -97,6 +97,101 @@ def test_contact_candidates_and_photoelastic_validation(frame):
     assert sig.f_threshold > 0 and np.all(np.isfinite(sig.f_init))
 
 
+def test_candidates_g2_precision_on_the_dense_packing(frame):
+    # in a dense, loaded packing the G^2 patch of a near miss is often lit by the disk's other
+    # contacts, so this stage alone keeps some (47 near misses in the window, 30 kept:
+    # precision 0.93); the model-based check after the fit removes the rest (test_pipeline).
+    # A floor: the stage must not keep more of them
+    pf, fr, disks = frame
+    d, k = _match(pf, disks)
+    cand = contacts.contact_candidates(disks.x, disks.y, disks.r, tol=0.1, walls=pf.walls)
+    sig = contacts.validate_candidates(fr.fringe_image, disks, cand, pf.optics)
+    truth = {(min(i, j), max(i, j)) for i, j in pf.pairs if j >= 0}
+    dd = cand.j >= 0
+    key = [(min(k[a], k[b]), max(k[a], k[b])) for a, b in zip(cand.i[dd], cand.j[dd])]
+    kept = [q for q, v in zip(key, sig.valid[dd]) if v]
+    misses = set(key) - truth
+    assert len(misses) >= 30  # the window holds near misses
+    assert len(set(kept) & truth) / len(kept) >= 0.92
+    assert len(set(kept) & misses) <= 0.7 * len(misses)
+
+
+def _window_reference(x, y, r, tol, walls):
+    """Every candidate by definition, pair by pair: ``{(i, j)}`` with ``(r_i + r_j)(1 - tol)
+    <= d <= (r_i + r_j)(1 + tol)`` and ``{(i, side)}`` with the rim within ``tol r`` of a wall."""
+    pairs = {(i, j) for i in range(len(x)) for j in range(i + 1, len(x))
+             if (r[i] + r[j]) * (1 - tol) <= np.hypot(x[j] - x[i], y[j] - y[i]) <= (r[i] + r[j]) * (1 + tol)}
+    xmin, ymin, xmax, ymax = walls
+    dist = (x - r - xmin, y - r - ymin, xmax - x - r, ymax - y - r)
+    return pairs, {(i, side) for side in range(4) for i in range(len(x)) if abs(dist[side][i]) <= tol * r[i]}
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_contact_candidates_are_exactly_the_window(seed):
+    # non-contacts are left out: the candidates are the pairs inside the +-tol window, all of
+    # them and nothing else (pairs just outside it and wall gaps just over tol r included)
+    rng = np.random.default_rng(seed)
+    n = 60
+    r = rng.uniform(15.0, 25.0, n)
+    x, y = rng.uniform(0.0, 300.0, n), rng.uniform(0.0, 300.0, n)
+    # put pairs right at the window's edges: inside and outside by 0.01 % of r_i + r_j
+    for a in range(0, 20, 2):
+        u = rng.uniform(0.0, 2 * np.pi)
+        s = (r[a] + r[a + 1]) * (1 + rng.choice([-1, 1]) * 0.1 * (1 + rng.choice([-1e-4, 1e-4])))
+        x[a + 1], y[a + 1] = x[a] + s * np.cos(u), y[a] + s * np.sin(u)
+    walls = (-5.0, -5.0, 305.0, 305.0)
+    tol = 0.1
+    c = contacts.contact_candidates(x, y, r, tol=tol, walls=walls)
+    pairs, wall = _window_reference(x, y, r, tol, walls)
+    dd = c.j >= 0
+    got = {(min(i, j), max(i, j)) for i, j in zip(c.i[dd], c.j[dd])}
+    assert len(got) == dd.sum()  # each pair once
+    assert got == pairs and len(pairs) >= 5
+    assert {(i, s) for i, s in zip(c.i[~dd], c.wall[~dd])} == wall
+    # the contact angle points from i to j, the gap is d - (r_i + r_j)
+    d = np.hypot(x[c.j[dd]] - x[c.i[dd]], y[c.j[dd]] - y[c.i[dd]])
+    np.testing.assert_allclose(c.gap[dd], d - r[c.i[dd]] - r[c.j[dd]], atol=1e-9)
+    np.testing.assert_allclose(np.cos(c.beta[dd]), (x[c.j[dd]] - x[c.i[dd]]) / d, atol=1e-12)
+
+
+def test_candidates_validation_leaves_out_near_misses():
+    # a loaded chain of 4 disks between two walls; below it, 1.5 px away (inside the +-10 %
+    # window), an unloaded row of 3, 1.5 px apart and 1.5 px from the left wall. The
+    # candidates hold 3 chain contacts and 2 wall contacts (true) and 3 + 2 + 1 near misses:
+    # the G^2 check must keep the true ones and leave out every near miss, including the
+    # chain-to-row pairs where one side (the loaded chain disk) is bright
+    import pandas as pd
+
+    from photojax.forward.render import render
+    from photojax.forward.stress import fringe_force
+    from photojax.scene import WALL, Disks, Optics, pad_contacts
+
+    R, g, m = 30.0, 1.5, 20.0
+    opt = Optics(blur_sigma_px=0.8)
+    xs1 = m + R + 2 * R * np.arange(4)
+    xs2 = m + g + R + (2 * R + g) * np.arange(3)
+    x = np.r_[xs1, xs2]
+    y = np.r_[np.full(4, m + R), np.full(3, m + 3 * R + g)]
+    walls = (m, 0.0, m + 8 * R, 400.0)
+    F = 0.8 * fringe_force(R, opt.f_sigma, opt.m_per_px)
+    betas = [[0.0, np.pi]] * 4 + [[]] * 3
+    partners = [[1, WALL], [2, 0], [3, 1], [WALL, 2]] + [[]] * 3
+    cs, fs = pad_contacts(betas, partners, [[(F, 0.0), (F, 0.0)]] * 4 + [[]] * 3)
+    shape = (int(y.max() + R + m), int(walls[2] + m))
+    img = np.asarray(render(shape, Disks(np.c_[x, y], np.full(7, R)), cs, fs, opt))
+    img = img + 0.01 * np.random.default_rng(3).standard_normal(img.shape)
+    df = pd.DataFrame({"x": x, "y": y, "r": np.full(7, R)})
+    cand = contacts.contact_candidates(x, y, df.r, tol=0.1, walls=walls)
+    sig = contacts.validate_candidates(img, df, cand, opt)
+    truth = {(0, 1), (1, 2), (2, 3), (0, -1), (3, -1)}
+    key = [(min(i, j), max(i, j)) if j >= 0 else (i, -1) for i, j in zip(cand.i, cand.j)]
+    assert len(key) == len(truth) + 3 + 2 + 1 and truth <= set(key), key
+    kept = {q for q, v in zip(key, sig.valid) if v}
+    precision = len(kept & truth) / max(len(kept), 1)
+    recall = len(kept & truth) / len(truth)
+    assert precision >= 0.99 and recall >= 0.99, (sorted(kept - truth), sorted(truth - kept))
+
+
 def test_g2_model_calibration_rises_with_force(frame):
     pf, _, _ = frame
     fs, g = contacts.g2_calibration(20.0, pf.optics)
