@@ -127,6 +127,53 @@ def test_fit_pressure_coverage_log_and_linear():
     assert hits_log / n >= 0.9 and hits_lin / n >= 0.9 and hits_pc / n >= 0.9, (hits_log, hits_lin, hits_pc)
 
 
+def test_fitted_exponents_against_truth_and_their_own_intervals():
+    # 60 data sets with known exponents (beta = 0.5; psi = 1.1 in the log model, 1.5 in the
+    # linear one) plus noise: each estimate within a tolerance of the truth, its interval
+    # centred on it with the half width t(dof) stderr, the truth inside it, and the stderr
+    # of the size of the actual errors (z-scores of unit spread; a factor sqrt(2) or 2
+    # fails), the interval widths matching the estimates' scatter
+    from scipy import stats
+
+    cases = {"beta": (0.5, 0.05, 27), "psi_log": (1.1, 0.015, 23), "b_log": (0.7, 0.06, 23),
+             "psi_lin": (1.5, 0.025, 23), "b_lin": (0.7, 0.06, 23)}  # truth, tolerance, dof
+    est = {k: [] for k in cases}
+    se = {k: [] for k in cases}
+    half = {k: [] for k in cases}
+
+    def add(key, r, name):
+        truth, tol, dof = cases[key]
+        assert r.ok, r.message
+        v, s_, (lo, hi) = r.params[name], r.stderr[name], r.ci[name]
+        assert abs(v - truth) < tol, (key, v)
+        assert lo < v < hi and s_ > 0
+        if not key.startswith("b_log"):  # b = 10^log10_b: its interval is not symmetric
+            assert r.pm(name) == pytest.approx(stats.t.ppf(0.975, dof) * s_, rel=1e-9)
+            assert 0.5 * (lo + hi) == pytest.approx(v, rel=1e-12)
+        est[key].append(v), se[key].append(s_), half[key].append(0.5 * (hi - lo))
+
+    for s in range(60):
+        phi, Z = _trial_Z(s)
+        add("beta", an.fit_contact_number(phi, Z, phi_c=0.84), "beta")
+        rng = np.random.default_rng(100 + s)
+        phi = 0.84 + np.geomspace(1e-4, 0.05, 25)
+        r = an.fit_pressure(phi, 0.7 * (phi - 0.84) ** 1.1 * np.exp(rng.normal(0, 0.03, phi.size)), phi_c=0.84)
+        add("psi_log", r, "psi"), add("b_log", r, "b")
+        r = an.fit_pressure(phi, 0.7 * (phi - 0.84) ** 1.5 + rng.normal(0, 2e-5, phi.size), phi_c=0.84,
+                            model="linear", psi0=1.4)
+        add("psi_lin", r, "psi"), add("b_lin", r, "b")
+    z_all = []
+    for key, (truth, _, _) in cases.items():
+        e, s_, h = np.array(est[key]), np.array(se[key]), np.array(half[key])
+        z = (e - truth) / s_
+        assert 0.75 <= np.std(z) <= 1.4, (key, np.std(z))
+        assert abs(np.mean(e - truth)) < 0.35 * np.std(e), (key, np.mean(e - truth))  # no bias
+        assert np.mean(np.abs(e - truth) <= h) >= 0.85, key  # the truth inside the 95 % interval
+        assert 0.75 <= np.mean(h) / (1.96 * np.std(e)) <= 1.33, key  # width matches the scatter
+        z_all.append(z)
+    assert 0.85 <= np.std(np.concatenate(z_all)) <= 1.3
+
+
 def test_fits_report_failure_not_garbage():
     phi = np.linspace(0.84, 0.86, 10)
     r = an.fit_contact_number(phi, np.full(10, np.nan), phi_c=0.83)
