@@ -27,7 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-FWD = ["tests/test_forward.py", "-k", "brazilian or equilibrium or convention or rim_fringe or nullspace"]
+FWD = ["tests/test_forward.py", "-k", "brazilian or equilibrium or convention or rim_fringe or nullspace or cos_sqrt"]
 FIT = ["tests/test_fit.py", "-k", "covariance or intervals or status or recover"]
 AN = ["tests/test_analysis.py"]
 ZS = ["tests/test_solve.py", "-k", "zscore"]

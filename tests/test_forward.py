@@ -289,6 +289,16 @@ def test_hard_points_nan_free_and_smooth():
     np.testing.assert_allclose(float(jax.grad(cos_sqrt)(1e-2 - 1e-15)), float(jax.grad(cos_sqrt)(1e-2 + 1e-15)), rtol=1e-12)
 
 
+def test_cos_sqrt_and_fast_cos_match_numpy():
+    # the photoelastic law's cosine, on both branches of cos(sqrt(x)) (the series below
+    # x = 1e-2, fast_cos above) and over many periods, values and derivatives
+    x = np.concatenate([np.linspace(0.0, 2e-2, 401), np.geomspace(2e-2, 4e4, 400)])
+    np.testing.assert_allclose(np.asarray(cos_sqrt(jnp.asarray(x))), np.cos(np.sqrt(x)), rtol=0, atol=1e-12)
+    xp = x[x > 0]
+    d = np.asarray(jax.vmap(jax.grad(cos_sqrt))(jnp.asarray(xp)))
+    np.testing.assert_allclose(d, -np.sin(np.sqrt(xp)) / (2 * np.sqrt(xp)), rtol=1e-8, atol=1e-12)
+
+
 def test_bright_field_is_complement_and_exclusion_and_blur():
     optics = Optics(f_sigma=FS, m_per_px=MPP)
     pts = jnp.asarray(np.random.default_rng(0).uniform(-20, 20, (100, 2)))
