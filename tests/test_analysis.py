@@ -174,6 +174,16 @@ def test_fitted_exponents_against_truth_and_their_own_intervals():
     assert 0.85 <= np.std(np.concatenate(z_all)) <= 1.3
 
 
+def test_fits_count_only_points_above_phi_c():
+    # points at or just below a fixed phi_c carry no power-law information: with one point
+    # above phi_c the fit is refused, however many lie just below
+    phi = np.array([0.8392, 0.8395, 0.8398, 0.84, 0.85])
+    r = an.fit_contact_number(phi, [4.0, 4.0, 4.0, 4.0, 4.3], phi_c=0.84)
+    assert not r.ok and "fewer than 2 points above phi_c" in r.message and r.n == 1
+    r = an.fit_pressure(phi, [1e-6, 1e-6, 1e-6, 1e-6, 1e-3], phi_c=0.84)
+    assert not r.ok and "fewer than 2 usable points" in r.message
+
+
 def test_fits_report_failure_not_garbage():
     phi = np.linspace(0.84, 0.86, 10)
     r = an.fit_contact_number(phi, np.full(10, np.nan), phi_c=0.83)
