@@ -85,7 +85,8 @@ MUTANTS = [
     ("candidates-window-lower", "photojax/image/contacts.py", "ok = (d >= s * (1 - tol)) & (d <= s * (1 + tol))",
      "ok = (d <= s * (1 + tol))", ["tests/test_detect.py", "-k", "candidates or duplicates"]),
     ("candidates-window-2tol", "photojax/image/contacts.py", "ok = (d >= s * (1 - tol)) & (d <= s * (1 + tol))",
-     "ok = (d >= s * (1 - tol)) & (d <= s * (1 + 2 * tol))", ["tests/test_detect.py", "-k", "candidates or duplicates"]),
+     "ok = (d >= s * (1 - tol)) & (d <= s * (1 + 2 * tol))",
+     ["tests/test_detect.py", "-k", "candidates or duplicates"]),
     ("validate-either-side", "photojax/image/contacts.py", "valid = ok_i & ok_j", "valid = ok_i | ok_j",
      ["tests/test_detect.py", "-k", "candidates"]),
     # image/calibration.py: calibrate's trust checks
@@ -113,7 +114,41 @@ MUTANTS = [
 ]
 
 # triage of the survivors of the last recorded run: name -> one line
-TRIAGE: dict = {}
+TRIAGE: dict = {
+    'optics-cos-series-sign': (
+        "missing test (the subset's tests never reach the series branch x < 1e-2) -> added "
+        'tests/test_forward.py::test_cos_sqrt_and_fast_cos_match_numpy; caught on rerun'
+    ),
+    'optics-small-branch-threshold': (
+        'missing test (the 5-term series used up to x = 10 agrees with itself at the branch) -> added '
+        'tests/test_forward.py::test_cos_sqrt_and_fast_cos_match_numpy; caught on rerun'
+    ),
+    'lsq-accept-worse-step': (
+        'accepted: LM accepting uphill steps (cost up to 1.5x) still converges to the same optimum on '
+        'every test problem (the gain-ratio damping recovers); the rule is about robustness and iteration'
+        ' count, which tests do not time'
+    ),
+    'result-failed-threshold': (
+        'missing test: FAILED flagged at half the threshold still leaves >= 98 % converged on the '
+        'moderate frame; the status test both ways (a test naming Status.FAILED directly) is another '
+        "helper's part of issue 22, not added here"
+    ),
+    'powerlaw-start-above-gte': (
+        'missing test (the start and the point count used >= phi_c - 1e-3; the fit itself reaches the '
+        'same optimum) -> added tests/test_analysis.py::test_fits_count_only_points_above_phi_c; caught '
+        'on rerun'
+    ),
+    'powerlaw-weight-squared': (
+        'missing test: every power-law test fits unweighted or uniformly weighted data, where w^2 for w '
+        'is equivalent (s^2 absorbs the scale); a heteroscedastic-sigma z-score test would catch it; not '
+        'added'
+    ),
+    'calibrate-fixed-blur-start': (
+        'missing test: a fixed blur below 0.5 px was fitted at 0.5 px (the reported value is the fixed '
+        'one either way); on the test image (rendered with supersampling) the rms does not tell 0.2 from '
+        '0.5 px, so no test here sees which blur the fit used; not added'
+    ),
+}
 
 
 def _resolve(mutants):
