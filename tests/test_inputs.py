@@ -73,7 +73,12 @@ def test_cli_refuses_an_oversized_image_and_writes_nothing(tmp_path, capsys):
     err = cap.out + cap.err
     assert rc != 0 and "huge.png has 900 Mpx" in err and "image.max_megapixels" in err
     assert "Traceback" not in err
-    assert _listing(out) == []
+    # only the run's log and lock folder: no frame folder, no temporaries
+    assert _listing(out) == [".locks", "run.json"]
+    import json
+
+    frames = [f for r in json.loads((out / "run.json").read_text())["runs"] for f in r["frames"].values()]
+    assert [f["status"] for f in frames] == ["failed"] and "max_megapixels" in frames[0]["error"]
 
 
 def test_opencv_decoding_errors_are_value_errors_naming_the_file(tmp_path):
