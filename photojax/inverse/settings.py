@@ -6,12 +6,13 @@ chosen on the speed-vs-error suite (``benchmarks/speed_vs_error.py``: 200 disks,
 ``benchmarks/results/speed_vs_error.json``) and on the solver tests' hard cases:
 
 * one Levenberg-Marquardt start per disk: two starts gave the same median and p95 force
-  errors and the same convergence at both loads, at 1.5x the time;
-* every pixel (``subsample = 1``): the checkerboard (``subsample = 2``) is 1.3-1.8x faster and
-  as accurate on whole disks at moderate loads (0.04 % against 0.03 % median error), but
-  converges on fewer disks at 8-12 fringes (77 % against 84 %) and, on disks cut by the image
-  border (a third of their area missing), misses the forces (3.1 % median error against
-  0.4 %): a photograph always has such disks.
+  errors and the same convergence at both loads, at twice the time;
+* every pixel (``subsample = 1``): the ``"fast"`` preset (checkerboard pixels, 8 scales) is as
+  reliable on whole disks (99 % / 86 % converged at moderate / high loads, against 100 % /
+  84 %) and 2.5x faster in float32, but less accurate (0.044 % against 0.030 % median error at
+  moderate loads), and on disks cut by the image border (a third of their area missing) it
+  misses the forces (3.1 % median error against 0.4 %, ``tests/test_solve.py``'s cut-disk
+  case): a photograph always has such disks.
 
 The ``"fast"`` preset (``SolveSettings.preset("fast")``, or ``preset = "fast"`` in a config's
 ``[solver]`` section) is the checkerboard with a coarser multi-start grid, for large series
