@@ -121,3 +121,13 @@ def test_fit_forces_inputs_raise_value_error_or_give_finite_results(scene):
     assert not np.isnan(np.asarray(res.forces.f, float)).any()
     assert set(np.asarray(res.status).tolist()) <= set(Status.NAMES)
     assert np.all(np.asarray(res.fn)[~np.asarray(contacts.mask)] == 0)  # padded slots carry no force
+    # statuses consistent with the error: a converged disk's residual per degree of freedom is
+    # within what noise and model error explain (the tolerance with the fitted |I0|, which
+    # bounds the one the status uses), and its standard errors are finite
+    conv = np.asarray(res.status) == Status.CONVERGED
+    k = np.asarray(contacts.mask).sum(1)
+    dof = np.maximum(np.asarray(res.n_pixels, float) - np.where(k >= 2, 2 * k - 3, 0) - 2.0, 1.0)
+    noise2 = np.square(np.maximum(res.noise, 1e-12))
+    limit2 = FAST.fail_factor ** 2 * (noise2 + np.square(FAST.model_error * np.abs(res.I0)))
+    assert np.all((2.0 * np.asarray(res.cost) / dof)[conv] <= limit2[conv] * (1 + 1e-6))
+    assert np.all(np.isfinite(np.asarray(res.stderr_fn))[conv])
