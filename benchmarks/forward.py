@@ -67,7 +67,7 @@ def bench_render(n, dtype, repeats, supersample=1):
     return {
         "n_disks": n, "dtype": dt, "supersample": supersample, "image_shape": list(shape),
         "pixel_contacts": pc * supersample**2, "pixels_in_disks": int(n_px.sum()),
-        "evaluated_pixel_contacts": int(np.sum((2 * kw["half"] + 1) ** 2 * contacts.mask.sum(1))) * supersample**2,
+        "evaluated_pixel_contacts": int(np.sum((2 * spec.half + 1) ** 2 * contacts.mask.sum(1))) * supersample**2,
         "first_call_s": t_first, "compile_s_approx": max(t_first - run, 0.0), "run_s": run, "kernel_s": krun,
         "run_s_min": float(np.min(times)), "kernel_s_min": float(np.min(kt)),
         "pixel_contacts_per_s": pc * supersample**2 / run, "kernel_pixel_contacts_per_s": pc * supersample**2 / krun,
