@@ -81,7 +81,7 @@ MUTANTS = [
     ("result-failed-threshold", "photojax/inverse/result.py",
      "return float(settings.fail_factor) * np.sqrt(",
      "return 0.5 * float(settings.fail_factor) * np.sqrt(",
-     ["tests/test_status.py", "-k", "sweep"]),
+     ["tests/test_status.py", "-k", "honest or failed_named"]),
     # image/contacts.py: contact candidates (non-contacts must be left out)
     ("candidates-window-lower", "photojax/image/contacts.py", "ok = (d >= s * (1 - tol)) & (d <= s * (1 + tol))",
      "ok = (d <= s * (1 + tol))", ["tests/test_detect.py", "-k", "candidates or duplicates"]),
@@ -128,11 +128,6 @@ TRIAGE: dict = {
         'accepted: LM accepting uphill steps (cost up to 1.5x) still converges to the same optimum on '
         'every test problem (the gain-ratio damping recovers); the rule is about robustness and iteration'
         ' count, which tests do not time'
-    ),
-    'result-failed-threshold': (
-        'missing test: FAILED flagged at half the threshold still leaves >= 98 % converged on the '
-        'moderate frame; the status test both ways (a test naming Status.FAILED directly) is another '
-        "helper's part of issue 22, not added here"
     ),
     'powerlaw-start-above-gte': (
         'missing test (the start and the point count used >= phi_c - 1e-3; the fit itself reaches the '
