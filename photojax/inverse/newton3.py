@@ -21,6 +21,7 @@ import numpy as np
 from photojax import runtime
 from photojax.inverse import lsq
 from photojax.inverse.model import ModelSpec, model_intensity
+from photojax.inverse.result import FrameFit
 from photojax.scene import balance_matrix
 from photojax.status import Status
 
@@ -110,7 +111,7 @@ class JointFit:
     def __init__(self, plan, pix, best, spec: ModelSpec, start):
         import scipy.linalg
 
-        fn0, ft0, I00, bg0, st0 = start
+        fn0, ft0, I00, bg0, st0 = start.fn, start.ft, start.I0, start.bg, start.status
         n, s = plan.n, plan.settings
         self.n, self.K, self.plan = n, plan.K, plan
         self.pairs = pair_contacts(plan.partner, plan.kmask, plan.beta)
@@ -224,15 +225,14 @@ class JointFit:
         return np.einsum("nkq,qr,nlr->nkl", LN, cov_eta, LN)
 
 
-def fit_newton3(plan, pix, best, spec: ModelSpec, start):
-    """The joint fit from the independent one. ``start``: ``(fn, ft, I0, bg, status)`` of the
-    independent fit (N). Returns ``(fn, ft, I0, bg, cost, status, iterations, cov_x, pairs,
-    mode)`` with forces in N and ``cov_x`` (N, 2K, 2K) in N^2."""
+def fit_newton3(plan, pix, best, spec: ModelSpec, start: FrameFit) -> FrameFit:
+    """The joint fit (a :class:`~photojax.inverse.result.FrameFit`) from the independent one,
+    ``start``."""
     jf = JointFit(plan, pix, best, spec, start)
     status, it = jf.run(int(plan.settings.newton3_steps))
     F1, K = plan.F1, plan.K
     covx = jf.covariance(best.npix) * (F1 ** 2)[:, None, None]
     x = np.einsum("nkq,q->nk", jf.LN, jf.eta) * F1[:, None]
-    st = np.where(start[4] == Status.DIVERGED, Status.MAX_STEPS, np.full(plan.n, status, np.int64))
-    return (x[:, :K], x[:, K:], jf.I0, jf.bg, jf.cost_d, st, np.full(plan.n, it, np.int64) + best.it, covx,
-            jf.pairs, jf.mode)
+    st = np.where(start.status == Status.DIVERGED, Status.MAX_STEPS, np.full(plan.n, status, np.int64))
+    return FrameFit(x[:, :K], x[:, K:], jf.I0, jf.bg, jf.cost_d, st, np.full(plan.n, it, np.int64) + best.it, covx,
+                    jf.pairs, jf.mode, start.npix)

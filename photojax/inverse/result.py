@@ -8,7 +8,7 @@ import numpy as np
 from photojax.scene import Contacts, Forces, balance_matrix, from_fnft
 from photojax.status import Status
 
-__all__ = ["ZERO_FORCE_P", "FitResult", "condition_on_zero", "contact_table", "finalize", "free_forces", "misfit", "misfit_limit", "zero_force"]
+__all__ = ["ZERO_FORCE_P", "FitResult", "FrameFit", "condition_on_zero", "contact_table", "finalize", "free_forces", "misfit", "misfit_limit", "zero_force"]
 
 
 class FitResult(NamedTuple):
@@ -52,6 +52,32 @@ class FitResult(NamedTuple):
     pairs: np.ndarray
     mode: str
     cov_x: np.ndarray | None = None
+
+
+class FrameFit(NamedTuple):
+    """A frame's fit before the per-disk status and uncertainty (N disks, K slots; forces in N).
+
+    Attributes:
+      fn, ft: (N, K) normal and tangential forces.
+      I0, bg: (N,) fitted brightness and background.
+      cost: (N,) ``1/2 sum r^2``; status: (N,) solver status; it: (N,) iterations.
+      covx: (N, 2K, 2K) covariance of ``[fn, ft]`` (N^2).
+      pairs: (Q, 4) shared contacts ``(i, k, j, l)`` (Newton's third law), else empty.
+      mode: ``"independent"``, ``"newton3-exact"`` or ``"newton3-penalty"``.
+      npix: (N,) fitted pixels.
+    """
+
+    fn: np.ndarray
+    ft: np.ndarray
+    I0: np.ndarray
+    bg: np.ndarray
+    cost: np.ndarray
+    status: np.ndarray
+    it: np.ndarray
+    covx: np.ndarray
+    pairs: np.ndarray
+    mode: str
+    npix: np.ndarray
 
 
 #: p-value of the zero-force test (:func:`zero_force`)
@@ -111,9 +137,8 @@ def zero_force(pix, cost, npix, n_free, noise):
     return (np.asarray(n_free) > 0) & ~(stat >= chi2.ppf(1.0 - ZERO_FORCE_P, np.asarray(n_free) + 1))
 
 
-def finalize(plan, pix, fit, A) -> FitResult:
-    """The :class:`FitResult` of a frame from its final fit ``fit`` = ``(fn, ft, I0, bg,
-    cost, status, iterations, cov_x, pairs, mode, npix)`` (N, K in N).
+def finalize(plan, pix, fit: FrameFit, A) -> FitResult:
+    """The :class:`FitResult` of a frame from its final :class:`FrameFit`.
 
     Per disk: non-finite values are flagged ``DIVERGED`` (zeroed, stderr inf); a disk with no
     fitted pixel is ``NO_DATA`` with NaN forces and stderr on its contacts; forces

@@ -29,7 +29,7 @@ from photojax.inverse.chunks import ChunkScheduler, force_basis
 from photojax.inverse.newton3 import fit_newton3
 from photojax.inverse.pixels import build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
-from photojax.inverse.result import FitResult, condition_on_zero, contact_table, finalize
+from photojax.inverse.result import FitResult, FrameFit, condition_on_zero, contact_table, finalize
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import Contacts, Disks, Forces, Optics, balance_matrix
 
@@ -83,11 +83,11 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         sched.close()
     F1, K = plan.F1, plan.K
     x = best.x * F1[:, None]
-    fit = (x[:, :K], x[:, K:], best.I0, best.bg, best.cost, best.status, best.it,
-           best.covx * (F1 ** 2)[:, None, None], np.zeros((0, 4), np.int64), "independent")
+    fit = FrameFit(x[:, :K], x[:, K:], best.I0, best.bg, best.cost, best.status, best.it,
+                   best.covx * (F1 ** 2)[:, None, None], np.zeros((0, 4), np.int64), "independent", best.npix)
     if s.newton3:
-        fit = fit_newton3(plan, pix, best, sched.spec, (*fit[:4], best.status))
-    return finalize(plan, pix, fit + (best.npix,), frame_basis[2])
+        fit = fit_newton3(plan, pix, best, sched.spec, fit)
+    return finalize(plan, pix, fit, frame_basis[2])
 
 
 def _start(plan, init):

@@ -191,7 +191,21 @@ def _fitted(fr, disks, disks_det, solved, optics):
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
 
 
-def _summary(fr, cfg, parts, analysis, timings):
+class _Found(NamedTuple):
+    """What the stages found, for the summary."""
+
+    ddf: pd.DataFrame
+    ranges: object
+    walls: object
+    sig: object
+    cand: object
+    dr: float
+    solved: object
+    corr: float
+    frame: int
+
+
+def _summary(fr, cfg, parts: _Found, analysis, timings):
     """summary.json's content."""
     from photojax import __version__
     from photojax import analysis as A
@@ -260,7 +274,8 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     ddf_out, cdf = _tables(ddf, solved, analysis, frame)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
-    summary = _summary(fr, cfg, (ddf, ranges, walls, sig, cand, dr, solved, corr, frame), analysis, stage.timings)
+    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame), analysis,
+                       stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
     return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, solved.fit,
                        (disks, solved.contacts))
