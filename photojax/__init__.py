@@ -34,3 +34,11 @@ def calibrate(*args, **kwargs):
     from photojax.image.calibration import calibrate as _calibrate
 
     return _calibrate(*args, **kwargs)
+
+
+def read_run(*args, **kwargs):
+    """A run folder's tables (disks, contacts, frames for every frame) as pandas DataFrames;
+    see :func:`photojax.series.tables.read_run`."""
+    from photojax.series.tables import read_run as _read_run
+
+    return _read_run(*args, **kwargs)
