@@ -40,11 +40,15 @@ LOCKS = ".locks"
 
 
 class FramePlan(NamedTuple):
-    """One input of a batch: its image, frame number and output folder name."""
+    """One input of a batch: its image, frame number and output folder name; for a frame
+    inside a multi-page TIFF or a video (:func:`photojax.series.source.open_frames`) also
+    its 0-based ``page`` in that file, and a ``timestamp`` (s) where the file gives one."""
 
     path: Path
     frame: int
     folder: str
+    page: int | None = None
+    timestamp: float | None = None
 
 
 def frame_number(path, position: int) -> int:
