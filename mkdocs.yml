@@ -68,6 +68,7 @@ nav:
   - Status codes: status.md
   - Configuration: config.md
   - Architecture: architecture.md
+  - Series: series.md
   - Notebooks:
       - "01 Forward model": notebooks/01_forward_model.py
       - "02 Solving": notebooks/02_solving.py

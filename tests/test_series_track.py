@@ -2,8 +2,6 @@
 the links checked against PeGS2's tracked positions on real images."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 import pytest
@@ -13,7 +11,6 @@ pytest.importorskip("trackpy")
 
 from photojax.series import contact_events, link_disks, track_contacts  # noqa: E402
 
-REAL = (Path(__file__).parents[1] / "../shared/data/real").resolve()
 
 
 def _movie(n_frames, truth_xy, present, rng, r=10.0):
@@ -170,3 +167,77 @@ def test_track_contacts_unknown_disk():
     disks = pd.DataFrame({"frame": [1, 1], "id": [0, 1], "track": [0, 1]})
     with pytest.raises(ValueError, match="disk id 5 in frame 1"):
         track_contacts(pd.DataFrame({"frame": [1], "id1": [0], "id2": [5]}), disks)
+
+
+# ----------------------------------------------------------------------------- real images
+
+def _detect_frames(paths):
+    """Disks of each image, detected exactly as solve_image detects them (default Config)."""
+    from photojax.pipeline.config import Config
+    from photojax.pipeline.frame import _detect, _load
+
+    cfg, rows = Config(), []
+    for frame, path in paths:
+        ddf, _, _ = _detect(_load(path, cfg, None), cfg, None)
+        rows.append(pd.DataFrame({"frame": frame, "id": np.arange(len(ddf)), "x": ddf.x, "y": ddf.y, "r": ddf.r}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def _match_reference(ours, ref):
+    """Each detection's reference row (nearest reference centre of its frame within r/2,
+    one to one): ``ours`` with a ``ref`` column (the reference table's row label)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    for f, g in ours.groupby("frame"):
+        rf = ref[ref.frame == f]
+        d, j = cKDTree(rf[["x", "y"]].to_numpy()).query(g[["x", "y"]].to_numpy())
+        assert (d < 0.5 * g["r"].to_numpy()).all(), f"frame {f}: a detection has no reference disk within r/2"
+        assert len(set(j)) == len(g) == len(rf), f"frame {f}: detections and reference disks not one to one"
+        out.append(g.assign(ref=rf.index.to_numpy()[j]))
+    return pd.concat(out)
+
+
+def _assignment_tracks(ref):
+    """Track labels of a reference table whose ids are per-frame: successive frames'
+    centres paired by the optimal one-to-one assignment (scipy), a method independent of
+    trackpy's linking."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    frames = sorted(ref.frame.unique())
+    label = pd.Series(-1, index=ref.index)
+    first = ref[ref.frame == frames[0]]
+    label[first.index] = np.arange(len(first))
+    for a, b in zip(frames, frames[1:]):
+        pa, pb = ref[ref.frame == a], ref[ref.frame == b]
+        i, j = linear_sum_assignment(cdist(pa[["x", "y"]], pb[["x", "y"]]))
+        assert (cdist(pa[["x", "y"]], pb[["x", "y"]])[i, j] < 0.5 * pa["r"].to_numpy()[i]).all()
+        label[pb.index[j]] = label[pa.index[i]].to_numpy()
+    return label
+
+
+@pytest.mark.real
+@pytest.mark.parametrize("case", ["step09", "step06"])
+def test_links_match_pegs2_on_real_frames(case, real_data):
+    """Our detections linked by link_disks give the same links as PeGS2's tracked
+    positions: each PeGS2 track is exactly one of ours and vice versa, over all frames."""
+    from photojax.image.pegs import read_centers
+
+    if case == "step09":
+        paths = [(k, real_data / f"step09/Step09-000{k}.tif") for k in (1, 2, 3, 4)]
+        table = real_data / "step09/particle_positions.txt"
+    else:  # centers_tracked.txt numbers the three frames 1..3
+        paths = [(k, real_data / f"step06/Step06-00{10 + k}.jpg") for k in (1, 2, 3)]
+        table = real_data / "step06/centers_tracked.txt"
+    if not table.exists() or not all(p.exists() for _, p in paths):
+        pytest.skip(f"real data {table.parent} absent")
+    ref = read_centers(table)
+    # Step09's ids are PeGS2 track ids; Step06's file numbers each frame's disks afresh
+    ref_track = ref["id"] if case == "step09" else _assignment_tracks(ref)
+    linked = link_disks(_detect_frames(paths))
+    m = _match_reference(linked, ref)
+    assert len(m) == len(ref)  # every reference disk of every frame detected
+    m["ref_track"] = ref_track.loc[m["ref"]].to_numpy()
+    assert _same_partition(m["track"], m["ref_track"])
+    assert m["track"].nunique() == ref_track.nunique() == 29
