@@ -13,7 +13,7 @@ pytest.importorskip("av")
 from photojax.image.io import load_frame  # noqa: E402
 from photojax.pipeline.run import FramePlan, plan_frames  # noqa: E402
 from photojax.series import open_frames  # noqa: E402
-from photojax.series.source import read_frame  # noqa: E402
+from photojax.series.source import close_videos, read_frame  # noqa: E402
 
 
 def _frames(n, h=24, w=40, seed=0):
@@ -36,15 +36,24 @@ def test_video_frames_lossless(tmp_path):
     np.testing.assert_allclose([p.timestamp for p in plans], np.arange(6) / 10, atol=1e-9)
     for k in (4, 1, 5, 0):  # random access
         np.testing.assert_array_equal(read_frame(plans[k]), fr[k])
+    for k in range(6):  # in order, through the reader kept open
+        np.testing.assert_array_equal(read_frame(plans[k]), fr[k])
+    close_videos()
+    np.testing.assert_array_equal(read_frame(plans[3]), fr[3])
 
 
-def test_video_frames_lossy_in_order(tmp_path):
-    """mpeg4 (lossy, inter-coded): each frame read back is the one written at its place."""
+@pytest.mark.parametrize("codec", ["mpeg4", "libx264"])
+def test_video_frames_lossy_in_order(tmp_path, codec):
+    """Lossy, inter-coded (libx264: B-frames, decode order != display order): each frame
+    read back is the one written at its place."""
     levels = np.array([30, 200, 90, 160, 60, 230, 120, 10])
-    yy, xx = np.mgrid[:32, :48]
-    fr = np.stack([np.clip(v + 0.5 * xx[..., None] + 0 * yy[..., None], 0, 255).repeat(3, -1) for v in levels])
+    xx = np.mgrid[:32, :48][1]
+    fr = np.stack([np.clip(v + 0.5 * xx[..., None], 0, 255).repeat(3, -1) for v in levels])
     path = tmp_path / "run.mp4"
-    iio.imwrite(path, fr.astype(np.uint8), plugin="pyav", codec="mpeg4", fps=25)
+    try:
+        iio.imwrite(path, fr.astype(np.uint8), plugin="pyav", codec=codec, fps=25)
+    except Exception as e:  # an FFmpeg build without this encoder
+        pytest.skip(f"cannot encode {codec}: {e}")
     plans = open_frames([path])
     assert len(plans) == len(levels)
     np.testing.assert_allclose([p.timestamp for p in plans], np.arange(len(levels)) / 25, atol=1e-9)

@@ -37,13 +37,17 @@ Clock dates (``YYYY:MM:DD HH:MM:SS``) become POSIX seconds; a date without a UTC
 read as UTC, which keeps the differences between the frames of one camera right.
 
 Nothing is decoded by :func:`open_frames`: a TIFF's page headers, a video's packet
-headers and an image's EXIF block are read, the pixels only by :func:`read_frame`.
+headers and an image's EXIF block are read, the pixels only by :func:`read_frame`. Each
+thread keeps the last video it read open (:func:`close_videos` closes it), so reading a
+video's frames in order decodes each frame once; a jump back decodes from the keyframe
+before it.
 """
 from __future__ import annotations
 
 import datetime
 import glob
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -51,11 +55,12 @@ import numpy as np
 from photojax.image.io import IMAGE_SUFFIXES
 from photojax.pipeline.run import FramePlan, plan_frames
 
-__all__ = ["VIDEO_SUFFIXES", "open_frames", "read_frame"]
+__all__ = ["VIDEO_SUFFIXES", "close_videos", "open_frames", "read_frame"]
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 _TIFF = (".tif", ".tiff")
 _KNOWN = IMAGE_SUFFIXES + VIDEO_SUFFIXES
+_OPEN = threading.local()  # this thread's open video: (path, mtime, imageio reader)
 _EXIF_IFD, _DATETIME, _DATETIME_ORIGINAL, _SUBSEC_ORIGINAL, _OFFSET_ORIGINAL = 0x8769, 306, 36867, 37521, 36881
 
 
@@ -230,9 +235,28 @@ def read_frame(plan: FramePlan):
             import tifffile
 
             return _planar(np.asarray(tifffile.imread(str(path), series=0, key=int(plan.page))))
-        import imageio.v3 as iio
-
-        with iio.imopen(str(path), "r", plugin="pyav") as video:
-            return np.asarray(video.read(index=int(plan.page)))
+        return np.asarray(_video(path).read(index=int(plan.page)))
     except (OSError, ValueError, IndexError, StopIteration, RuntimeError) as e:
+        close_videos()
         raise ValueError(f"could not read frame {plan.page} (0-based) of {path}: {e}; check the file") from None
+
+
+def _video(path: Path):
+    """This thread's open imageio (PyAV) reader of ``path``, kept between calls: reading
+    the next frame then decodes one frame, not the run from the last keyframe."""
+    import imageio.v3 as iio
+
+    key = (str(path), path.stat().st_mtime_ns)
+    held = getattr(_OPEN, "video", None)
+    if held is None or held[0] != key:
+        close_videos()
+        _OPEN.video = (key, iio.imopen(str(path), "r", plugin="pyav"))
+    return _OPEN.video[1]
+
+
+def close_videos() -> None:
+    """Close the video this thread keeps open for :func:`read_frame` (if any)."""
+    held = getattr(_OPEN, "video", None)
+    _OPEN.video = None
+    if held is not None:
+        held[1].close()
