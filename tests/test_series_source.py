@@ -87,6 +87,19 @@ def test_multipage_rgb_tiff_without_times(tmp_path):
     np.testing.assert_array_equal(read_frame(plans[1]), stack[1])
 
 
+def test_multipage_tiff_page_dates(tmp_path):
+    path = tmp_path / "dated.tif"
+    t0 = datetime.datetime(2024, 1, 2, 3, 4, 5)
+    with tifffile.TiffWriter(path) as w:
+        for k in range(3):
+            w.write(np.full((8, 10), 10 * k, np.uint8), datetime=t0 + datetime.timedelta(seconds=2 * k),
+                    metadata=None, photometric="minisblack")
+    plans = open_frames(path)
+    utc = t0.replace(tzinfo=datetime.timezone.utc).timestamp()
+    np.testing.assert_allclose([p.timestamp for p in plans], utc + 2.0 * np.arange(3))
+    assert [int(read_frame(p).mean()) for p in plans] == [0, 10, 20]
+
+
 def test_single_page_tiff_is_a_plain_image(tmp_path):
     path = tmp_path / "Step-0007.tif"
     tifffile.imwrite(path, _frames(1)[0], photometric="rgb")
