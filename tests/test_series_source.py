@@ -189,3 +189,31 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "m.mkv").unlink()
     with pytest.raises(FileNotFoundError, match="m.mkv"):
         read_frame(plan)
+
+
+@pytest.mark.real
+def test_real_series_as_files_pages_and_video(real_data, tmp_path):
+    """Step09's frames as files, as a multi-page TIFF and as a lossless video load into the
+    same disk and fringe images; Step06's EXIF capture times are 121 s apart."""
+    from photojax.image.io import read_image
+
+    files = sorted((real_data / "step09").glob("Step09-000[1-4].tif"))
+    if len(files) != 4:
+        pytest.skip("Step09 frames absent")
+    plans = open_frames(str(real_data / "step09" / "Step09-000?.tif"))
+    assert plans == plan_frames(files) and [p.frame for p in plans] == [1, 2, 3, 4]
+    stack = np.stack([read_image(f) for f in files])
+    tifffile.imwrite(tmp_path / "step09.tif", stack, photometric="rgb")
+    iio.imwrite(tmp_path / "step09.mkv", stack, plugin="pyav", codec="ffv1", fps=1, out_pixel_format="bgr0")
+    for movie in ("step09.tif", "step09.mkv"):
+        pages = open_frames(tmp_path / movie)
+        assert [p.frame for p in pages] == [1, 2, 3, 4]
+        for plan, page in zip(plans, pages):
+            a, b = load_frame(read_frame(plan)), load_frame(read_frame(page))
+            np.testing.assert_array_equal(a.disk_image, b.disk_image)
+            np.testing.assert_array_equal(a.fringe_image, b.fringe_image)
+    step06 = open_frames(real_data / "step06")
+    if len(step06) == 3:
+        assert [p.frame for p in step06] == [11, 12, 13]
+        t0 = datetime.datetime(2016, 7, 1, 11, 58, 39, tzinfo=datetime.timezone.utc).timestamp()
+        np.testing.assert_allclose([p.timestamp for p in step06], [t0, t0 + 121, t0 + 242])
