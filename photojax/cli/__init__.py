@@ -14,7 +14,7 @@ SUBCOMMANDS = {
     "demo": "end-to-end demo on built-in synthetic data (the paper's experiment)",
     "render-example": "render a synthetic photoelastic packing to a PNG",
     "solve": "photographs -> disks, contacts, forces (CSV, JSON, overlays)",
-    "calibrate": "fit f_sigma (and I0, background, blur) from a known load",
+    "calibrate": "fit f_sigma (and I0, background, blur, illumination, halo) from known loads",
     "jamming": "frictionless jamming simulation (jax-md) and analysis",
 }
 

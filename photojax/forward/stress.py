@@ -120,3 +120,42 @@ def principal_difference(sxx, syy, sxy):
     u = principal_difference_sq(sxx, syy, sxy)
     ok = u > 0
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, u, 1.0)), 0.0)
+
+
+def residual_halo(points, radius_px, K, p):
+    """Axisymmetric residual stress of a disk: a rim halo, zero traction on the rim.
+
+    With ``rho = r / R`` (``r`` the distance from the centre)::
+
+        sigma_r     = K (1 - rho^p)
+        sigma_theta = K (1 - (p + 1) rho^p)
+
+    which is the form ``sigma_r = K' (R^p - r^p)``, ``sigma_theta = K' (R^p - (p + 1) r^p)``
+    with ``K = K' R^p``. It satisfies equilibrium without body force,
+    ``d(r sigma_r)/dr = sigma_theta``, and the free rim, ``sigma_r(R) = 0``; its principal
+    difference ``sigma_r - sigma_theta = K p rho^p`` is 0 at the centre and ``K p`` at the rim
+    (a bright ring of fringes near the edge, as in a disk cut or cast with residual stress).
+    It is added, as a tensor, to the load stress before the polariscope law.
+
+    Args:
+      points: (..., 2) px, ``(x, y)`` relative to the disk centre.
+      radius_px: disk radius R, px (broadcasts against ``points[..., 0]``).
+      K: stress scale, N/m (thickness-integrated, tension positive; the centre's isotropic
+        stress). K < 0: rim hoop stress ``-p K`` in tension.
+      p: exponent (> 0): larger ``p`` concentrates the halo at the rim.
+
+    Returns:
+      ``(sxx, syy, sxy)``, each of shape ``points.shape[:-1]``, N/m. Differentiable in the
+      points, ``K`` and ``p`` (no NaN at the centre).
+    """
+    x, y = points[..., 0], points[..., 1]
+    R = jnp.asarray(radius_px)
+    r2 = (x * x + y * y) / (R * R)
+    pos = r2 > 0
+    safe = jnp.where(pos, r2, 1.0)
+    rho_p = jnp.where(pos, jnp.exp(0.5 * p * jnp.log(safe)), 0.0)  # rho^p
+    # sigma_r - sigma_theta = K p rho^p times the angular factors (x^2 - y^2) / r^2 and 2 x y / r^2
+    dev = jnp.where(pos, K * p * rho_p / safe, 0.0) / (R * R)
+    mean = K * (1.0 - 0.5 * (p + 2.0) * rho_p)  # (sigma_r + sigma_theta) / 2
+    half = 0.5 * dev * (x * x - y * y)
+    return mean + half, mean - half, dev * x * y

@@ -1,11 +1,15 @@
-"""Calibration: the material fringe value from a known load, and force laws.
+"""Calibration: the material fringe value from known loads, and force laws.
 
 Only ``f / (f_sigma * m_per_px)`` is visible in an image, so absolute forces need a
-calibration. :func:`calibrate` fits ``f_sigma`` (and ``I0``, ``background`` and the blur
-width) to an image of one or more disks under known loads, through the same forward model
-and the shared least squares (:func:`photojax.inverse.lsq.least_squares`), with intervals. The
-``photojax calibrate`` subcommand writes the result into a config file ``photojax solve``
-reads.
+calibration. :func:`calibrate_loads` fits ``f_sigma`` jointly to one or several photographs of
+disks under known loads (diametral, between platens), with the terms a real scene needs: the
+fringe brightness ``I0`` as a plane over the disks (illumination), a background, the camera
+blur and, when selected, a residual-stress halo (:func:`photojax.forward.stress.residual_halo`).
+It scans ``f_sigma`` over decades on a log grid, refines the best decade, then runs the shared
+least squares (:func:`photojax.inverse.lsq.least_squares`) with intervals, fits every load on
+its own (``f_sigma`` free, the shared terms held) and tests the per-load estimates for
+consistency. :func:`calibrate` is the one-photograph form. The ``photojax calibrate``
+subcommand writes the result into a config file ``photojax solve`` reads.
 
 Force laws (the supplement's Fig. S1): :func:`fit_power_law` (``F = a delta^b``) and
 :func:`fit_linear_law` (``F = c (delta - delta0)``), with intervals, via
@@ -23,27 +27,63 @@ import numpy as np
 
 from photojax.forward.blur import gaussian_blur
 from photojax.forward.optics import photoelastic_intensity
-from photojax.forward.stress import stress
+from photojax.forward.stress import residual_halo, stress
 from photojax.image.settings import CALIBRATION_PARAMS, CalibrationSettings
 from photojax.inverse.lsq import confidence_interval, fit_curve, least_squares
+from photojax.inverse.pixels import noise_map
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
 
 PARAMS = CALIBRATION_PARAMS
-_BLUR_RADIUS = 10  # px: kernel half-width of the differentiable blur (sigma <= ~3 px)
+#: the values a calibration reports (the fit names ``illumination`` and ``halo`` each stand for two)
+VALUES = ("f_sigma", "I0", "background", "blur_sigma_px", "illum_x", "illum_y", "halo_K", "halo_p")
+_OF_FIT = {"f_sigma": ("f_sigma",), "I0": ("I0",), "background": ("background",),
+           "blur_sigma_px": ("blur_sigma_px",), "illumination": ("illum_x", "illum_y"), "halo": ("halo_K", "halo_p")}
 _MIN_BLUR = 0.05  # px: the blur width is held above this (the kernel stays finite)
+_N_SHARED = 4  # theta = [log f_sigma, blur, halo k (K / f_sigma), halo p] + [I0, bg, ax, ay] per load
+_N_LOCAL = 4
+
+
+class LoadImage(NamedTuple):
+    """One photograph of disks under known loads.
+
+    Attributes:
+      image: (H, W) photoelastic intensity.
+      disks: the loaded disks (centres and radii in px).
+      contacts, forces: their contacts and known contact forces (N), e.g. from
+        :func:`diametral_load`.
+    """
+
+    image: object
+    disks: Disks
+    contacts: Contacts
+    forces: Forces
 
 
 class Calibration(NamedTuple):
-    """Result of :func:`calibrate`.
+    """Result of :func:`calibrate` / :func:`calibrate_loads`.
 
     Attributes:
-      values: dict name -> fitted value (``f_sigma`` N/m, ``I0``, ``background``,
-        ``blur_sigma_px``); fixed parameters keep their input values.
+      values: dict name -> fitted value (:data:`VALUES`: ``f_sigma`` N/m, ``I0``,
+        ``background`` (of the first photograph), ``blur_sigma_px``, ``illum_x``, ``illum_y``
+        (relative brightness gradient per disk radius along x and y), ``halo_K`` (N/m) and
+        ``halo_p``); fixed parameters keep their input values.
       stderr: dict name -> one-sigma standard error (0 for fixed ones).
       interval: dict name -> (lo, hi) at ``level``.
       level: confidence level of the intervals.
       rms: rms intensity residual; n_pixels: pixels fitted; status: fit status code.
       optics: the input optics with the fitted ``f_sigma`` and ``blur_sigma_px``.
+      per_load: one dict per photograph: ``load`` (largest force, N), ``f_sigma``, ``stderr``,
+        ``interval``, ``status`` of its own fit (shared terms held), and its ``I0``,
+        ``background``, ``rms``, ``n_pixels``.
+      consistency: ``chi2``, ``dof``, ``p_value`` of the per-load estimates around the joint
+        value (standard errors widened by ``settings.consistency`` of f_sigma), ``spread``
+        (max / min - 1) and ``consistent`` (bool; True for one photograph).
+      noise: the photographs' noise (rms over them), from a 3x3 quadratic-residual filter
+        (:func:`photojax.inverse.pixels.noise_map`) on the disks' fitted pixels; a converged
+        fit whose ``rms`` exceeds ``fail_factor sqrt(noise^2 + (model_error I0)^2)`` is
+        ``failed``.
+      scan: ``lo``, ``hi`` (N/m) of the coarse scan, ``best`` (its best value) and
+        ``at_bound`` (the best lies at an end of the scan).
     """
 
     values: dict
@@ -54,100 +94,191 @@ class Calibration(NamedTuple):
     n_pixels: int
     status: int
     optics: Optics
+    per_load: tuple = ()
+    consistency: dict = {}
+    scan: dict = {}
+    noise: float = float("nan")
 
 
-def _model_image(theta, args, cfg):
-    """theta = [log f_sigma, I0, background, blur]; model of the crop (h, w)."""
-    polariscope, use_blur, m_per_px = cfg
-    pts, R, f, alpha, beta, mask, owner, shape = (args["pts"], args["R"], args["f"], args["alpha"], args["beta"],
-                                                  args["mask"], args["owner"], args["shape"])
-    fs = jnp.exp(theta[0])
-    I0, bg = theta[1], theta[2]
+class _Cfg(NamedTuple):
+    """The static part of the model (hashable: the compiled residual is cached on it)."""
 
-    def one(p, r, f_, a_, b_, m_):
-        sxx, syy, sxy = stress(p, r, f_, a_, b_, m_, m_per_px)
-        return photoelastic_intensity(sxx, syy, sxy, fs, 1.0, 0.0, polariscope)
-
-    s2 = jax.vmap(one)(pts, R, f, alpha, beta, mask)  # (N, P) for every disk at every crop pixel
-    inside = owner >= 0
-    img = jnp.where(inside, jnp.take_along_axis(s2, jnp.maximum(owner, 0)[None], 0)[0], 0.0)
-    img = I0 * img + bg
-    img = img.reshape(shape.shape)
-    if use_blur:
-        img = gaussian_blur(img, jnp.maximum(theta[3], _MIN_BLUR), _BLUR_RADIUS)
-    return img.reshape(-1)
+    polariscope: str
+    use_blur: bool
+    halo: bool
+    m_per_px: float
+    kernel: int
 
 
-def _residual(cfg, theta, args):
-    m = _model_image(theta, args, cfg)
-    return jnp.where(args["use"], m - args["y"], 0.0), args["use"]
+def _image_model(shared, local, a, cfg: _Cfg):
+    """The model image (P,) of one photograph's crop: ``(I0 + ax xn + ay yn) s + bg`` blurred,
+    ``s`` the polariscope law of the load stress (plus the halo) at every crop pixel."""
+    fs = jnp.exp(shared[0])
+    K, p = shared[2] * fs, jnp.maximum(shared[3], 0.1)
+
+    def one(pt, r, f_, a_, b_, m_):
+        sxx, syy, sxy = stress(pt, r, f_, a_, b_, m_, cfg.m_per_px)
+        if cfg.halo:
+            hxx, hyy, hxy = residual_halo(pt, r, K, p)
+            sxx, syy, sxy = sxx + hxx, syy + hyy, sxy + hxy
+        return photoelastic_intensity(sxx, syy, sxy, fs, 1.0, 0.0, cfg.polariscope)
+
+    s2 = jax.vmap(one)(a["pts"], a["R"], a["f"], a["alpha"], a["beta"], a["mask"])  # (N, P)
+    owner = a["owner"]
+    s = jnp.where(owner >= 0, jnp.take_along_axis(s2, jnp.maximum(owner, 0)[None], 0)[0], 0.0)
+    img = (local[0] + local[2] * a["xn"] + local[3] * a["yn"]) * s + local[1]
+    if cfg.use_blur:
+        sig = jnp.clip(shared[1], _MIN_BLUR, cfg.kernel / 2.0)
+        img = gaussian_blur(img.reshape(a["shape"].shape), sig, cfg.kernel).reshape(-1)
+    return img
+
+
+def _residual(cfg: _Cfg, theta, args):
+    """Residuals of the joint fit: every photograph's fitted pixels, concatenated."""
+    out, valid = [], []
+    for j, a in enumerate(args):
+        local = theta[_N_SHARED + _N_LOCAL * j: _N_SHARED + _N_LOCAL * (j + 1)]
+        m = _image_model(theta[:_N_SHARED], local, a, cfg)
+        out.append(jnp.where(a["use"], m - a["y"], 0.0))
+        valid.append(a["use"])
+    return jnp.concatenate(out), jnp.concatenate(valid)
+
+
+@partial(jax.jit, static_argnums=2)
+def _columns(shared, a, cfg: _Cfg):
+    """The model is linear in ``[I0, bg, ax, ay]``: its four columns (4, P) at ``shared``."""
+    return jax.vmap(lambda e: _image_model(shared, e, a, cfg))(jnp.eye(_N_LOCAL, dtype=a["y"].dtype))
 
 
 def calibrate(image, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics | None = None,
               settings: CalibrationSettings = CalibrationSettings()) -> Calibration:
-    """Fit ``f_sigma`` (and ``I0``, ``background``, blur) to disks under known loads.
-
-    The model, on a crop around the disks, is ``I = I0 * s(x; f_sigma) + background``
-    blurred by a Gaussian of width ``blur_sigma_px``, where ``s`` is the photoelastic
-    intensity (:func:`photojax.forward.optics.photoelastic_intensity`) of the Flamant stress
-    of the known loads; pixels near the rims and the contacts are left out.
+    """Fit ``f_sigma`` (and ``I0``, background, blur, illumination) to one photograph of disks
+    under known loads: :func:`calibrate_loads` with one :class:`LoadImage`.
 
     Args:
       image: (H, W) photoelastic intensity.
       disks, contacts, forces: the loaded disks and their known contact forces (N).
-      optics: starting values (``f_sigma`` is also the centre of the start grid),
-        ``m_per_px`` and polariscope.
-      settings: ``fit`` (parameters to fit, a subset of ``f_sigma, I0, background,
-        blur_sigma_px``), ``exclusion_px`` (radius excluded around each contact, ``"auto"``:
-        ``max(3, 0.12 R)``), ``level``, ``max_steps``, and the start: the best of ``grid``
-        values of ``f_sigma`` in ``[f_sigma / span, f_sigma * span]`` (I0 and background
-        solved linearly) (:class:`CalibrationSettings`). Parameters not in ``fit`` keep
-        their ``optics`` values exactly (a fixed ``f_sigma`` skips the start grid; a fitted
-        blur starts at ``max(blur_sigma_px, 0.5)`` px). With ``check`` (the default), the
-        result goes through :func:`check_calibration`.
+      optics: starting values, ``m_per_px`` and polariscope.
+      settings: :class:`CalibrationSettings`.
+
+    Returns:
+      :class:`Calibration`.
+    """
+    return calibrate_loads([LoadImage(image, disks, contacts, forces)], optics, settings)
+
+
+def calibrate_loads(loads, optics: Optics | None = None,
+                    settings: CalibrationSettings = CalibrationSettings()) -> Calibration:
+    """Fit one ``f_sigma`` jointly to photographs of disks under known loads.
+
+    The model of each photograph, on a crop around its disks, is
+    ``I = (I0 + ax xn + ay yn) s(x; f_sigma) + background`` blurred by a Gaussian of width
+    ``blur_sigma_px``, with ``s`` the photoelastic intensity
+    (:func:`photojax.forward.optics.photoelastic_intensity`) of the Flamant stress of the known
+    loads plus, with ``halo`` fitted, the residual stress
+    :func:`~photojax.forward.stress.residual_halo` ``(K, p)``; ``xn, yn`` are the pixel offsets
+    from the crop centre in disk radii. ``f_sigma``, blur and halo are shared by all
+    photographs (one disk, one camera); ``I0``, background and illumination are per photograph.
+    Pixels near the rims and the contacts are left out.
+
+    The start: ``f_sigma`` is scanned on a log grid (``settings.grid`` per decade) from where the
+    largest load puts ``scan_fringes`` fringes at a disk centre down ``scan_decades`` decades
+    (clipped to ``f_sigma_range``), with I0, background and illumination solved linearly; the
+    best grid cell is refined twice; the halo (if fitted) starts from a small grid over ``K``
+    and ``p``. Then Levenberg-Marquardt on all parameters, and each photograph on its own with
+    the shared terms held (the per-load estimates and their consistency test).
+
+    Args:
+      loads: sequence of :class:`LoadImage` (one or several photographs; each of the same
+        material).
+      optics: starting values, ``m_per_px`` and polariscope (a fixed ``f_sigma`` skips the
+        scan; a fitted blur starts at ``max(blur_sigma_px, 0.5)`` px).
+      settings: :class:`CalibrationSettings`; with ``check`` (the default) the result goes
+        through :func:`check_calibration`.
 
     Returns:
       :class:`Calibration`.
 
     Raises:
-      ValueError: bad inputs, no start with a positive ``I0``, or (``check``) a fit that is
-        refused by :func:`check_calibration`.
+      ValueError: bad inputs, no start with a positive ``I0``, a scan range that is empty, or
+        (``check``) a fit refused by :func:`check_calibration`.
     """
     optics = optics or Optics()
-    validate_scene(disks, contacts, forces, optics)
+    loads = list(loads)
+    if not loads:
+        raise ValueError("calibrate_loads needs at least one photograph (LoadImage)")
     fit = settings.fit
-    img = np.asarray(image, np.float64)
-    if img.ndim != 2 or img.size == 0:
-        raise ValueError(f"image must be a non-empty 2-D array, got shape {img.shape}")
-    dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
-    exclusion = None if settings.exclusion_px == "auto" else settings.exclusion_px
-    args, use, y = _crop_problem(img, disks, contacts, forces, exclusion, dt)
-    use_blur = "blur_sigma_px" in fit or optics.blur_sigma_px > 0
-    cfg = (optics.polariscope, bool(use_blur), float(optics.m_per_px))
-    # a fitted blur starts at 0.5 px at least (a zero start has a zero gradient); a fixed one
-    # keeps its value
-    blur0 = (max(optics.blur_sigma_px, 0.5) if "blur_sigma_px" in fit else optics.blur_sigma_px) if use_blur else 0.0
-    best = _start_grid(jax.jit(partial(_model_image, cfg=cfg)), args, y, use, optics, settings, blur0)
-    theta0 = np.array([math.log(best[1]), best[2], best[3], blur0])
-    pm = np.array(["f_sigma" in fit, "I0" in fit, "background" in fit, "blur_sigma_px" in fit and use_blur])
-    res = least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
-                        jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
-                        max_steps=settings.max_steps)
-    cal = _calibration(res, pm, int(use.sum()), optics, settings.level, use_blur)
+    blur0 = _blur_start(optics, fit)
+    cfg = _Cfg(optics.polariscope, blur0 > 0, "halo" in fit, float(optics.m_per_px),
+               max(10, int(math.ceil(12 * max(blur0, 0.5)))))
+    problems = [_problem(ld, optics, settings, cfg.kernel) for ld in loads]
+    args = tuple(a for a, _ in problems)
+    shared0 = np.array([math.log(optics.f_sigma), blur0, 0.0, settings.halo_p])
+    scan = {"lo": optics.f_sigma, "hi": optics.f_sigma, "best": optics.f_sigma, "at_bound": False}
+    if "f_sigma" in fit:
+        scan = _scan(shared0, args, loads, optics, settings, cfg)
+        shared0[0] = math.log(scan["best"])
+    if cfg.halo:
+        shared0 = _halo_start(shared0, args, scan, optics, settings, cfg)
+    local0 = [_linear_start(np.asarray(_columns(jnp.asarray(shared0, a["y"].dtype), a, cfg)), a, optics, fit)[1]
+              for a in args]
+    theta0 = np.concatenate([shared0] + [np.asarray(l_) for l_ in local0])
+    pm = _param_mask(fit, cfg, len(loads))
+    res = _lsq(cfg, theta0, pm, args, settings.max_steps)
+    noise = float(np.sqrt(np.mean([float(a["noise"]) ** 2 for a in args])))
+    cal = _calibration(res, int(sum(int(np.sum(a["use"])) for a in args)), noise, optics, settings, cfg)
+    per = tuple(_per_load(cfg, np.asarray(res.params[0], float), pm, args, j, settings, loads)
+                for j in range(len(loads)))
+    cal = cal._replace(per_load=per, consistency=_consistency(cal, per, settings), scan=scan)
     if settings.check:
-        check_calibration(cal, disks, fit)
+        check_calibration(cal, [ld.disks for ld in loads], fit, settings)
     return cal
 
 
-def _crop_problem(img, disks: Disks, contacts: Contacts, forces: Forces, exclusion_px, dt):
+def _blur_start(optics: Optics, fit) -> float:
+    """The blur the fit starts from: a fitted one at least 0.5 px (a zero start has a zero
+    gradient), a fixed one its value (0: no blur in the model)."""
+    if "blur_sigma_px" in fit:
+        return max(float(optics.blur_sigma_px), 0.5)
+    return float(optics.blur_sigma_px)
+
+
+def _param_mask(fit, cfg: _Cfg, n_loads: int) -> np.ndarray:
+    """Which entries of theta are fitted."""
+    shared = ["f_sigma" in fit, "blur_sigma_px" in fit and cfg.use_blur, cfg.halo, cfg.halo]
+    local = ["I0" in fit, "background" in fit, "illumination" in fit, "illumination" in fit]
+    return np.array(shared + local * n_loads)
+
+
+def _lsq(cfg: _Cfg, theta0, pm, args, max_steps: int):
+    dt = args[0]["y"].dtype
+    return least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
+                         jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
+                         max_steps=max_steps)
+
+
+def _problem(ld: LoadImage, optics: Optics, settings: CalibrationSettings, kernel: int):
+    """The model's arguments for one photograph (its crop) and the crop's intensities."""
+    validate_scene(ld.disks, ld.contacts, ld.forces, optics)
+    img = np.asarray(ld.image, np.float64)
+    if img.ndim != 2 or img.size == 0:
+        raise ValueError(f"image must be a non-empty 2-D array, got shape {img.shape}")
+    if not np.isfinite(img).all():
+        raise ValueError("image contains non-finite values; mask or repair them before calibrating")
+    dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
+    exclusion = None if settings.exclusion_px == "auto" else settings.exclusion_px
+    return _crop_problem(img, ld, exclusion, dt, kernel + 2)
+
+
+def _crop_problem(img, ld: LoadImage, exclusion_px, dt, pad: int):
     """The fit's data on a crop around the disks: the model's arguments (pixel offsets from
-    each centre, loads, pixel owners, observed intensities, the fitted pixels) and the
-    fitted-pixel mask ``use`` (P,): inside a disk away from its rim and contacts, plus a
-    background ring; and the crop's intensities (P,) float64."""
+    each centre, loads, pixel owners, observed intensities, the fitted pixels ``use``: inside a
+    disk away from its rim and contacts, plus a background ring) and the crop's intensities
+    (P,) float64."""
+    disks, contacts, forces = ld.disks, ld.contacts, ld.forces
     c = np.asarray(disks.centers, float)
     R = np.asarray(disks.radii, float)
     H, W = img.shape
-    pad = _BLUR_RADIUS + 2
     x0 = max(int(np.floor((c[:, 0] - R).min())) - pad, 0)
     x1 = min(int(np.ceil((c[:, 0] + R).max())) + pad + 1, W)
     y0 = max(int(np.floor((c[:, 1] - R).min())) - pad, 0)
@@ -157,145 +288,313 @@ def _crop_problem(img, disks: Disks, contacts: Contacts, forces: Forces, exclusi
     crop = img[y0:y1, x0:x1]
     yy, xx = np.mgrid[y0:y1, x0:x1]
     xx, yy = xx.ravel().astype(float), yy.ravel().astype(float)
-    n = len(R)
     dx = xx[None] - c[:, 0, None]
     dy = yy[None] - c[:, 1, None]
     rr = np.hypot(dx, dy)
     ins = rr < R[:, None]
     owner = np.where(ins.any(0), np.argmax(ins, 0), -1)
+    near = _near_contacts(xx, yy, c, R, contacts, exclusion_px)
+    rim_ok = np.min(np.abs(rr - R[:, None]), 0) > 2.0
+    use = rim_ok & ~near & (owner >= 0)
+    use |= (owner < 0) & (np.min(rr - R[:, None], 0) < 8.0) & rim_ok
+    nz = np.abs(noise_map(crop).ravel()[use & (owner >= 0)])
+    scale = float(R.mean())
+    args = {"pts": jnp.asarray(np.stack([dx, dy], -1), dt), "R": jnp.asarray(R, dt),
+            "f": jnp.asarray(forces.f, dt), "alpha": jnp.asarray(forces.alpha, dt),
+            "beta": jnp.asarray(contacts.beta, dt), "mask": jnp.asarray(contacts.mask),
+            "owner": jnp.asarray(owner), "shape": jnp.zeros(crop.shape, dt),
+            "xn": jnp.asarray((xx - 0.5 * (x0 + x1 - 1)) / scale, dt),
+            "yn": jnp.asarray((yy - 0.5 * (y0 + y1 - 1)) / scale, dt),
+            "y": jnp.asarray(crop.ravel(), dt), "use": jnp.asarray(use),
+            "noise": jnp.asarray(1.4826 * float(np.median(nz)) if nz.size else 0.0, dt)}
+    return args, crop.ravel()
+
+
+def _near_contacts(xx, yy, c, R, contacts: Contacts, exclusion_px):
+    """Pixels within the exclusion radius (+2 px) of a contact point (P,) bool."""
     beta = np.asarray(contacts.beta, float)
     mask = np.asarray(contacts.mask, bool)
-    ex = np.maximum(3.0, 0.12 * R) if exclusion_px is None else np.full(n, float(exclusion_px))
+    ex = np.maximum(3.0, 0.12 * R) if exclusion_px is None else np.full(len(R), float(exclusion_px))
     near = np.zeros(xx.shape, bool)
-    for i in range(n):
+    for i in range(len(R)):
         for k in np.flatnonzero(mask[i]):
             px = c[i, 0] + R[i] * np.cos(beta[i, k])
             py = c[i, 1] + R[i] * np.sin(beta[i, k])
             near |= np.hypot(xx - px, yy - py) < ex[i] + 2.0
-    rim_ok = np.min(np.abs(rr - R[:, None]), 0) > 2.0
-    use = rim_ok & ~near & (owner >= 0)
-    use |= (owner < 0) & (np.min(rr - R[:, None], 0) < 8.0) & rim_ok
-    args = {"pts": jnp.asarray(np.stack([dx, dy], -1), dt), "R": jnp.asarray(R, dt),
-            "f": jnp.asarray(forces.f, dt), "alpha": jnp.asarray(forces.alpha, dt), "beta": jnp.asarray(beta, dt),
-            "mask": jnp.asarray(mask), "owner": jnp.asarray(owner), "shape": jnp.zeros(crop.shape, dt),
-            "y": jnp.asarray(crop.ravel(), dt), "use": jnp.asarray(use)}
-    return args, use, crop.ravel()
+    return near
 
 
-def _start_grid(model_fn, args, y, use, optics: Optics, settings: CalibrationSettings, blur0: float):
-    """The start of the fit: ``(cost, f_sigma, I0, background)`` of the best of
-    ``settings.grid`` log-spaced ``f_sigma`` values (the start value alone when ``f_sigma`` is
-    held fixed), with the fitted ones of I0 and background solved linearly (the others held
-    at their start values).
+def scan_range(loads, optics: Optics, settings: CalibrationSettings = CalibrationSettings()):
+    """``(lo, hi)`` N/m: the ``f_sigma`` interval the coarse scan covers.
+
+    The largest ``f_sigma`` is where the largest load puts ``scan_fringes`` fringes at the
+    centre of its disk (a diametral load ``F`` gives ``8 F / (pi D f_sigma)`` fringes there,
+    ``D = 2 R m_per_px``); the scan goes ``scan_decades`` decades below; both are clipped to
+    ``f_sigma_range``.
 
     Raises:
-      ValueError: no start value gives a positive ``I0`` (the model shows no fringes there).
+      ValueError: the clipped range is empty (the loads cannot make resolvable fringes in any
+        plausible material: a load in the wrong unit).
     """
-    dt = args["y"].dtype
-    fit = settings.fit
-    fs_grid = (optics.f_sigma * np.geomspace(1 / settings.span, settings.span, settings.grid) if "f_sigma" in fit
-               else [optics.f_sigma])
-    best = (np.inf, optics.f_sigma, optics.I0, optics.background)
-    for fs in fs_grid:
-        s2 = np.asarray(model_fn(jnp.asarray([math.log(fs), 1.0, 0.0, blur0], dt), args))[use]
-        I0, bg = _linear_start(s2, y[use], optics, fit)
-        cost = float(np.sum((I0 * s2 + bg - y[use]) ** 2))
-        if cost < best[0] and I0 > 0:
-            best = (cost, fs, I0, bg)
-    if not np.isfinite(best[0]):
+    fmax, d = 0.0, np.inf
+    for ld in loads:
+        f = np.where(np.asarray(ld.contacts.mask, bool), np.abs(np.asarray(ld.forces.f, float)), 0.0)
+        i = int(np.argmax(f.max(1)))
+        if f[i].max() > fmax:
+            fmax, d = float(f[i].max()), 2.0 * float(np.asarray(ld.disks.radii, float)[i]) * optics.m_per_px
+    hi = 8.0 * fmax / (math.pi * d * settings.scan_fringes) if fmax > 0 else 0.0
+    lo = hi * 10.0 ** -settings.scan_decades
+    plo, phi = settings.f_sigma_range
+    lo, hi = max(lo, plo), min(hi, phi)
+    if not lo < hi:
         raise ValueError(
-            f"calibration: no start f_sigma in [{fs_grid[0]:.4g}, {fs_grid[-1]:.4g}] N/m gives a model with a "
-            "positive I0 (the model image is flat or anti-correlated with the photograph); check the load "
-            "(--load, N) and its axis (--angle), the starting optics.f_sigma, or widen calibrate.span")
-    return best
+            f"calibration: the loads (largest {fmax:.4g} N) make resolvable fringes only for f_sigma in "
+            f"[{8.0 * fmax / (math.pi * d * settings.scan_fringes) * 10.0 ** -settings.scan_decades:.4g}, "
+            f"{8.0 * fmax / (math.pi * d * settings.scan_fringes):.4g}] N/m, outside the plausible "
+            f"calibrate.f_sigma_range [{plo:.4g}, {phi:.4g}]; check the load (--load, N) and optics.m_per_px")
+    return lo, hi
 
 
-def _linear_start(s, y, optics: Optics, fit):
-    """``(I0, background)`` minimising ``|I0 s + background - y|^2`` over the fitted ones of
-    the two (the others at their ``optics`` values); ``s``, ``y`` (P,)."""
-    I0, bg = optics.I0, optics.background
-    cols = [c for c, on in ((s, "I0" in fit), (np.ones_like(s), "background" in fit)) if on]
-    if not cols:
-        return I0, bg
-    rhs = y - (0.0 if "I0" in fit else I0 * s) - (0.0 if "background" in fit else bg)
-    sol, *_ = np.linalg.lstsq(np.stack(cols, -1), rhs, rcond=None)
-    sol = list(sol)
-    I0 = float(sol.pop(0)) if "I0" in fit else I0
-    bg = float(sol.pop(0)) if "background" in fit else bg
-    return I0, bg
+def _scan_cost(shared, args, optics: Optics, fit, cfg: _Cfg):
+    """Summed cost over the photographs with I0, background, illumination solved linearly;
+    inf when a photograph's I0 is not positive."""
+    total = 0.0
+    for a in args:
+        cost, local = _linear_start(np.asarray(_columns(jnp.asarray(shared, a["y"].dtype), a, cfg)), a, optics, fit)
+        if not local[0] > 0:
+            return np.inf
+        total += cost
+    return total
 
 
-def _calibration(res, pm, npx: int, optics: Optics, level: float, use_blur: bool) -> Calibration:
-    """:class:`Calibration` from the least-squares result ``res`` (parameters ``[log f_sigma,
-    I0, background, blur]``, ``pm`` the fitted ones, ``npx`` pixels)."""
+def _scan(shared0, args, loads, optics: Optics, settings: CalibrationSettings, cfg: _Cfg) -> dict:
+    """The coarse log scan of ``f_sigma`` and two refinements around its best cell.
+
+    Raises:
+      ValueError: no scanned value gives a positive I0 in every photograph."""
+    lo, hi = scan_range(loads, optics, settings)
+    n = max(int(math.ceil(math.log10(hi / lo) * settings.grid)) + 1, 3)
+    grid = np.geomspace(lo, hi, n)
+    cost = lambda fs: _scan_cost(np.r_[math.log(fs), shared0[1:]], args, optics, settings.fit, cfg)
+    costs = np.array([cost(fs) for fs in grid])
+    if not np.isfinite(costs).any():
+        raise ValueError(
+            f"calibration: no f_sigma in [{lo:.4g}, {hi:.4g}] N/m gives a model with a positive I0 in every "
+            "photograph (the model image is flat or anti-correlated with the photograph); check the load "
+            "(--load, N) and its axis (--angle), and the disks used (--centers)")
+    i = int(np.argmin(costs))
+    at_bound = i in (0, n - 1)
+    best, step = grid[i], (hi / lo) ** (1.0 / (n - 1))
+    for _ in range(2):  # refine: 11 points across the neighbouring cells, twice
+        fine = best * step ** np.linspace(-1.0, 1.0, 11)
+        fc = np.array([cost(fs) for fs in fine])
+        if np.isfinite(fc).any():
+            best = float(fine[int(np.argmin(fc))])
+        step = step ** 0.2
+    return {"lo": float(lo), "hi": float(hi), "best": float(best), "at_bound": bool(at_bound)}
+
+
+def _halo_start(shared0, args, scan: dict, optics: Optics, settings: CalibrationSettings, cfg: _Cfg):
+    """The halo's start: the best of a small grid of ``k = K / f_sigma`` (fringes) and ``p``,
+    then ``f_sigma`` re-refined around the scan's best with that halo."""
+    fit = settings.fit
+    best = (np.inf, 0.05, settings.halo_p)
+    for k in (-1.0, -0.5, -0.25, -0.1, 0.05, 0.1, 0.25, 0.5, 1.0):
+        for p in sorted({2.0, settings.halo_p, 8.0}):
+            c = _scan_cost(np.r_[shared0[:2], k, p], args, optics, fit, cfg)
+            if c < best[0]:
+                best = (c, k, p)
+    out = np.r_[shared0[:2], best[1], best[2]]
+    if "f_sigma" in fit:
+        fine = math.exp(shared0[0]) * np.geomspace(0.8, 1.25, 21)
+        fc = np.array([_scan_cost(np.r_[math.log(fs), out[1:]], args, optics, fit, cfg) for fs in fine])
+        if np.isfinite(fc).any():
+            out[0] = math.log(fine[int(np.argmin(fc))])
+    return out
+
+
+def _linear_start(cols, a, optics: Optics, fit):
+    """``(cost, [I0, bg, ax, ay])`` minimising the squared residual over the fitted ones of the
+    four linear parameters (the others at their ``optics`` values: I0, background, no
+    illumination gradient); ``cols`` (4, P) the model's columns."""
+    use = np.asarray(a["use"], bool)
+    y = np.asarray(a["y"], float)[use]
+    C = np.asarray(cols, float)[:, use]
+    val = np.array([optics.I0, optics.background, 0.0, 0.0])
+    on = np.array(["I0" in fit, "background" in fit, "illumination" in fit, "illumination" in fit])
+    rhs = y - val[~on] @ C[~on]
+    if on.any():
+        sol, *_ = np.linalg.lstsq(C[on].T, rhs, rcond=None)
+        val[on] = sol
+    r = val @ C - y
+    return float(r @ r), val
+
+
+def _named(theta, se, lo, hi):
+    """The reported values from theta's entries ``[log fs, blur, k, p, I0, bg, ax, ay]`` (one
+    load): dicts value, stderr and interval (illumination relative to I0, halo K in N/m)."""
+    fs = math.exp(theta[0])
+    I0 = theta[4]
+    vals = {"f_sigma": fs, "I0": I0, "background": theta[5], "blur_sigma_px": abs(theta[1]),
+            "illum_x": theta[6] / I0 if I0 else 0.0, "illum_y": theta[7] / I0 if I0 else 0.0,
+            "halo_K": theta[2] * fs, "halo_p": theta[3]}
+    rel = 1.0 / abs(I0) if I0 else 0.0
+    stderr = {"f_sigma": fs * se[0], "I0": se[4], "background": se[5], "blur_sigma_px": se[1],
+              "illum_x": se[6] * rel, "illum_y": se[7] * rel, "halo_K": se[2] * fs, "halo_p": se[3]}
+    interval = {"f_sigma": (math.exp(lo[0]), math.exp(hi[0])), "I0": (lo[4], hi[4]),
+                "background": (lo[5], hi[5]), "blur_sigma_px": (lo[1], hi[1]),
+                "illum_x": (lo[6] * rel, hi[6] * rel), "illum_y": (lo[7] * rel, hi[7] * rel),
+                "halo_K": (lo[2] * fs, hi[2] * fs), "halo_p": (lo[3], hi[3])}
+    return vals, stderr, interval
+
+
+def _calibration(res, npx: int, noise: float, optics: Optics, settings: CalibrationSettings, cfg: _Cfg) -> Calibration:
+    """:class:`Calibration` from the joint least-squares result (the first photograph's I0,
+    background and illumination)."""
     p = np.asarray(res.params[0], float)
     se = np.asarray(res.stderr[0], float)
-    lo, hi = confidence_interval(res, level)
-    lo, hi = np.asarray(lo[0], float), np.asarray(hi[0], float)
-    vals = {"f_sigma": math.exp(p[0]), "I0": p[1], "background": p[2], "blur_sigma_px": abs(p[3]) if use_blur else 0.0}
-    stderr = {"f_sigma": math.exp(p[0]) * se[0], "I0": se[1], "background": se[2], "blur_sigma_px": se[3]}
-    interval = {"f_sigma": (math.exp(lo[0]), math.exp(hi[0])), "I0": (lo[1], hi[1]), "background": (lo[2], hi[2]),
-                "blur_sigma_px": (lo[3], hi[3])}
+    lo, hi = (np.asarray(x[0], float) for x in confidence_interval(res, settings.level))
+    take = lambda v: v[:_N_SHARED + _N_LOCAL]
+    vals, stderr, interval = _named(take(p), take(se), take(lo), take(hi))
     start = {"f_sigma": optics.f_sigma, "I0": optics.I0, "background": optics.background,
-             "blur_sigma_px": optics.blur_sigma_px}
-    for k, on in zip(PARAMS, pm):
-        if not on:  # held fixed: the input value exactly (not its float32 round trip)
-            vals[k] = float(start[k])
-            stderr[k] = 0.0
-            interval[k] = (vals[k], vals[k])
+             "blur_sigma_px": optics.blur_sigma_px, "illum_x": 0.0, "illum_y": 0.0, "halo_K": 0.0,
+             "halo_p": settings.halo_p}
+    for name, keys in _OF_FIT.items():
+        if name not in settings.fit or (name == "blur_sigma_px" and not cfg.use_blur):
+            for k in keys:  # held fixed: the input value exactly (not its float32 round trip)
+                vals[k] = float(start[k])
+                stderr[k] = 0.0
+                interval[k] = (vals[k], vals[k])
     rms = float(np.sqrt(2 * float(res.cost[0]) / max(npx, 1)))
-    new = optics._replace(f_sigma=vals["f_sigma"], blur_sigma_px=vals["blur_sigma_px"] if use_blur else
-                          optics.blur_sigma_px)
-    return Calibration(vals, stderr, interval, level, rms, npx, int(res.status[0]), new)
+    new = optics._replace(f_sigma=vals["f_sigma"], blur_sigma_px=vals["blur_sigma_px"])
+    status = _misfit_status(int(res.status[0]), rms, noise, vals["I0"], settings)
+    return Calibration(vals, stderr, interval, settings.level, rms, npx, status, new, noise=noise)
 
 
-def check_calibration(cal: Calibration, disks: Disks, fit=PARAMS) -> None:
-    """Refuse a calibration that cannot be trusted.
+def _misfit_status(status: int, rms: float, noise: float, I0: float, settings: CalibrationSettings) -> int:
+    """``failed`` when a converged fit leaves more residual than the photograph's noise and the
+    model's error explain: ``rms > fail_factor sqrt(noise^2 + (model_error I0)^2)``."""
+    from photojax.status import Status
+
+    limit = settings.fail_factor * math.hypot(noise, settings.model_error * abs(I0))
+    return int(Status.FAILED) if status == Status.CONVERGED and not rms <= limit else status
+
+
+def _per_load(cfg: _Cfg, theta, pm, args, j: int, settings: CalibrationSettings, loads) -> dict:
+    """Photograph ``j`` fitted on its own: ``f_sigma`` and its linear terms free, the shared
+    blur and halo held at the joint values."""
+    a = args[j]
+    t0 = np.r_[theta[:_N_SHARED], theta[_N_SHARED + _N_LOCAL * j: _N_SHARED + _N_LOCAL * (j + 1)]]
+    m = np.r_[pm[0], False, False, False, pm[_N_SHARED + _N_LOCAL * j: _N_SHARED + _N_LOCAL * (j + 1)]]
+    res = _lsq(cfg, t0, m, (a,), settings.max_steps)
+    p = np.asarray(res.params[0], float)
+    lo, hi = (np.asarray(x[0], float) for x in confidence_interval(res, settings.level))
+    ld = loads[j]
+    f = np.where(np.asarray(ld.contacts.mask, bool), np.abs(np.asarray(ld.forces.f, float)), 0.0)
+    npx = int(np.sum(a["use"]))
+    rms = float(np.sqrt(2 * float(res.cost[0]) / max(npx, 1)))
+    return {"load": float(f.max()), "f_sigma": math.exp(p[0]),
+            "stderr": math.exp(p[0]) * float(res.stderr[0][0]) if m[0] else 0.0,
+            "interval": (math.exp(lo[0]), math.exp(hi[0])),
+            "status": _misfit_status(int(res.status[0]), rms, float(a["noise"]), float(p[4]), settings),
+            "I0": float(p[4]), "background": float(p[5]), "rms": rms, "n_pixels": npx}
+
+
+def _consistency(cal: Calibration, per, settings: CalibrationSettings) -> dict:
+    """Chi-square test of the per-load ``f_sigma`` around the joint value, each standard error
+    widened by the tolerated model scatter ``settings.consistency * f_sigma``."""
+    from scipy import stats
+
+    fs = np.array([d["f_sigma"] for d in per])
+    se = np.array([d["stderr"] for d in per])
+    f0 = cal.values["f_sigma"]
+    dof = len(per) - 1
+    if dof < 1:
+        return {"chi2": 0.0, "dof": 0, "p_value": 1.0, "spread": 0.0, "consistent": True}
+    chi2 = float(np.sum((fs - f0) ** 2 / (se ** 2 + (settings.consistency * f0) ** 2)))
+    pv = float(stats.chi2.sf(chi2, dof))
+    return {"chi2": chi2, "dof": dof, "p_value": pv, "spread": float(fs.max() / fs.min() - 1.0),
+            "consistent": bool(pv > 1.0 - settings.level)}
+
+
+def calibration_problem(cal: Calibration, disks, fit=PARAMS, settings: CalibrationSettings | None = None):
+    """Why a calibration cannot be trusted (a message naming the cause and the fix), or None.
 
     A calibration is refused when the fit did not converge, when a value is not finite, when
     ``I0 <= 0``, when the blur width exceeds a quarter of the smallest disk radius ``R_min``,
     when a fitted parameter's standard error is zero or not finite, or absurdly large
     (``f_sigma``'s above ``f_sigma``, the blur's above ``R_min / 4``): the data do not
-    constrain it; or when the ``f_sigma`` interval does not contain the estimate. Settings
-    ``calibrate.check = false`` turns the check off.
+    constrain it; when the ``f_sigma`` interval does not contain the estimate; when the scan's
+    best ``f_sigma`` lies at an end of the scanned range; or (``require_consistent``) when the
+    per-load estimates are inconsistent.
 
     Args:
-      cal: the result of :func:`calibrate`.
-      disks: the disks it was fitted to (radii in px).
+      cal: the result of :func:`calibrate` / :func:`calibrate_loads`.
+      disks: the :class:`Disks` it was fitted to, or a list of them (radii in px).
       fit: the names of the fitted parameters (the others were held fixed).
-
-    Raises:
-      ValueError: naming the cause and what to change.
+      settings: the settings it ran with (default: the defaults).
     """
     from photojax.status import Status
 
+    settings = settings or CalibrationSettings()
     hint = ("check the load (--load, N) and its axis (--angle), the disks used (--centers), and the "
             "starting optics")
     v, se = cal.values, cal.stderr
+    if cal.status == Status.FAILED:
+        return (f"the model does not reproduce the photographs (rms {cal.rms:.3g} against noise {cal.noise:.3g} and "
+                f"I0 = {v['I0']:.3g}: above calibrate.fail_factor sqrt(noise^2 + (model_error I0)^2)); {hint}, fit "
+                f"the residual-stress halo (--halo), or raise calibrate.model_error")
     if cal.status != Status.CONVERGED:
-        raise ValueError(f"calibration refused: the fit did not converge (status {Status.name(cal.status)}); raise "
-                         f"calibrate.max_steps or {hint}")
-    bad = [k for k in PARAMS if not math.isfinite(v[k])]
+        return (f"the fit did not converge (status {Status.name(cal.status)}); raise calibrate.max_steps or "
+                f"{hint}")
+    bad = [k for k in VALUES if not math.isfinite(v.get(k, 0.0))]
     if bad:
-        raise ValueError(f"calibration refused: non-finite fitted values {bad}; {hint}")
+        return f"non-finite fitted values {bad}; {hint}"
     if v["I0"] <= 0:
-        raise ValueError(f"calibration refused: the fitted I0 = {v['I0']:.4g} is not positive; {hint}")
-    r_min = float(np.min(np.asarray(disks.radii, float)))
+        return f"the fitted I0 = {v['I0']:.4g} is not positive; {hint}"
+    r_min = min(float(np.min(np.asarray(d.radii, float))) for d in (disks if isinstance(disks, list) else [disks]))
     if v["blur_sigma_px"] > r_min / 4:
-        raise ValueError(f"calibration refused: the fitted blur_sigma_px = {v['blur_sigma_px']:.4g} px exceeds a "
-                         f"quarter of the smallest disk radius ({r_min:.4g} px / 4): the model does not match the "
-                         f"photograph; "
-                         f"{hint}, or hold the blur fixed (--fix blur_sigma_px)")
-    bad = [k for k in PARAMS if k in fit and not (math.isfinite(se[k]) and se[k] > 0)]
+        return (f"the fitted blur_sigma_px = {v['blur_sigma_px']:.4g} px exceeds a quarter of the smallest disk "
+                f"radius ({r_min:.4g} px / 4): the model does not match the photograph; {hint}, or hold the blur "
+                f"fixed (--fix blur_sigma_px)")
+    keys = [k for name in fit for k in _OF_FIT.get(name, ())]
+    bad = [k for k in keys if not (math.isfinite(se.get(k, 0.0)) and se.get(k, 0.0) > 0)]
     too_big = {"f_sigma": se["f_sigma"] > v["f_sigma"], "blur_sigma_px": se["blur_sigma_px"] > r_min / 4}
-    bad += [k for k, big in too_big.items() if k in fit and k not in bad and big]
+    bad += [k for k, big in too_big.items() if k in keys and k not in bad and big]
     if bad:
-        raise ValueError(f"calibration refused: the data do not constrain {bad} (standard error "
-                         f"{', '.join(f'{se[k]:.3g}' for k in bad)}); {hint}, or hold them fixed (--fix)")
+        return (f"the data do not constrain {bad} (standard error {', '.join(f'{se[k]:.3g}' for k in bad)}); "
+                f"{hint}, or hold them fixed (--fix)")
     lo, hi = cal.interval["f_sigma"]
     if "f_sigma" in fit and not lo < v["f_sigma"] < hi:
-        raise ValueError(f"calibration refused: the f_sigma interval [{lo:.6g}, {hi:.6g}] does not contain the "
-                         f"estimate {v['f_sigma']:.6g}; {hint}")
+        return f"the f_sigma interval [{lo:.6g}, {hi:.6g}] does not contain the estimate {v['f_sigma']:.6g}; {hint}"
+    return _scan_and_consistency_problem(cal, fit, settings, hint)
+
+
+def _scan_and_consistency_problem(cal: Calibration, fit, settings: CalibrationSettings, hint: str):
+    sc, co = cal.scan, cal.consistency
+    if "f_sigma" in fit and sc and (sc.get("at_bound") or not sc["lo"] <= cal.values["f_sigma"] <= sc["hi"]):
+        return (f"f_sigma = {cal.values['f_sigma']:.6g} N/m lies at a bound of the scan [{sc['lo']:.4g}, "
+                f"{sc['hi']:.4g}] N/m: the photograph shows no fringe pattern of these loads; {hint}, or widen "
+                f"calibrate.scan_decades / calibrate.f_sigma_range")
+    if co and not co["consistent"] and settings.require_consistent:
+        per = ", ".join(f"{d['load']:.4g} N: {d['f_sigma']:.5g} +- {d['stderr']:.2g}" for d in cal.per_load)
+        return (f"the loads give inconsistent f_sigma (per load {per}; joint {cal.values['f_sigma']:.5g}; spread "
+                f"{100 * co['spread']:.3g} %, chi2 {co['chi2']:.3g} on {co['dof']} dof, p = {co['p_value']:.2g}): "
+                f"the model misses part of the photographs; fit the residual-stress halo (--halo), check the "
+                f"loads and the disk radius, or set calibrate.require_consistent = false to keep the joint value")
+    return None
+
+
+def check_calibration(cal: Calibration, disks, fit=PARAMS, settings: CalibrationSettings | None = None) -> None:
+    """Refuse a calibration that cannot be trusted (:func:`calibration_problem`). Settings
+    ``calibrate.check = false`` turns the check off in :func:`calibrate_loads`.
+
+    Raises:
+      ValueError: ``"calibration refused: ..."`` naming the cause and what to change.
+    """
+    msg = calibration_problem(cal, disks, fit, settings)
+    if msg:
+        raise ValueError(f"calibration refused: {msg}")
 
 
 def diametral_load(n_disks: int, force, angle: float = np.pi / 2):

@@ -127,19 +127,47 @@ class CalibrationSettings(Settings):
     """Fitting the material fringe value from disks under known loads (config ``[calibrate]``)."""
 
     section = "calibrate"
-    fit: tuple = setting(("f_sigma", "I0", "background", "blur_sigma_px"), "parameters fitted (the others are "
-                         "held at their start values)", check=lambda v: _params(v), kind="list")
+    fit: tuple = setting(("f_sigma", "I0", "background", "blur_sigma_px", "illumination"), "parameters fitted "
+                         "(the others are held at their start values): f_sigma, I0, background, blur_sigma_px, "
+                         "illumination (a plane of fringe brightness over the disks), halo (residual stress "
+                         "K, p)", check=lambda v: _params(v), kind="list")
     exclusion_px: object = setting("auto", "radius excluded around each contact ('auto': max(3, 0.12 R))",
                                    units="px", lo=0.0, hi=1000.0, choices=("auto",))
     level: float = setting(0.95, "confidence level of the intervals", lo=0.5, hi=0.9999)
     max_steps: int = setting(100, "Levenberg-Marquardt iterations", lo=1, hi=2000, integer=True)
-    grid: int = setting(41, "starting values of f_sigma searched (log-spaced)", lo=3, hi=1000, integer=True)
-    span: float = setting(6.0, "the start grid covers [f_sigma / span, f_sigma * span]", lo=1.0, hi=1e4)
+    grid: int = setting(12, "f_sigma values per decade of the coarse log-spaced scan", lo=3, hi=200, integer=True)
+    scan_fringes: float = setting(0.05, "the scan starts where the largest load puts this many fringes at a disk "
+                                  "centre (the largest f_sigma scanned)", lo=1e-4, hi=10.0)
+    scan_decades: float = setting(4.0, "decades of f_sigma scanned below the largest (more fringes)",
+                                  lo=0.5, hi=10.0)
+    f_sigma_range: tuple = setting((1.0, 1e8), "plausible material fringe values (N/m): the scan stays inside",
+                                   units="N/m", check=lambda v: _range(v), kind="list")
+    halo_p: float = setting(4.0, "starting exponent p of the residual-stress halo", lo=0.5, hi=40.0)
+    fail_factor: float = setting(2.5, "the fit is failed (refused) when its rms exceeds fail_factor sqrt(noise^2 + "
+                                 "(model_error I0)^2), noise estimated from the photograph", lo=1.0, hi=100.0)
+    model_error: float = setting(0.03, "the model's own error, relative to I0, tolerated in the misfit test",
+                                 lo=0.0, hi=1.0)
+    consistency: float = setting(0.02, "relative scatter of the per-load f_sigma tolerated beyond their "
+                                 "standard errors (model error) before the loads are reported inconsistent",
+                                 lo=0.0, hi=1.0)
+    require_consistent: bool = setting(True, "refuse (with check) a joint fit whose per-load estimates are "
+                                       "inconsistent; false: report them and keep the joint value")
     check: bool = setting(True, "refuse a fit that did not converge or whose values are absurd (blur over R / 4, "
-                          "I0 <= 0, a fitted parameter with zero or non-finite stderr)")
+                          "I0 <= 0, a fitted parameter with zero or non-finite stderr, f_sigma at a scan bound, "
+                          "inconsistent loads)")
 
 
-CALIBRATION_PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px")
+CALIBRATION_PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px", "illumination", "halo")
+
+
+def _range(v):
+    try:
+        lo, hi = (float(a) for a in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"must be [lo, hi] with 0 < lo < hi, got {v!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+        raise ValueError(f"must be [lo, hi] with 0 < lo < hi, got {v!r}")
+    return (lo, hi)
 
 
 def _params(v):
