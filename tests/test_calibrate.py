@@ -5,8 +5,8 @@ import pytest
 import tifffile
 
 from photojax import cli
-from photojax.image.calibration import (calibrate, check_calibration, diametral_load, fit_linear_law,
-                                        fit_power_law)
+from photojax.image.calibration import (LoadImage, calibrate, calibrate_loads, check_calibration, diametral_load,
+                                        fit_linear_law, fit_power_law)
 from photojax.image.settings import CalibrationSettings
 from photojax.status import Status
 from photojax.pipeline.config import load_config
@@ -87,9 +87,9 @@ def test_cli_calibrate_writes_config_solve_reads(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("fixed, key, start_toml, want", [
-    ("f_sigma", "f_sigma", "[optics]\nf_sigma = 100.0\n", 100.0),  # the grid would find ~140
-    ("blur_sigma_px", "blur_sigma_px", "[optics]\nf_sigma = 100.0\nblur_sigma_px = 0.2\n", 0.2),
-    ("f_sigma,blur_sigma_px", "blur_sigma_px", "[optics]\nf_sigma = 120.0\nblur_sigma_px = 1.5\n", 1.5),
+    ("f_sigma", "f_sigma", "[optics]\nf_sigma = 141.0\n", 141.0),  # the scan would find ~140
+    ("blur_sigma_px", "blur_sigma_px", "[optics]\nf_sigma = 100.0\nblur_sigma_px = 0.85\n", 0.85),
+    ("f_sigma,blur_sigma_px", "blur_sigma_px", "[optics]\nf_sigma = 139.0\nblur_sigma_px = 1.1\n", 1.1),
 ])
 def test_cli_calibrate_fix_keeps_the_start_value(tmp_path, fixed, key, start_toml, want):
     p, start, F = _cli_files(tmp_path, start_toml)
@@ -102,9 +102,17 @@ def test_cli_calibrate_fix_keeps_the_start_value(tmp_path, fixed, key, start_tom
         assert cfg.optics.f_sigma == pytest.approx(140.0, rel=0.02)
 
 
+def test_cli_calibrate_refuses_a_wrong_fixed_f_sigma(tmp_path, capsys):
+    p, start, F = _cli_files(tmp_path, "[optics]\nf_sigma = 100.0\n")  # 140 is true
+    assert cli.main(["calibrate", str(p), "--load", str(F), "--config", str(start), "--out",
+                     str(tmp_path / "c.toml"), "--fix", "f_sigma"]) == 2
+    assert "status: failed" in capsys.readouterr().out and not (tmp_path / "c.toml").exists()
+
+
 @pytest.mark.parametrize("args, start_toml, words", [
-    (["--load", "1e-30"], "", ["--load", "positive I0"]),  # no fringes at any start f_sigma
-    (["--load", "0.01"], "", ["blur_sigma_px", "quarter of the smallest disk radius", "--fix blur_sigma_px"]),
+    (["--load", "1e-30"], "", ["--load", "f_sigma_range"]),  # no plausible material shows fringes
+    (["--load", "0.3608", "--angle", "0"], "", ["does not reproduce", "--angle"]),  # the wrong load axis
+    (["--load", "0.3608", "1.0"], "", ["--load", "one per photograph"]),
     (["--load", "0.3608"], "[calibrate]\nmax_steps = 1\n", ["did not converge", "max_steps"]),
 ])
 def test_cli_calibrate_refuses_an_untrustworthy_fit(tmp_path, capsys, args, start_toml, words):
@@ -175,15 +183,126 @@ def test_calibrate_check_setting_and_fixed_values_api(monkeypatch):
     linear_start = calibration._linear_start
     monkeypatch.setattr(calibration, "_linear_start", lambda *a: starts.append(1) or linear_start(*a))
     img, disks, c, f, _ = _disk_image()
-    cal = calibrate(img, disks, c, f, Optics(f_sigma=90.0, blur_sigma_px=0.2),
+    cal = calibrate(img, disks, c, f, Optics(f_sigma=139.0, blur_sigma_px=0.85),
                     CalibrationSettings(fit=("I0", "background")))
-    assert len(starts) == 1  # f_sigma fixed: no start grid over f_sigma
-    assert cal.values["f_sigma"] == 90.0 and cal.values["blur_sigma_px"] == 0.2  # held, exactly
-    assert cal.stderr["f_sigma"] == 0.0 and cal.interval["blur_sigma_px"] == (0.2, 0.2)
-    assert cal.optics.f_sigma == 90.0
-    c2, f2 = diametral_load(1, 0.01, np.pi / 2 + 0.1)  # ~28x too small a load
+    assert len(starts) == 1  # f_sigma fixed: no scan over f_sigma
+    assert cal.values["f_sigma"] == 139.0 and cal.values["blur_sigma_px"] == 0.85  # held, exactly
+    assert cal.stderr["f_sigma"] == 0.0 and cal.interval["blur_sigma_px"] == (0.85, 0.85)
+    assert cal.optics.f_sigma == 139.0
+    c2, f2 = diametral_load(1, 0.36, 0.1)  # the load axis 90 degrees off
     with pytest.raises(ValueError, match="calibration refused"):
         calibrate(img, disks, c2, f2, Optics(f_sigma=90.0))
     cal = calibrate(img, disks, c2, f2, Optics(f_sigma=90.0), CalibrationSettings(check=False))
     with pytest.raises(ValueError, match="calibration refused"):
         check_calibration(cal, disks)
+
+
+# --------------------------------------------------------------------------- residual-stress halo
+
+def test_residual_halo_is_traction_free_and_in_equilibrium():
+    import jax
+    import jax.numpy as jnp
+
+    from photojax.forward.stress import residual_halo
+
+    R, K, p = 30.0, 2.5, 3.3
+
+    def polar(r, th):
+        x = jnp.stack([r * jnp.cos(th), r * jnp.sin(th)])
+        sxx, syy, sxy = residual_halo(x, R, K, p)
+        c, s = jnp.cos(th), jnp.sin(th)
+        sr = sxx * c * c + syy * s * s + 2 * sxy * s * c
+        st = sxx * s * s + syy * c * c - 2 * sxy * s * c
+        srt = (syy - sxx) * s * c + sxy * (c * c - s * s)
+        return sr, st, srt
+
+    for th in (0.0, 0.7, 2.0, -2.9):
+        sr, st, srt = polar(R, th)
+        assert abs(float(sr)) < 1e-12 and abs(float(srt)) < 1e-12  # a free rim: no traction
+        assert float(st) == pytest.approx(-p * K)
+        for r in (3.0, 11.0, 29.0):
+            # equilibrium of an axisymmetric field: d(r sigma_r)/dr = sigma_theta
+            d = jax.grad(lambda q: q * polar(q, th)[0])(r)
+            assert float(d) == pytest.approx(float(polar(r, th)[1]), rel=1e-10)
+            assert abs(float(polar(r, th)[2])) < 1e-12  # no shear in polar coordinates
+    # the centre: isotropic K, and finite gradients in the points, K and p
+    assert [float(v) for v in residual_halo(jnp.zeros(2), R, K, p)] == pytest.approx([K, K, 0.0])
+    g = jax.grad(lambda a: sum(jnp.sum(v) for v in residual_halo(a[:2][None] * jnp.array([[0.0, 0.0], [5, -3]]),
+                                                                  R, a[2], a[3])))(jnp.array([1.0, 1.0, K, p]))
+    assert np.isfinite(np.asarray(g)).all()
+    # the principal difference K p rho^p
+    x = jnp.array([[12.0, 5.0]])
+    sxx, syy, sxy = residual_halo(x, R, K, p)
+    assert float(jnp.sqrt((sxx - syy) ** 2 + 4 * sxy ** 2)[0]) == pytest.approx(K * p * (13.0 / R) ** p)
+
+
+# --------------------------------------------------------------------------- several loads, a real scene
+
+def _scene_image(F, *, halo=(0.0, 4.0), R=28.0, blur=0.8, illum=(0.08, -0.05), jpeg=92, seed=0, ss=3):
+    """A one-disk photograph under a vertical diametral load F (N) with a residual-stress halo
+    ``(K / f_sigma, p)``, an illumination plane, a camera blur, noise, 8-bit JPEG compression;
+    rendered on a ``ss x ss`` sub-pixel grid and averaged (the fit samples pixel centres)."""
+    import cv2
+    import jax.numpy as jnp
+
+    from photojax.forward.blur import gaussian_blur
+    from photojax.forward.optics import photoelastic_intensity
+    from photojax.forward.stress import residual_halo, stress
+
+    h = int(R) + 12
+    cx, cy = h + 0.3, h - 0.4
+    c, f = diametral_load(1, F, np.pi / 2)
+    yy, xx = np.mgrid[0:2 * h + 1, 0:2 * h + 1]
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    acc = 0.0
+    for ox in off:
+        for oy in off:
+            pts = jnp.asarray(np.stack([xx + ox - cx, yy + oy - cy], -1).reshape(-1, 2))
+            sxx, syy, sxy = stress(pts, R, f.f[0], f.alpha[0], c.beta[0], c.mask[0], TRUE.m_per_px)
+            hxx, hyy, hxy = residual_halo(pts, R, halo[0] * TRUE.f_sigma, halo[1])
+            s = np.asarray(photoelastic_intensity(sxx + hxx, syy + hyy, sxy + hxy, TRUE.f_sigma))
+            inside = ((xx + ox - cx) ** 2 + (yy + oy - cy) ** 2 < R * R).reshape(-1)
+            acc = acc + np.where(inside, s, 0.0)
+    s = (acc / ss ** 2).reshape(xx.shape)
+    plane = 1.0 + illum[0] * (xx - h) / R + illum[1] * (yy - h) / R
+    img = np.asarray(gaussian_blur(jnp.asarray(0.7 * plane * s + 0.05), blur))
+    img = img + 0.01 * np.random.default_rng(seed).standard_normal(img.shape)
+    ok, buf = cv2.imencode(".jpg", np.clip(img * 255, 0, 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, jpeg])
+    assert ok
+    out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE).astype(float) / 255.0
+    disks = Disks(np.array([[cx, cy]]), np.array([R]))
+    return LoadImage(out, disks, c, f)
+
+
+LOADS_FRINGES = (0.8, 1.3, 1.9, 2.6)  # centre fringe orders of the loads
+
+
+@pytest.fixture(scope="module")
+def halo_series():
+    F1 = fringe_force(28.0, TRUE.f_sigma, TRUE.m_per_px)
+    return [_scene_image(n * F1, halo=(0.6, 5.0), seed=j) for j, n in enumerate(LOADS_FRINGES)]
+
+
+def test_calibrate_loads_joint_with_halo_jpeg_and_illumination(halo_series):
+    st = CalibrationSettings(fit=("f_sigma", "I0", "background", "blur_sigma_px", "illumination", "halo"))
+    cal = calibrate_loads(halo_series, Optics(f_sigma=3000.0), st)  # a start 20x off: the scan ignores it
+    assert cal.values["f_sigma"] == pytest.approx(140.0, rel=0.02)
+    lo, hi = cal.interval["f_sigma"]
+    assert lo < cal.values["f_sigma"] < hi
+    assert cal.values["halo_K"] == pytest.approx(0.6 * 140.0, rel=0.15)
+    assert cal.values["halo_p"] == pytest.approx(5.0, rel=0.2)
+    assert cal.values["illum_x"] == pytest.approx(0.08, abs=0.03)
+    assert cal.status == Status.CONVERGED and cal.consistency["consistent"]
+    assert len(cal.per_load) == len(LOADS_FRINGES)
+    for d in cal.per_load:
+        assert d["f_sigma"] == pytest.approx(140.0, rel=0.02) and d["status"] == Status.CONVERGED
+    assert cal.scan["lo"] < 140.0 < cal.scan["hi"] and cal.scan["hi"] / cal.scan["lo"] >= 1e3  # decades
+
+
+def test_calibrate_loads_without_the_halo_reports_the_inconsistency(halo_series):
+    cal = calibrate_loads(halo_series, Optics(), CalibrationSettings(check=False))
+    per = np.array([d["f_sigma"] for d in cal.per_load])
+    assert not cal.consistency["consistent"] or cal.status == Status.FAILED  # never a silent pass
+    assert per.max() / per.min() - 1 == pytest.approx(cal.consistency["spread"])
+    with pytest.raises(ValueError, match="calibration refused.*(--halo|reproduce)"):
+        check_calibration(cal, [v.disks for v in halo_series], CalibrationSettings().fit)

@@ -18,7 +18,7 @@ Force laws (the supplement's Fig. S1): :func:`fit_power_law` (``F = a delta^b``)
 from __future__ import annotations
 
 import math
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -134,14 +134,12 @@ def _image_model(shared, local, a, cfg: _Cfg):
 
 
 def _residual(cfg: _Cfg, theta, args):
-    """Residuals of the joint fit: every photograph's fitted pixels, concatenated."""
-    out, valid = [], []
-    for j, a in enumerate(args):
-        local = theta[_N_SHARED + _N_LOCAL * j: _N_SHARED + _N_LOCAL * (j + 1)]
-        m = _image_model(theta[:_N_SHARED], local, a, cfg)
-        out.append(jnp.where(a["use"], m - a["y"], 0.0))
-        valid.append(a["use"])
-    return jnp.concatenate(out), jnp.concatenate(valid)
+    """Residuals of the joint fit: every photograph's fitted pixels, concatenated; ``args``
+    stacked over the L photographs (padded to one crop shape), ``theta`` (4 + 4 L,)."""
+    L = args["y"].shape[0]
+    local = theta[_N_SHARED:].reshape(L, _N_LOCAL)
+    m = jax.vmap(lambda lo, a: _image_model(theta[:_N_SHARED], lo, a, cfg))(local, args)
+    return jnp.where(args["use"], m - args["y"], 0.0).reshape(-1), args["use"].reshape(-1)
 
 
 @partial(jax.jit, static_argnums=2)
@@ -211,8 +209,8 @@ def calibrate_loads(loads, optics: Optics | None = None,
     blur0 = _blur_start(optics, fit)
     cfg = _Cfg(optics.polariscope, blur0 > 0, "halo" in fit, float(optics.m_per_px),
                max(10, int(math.ceil(12 * max(blur0, 0.5)))))
-    problems = [_problem(ld, optics, settings, cfg.kernel) for ld in loads]
-    args = tuple(a for a, _ in problems)
+    args = _padded([_problem(ld, optics, settings, cfg.kernel) for ld in loads])
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *args)
     shared0 = np.array([math.log(optics.f_sigma), blur0, 0.0, settings.halo_p])
     scan = {"lo": optics.f_sigma, "hi": optics.f_sigma, "best": optics.f_sigma, "at_bound": False}
     if "f_sigma" in fit:
@@ -224,11 +222,10 @@ def calibrate_loads(loads, optics: Optics | None = None,
               for a in args]
     theta0 = np.concatenate([shared0] + [np.asarray(l_) for l_ in local0])
     pm = _param_mask(fit, cfg, len(loads))
-    res = _lsq(cfg, theta0, pm, args, settings.max_steps)
-    noise = float(np.sqrt(np.mean([float(a["noise"]) ** 2 for a in args])))
+    res = _lsq(cfg, theta0[None], pm[None], jax.tree_util.tree_map(lambda a: a[None], stacked), settings.max_steps)
+    noise = float(np.sqrt(np.mean(np.square(np.asarray(stacked["noise"], float)))))
     cal = _calibration(res, int(sum(int(np.sum(a["use"])) for a in args)), noise, optics, settings, cfg)
-    per = tuple(_per_load(cfg, np.asarray(res.params[0], float), pm, args, j, settings, loads)
-                for j in range(len(loads)))
+    per = _per_load(cfg, np.asarray(res.params[0], float), pm, stacked, settings, loads)
     cal = cal._replace(per_load=per, consistency=_consistency(cal, per, settings), scan=scan)
     if settings.check:
         check_calibration(cal, [ld.disks for ld in loads], fit, settings)
@@ -250,11 +247,16 @@ def _param_mask(fit, cfg: _Cfg, n_loads: int) -> np.ndarray:
     return np.array(shared + local * n_loads)
 
 
+@lru_cache(maxsize=32)
+def _residual_fn(cfg: _Cfg):
+    """One residual callable per model configuration (the solver's compile cache is keyed on it)."""
+    return partial(_residual, cfg)
+
+
 def _lsq(cfg: _Cfg, theta0, pm, args, max_steps: int):
-    dt = args[0]["y"].dtype
-    return least_squares(partial(_residual, cfg), jnp.asarray(theta0, dt)[None],
-                         jax.tree_util.tree_map(lambda a: a[None], args), param_mask=jnp.asarray(pm)[None],
-                         max_steps=max_steps)
+    """The batched least squares: theta0, pm (B, n); args with leading axes (B, L)."""
+    return least_squares(_residual_fn(cfg), jnp.asarray(theta0, args["y"].dtype), args,
+                         param_mask=jnp.asarray(pm), max_steps=max_steps)
 
 
 def _problem(ld: LoadImage, optics: Optics, settings: CalibrationSettings, kernel: int):
@@ -268,6 +270,30 @@ def _problem(ld: LoadImage, optics: Optics, settings: CalibrationSettings, kerne
     dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
     exclusion = None if settings.exclusion_px == "auto" else settings.exclusion_px
     return _crop_problem(img, ld, exclusion, dt, kernel + 2)
+
+
+def _padded(problems):
+    """The photographs' problems padded to one crop shape and one disk and contact count (so
+    they stack and share compiled kernels): padded pixels are not fitted and belong to no
+    disk; padded disks and contacts carry nothing."""
+    H = max(a["shape"].shape[0] for a, _ in problems)
+    W = max(a["shape"].shape[1] for a, _ in problems)
+    N = max(a["R"].shape[0] for a, _ in problems)
+    K = max(a["f"].shape[1] for a, _ in problems)
+    out = []
+    for a, _ in problems:
+        h, w = a["shape"].shape
+        n, k = a["f"].shape
+        img = lambda v, fill=0: jnp.pad(v.reshape(v.shape[:-1] + (h, w)), [(0, 0)] * (v.ndim - 1) + [(0, H - h), (0, W - w)],
+                                        constant_values=fill).reshape(v.shape[:-1] + (H * W,))
+        disk = lambda v, fill=0: jnp.pad(v, [(0, N - n)] + [(0, K - k)] * (v.ndim - 1), constant_values=fill)
+        pts = jnp.moveaxis(img(jnp.moveaxis(a["pts"], -1, 0)), 0, -1)
+        out.append({"pts": jnp.pad(pts, [(0, N - n), (0, 0), (0, 0)]), "R": disk(a["R"], 1.0),
+                    "f": disk(a["f"]), "alpha": disk(a["alpha"]), "beta": disk(a["beta"]),
+                    "mask": disk(a["mask"], False), "owner": img(a["owner"], -1),
+                    "shape": jnp.zeros((H, W), a["shape"].dtype), "xn": img(a["xn"]), "yn": img(a["yn"]),
+                    "y": img(a["y"]), "use": img(a["use"], False), "noise": a["noise"]})
+    return out
 
 
 def _crop_problem(img, ld: LoadImage, exclusion_px, dt, pad: int):
@@ -480,24 +506,30 @@ def _misfit_status(status: int, rms: float, noise: float, I0: float, settings: C
     return int(Status.FAILED) if status == Status.CONVERGED and not rms <= limit else status
 
 
-def _per_load(cfg: _Cfg, theta, pm, args, j: int, settings: CalibrationSettings, loads) -> dict:
-    """Photograph ``j`` fitted on its own: ``f_sigma`` and its linear terms free, the shared
-    blur and halo held at the joint values."""
-    a = args[j]
-    t0 = np.r_[theta[:_N_SHARED], theta[_N_SHARED + _N_LOCAL * j: _N_SHARED + _N_LOCAL * (j + 1)]]
-    m = np.r_[pm[0], False, False, False, pm[_N_SHARED + _N_LOCAL * j: _N_SHARED + _N_LOCAL * (j + 1)]]
-    res = _lsq(cfg, t0, m, (a,), settings.max_steps)
-    p = np.asarray(res.params[0], float)
-    lo, hi = (np.asarray(x[0], float) for x in confidence_interval(res, settings.level))
-    ld = loads[j]
-    f = np.where(np.asarray(ld.contacts.mask, bool), np.abs(np.asarray(ld.forces.f, float)), 0.0)
-    npx = int(np.sum(a["use"]))
-    rms = float(np.sqrt(2 * float(res.cost[0]) / max(npx, 1)))
-    return {"load": float(f.max()), "f_sigma": math.exp(p[0]),
-            "stderr": math.exp(p[0]) * float(res.stderr[0][0]) if m[0] else 0.0,
-            "interval": (math.exp(lo[0]), math.exp(hi[0])),
-            "status": _misfit_status(int(res.status[0]), rms, float(a["noise"]), float(p[4]), settings),
-            "I0": float(p[4]), "background": float(p[5]), "rms": rms, "n_pixels": npx}
+def _per_load(cfg: _Cfg, theta, pm, stacked, settings: CalibrationSettings, loads) -> tuple:
+    """Every photograph fitted on its own (one batched solve): ``f_sigma`` and its linear
+    terms free, the shared blur and halo held at the joint values; one dict per photograph."""
+    L = len(loads)
+    loc = theta[_N_SHARED:].reshape(L, _N_LOCAL)
+    t0 = np.concatenate([np.broadcast_to(theta[:_N_SHARED], (L, _N_SHARED)), loc], 1)
+    m = np.concatenate([np.broadcast_to([pm[0], False, False, False], (L, _N_SHARED)),
+                        pm[_N_SHARED:].reshape(L, _N_LOCAL)], 1)
+    res = _lsq(cfg, t0, m, jax.tree_util.tree_map(lambda a: a[:, None], stacked), settings.max_steps)
+    p = np.asarray(res.params, float)
+    se = np.asarray(res.stderr, float)
+    lo, hi = (np.asarray(x, float) for x in confidence_interval(res, settings.level))
+    out = []
+    for j, ld in enumerate(loads):
+        f = np.where(np.asarray(ld.contacts.mask, bool), np.abs(np.asarray(ld.forces.f, float)), 0.0)
+        npx = int(np.sum(stacked["use"][j]))
+        rms = float(np.sqrt(2 * float(res.cost[j]) / max(npx, 1)))
+        fs = math.exp(p[j, 0])
+        out.append({"load": float(f.max()), "f_sigma": fs, "stderr": fs * se[j, 0] if m[j, 0] else 0.0,
+                    "interval": (math.exp(lo[j, 0]), math.exp(hi[j, 0])),
+                    "status": _misfit_status(int(res.status[j]), rms, float(stacked["noise"][j]), float(p[j, 4]),
+                                             settings),
+                    "I0": float(p[j, 4]), "background": float(p[j, 5]), "rms": rms, "n_pixels": npx})
+    return tuple(out)
 
 
 def _consistency(cal: Calibration, per, settings: CalibrationSettings) -> dict:
@@ -517,7 +549,7 @@ def _consistency(cal: Calibration, per, settings: CalibrationSettings) -> dict:
             "consistent": bool(pv > 1.0 - settings.level)}
 
 
-def calibration_problem(cal: Calibration, disks, fit=PARAMS, settings: CalibrationSettings | None = None):
+def calibration_problem(cal: Calibration, disks, fit=None, settings: CalibrationSettings | None = None):
     """Why a calibration cannot be trusted (a message naming the cause and the fix), or None.
 
     A calibration is refused when the fit did not converge, when a value is not finite, when
@@ -531,12 +563,14 @@ def calibration_problem(cal: Calibration, disks, fit=PARAMS, settings: Calibrati
     Args:
       cal: the result of :func:`calibrate` / :func:`calibrate_loads`.
       disks: the :class:`Disks` it was fitted to, or a list of them (radii in px).
-      fit: the names of the fitted parameters (the others were held fixed).
+      fit: the names of the fitted parameters (the others were held fixed; default
+        ``settings.fit``).
       settings: the settings it ran with (default: the defaults).
     """
     from photojax.status import Status
 
     settings = settings or CalibrationSettings()
+    fit = settings.fit if fit is None else fit
     hint = ("check the load (--load, N) and its axis (--angle), the disks used (--centers), and the "
             "starting optics")
     v, se = cal.values, cal.stderr
@@ -585,7 +619,7 @@ def _scan_and_consistency_problem(cal: Calibration, fit, settings: CalibrationSe
     return None
 
 
-def check_calibration(cal: Calibration, disks, fit=PARAMS, settings: CalibrationSettings | None = None) -> None:
+def check_calibration(cal: Calibration, disks, fit=None, settings: CalibrationSettings | None = None) -> None:
     """Refuse a calibration that cannot be trusted (:func:`calibration_problem`). Settings
     ``calibrate.check = false`` turns the check off in :func:`calibrate_loads`.
 
