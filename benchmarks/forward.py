@@ -47,8 +47,8 @@ def bench_render(n, dtype, repeats, supersample=1):
         render(shape, disks, contacts, forces, optics, dtype=dtype, supersample=supersample).block_until_ready()
         times.append(time.perf_counter() - t0)
     # device part only (one compiled kernel: all loops over disks and the paste), no host checks
-    from photojax.forward.render import _render_inputs, _render_jit
-    data, spec = _render_inputs(tuple(shape), disks, contacts, forces, optics, None, None, supersample, 0.0, dtype)
+    from photojax.forward.render import _Options, _render_inputs, _render_jit
+    data, spec = _render_inputs(tuple(shape), (disks, contacts, forces, optics), _Options(supersample=supersample), dtype)
     compiled = _render_jit.lower(data, spec=spec).compile()
     # XLA's cost analysis does not multiply through the loops over disks: count by hand what
     # is evaluated (the whole (S, S) crop, each disk's active contacts): 21 flops per

@@ -20,7 +20,7 @@ import numpy as np
 from photojax.forward.blur import gaussian_blur
 from photojax.forward.optics import photoelastic_intensity
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
-from photojax.forward.stress import contact_geometry, stress_at
+from photojax.forward.stress import ArcLoad, arc_geometry, arc_nodes, contact_geometry, stress_at, stress_elements
 
 
 class PixelSet(NamedTuple):
@@ -130,12 +130,14 @@ def _subsample_offsets(s: int):
 
 class _Light(NamedTuple):
     """Static light settings of the pixel model: fringe value (N/m), polariscope, s x s
-    sub-pixel samples and the contact exclusion radius (px)."""
+    sub-pixel samples, the contact exclusion radius (px) and whether the geometry rows are
+    arc elements (:func:`photojax.forward.stress.stress_elements` then sums them)."""
 
     f_sigma: object
     polariscope: str
     supersample: int
     exclusion_px: float
+    elements: bool = False
 
 
 def _intensity_xy(x, y, disk, light: _Light, clip_rim=True):
@@ -144,14 +146,15 @@ def _intensity_xy(x, y, disk, light: _Light, clip_rim=True):
     (:func:`photojax.forward.stress.contact_geometry`); samples with ``|x| >= R`` get ``bg``
     (``clip_rim=False``: the caller masks them)."""
     radius_px, geo, mask, I0, bg = disk
-    f_sigma, polariscope, supersample, exclusion_px = light
+    f_sigma, polariscope, supersample, exclusion_px = light[:4]
+    stress_fn = stress_elements if light.elements else stress_at
     acc = 0.0
     offs = _subsample_offsets(supersample) if supersample > 1 else np.zeros((1, 2))
     for ox, oy in offs:  # static s x s sub-pixel grid, averaged
         # numpy float64 scalars would promote float32 inputs: cast to the input dtype
         xs, ys = (x + jnp.asarray(ox, jnp.result_type(x)), y + jnp.asarray(oy, jnp.result_type(y))) \
             if supersample > 1 else (x, y)
-        sxx, syy, sxy = stress_at(xs, ys, geo, radius_px)
+        sxx, syy, sxy = stress_fn(xs, ys, geo, radius_px)
         I = photoelastic_intensity(sxx, syy, sxy, f_sigma, I0, bg, polariscope)
         acc = acc + (jnp.where(xs * xs + ys * ys < radius_px ** 2, I, bg) if clip_rim else I)
     I = acc / len(offs) if supersample > 1 else acc
@@ -181,7 +184,8 @@ def disk_intensity(points, radius_px, f, alpha, beta, mask, optics: Optics, supe
 class _RenderData(NamedTuple):
     """The traced inputs of :func:`_render_jit`, disks grouped by contact count: centres
     (N, 2), radii (N,), f, alpha, beta, mask (N, K), f_sigma, m_per_px, per-disk I0 and
-    background (N,), the background outside disks and the group boundaries."""
+    background (N,), the background outside disks, the group boundaries and the contacts'
+    arc half-lengths (N, K) px (unused for point loads)."""
 
     centers: object
     radii: object
@@ -195,6 +199,7 @@ class _RenderData(NamedTuple):
     bg: object
     bg_out: object
     bounds: object
+    half_width: object = None
 
 
 class _RenderSpec(NamedTuple):
@@ -207,6 +212,7 @@ class _RenderSpec(NamedTuple):
     exclusion_px: float
     pad: float
     groups: tuple
+    arc: tuple | None = None  # (profile, nodes) of finite-width contacts; None: point loads
 
 
 @partial(jax.jit, static_argnames=("spec",))
@@ -223,13 +229,18 @@ def _render_jit(data: _RenderData, *, spec: _RenderSpec):
     column x row broadcast run 2.2x faster than per-disk point lists; a loop is 3x faster
     than one big vmap followed by pasting (the per-disk working set stays in cache) and
     ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
-    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds = data
-    shape, half, polariscope, supersample, exclusion_px, pad, groups = spec
+    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, half_width = data
+    shape, half, polariscope, supersample, exclusion_px, pad, groups, arc = spec
     H, W = shape
     S = 2 * half + 1
-    light = _Light(f_sigma, polariscope, supersample, exclusion_px)
+    light = _Light(f_sigma, polariscope, supersample, exclusion_px, arc is not None)
     ci = jnp.round(centers).astype(jnp.int32)
-    geo = contact_geometry(radii, f, alpha, beta, mask, m_per_px)  # (N, K, 5)
+    if arc is None:
+        geo, nq, emask = contact_geometry(radii, f, alpha, beta, mask, m_per_px), 1, mask  # (N, K, 5)
+    else:  # n elements per contact, contact-major (N, K n, 5); each element masked as its contact
+        nq = arc[1]
+        geo = arc_geometry(radii, f, alpha, beta, mask, m_per_px, half_width, arc_nodes(arc[1], arc[0]))
+        emask = jnp.repeat(mask, nq, axis=-1)
     idx = jnp.arange(S, dtype=jnp.int32)
     # Crops start at the rounded centre - half, clamped into the image: every in-image pixel
     # of a disk lies in its clamped crop, so no padded copy of the image is needed (filling
@@ -245,7 +256,8 @@ def _render_jit(data: _RenderData, *, spec: _RenderSpec):
     def paste(k, i, im):
         x, y = dx[i][None, :], dy[i][:, None]
         # one sample per pixel: pixels with |x| >= R keep the background (one test, here)
-        vals = _intensity_xy(x, y, (radii[i], geo[i, :k], mask[i, :k], I0[i], bg[i]), light, clip_rim=not single)
+        vals = _intensity_xy(x, y, (radii[i], geo[i, :k * nq], emask[i, :k * nq], I0[i], bg[i]), light,
+                             clip_rim=not single)
         d2 = x * x + y * y
         inside = d2 < radii[i] ** 2 if single else d2 <= (radii[i] + pad) ** 2
         old = jax.lax.dynamic_slice(im, (r0[i], c0[i]), (S, S))
@@ -274,8 +286,22 @@ def _group_by_contacts(mask):
 _blur_jit = jax.jit(gaussian_blur, static_argnames=("sigma_px", "radius_px"))
 
 
-def _render_inputs(shape, disks, contacts, forces, optics, I0, background, supersample, exclusion_px, dtype):
+class _Options(NamedTuple):
+    """The keyword options of :func:`render` (see there) and the contacts' width (an
+    :class:`~photojax.forward.stress.ArcLoad`, None for point loads)."""
+
+    I0: object = None
+    background: object = None
+    supersample: int = 1
+    exclusion_px: float = 0.0
+    dtype: object = None
+    width: ArcLoad | None = None
+
+
+def _render_inputs(shape, scene, o: _Options, dtype):
     """Host-side arguments of :func:`_render_jit` (disks grouped by contact count)."""
+    disks, contacts, forces, optics = scene
+    I0, background, supersample = o.I0, o.background, o.supersample
     n = int(np.asarray(disks.radii).shape[0])
     pad = 0.75 if supersample > 1 else 0.0
     half = int(math.ceil(float(np.max(disks.radii)) + pad)) + 1
@@ -283,13 +309,19 @@ def _render_inputs(shape, disks, contacts, forces, optics, I0, background, super
     dt = np.dtype(dtype)  # numpy inputs go to the compiled kernel without extra dispatches
     per_contact = lambda x: np.take_along_axis(np.asarray(x)[order], slots, 1).astype(dt)
     per_disk = lambda x: np.broadcast_to(np.asarray(x, float), (n,))[order].astype(dt)
+    hw, arc = None, None
+    if o.width is not None:
+        hw = per_contact(np.broadcast_to(np.asarray(o.width.half_width, float), np.shape(contacts.mask)))
+        arc = (o.width.profile, int(o.width.nodes))
+        arc_nodes(arc[1], arc[0])  # checks the profile and the node count
     data = _RenderData(np.asarray(disks.centers)[order].astype(dt), per_disk(disks.radii), per_contact(forces.f),
                        per_contact(forces.alpha), per_contact(contacts.beta),
                        np.take_along_axis(np.asarray(contacts.mask, bool)[order], slots, 1),
                        np.asarray(optics.f_sigma, dt), np.asarray(optics.m_per_px, dt),
                        per_disk(optics.I0 if I0 is None else I0), per_disk(optics.background if background is None else background),
-                       np.asarray(optics.background, dt), bounds)
-    spec = _RenderSpec(tuple(shape), half, optics.polariscope, int(supersample), float(exclusion_px), pad, groups)
+                       np.asarray(optics.background, dt), bounds, hw)
+    spec = _RenderSpec(tuple(shape), half, optics.polariscope, int(supersample), float(o.exclusion_px), pad, groups,
+                       arc)
     return data, spec
 
 
@@ -312,16 +344,45 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
       (H, W) image; optionally blurred by ``optics.blur_sigma_px`` (applied to the whole
       image, background included, as a camera's point-spread function does).
     """
+    return _render(shape, (disks, contacts, forces, optics), _Options(I0, background, supersample, exclusion_px, dtype))
+
+
+def render_width(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics, width: ArcLoad,
+                 **options):
+    """:func:`render` with every contact's load spread over a rim arc
+    (:func:`photojax.forward.stress.arc_geometry`).
+
+    Args:
+      shape, disks, contacts, forces, optics: as in :func:`render`.
+      width: :class:`~photojax.forward.stress.ArcLoad`: arc half-length (px; scalar, (K,) or
+        (N, K)), pressure profile and quadrature nodes. ``half_width = 0`` renders the point
+        loads (to rounding).
+      options: :func:`render`'s keywords (``I0``, ``background``, ``supersample``,
+        ``exclusion_px``, ``dtype``).
+
+    Returns:
+      (H, W) image, as :func:`render`. Each contact costs ``width.nodes`` point loads.
+    """
+    if not isinstance(width, ArcLoad):
+        raise TypeError(f"width must be an ArcLoad, got {type(width).__name__}")
+    hw = np.asarray(width.half_width, float)
+    if not np.all(np.isfinite(hw)) or np.any(hw < 0):
+        raise ValueError("ArcLoad.half_width must be finite and >= 0 px")
+    return _render(shape, (disks, contacts, forces, optics), _Options(**options, width=width))
+
+
+def _render(shape, scene, o: _Options):
+    """:func:`render` / :func:`render_width` on ``scene = (disks, contacts, forces, optics)``."""
+    disks, contacts, forces, optics = scene
     validate_scene(disks, contacts, forces, optics)
     H, W = int(shape[0]), int(shape[1])
     if H <= 0 or W <= 0:
         raise ValueError(f"image shape must be positive, got {shape}")
-    dtype = dtype or jax.dtypes.canonicalize_dtype(np.float64)  # JAX's default float
+    dtype = o.dtype or jax.dtypes.canonicalize_dtype(np.float64)  # JAX's default float
     n = int(np.asarray(disks.radii).shape[0])
     if n == 0:
         return gaussian_blur(jnp.full((H, W), optics.background, dtype), float(optics.blur_sigma_px))
-    data, spec = _render_inputs((H, W), disks, contacts, forces, optics, I0, background, supersample, exclusion_px,
-                                dtype)
+    data, spec = _render_inputs((H, W), scene, o, dtype)
     img = _render_jit(data, spec=spec)
     blur = float(optics.blur_sigma_px)
     return _blur_jit(img, sigma_px=blur) if blur > 0 else img

@@ -11,6 +11,8 @@ traction-free; it cannot change ``sigma1 - sigma2`` and is off for images.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -120,3 +122,157 @@ def principal_difference(sxx, syy, sxy):
     u = principal_difference_sq(sxx, syy, sxy)
     ok = u > 0
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, u, 1.0)), 0.0)
+
+
+# --------------------------------------------------------------------------- finite contact width
+#: pressure profiles of a contact spread over an arc (see :func:`arc_nodes`)
+PROFILES = ("hertz", "uniform")
+
+
+def arc_nodes(n: int, profile: str = "hertz"):
+    """Quadrature of a contact's load profile over ``s / a`` in [-1, 1]: nodes ``u`` (n,) and
+    weights ``w`` (n,) summing to 1 (NumPy, float64), symmetric about 0.
+
+    ``"hertz"``: ``p(s) ~ sqrt(1 - (s/a)^2)``, Gauss-Chebyshev of the second kind
+    (``u_i = cos(i pi / (n + 1))``, ``w_i ~ sin^2(i pi / (n + 1))``, exact for polynomials of
+    degree ``2n - 1`` times the square-root weight, so the profile's endpoints need no
+    special care); ``"uniform"``: ``p = const``, Gauss-Legendre."""
+    import numpy as np
+
+    if profile not in PROFILES:
+        raise ValueError(f"contact profile must be one of {PROFILES}, got {profile!r}")
+    if int(n) < 1:
+        raise ValueError(f"the arc quadrature needs n >= 1 nodes, got {n}")
+    n = int(n)
+    if profile == "hertz":
+        t = np.arange(1, n + 1) * np.pi / (n + 1)
+        u, w = np.cos(t), np.sin(t) ** 2
+    else:
+        u, w = np.polynomial.legendre.leggauss(n)
+    u = 0.5 * (u - u[::-1])  # exactly antisymmetric nodes
+    w = 0.5 * (w + w[::-1])
+    return u, w / w.sum()
+
+
+def arc_geometry(radius_px, f, alpha, beta, mask, m_per_px, half_width, nodes):
+    """Per-element constants (..., K n, 5) of contacts spread over rim arcs, in the layout of
+    :func:`contact_geometry` (contact-major: rows ``k n .. k n + n - 1`` belong to contact k),
+    so :func:`stress_at` / :func:`stress_elements` sum the Flamant fields of the elements.
+
+    Contact k (force ``F = -(fn n0 + ft t0)``, ``fn = f cos alpha``, ``ft = f sin alpha``,
+    ``n0 = (cos beta, sin beta)``, ``t0 = (sin beta, -cos beta)``) becomes n point loads at
+    ``beta_j = beta + u_j a / R`` (a: arc half-length, px) carrying
+    ``g_j = -w_j [fn / c n_j + ft / (1 + c) (t_j + t0)]`` with ``c = sum_j w_j cos(u_j a / R)``:
+    the normal pressure along the local normals, the tangential traction (nearly) along the
+    local tangents, scaled so that both the resultant (``F``) and the moment about the centre
+    (``R ft``) equal the point load's. A balanced set of contacts therefore stays balanced and
+    the Flamant sum plus :func:`arc_isotropic_term` is the exact disk solution; at ``a = 0``
+    every element sits at the contact point and the sum is the point load's.
+
+    Args:
+      radius_px: broadcasts against ``f[..., 0]``, px.
+      f, alpha, beta, mask: (..., K) as in :func:`contact_geometry`.
+      m_per_px: metres per pixel.
+      half_width: (..., K) (or broadcastable) arc half-length ``a >= 0``, px.
+      nodes: ``(u, w)`` of :func:`arc_nodes`.
+
+    Returns:
+      (..., K n, 5): element point ``(px, py)``, force vector ``(gx, gy)`` (N per unit f) in
+      the direction columns and the weight ``-2 / (pi m_per_px)``; masked contacts give
+      zero elements (values and gradients exactly 0).
+    """
+    dt = jnp.result_type(f, 1.0)
+    u, w = (jnp.asarray(v, dt) for v in nodes)
+    f = jnp.where(mask, f, 0.0)
+    alpha = jnp.where(mask, alpha, 0.0)
+    beta = jnp.where(mask, beta, 0.0)
+    R = jnp.asarray(radius_px)[..., None]
+    a = jnp.where(mask, jnp.broadcast_to(half_width, f.shape), 0.0)
+    phi = (a / R)[..., None] * u  # (..., K, n) angular offsets
+    c = jnp.sum(w * jnp.cos(phi), -1, keepdims=True)
+    fn, ft = (f * jnp.cos(alpha))[..., None], (f * jnp.sin(alpha))[..., None]
+    bj = beta[..., None] + phi
+    cj, sj = jnp.cos(bj), jnp.sin(bj)
+    c0, s0 = jnp.cos(beta)[..., None], jnp.sin(beta)[..., None]
+    gx = -w * (fn / c * cj + ft / (1.0 + c) * (sj + s0))
+    gy = -w * (fn / c * sj - ft / (1.0 + c) * (cj + c0))
+    Rn = R[..., None]
+    coef = jnp.full(gx.shape, -2.0 / (jnp.pi * m_per_px), gx.dtype)
+    geo = jnp.stack([Rn * cj, Rn * sj, gx, gy, coef], -1)  # (..., K, n, 5)
+    return geo.reshape(geo.shape[:-3] + (-1, 5))
+
+
+def stress_elements(x, y, geometry, radius_px):
+    """:func:`stress_at` vectorised over the rows of ``geometry`` (..., E, 5) instead of a loop:
+    for the many elements of :func:`arc_geometry` an unrolled loop makes reverse-mode
+    gradients compile ~20x slower (one slice and one scatter per element and column).
+    ``x``, ``y`` broadcast against each other; returns ``(sxx, syy, sxy)`` of their shape."""
+    tiny = (1e-6 * radius_px) ** 2
+    px, py, cx, cy, coef = (geometry[..., i] for i in range(5))
+    dx = jnp.asarray(x)[..., None] - px
+    dy = jnp.asarray(y)[..., None] - py
+    inv = 1.0 / jnp.maximum(dx * dx + dy * dy, tiny)
+    w = coef * (dx * cx + dy * cy) * (inv * inv)
+    wx = w * dx
+    return jnp.sum(wx * dx, -1), jnp.sum(w * dy * dy, -1), jnp.sum(wx * dy, -1)
+
+
+def arc_isotropic_term(radius_px, f, alpha, mask, m_per_px, half_width, nodes):
+    """The isotropic tension completing the disk solution of :func:`arc_geometry`'s loads:
+    ``sum_k fn_k / c_k / (2 pi R)`` (N/m), the elements' inward normal components summed
+    (the tangential parts cancel by symmetry); at ``a = 0`` :func:`isotropic_term`."""
+    dt = jnp.result_type(f, 1.0)
+    u, w = (jnp.asarray(v, dt) for v in nodes)
+    f = jnp.where(mask, f, 0.0)
+    alpha = jnp.where(mask, alpha, 0.0)
+    a = jnp.where(mask, jnp.broadcast_to(half_width, f.shape), 0.0)
+    R = jnp.asarray(radius_px)[..., None]
+    c = jnp.sum(w * jnp.cos((a / R)[..., None] * u), -1)
+    return jnp.sum(f * jnp.cos(alpha) / c, -1) / (2.0 * jnp.pi * jnp.asarray(radius_px) * m_per_px)
+
+
+class ArcLoad(NamedTuple):
+    """A finite contact width: arc half-length ``half_width`` (px; scalar, (K,) or (N, K)),
+    the pressure ``profile`` (:data:`PROFILES`) and the number of quadrature ``nodes``."""
+
+    half_width: object
+    profile: str = "hertz"
+    nodes: int = 12
+
+
+def stress_arc(points, radius_px, f, alpha, beta, mask, m_per_px, arc: ArcLoad, isotropic: bool = False):
+    """:func:`stress` with every contact spread over a rim arc (:func:`arc_geometry`).
+
+    Args:
+      points, radius_px, f, alpha, beta, mask, m_per_px: as in :func:`stress`.
+      arc: :class:`ArcLoad` (``half_width`` broadcasts against (K,)).
+      isotropic: add :func:`arc_isotropic_term`.
+
+    Returns:
+      ``(sxx, syy, sxy)``, each (P,), N/m; differentiable in f, alpha and the half-width
+      (``a = 0`` included), equal to :func:`stress` at ``a = 0``.
+    """
+    x = jnp.asarray(points)
+    nodes = arc_nodes(arc.nodes, arc.profile)
+    geo = arc_geometry(radius_px, f, alpha, beta, mask, m_per_px, arc.half_width, nodes)
+    sxx, syy, sxy = stress_elements(x[..., 0], x[..., 1], geo, radius_px)
+    if isotropic:
+        iso = arc_isotropic_term(radius_px, f, alpha, mask, m_per_px, arc.half_width, nodes)
+        sxx = sxx + iso
+        syy = syy + iso
+    return sxx, syy, sxy
+
+
+def hertz_half_width(f, r_eff_m, e_eff_pa, thickness_m):
+    """Half-width (m) of the contact strip of two parallel cylinders (2-D Hertz):
+    ``a = sqrt(4 F R* / (pi E* t))``.
+
+    Args:
+      f: normal force (N), any shape; ``f <= 0`` gives 0 (NaN-free gradient: double-where).
+      r_eff_m: effective radius ``R* = R1 R2 / (R1 + R2)`` (m; a wall: ``R* = R``).
+      e_eff_pa: effective modulus ``E* = E / (2 (1 - nu^2))`` for two disks of one material,
+        ``E / (1 - nu^2)`` against a rigid wall (Pa).
+      thickness_m: disk thickness t (m).
+    """
+    ok = f > 0
+    return jnp.where(ok, jnp.sqrt(4.0 * jnp.where(ok, f, 1.0) * r_eff_m / (jnp.pi * e_eff_pa * thickness_m)), 0.0)
