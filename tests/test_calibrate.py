@@ -238,16 +238,17 @@ def test_residual_halo_is_traction_free_and_in_equilibrium():
 
 # --------------------------------------------------------------------------- several loads, a real scene
 
-def _scene_image(F, *, halo=(0.0, 4.0), R=28.0, blur=0.8, illum=(0.08, -0.05), jpeg=92, seed=0, ss=3):
+def _scene_image(F, *, halo=(0.0, 4.0), width=0.0, R=28.0, blur=0.8, illum=(0.08, -0.05), jpeg=92, seed=0, ss=3):
     """A one-disk photograph under a vertical diametral load F (N) with a residual-stress halo
-    ``(K / f_sigma, p)``, an illumination plane, a camera blur, noise, 8-bit JPEG compression;
-    rendered on a ``ss x ss`` sub-pixel grid and averaged (the fit samples pixel centres)."""
+    ``(K / f_sigma, p)``, contacts spread over arcs of half-width ``width`` px (Hertz profile),
+    an illumination plane, a camera blur, noise, 8-bit JPEG compression; rendered on a
+    ``ss x ss`` sub-pixel grid and averaged (the fit samples pixel centres)."""
     import cv2
     import jax.numpy as jnp
 
     from photojax.forward.blur import gaussian_blur
     from photojax.forward.optics import photoelastic_intensity
-    from photojax.forward.stress import residual_halo, stress
+    from photojax.forward.stress import ArcLoad, residual_halo, stress_arc
 
     h = int(R) + 12
     cx, cy = h + 0.3, h - 0.4
@@ -258,7 +259,8 @@ def _scene_image(F, *, halo=(0.0, 4.0), R=28.0, blur=0.8, illum=(0.08, -0.05), j
     for ox in off:
         for oy in off:
             pts = jnp.asarray(np.stack([xx + ox - cx, yy + oy - cy], -1).reshape(-1, 2))
-            sxx, syy, sxy = stress(pts, R, f.f[0], f.alpha[0], c.beta[0], c.mask[0], TRUE.m_per_px)
+            sxx, syy, sxy = stress_arc(pts, R, f.f[0], f.alpha[0], c.beta[0], c.mask[0], TRUE.m_per_px,
+                                       ArcLoad(width, "hertz", 16))
             hxx, hyy, hxy = residual_halo(pts, R, halo[0] * TRUE.f_sigma, halo[1])
             s = np.asarray(photoelastic_intensity(sxx + hxx, syy + hyy, sxy + hxy, TRUE.f_sigma))
             inside = ((xx + ox - cx) ** 2 + (yy + oy - cy) ** 2 < R * R).reshape(-1)
@@ -274,17 +276,20 @@ def _scene_image(F, *, halo=(0.0, 4.0), R=28.0, blur=0.8, illum=(0.08, -0.05), j
     return LoadImage(out, disks, c, f)
 
 
-LOADS_FRINGES = (0.8, 1.3, 1.9, 2.6)  # centre fringe orders of the loads
+LOADS_FRINGES = (0.8, 1.6, 2.6)  # centre fringe orders of the loads
 
 
 @pytest.fixture(scope="module")
 def halo_series():
     F1 = fringe_force(28.0, TRUE.f_sigma, TRUE.m_per_px)
-    return [_scene_image(n * F1, halo=(0.6, 5.0), seed=j) for j, n in enumerate(LOADS_FRINGES)]
+    # contact half-width 3 px at the largest load, as sqrt(F) (Hertz)
+    return [_scene_image(n * F1, halo=(0.6, 5.0), width=3.0 * np.sqrt(n / LOADS_FRINGES[-1]), seed=j)
+            for j, n in enumerate(LOADS_FRINGES)]
 
 
-def test_calibrate_loads_joint_with_halo_jpeg_and_illumination(halo_series):
-    st = CalibrationSettings(fit=("f_sigma", "I0", "background", "blur_sigma_px", "illumination", "halo"))
+def test_calibrate_loads_joint_with_halo_width_jpeg_and_illumination(halo_series):
+    st = CalibrationSettings(fit=("f_sigma", "I0", "background", "blur_sigma_px", "illumination", "halo",
+                                  "contact_width"))
     cal = calibrate_loads(halo_series, Optics(f_sigma=3000.0), st)  # a start 20x off: the scan ignores it
     assert cal.values["f_sigma"] == pytest.approx(140.0, rel=0.02)
     lo, hi = cal.interval["f_sigma"]
@@ -292,6 +297,7 @@ def test_calibrate_loads_joint_with_halo_jpeg_and_illumination(halo_series):
     assert cal.values["halo_K"] == pytest.approx(0.6 * 140.0, rel=0.15)
     assert cal.values["halo_p"] == pytest.approx(5.0, rel=0.2)
     assert cal.values["illum_x"] == pytest.approx(0.08, abs=0.03)
+    assert cal.values["contact_width"] == pytest.approx(3.0, abs=1.5)
     assert cal.status == Status.CONVERGED and cal.consistency["consistent"]
     assert len(cal.per_load) == len(LOADS_FRINGES)
     for d in cal.per_load:

@@ -19,6 +19,8 @@ def add_arguments(p):
     p.add_argument("--fix", default="", help="comma-separated parameters to keep fixed (e.g. blur_sigma_px)")
     p.add_argument("--halo", action="store_true", help="also fit a residual-stress halo (K, p) shared by the "
                                                        "photographs")
+    p.add_argument("--width", action="store_true", help="also fit the contact half-width at the largest load "
+                                                        "(px; Hertz: as sqrt(F) over the loads)")
 
 
 def _disks(path, fr, args, cfg):
@@ -43,7 +45,8 @@ def _settings(args, cfg):
     fix = {s.strip() for s in args.fix.split(",") if s.strip()}
     if fix - set(PARAMS):
         raise ValueError(f"--fix: unknown parameters {sorted(fix - set(PARAMS))}; choose from {PARAMS}")
-    fit = [p for p in cfg.calibrate.fit if p not in fix] + (["halo"] if args.halo and "halo" not in fix else [])
+    extra = [name for name, on in (("halo", args.halo), ("contact_width", args.width)) if on and name not in fix]
+    fit = [p for p in cfg.calibrate.fit if p not in fix] + extra
     return cfg.calibrate.replace(fit=tuple(dict.fromkeys(fit)), check=False), fix
 
 

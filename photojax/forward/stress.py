@@ -276,6 +276,8 @@ def hertz_half_width(f, r_eff_m, e_eff_pa, thickness_m):
     """
     ok = f > 0
     return jnp.where(ok, jnp.sqrt(4.0 * jnp.where(ok, f, 1.0) * r_eff_m / (jnp.pi * e_eff_pa * thickness_m)), 0.0)
+
+
 def residual_halo(points, radius_px, K, p):
     """Axisymmetric residual stress of a disk: a rim halo, zero traction on the rim.
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from photojax.forward.blur import gaussian_blur
 from photojax.forward.optics import photoelastic_intensity
-from photojax.forward.stress import residual_halo, stress
+from photojax.forward.stress import ArcLoad, residual_halo, stress, stress_arc
 from photojax.image.settings import CALIBRATION_PARAMS, CalibrationSettings
 from photojax.inverse.lsq import confidence_interval, fit_curve, least_squares
 from photojax.inverse.pixels import noise_map
@@ -35,11 +35,13 @@ from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
 
 PARAMS = CALIBRATION_PARAMS
 #: the values a calibration reports (the fit names ``illumination`` and ``halo`` each stand for two)
-VALUES = ("f_sigma", "I0", "background", "blur_sigma_px", "illum_x", "illum_y", "halo_K", "halo_p")
+VALUES = ("f_sigma", "I0", "background", "blur_sigma_px", "illum_x", "illum_y", "halo_K", "halo_p", "contact_width")
 _OF_FIT = {"f_sigma": ("f_sigma",), "I0": ("I0",), "background": ("background",),
-           "blur_sigma_px": ("blur_sigma_px",), "illumination": ("illum_x", "illum_y"), "halo": ("halo_K", "halo_p")}
+           "blur_sigma_px": ("blur_sigma_px",), "illumination": ("illum_x", "illum_y"), "halo": ("halo_K", "halo_p"),
+           "contact_width": ("contact_width",)}
 _MIN_BLUR = 0.05  # px: the blur width is held above this (the kernel stays finite)
-_N_SHARED = 4  # theta = [log f_sigma, blur, halo k (K / f_sigma), halo p] + [I0, bg, ax, ay] per load
+_N_SHARED = 5  # theta = [log f_sigma, blur, halo k (K / f_sigma), halo p, width] + [I0, bg, ax, ay] per load
+_ARC_NODES = 8  # quadrature nodes of a contact spread over an arc
 _N_LOCAL = 4
 
 
@@ -106,6 +108,7 @@ class _Cfg(NamedTuple):
     polariscope: str
     use_blur: bool
     halo: bool
+    width: bool
     m_per_px: float
     kernel: int
 
@@ -116,14 +119,18 @@ def _image_model(shared, local, a, cfg: _Cfg):
     fs = jnp.exp(shared[0])
     K, p = shared[2] * fs, jnp.maximum(shared[3], 0.1)
 
-    def one(pt, r, f_, a_, b_, m_):
-        sxx, syy, sxy = stress(pt, r, f_, a_, b_, m_, cfg.m_per_px)
+    def one(pt, r, f_, a_, b_, m_, w_):
+        if cfg.width:  # half-width a = width sqrt(F / F_max) (Hertz)
+            sxx, syy, sxy = stress_arc(pt, r, f_, a_, b_, m_, cfg.m_per_px, ArcLoad(jnp.abs(shared[4]) * w_, "hertz",
+                                                                                         _ARC_NODES))
+        else:
+            sxx, syy, sxy = stress(pt, r, f_, a_, b_, m_, cfg.m_per_px)
         if cfg.halo:
             hxx, hyy, hxy = residual_halo(pt, r, K, p)
             sxx, syy, sxy = sxx + hxx, syy + hyy, sxy + hxy
         return photoelastic_intensity(sxx, syy, sxy, fs, 1.0, 0.0, cfg.polariscope)
 
-    s2 = jax.vmap(one)(a["pts"], a["R"], a["f"], a["alpha"], a["beta"], a["mask"])  # (N, P)
+    s2 = jax.vmap(one)(a["pts"], a["R"], a["f"], a["alpha"], a["beta"], a["mask"], a["wscale"])  # (N, P)
     owner = a["owner"]
     s = jnp.where(owner >= 0, jnp.take_along_axis(s2, jnp.maximum(owner, 0)[None], 0)[0], 0.0)
     img = (local[0] + local[2] * a["xn"] + local[3] * a["yn"]) * s + local[1]
@@ -207,17 +214,19 @@ def calibrate_loads(loads, optics: Optics | None = None,
         raise ValueError("calibrate_loads needs at least one photograph (LoadImage)")
     fit = settings.fit
     blur0 = _blur_start(optics, fit)
-    cfg = _Cfg(optics.polariscope, blur0 > 0, "halo" in fit, float(optics.m_per_px),
+    width = "contact_width" in fit or settings.contact_width > 0
+    cfg = _Cfg(optics.polariscope, blur0 > 0, "halo" in fit, width, float(optics.m_per_px),
                max(10, int(math.ceil(12 * max(blur0, 0.5)))))
-    args = _padded([_problem(ld, optics, settings, cfg.kernel) for ld in loads])
+    fmax = max(_largest_load(ld) for ld in loads)
+    args = _padded([_problem(ld, optics, settings, cfg.kernel, fmax) for ld in loads])
     stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *args)
-    shared0 = np.array([math.log(optics.f_sigma), blur0, 0.0, settings.halo_p])
+    shared0 = np.array([math.log(optics.f_sigma), blur0, 0.0, settings.halo_p, settings.contact_width])
     scan = {"lo": optics.f_sigma, "hi": optics.f_sigma, "best": optics.f_sigma, "at_bound": False}
     if "f_sigma" in fit:
         scan = _scan(shared0, args, loads, optics, settings, cfg)
         shared0[0] = math.log(scan["best"])
-    if cfg.halo:
-        shared0 = _halo_start(shared0, args, scan, optics, settings, cfg)
+    if cfg.halo or "contact_width" in fit:
+        shared0 = _halo_start(shared0, args, [ld.disks for ld in loads], optics, settings, cfg)
     local0 = [_linear_start(np.asarray(_columns(jnp.asarray(shared0, a["y"].dtype), a, cfg)), a, optics, fit)[1]
               for a in args]
     theta0 = np.concatenate([shared0] + [np.asarray(l_) for l_ in local0])
@@ -242,7 +251,7 @@ def _blur_start(optics: Optics, fit) -> float:
 
 def _param_mask(fit, cfg: _Cfg, n_loads: int) -> np.ndarray:
     """Which entries of theta are fitted."""
-    shared = ["f_sigma" in fit, "blur_sigma_px" in fit and cfg.use_blur, cfg.halo, cfg.halo]
+    shared = ["f_sigma" in fit, "blur_sigma_px" in fit and cfg.use_blur, cfg.halo, cfg.halo, "contact_width" in fit]
     local = ["I0" in fit, "background" in fit, "illumination" in fit, "illumination" in fit]
     return np.array(shared + local * n_loads)
 
@@ -259,7 +268,12 @@ def _lsq(cfg: _Cfg, theta0, pm, args, max_steps: int):
                          param_mask=jnp.asarray(pm), max_steps=max_steps)
 
 
-def _problem(ld: LoadImage, optics: Optics, settings: CalibrationSettings, kernel: int):
+def _largest_load(ld: LoadImage) -> float:
+    """The largest contact force of a photograph (N)."""
+    return float(np.max(np.where(np.asarray(ld.contacts.mask, bool), np.abs(np.asarray(ld.forces.f, float)), 0.0)))
+
+
+def _problem(ld: LoadImage, optics: Optics, settings: CalibrationSettings, kernel: int, fmax: float):
     """The model's arguments for one photograph (its crop) and the crop's intensities."""
     validate_scene(ld.disks, ld.contacts, ld.forces, optics)
     img = np.asarray(ld.image, np.float64)
@@ -269,7 +283,10 @@ def _problem(ld: LoadImage, optics: Optics, settings: CalibrationSettings, kerne
         raise ValueError("image contains non-finite values; mask or repair them before calibrating")
     dt = jnp.float64 if jax.dtypes.canonicalize_dtype(np.float64) == jnp.float64 else jnp.float32
     exclusion = None if settings.exclusion_px == "auto" else settings.exclusion_px
-    return _crop_problem(img, ld, exclusion, dt, kernel + 2)
+    args, crop = _crop_problem(img, ld, exclusion, dt, kernel + 2)
+    f = np.where(np.asarray(ld.contacts.mask, bool), np.abs(np.asarray(ld.forces.f, float)), 0.0)
+    args["wscale"] = jnp.asarray(np.sqrt(f / fmax) if fmax > 0 else f, dt)
+    return args, crop
 
 
 def _padded(problems):
@@ -289,7 +306,7 @@ def _padded(problems):
         disk = lambda v, fill=0: jnp.pad(v, [(0, N - n)] + [(0, K - k)] * (v.ndim - 1), constant_values=fill)
         pts = jnp.moveaxis(img(jnp.moveaxis(a["pts"], -1, 0)), 0, -1)
         out.append({"pts": jnp.pad(pts, [(0, N - n), (0, 0), (0, 0)]), "R": disk(a["R"], 1.0),
-                    "f": disk(a["f"]), "alpha": disk(a["alpha"]), "beta": disk(a["beta"]),
+                    "f": disk(a["f"]), "alpha": disk(a["alpha"]), "beta": disk(a["beta"]), "wscale": disk(a["wscale"]),
                     "mask": disk(a["mask"], False), "owner": img(a["owner"], -1),
                     "shape": jnp.zeros((H, W), a["shape"].dtype), "xn": img(a["xn"]), "yn": img(a["yn"]),
                     "y": img(a["y"]), "use": img(a["use"], False), "noise": a["noise"]})
@@ -420,17 +437,25 @@ def _scan(shared0, args, loads, optics: Optics, settings: CalibrationSettings, c
     return {"lo": float(lo), "hi": float(hi), "best": float(best), "at_bound": bool(at_bound)}
 
 
-def _halo_start(shared0, args, scan: dict, optics: Optics, settings: CalibrationSettings, cfg: _Cfg):
-    """The halo's start: the best of a small grid of ``k = K / f_sigma`` (fringes) and ``p``,
-    then ``f_sigma`` re-refined around the scan's best with that halo."""
+def _halo_start(shared0, args, disks, optics: Optics, settings: CalibrationSettings, cfg: _Cfg):
+    """The start of the halo and the contact width: the best of a small grid of the halo's
+    ``k = K / f_sigma`` (fringes) and ``p`` and of widths (a fraction of the mean radius;
+    the given one when held), then ``f_sigma`` re-refined around the scan's best."""
     fit = settings.fit
-    best = (np.inf, 0.05, settings.halo_p)
-    for k in (-1.0, -0.5, -0.25, -0.1, 0.05, 0.1, 0.25, 0.5, 1.0):
-        for p in sorted({2.0, settings.halo_p, 8.0}):
-            c = _scan_cost(np.r_[shared0[:2], k, p], args, optics, fit, cfg)
-            if c < best[0]:
-                best = (c, k, p)
-    out = np.r_[shared0[:2], best[1], best[2]]
+    r_mean = float(np.mean([np.mean(np.asarray(d.radii, float)) for d in disks]))
+    ks = (-1.0, -0.5, -0.25, -0.1, 0.05, 0.1, 0.25, 0.5, 1.0) if cfg.halo else (shared0[2],)
+    ps = sorted({2.0, settings.halo_p, 8.0}) if cfg.halo else (shared0[3],)
+    ws = ((settings.contact_width,) if settings.contact_width > 0 else (0.02 * r_mean, 0.05 * r_mean, 0.1 * r_mean)) \
+        if "contact_width" in fit else (shared0[4],)
+    best = (np.inf, shared0)
+    for k in ks:
+        for p in ps:
+            for w in ws:
+                t = np.r_[shared0[:2], k, p, w]
+                c = _scan_cost(t, args, optics, fit, cfg)
+                if c < best[0]:
+                    best = (c, t)
+    out = best[1]
     if "f_sigma" in fit:
         fine = math.exp(shared0[0]) * np.geomspace(0.8, 1.25, 21)
         fc = np.array([_scan_cost(np.r_[math.log(fs), out[1:]], args, optics, fit, cfg) for fs in fine])
@@ -457,20 +482,21 @@ def _linear_start(cols, a, optics: Optics, fit):
 
 
 def _named(theta, se, lo, hi):
-    """The reported values from theta's entries ``[log fs, blur, k, p, I0, bg, ax, ay]`` (one
-    load): dicts value, stderr and interval (illumination relative to I0, halo K in N/m)."""
+    """The reported values from theta's entries ``[log fs, blur, k, p, width, I0, bg, ax, ay]``
+    (one load): dicts value, stderr and interval (illumination relative to I0, halo K in N/m)."""
     fs = math.exp(theta[0])
-    I0 = theta[4]
-    vals = {"f_sigma": fs, "I0": I0, "background": theta[5], "blur_sigma_px": abs(theta[1]),
-            "illum_x": theta[6] / I0 if I0 else 0.0, "illum_y": theta[7] / I0 if I0 else 0.0,
-            "halo_K": theta[2] * fs, "halo_p": theta[3]}
+    I0 = theta[5]
     rel = 1.0 / abs(I0) if I0 else 0.0
-    stderr = {"f_sigma": fs * se[0], "I0": se[4], "background": se[5], "blur_sigma_px": se[1],
-              "illum_x": se[6] * rel, "illum_y": se[7] * rel, "halo_K": se[2] * fs, "halo_p": se[3]}
-    interval = {"f_sigma": (math.exp(lo[0]), math.exp(hi[0])), "I0": (lo[4], hi[4]),
-                "background": (lo[5], hi[5]), "blur_sigma_px": (lo[1], hi[1]),
-                "illum_x": (lo[6] * rel, hi[6] * rel), "illum_y": (lo[7] * rel, hi[7] * rel),
-                "halo_K": (lo[2] * fs, hi[2] * fs), "halo_p": (lo[3], hi[3])}
+    vals = {"f_sigma": fs, "I0": I0, "background": theta[6], "blur_sigma_px": abs(theta[1]),
+            "illum_x": theta[7] * rel, "illum_y": theta[8] * rel, "halo_K": theta[2] * fs, "halo_p": theta[3],
+            "contact_width": abs(theta[4])}
+    stderr = {"f_sigma": fs * se[0], "I0": se[5], "background": se[6], "blur_sigma_px": se[1],
+              "illum_x": se[7] * rel, "illum_y": se[8] * rel, "halo_K": se[2] * fs, "halo_p": se[3],
+              "contact_width": se[4]}
+    interval = {"f_sigma": (math.exp(lo[0]), math.exp(hi[0])), "I0": (lo[5], hi[5]),
+                "background": (lo[6], hi[6]), "blur_sigma_px": (lo[1], hi[1]),
+                "illum_x": (lo[7] * rel, hi[7] * rel), "illum_y": (lo[8] * rel, hi[8] * rel),
+                "halo_K": (lo[2] * fs, hi[2] * fs), "halo_p": (lo[3], hi[3]), "contact_width": (lo[4], hi[4])}
     return vals, stderr, interval
 
 
@@ -484,7 +510,7 @@ def _calibration(res, npx: int, noise: float, optics: Optics, settings: Calibrat
     vals, stderr, interval = _named(take(p), take(se), take(lo), take(hi))
     start = {"f_sigma": optics.f_sigma, "I0": optics.I0, "background": optics.background,
              "blur_sigma_px": optics.blur_sigma_px, "illum_x": 0.0, "illum_y": 0.0, "halo_K": 0.0,
-             "halo_p": settings.halo_p}
+             "halo_p": settings.halo_p, "contact_width": settings.contact_width}
     for name, keys in _OF_FIT.items():
         if name not in settings.fit or (name == "blur_sigma_px" and not cfg.use_blur):
             for k in keys:  # held fixed: the input value exactly (not its float32 round trip)
@@ -512,7 +538,7 @@ def _per_load(cfg: _Cfg, theta, pm, stacked, settings: CalibrationSettings, load
     L = len(loads)
     loc = theta[_N_SHARED:].reshape(L, _N_LOCAL)
     t0 = np.concatenate([np.broadcast_to(theta[:_N_SHARED], (L, _N_SHARED)), loc], 1)
-    m = np.concatenate([np.broadcast_to([pm[0], False, False, False], (L, _N_SHARED)),
+    m = np.concatenate([np.broadcast_to([pm[0]] + [False] * (_N_SHARED - 1), (L, _N_SHARED)),
                         pm[_N_SHARED:].reshape(L, _N_LOCAL)], 1)
     res = _lsq(cfg, t0, m, jax.tree_util.tree_map(lambda a: a[:, None], stacked), settings.max_steps)
     p = np.asarray(res.params, float)
@@ -526,9 +552,10 @@ def _per_load(cfg: _Cfg, theta, pm, stacked, settings: CalibrationSettings, load
         fs = math.exp(p[j, 0])
         out.append({"load": float(f.max()), "f_sigma": fs, "stderr": fs * se[j, 0] if m[j, 0] else 0.0,
                     "interval": (math.exp(lo[j, 0]), math.exp(hi[j, 0])),
-                    "status": _misfit_status(int(res.status[j]), rms, float(stacked["noise"][j]), float(p[j, 4]),
-                                             settings),
-                    "I0": float(p[j, 4]), "background": float(p[j, 5]), "rms": rms, "n_pixels": npx})
+                    "status": _misfit_status(int(res.status[j]), rms, float(stacked["noise"][j]),
+                                             float(p[j, _N_SHARED]), settings),
+                    "I0": float(p[j, _N_SHARED]), "background": float(p[j, _N_SHARED + 1]), "rms": rms,
+                    "n_pixels": npx})
     return tuple(out)
 
 

@@ -130,7 +130,8 @@ class CalibrationSettings(Settings):
     fit: tuple = setting(("f_sigma", "I0", "background", "blur_sigma_px", "illumination"), "parameters fitted "
                          "(the others are held at their start values): f_sigma, I0, background, blur_sigma_px, "
                          "illumination (a plane of fringe brightness over the disks), halo (residual stress "
-                         "K, p)", check=lambda v: _params(v), kind="list")
+                         "K, p), contact_width (the half-width of the platen contacts, Hertz: scaling as "
+                         "sqrt(F))", check=lambda v: _params(v), kind="list")
     exclusion_px: object = setting("auto", "radius excluded around each contact ('auto': max(3, 0.12 R))",
                                    units="px", lo=0.0, hi=1000.0, choices=("auto",))
     level: float = setting(0.95, "confidence level of the intervals", lo=0.5, hi=0.9999)
@@ -142,6 +143,9 @@ class CalibrationSettings(Settings):
                                   lo=0.5, hi=10.0)
     f_sigma_range: tuple = setting((1.0, 1e8), "plausible material fringe values (N/m): the scan stays inside",
                                    units="N/m", check=lambda v: _range(v), kind="list")
+    contact_width: float = setting(0.0, "half-width of the contacts at the largest load (held, or the start "
+                                   "when contact_width is fitted; 0: a start from a small grid), scaling as "
+                                   "sqrt(F) over the loads", units="px", lo=0.0, hi=1000.0)
     halo_p: float = setting(4.0, "starting exponent p of the residual-stress halo", lo=0.5, hi=40.0)
     fail_factor: float = setting(2.5, "the fit is failed (refused) when its rms exceeds fail_factor sqrt(noise^2 + "
                                  "(model_error I0)^2), noise estimated from the photograph", lo=1.0, hi=100.0)
@@ -157,7 +161,7 @@ class CalibrationSettings(Settings):
                           "inconsistent loads)")
 
 
-CALIBRATION_PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px", "illumination", "halo")
+CALIBRATION_PARAMS = ("f_sigma", "I0", "background", "blur_sigma_px", "illumination", "halo", "contact_width")
 
 
 def _range(v):
