@@ -217,12 +217,46 @@ def condition_on_zero(result: FitResult, contacts: Contacts, drop) -> FitResult:
                            balance=np.einsum("nij,nj->ni", A, np.concatenate([fn, ft], -1)))
 
 
-def contact_table(result: FitResult, contacts: Contacts):
+#: the physical-bounds codes of a contact (:func:`bounds_codes`)
+BOUNDS_CODES = ("ok", "fn<0", "|ft|>mu*fn", "nan")
+
+
+def bounds_codes(fn, ft, mu: float, rtol: float = 1e-6) -> np.ndarray:
+    """Which contacts violate the physical bounds ``fn >= 0`` (no tension) and ``|ft| <= mu fn``
+    (Coulomb friction), same shape as ``fn``, strings of :data:`BOUNDS_CODES`.
+
+    ``"fn<0"``: ``fn < -eps``; ``"|ft|>mu*fn"``: ``fn >= -eps`` but ``|ft| > mu fn + eps``;
+    ``"nan"``: a force is not finite (no data); ``"ok"`` otherwise. ``eps = rtol max |f|`` over
+    the finite forces given (round-off of a zero force is not a violation).
+
+    Args:
+      fn, ft: normal and tangential forces (N), any shape (equal).
+      mu: friction coefficient of the bound (``solver.mu``).
+      rtol: tolerance relative to the largest force.
+    """
+    fn = np.asarray(fn, float)
+    ft = np.asarray(ft, float)
+    fin = np.isfinite(fn) & np.isfinite(ft)
+    scale = float(np.max(np.hypot(fn, ft)[fin])) if fin.any() else 0.0
+    eps = rtol * scale
+    with np.errstate(invalid="ignore"):
+        tensile = fin & (fn < -eps)
+        slip = fin & ~tensile & (np.abs(ft) > mu * fn + eps)
+    out = np.full(fn.shape, "ok", dtype=object)
+    out[tensile] = "fn<0"
+    out[slip] = "|ft|>mu*fn"
+    out[~fin] = "nan"
+    return out
+
+
+def contact_table(result: FitResult, contacts: Contacts, mu: float | None = None):
     """One row per physical contact (pandas DataFrame).
 
     Columns ``id1, k1, id2, k2, fn, ft, f, alpha, stderr_fn, stderr_ft`` as seen from
-    ``id1`` (the lower index for shared contacts). In ``newton3`` mode a shared contact
-    appears once; in independent mode each side's fit is its own row (``id2`` = partner).
+    ``id1`` (the lower index for shared contacts), and with ``mu`` given, ``bounds`` (a code
+    of :func:`bounds_codes`) and ``physical`` (``bounds == "ok"``). In ``newton3`` mode a
+    shared contact appears once; in independent mode each side's fit is its own row (``id2``
+    = partner).
     """
     import pandas as pd
 
@@ -243,4 +277,8 @@ def contact_table(result: FitResult, contacts: Contacts):
         rows.append(dict(id1=int(i), k1=int(k), id2=j, k2=k2, fn=result.fn[i, k], ft=result.ft[i, k],
                          f=result.forces.f[i, k], alpha=result.forces.alpha[i, k],
                          stderr_fn=result.stderr_fn[i, k], stderr_ft=result.stderr_ft[i, k]))
-    return pd.DataFrame(rows)
+    df = pd.DataFrame(rows)
+    if mu is not None and len(df):
+        df["bounds"] = bounds_codes(df["fn"].to_numpy(float), df["ft"].to_numpy(float), mu)
+        df["physical"] = df["bounds"] == "ok"
+    return df

@@ -18,7 +18,10 @@ Output tables (0-based ids and pixels, see ``docs/conventions.md``):
   pressure, rms, I0, background, status;
 * ``contacts``: one row per disk and contact, as seen from ``id1`` (a shared contact
   appears twice, once from each disk, as in PeGS2's adjacency list): frame, id1, id2
-  (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft.
+  (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft, bounds (``ok``, ``fn<0``,
+  ``|ft|>mu*fn`` or ``nan``: :func:`photojax.inverse.result.bounds_codes`), physical
+  (``bounds == "ok"``); ``summary.json`` counts the violations (``n_unphysical``,
+  ``bounds_counts``).
 """
 from __future__ import annotations
 
@@ -29,6 +32,7 @@ import numpy as np
 import pandas as pd
 
 from photojax import runtime
+from photojax.inverse.result import BOUNDS_CODES, bounds_codes
 from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit_correlation
 from photojax.pipeline.config import Config, validate_config
 from photojax.scene import Disks, Forces
@@ -137,8 +141,9 @@ def _contacts(fr, ddf, cfg: Config, walls):
     return (ci, cj, cb), sig, cand, dr
 
 
-def _tables(ddf, solved, analysis, frame: int):
-    """The disks and contacts tables."""
+def _tables(ddf, solved, analysis, frame: int, mu: float):
+    """The disks and contacts tables (the contacts with their physical-bounds code, friction
+    coefficient ``mu``)."""
     contacts, res = solved.contacts, solved.fit
     Z, rat, sigma, P = analysis
     mask = np.asarray(contacts.mask, bool)
@@ -154,6 +159,8 @@ def _tables(ddf, solved, analysis, frame: int):
         "fn": res.fn[ii, kk], "ft": res.ft[ii, kk], "f": np.asarray(res.forces.f)[ii, kk],
         "alpha": np.asarray(res.forces.alpha)[ii, kk], "stderr_fn": res.stderr_fn[ii, kk],
         "stderr_ft": res.stderr_ft[ii, kk]})
+    cdf["bounds"] = bounds_codes(cdf["fn"].to_numpy(float), cdf["ft"].to_numpy(float), mu)
+    cdf["physical"] = cdf["bounds"] == "ok"
     return ddf_out, cdf
 
 
@@ -205,6 +212,16 @@ class _Found(NamedTuple):
     frame: int
 
 
+def _bounds_summary(res, contacts, solver) -> dict:
+    """The contacts (disk sides) violating the physical bounds, counted by code, and whether the
+    solve imposed them (``solver.bounds``)."""
+    m = np.asarray(contacts.mask, bool)
+    codes = bounds_codes(res.fn[m], res.ft[m], solver.mu)
+    return {"n_unphysical": int(np.isin(codes, ("fn<0", "|ft|>mu*fn")).sum()),
+            "bounds_counts": {c: int((codes == c).sum()) for c in BOUNDS_CODES if (codes == c).any()},
+            "bounds_imposed": bool(solver.bounds)}
+
+
 def _summary(fr, cfg, parts: _Found, analysis, timings):
     """summary.json's content."""
     from photojax import __version__
@@ -225,6 +242,7 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
         "fit_correlation": corr, "two_sided_disagreement": solved.two_sided, "mode": solved.mode,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
+        **_bounds_summary(res, contacts, cfg.solver),
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
         "contact_gap_correction_px": float(dr),
         "g2_noise": sig.noise_g2, "g2_threshold_force_N": sig.f_threshold,
@@ -271,7 +289,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit)
     stage("solve")
     analysis = _analysis(disks, solved, walls, fr.fringe_image.shape, cfg)
-    ddf_out, cdf = _tables(ddf, solved, analysis, frame)
+    ddf_out, cdf = _tables(ddf, solved, analysis, frame, cfg.solver.mu)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
     summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame), analysis,
