@@ -66,6 +66,7 @@ nav:
   - Conventions: conventions.md
   - The model: model.md
   - Status codes: status.md
+  - Calibration: calibration.md
   - Configuration: config.md
   - Architecture: architecture.md
   - Notebooks:
