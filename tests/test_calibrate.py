@@ -312,3 +312,15 @@ def test_calibrate_loads_without_the_halo_reports_the_inconsistency(halo_series)
     assert per.max() / per.min() - 1 == pytest.approx(cal.consistency["spread"])
     with pytest.raises(ValueError, match="calibration refused.*(--halo|reproduce)"):
         check_calibration(cal, [v.disks for v in halo_series], CalibrationSettings().fit)
+
+
+def test_calibrate_bins_a_large_disk_and_reports_in_input_pixels():
+    F = 2.0 * fringe_force(125.0, TRUE.f_sigma, TRUE.m_per_px)
+    v = _scene_image(F, R=125.0, blur=1.6, illum=(0.0, 0.0), ss=2)
+    cal = calibrate_loads([v], Optics(), CalibrationSettings(fit=("f_sigma", "I0", "background", "blur_sigma_px")))
+    assert cal.binning == 2  # 'auto': the radius stays >= 60 px
+    assert cal.values["f_sigma"] == pytest.approx(140.0, rel=0.01)
+    assert cal.values["blur_sigma_px"] == pytest.approx(1.6, abs=0.5)  # in the input's pixels
+    assert cal.optics.m_per_px == TRUE.m_per_px  # the input scale, not the binned one
+    one = calibrate_loads([v], Optics(), CalibrationSettings(fit=("f_sigma", "I0", "background"), bin=1))
+    assert one.binning == 1 and one.values["f_sigma"] == pytest.approx(cal.values["f_sigma"], rel=0.01)

@@ -57,7 +57,8 @@ def _report(cal, fix) -> list:
 
     lvl = int(round(cal.level * 100))
     out = [f"fit status: {Status.name(cal.status)} ({cal.n_pixels} pixels, rms {cal.rms:.3g}); fixed: "
-           f"{', '.join(sorted(fix)) or 'none'}; f_sigma scanned over [{cal.scan['lo']:.4g}, {cal.scan['hi']:.4g}] N/m"]
+           f"{', '.join(sorted(fix)) or 'none'}; f_sigma scanned over [{cal.scan['lo']:.4g}, {cal.scan['hi']:.4g}] N/m"
+           + (f"; photographs binned by {cal.binning}" if cal.binning > 1 else "")]
     for k in VALUES:
         lo, hi = cal.interval[k]
         out.append(f"{k:>14s} = {cal.values[k]:.6g}  +- {cal.stderr[k]:.3g}  ({lvl}% [{lo:.6g}, {hi:.6g}])")

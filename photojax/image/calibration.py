@@ -84,6 +84,8 @@ class Calibration(NamedTuple):
         (:func:`photojax.inverse.pixels.noise_map`) on the disks' fitted pixels; a converged
         fit whose ``rms`` exceeds ``fail_factor sqrt(noise^2 + (model_error I0)^2)`` is
         ``failed``.
+      binning: the factor the photographs were binned by before the fit (``settings.bin``);
+        blur and contact width are reported in the input's pixels.
       scan: ``lo``, ``hi`` (N/m) of the coarse scan, ``best`` (its best value) and
         ``at_bound`` (the best lies at an end of the scan).
     """
@@ -100,6 +102,7 @@ class Calibration(NamedTuple):
     consistency: dict = {}
     scan: dict = {}
     noise: float = float("nan")
+    binning: int = 1
 
 
 class _Cfg(NamedTuple):
@@ -212,6 +215,15 @@ def calibrate_loads(loads, optics: Optics | None = None,
     loads = list(loads)
     if not loads:
         raise ValueError("calibrate_loads needs at least one photograph (LoadImage)")
+    b = _bin_factor(loads, settings)
+    if b > 1:  # fit the binned photographs, report in the input's pixels
+        binned = [_binned(ld, b) for ld in loads]
+        sub = settings.replace(contact_width=settings.contact_width / b,
+                               exclusion_px=settings.exclusion_px if settings.exclusion_px == "auto" else
+                               settings.exclusion_px / b)
+        opt_b = optics._replace(m_per_px=optics.m_per_px * b, blur_sigma_px=optics.blur_sigma_px / b)
+        cal = calibrate_loads(binned, opt_b, sub.replace(bin=1, check=False))
+        return _unbinned(cal, b, optics, settings, loads)
     fit = settings.fit
     blur0 = _blur_start(optics, fit)
     width = "contact_width" in fit or settings.contact_width > 0
@@ -239,6 +251,44 @@ def calibrate_loads(loads, optics: Optics | None = None,
     if settings.check:
         check_calibration(cal, [ld.disks for ld in loads], fit, settings)
     return cal
+
+
+def _bin_factor(loads, settings: CalibrationSettings) -> int:
+    """The binning factor: ``settings.bin``, or (``"auto"``) the largest keeping every disk
+    radius at 60 px or more."""
+    if settings.bin != "auto":
+        return max(int(settings.bin), 1)
+    r_min = min(float(np.min(np.asarray(ld.disks.radii, float))) for ld in loads)
+    return max(int(r_min // 60), 1)
+
+
+def _binned(ld: LoadImage, b: int) -> LoadImage:
+    """A photograph binned by ``b`` (pixel means, cv2's area interpolation on the whole blocks),
+    its disks in binned pixels."""
+    import cv2
+
+    img = np.asarray(ld.image, np.float64)
+    H, W = (img.shape[0] // b) * b, (img.shape[1] // b) * b
+    out = cv2.resize(img[:H, :W], (W // b, H // b), interpolation=cv2.INTER_AREA)
+    c = (np.asarray(ld.disks.centers, float) + 0.5) / b - 0.5
+    return LoadImage(out, Disks(c, np.asarray(ld.disks.radii, float) / b), ld.contacts, ld.forces)
+
+
+def _unbinned(cal: Calibration, b: int, optics: Optics, settings: CalibrationSettings, loads) -> Calibration:
+    """A calibration of binned photographs in the input's pixels (blur and contact width times
+    ``b``), checked against the input disks."""
+    scale = {"blur_sigma_px": b, "contact_width": b}
+    vals = {k: v * scale.get(k, 1) for k, v in cal.values.items()}
+    se = {k: v * scale.get(k, 1) for k, v in cal.stderr.items()}
+    iv = {k: (lo * scale.get(k, 1), hi * scale.get(k, 1)) for k, (lo, hi) in cal.interval.items()}
+    for k, v in (("blur_sigma_px", optics.blur_sigma_px), ("contact_width", settings.contact_width)):
+        if se[k] == 0.0:  # held: the input value exactly
+            vals[k], iv[k] = float(v), (float(v), float(v))
+    out = cal._replace(values=vals, stderr=se, interval=iv, binning=b,
+                       optics=optics._replace(f_sigma=vals["f_sigma"], blur_sigma_px=vals["blur_sigma_px"]))
+    if settings.check:
+        check_calibration(out, [ld.disks for ld in loads], settings.fit, settings)
+    return out
 
 
 def _blur_start(optics: Optics, fit) -> float:

@@ -146,6 +146,9 @@ class CalibrationSettings(Settings):
     contact_width: float = setting(0.0, "half-width of the contacts at the largest load (held, or the start "
                                    "when contact_width is fitted; 0: a start from a small grid), scaling as "
                                    "sqrt(F) over the loads", units="px", lo=0.0, hi=1000.0)
+    bin: object = setting("auto", "bin the photographs by this integer factor before fitting (pixel means; the "
+                          "radii, scale, blur and contact width follow); 'auto': the largest factor keeping the "
+                          "smallest disk radius at 60 px or more", lo=1.0, hi=64.0, choices=("auto",))
     halo_p: float = setting(4.0, "starting exponent p of the residual-stress halo", lo=0.5, hi=40.0)
     fail_factor: float = setting(2.5, "the fit is failed (refused) when its rms exceeds fail_factor sqrt(noise^2 + "
                                  "(model_error I0)^2), noise estimated from the photograph", lo=1.0, hi=100.0)
