@@ -157,6 +157,10 @@ def _with(cal, **changes):
     ({"stderr_blur_sigma_px": 8.0}, ["do not constrain ['blur_sigma_px']"]),
     ({"stderr_f_sigma": 200.0}, ["do not constrain ['f_sigma']"]),
     ({"interval_f_sigma": (141.0, 142.0)}, ["interval [141, 142] does not contain"]),
+    ({"scan_at_bound": True}, ["lies at a bound of the scan", "scan_decades"]),
+    ({"scan_hi": 100.0}, ["lies at a bound of the scan"]),
+    ({"consistency_consistent": False}, ["inconsistent f_sigma", "--halo", "require_consistent"]),
+    ({"status": Status.FAILED}, ["does not reproduce", "model_error"]),
 ])
 def test_check_calibration_names_the_cause(good_fit, changes, words):
     cal, disks = good_fit
@@ -166,6 +170,13 @@ def test_check_calibration_names_the_cause(good_fit, changes, words):
     for w in words:
         assert w in str(e.value)
     assert "calibration refused" in str(e.value)
+
+
+def test_inconsistent_loads_can_be_kept_but_not_hidden(good_fit):
+    cal, disks = good_fit
+    bad = _with(cal, consistency_consistent=False)
+    check_calibration(bad, disks, settings=CalibrationSettings(require_consistent=False))  # kept on request
+    assert not bad.consistency["consistent"]  # and still reported
 
 
 def test_check_calibration_ignores_fixed_parameters(good_fit):
