@@ -43,7 +43,7 @@ def test_contact_table_and_summary_count_the_violations():
     assert list(t.physical) == [True, False, False, True, True, True]
     assert "bounds" not in contact_table(res, contacts)  # without mu: the table as before
     s = _bounds_summary(res, contacts, SolveSettings())
-    assert s == {"n_unphysical": 2, "bounds_counts": {"ok": 4, "fn<0": 1, "|ft|>mu*fn": 1}, "bounds_imposed": False}
+    assert s == {"n_unphysical": 2, "bounds_counts": {"ok": 4, "fn<0": 1, "|ft|>mu*fn": 1}, "bounds_imposed": True}
 
 
 @pytest.fixture(scope="module")

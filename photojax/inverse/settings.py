@@ -61,7 +61,8 @@ class SolveSettings(Settings):
                            "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))
     balance_weight: float = setting(1.0, "weight of the balance penalty residuals ('penalty' only), per "
                                     "sqrt(pixel)", lo=0.0, hi=1e6)
-    bounds: bool = setting(False, "penalty residuals for fn >= 0 and |ft| <= mu fn")
+    bounds: bool = setting(True, "penalty residuals for fn >= 0 and |ft| <= mu fn (violations left are flagged in "
+                           "the contacts tables either way)")
     mu: float = setting(0.85, "friction coefficient of the Coulomb bound", lo=0.0, hi=10.0)
     bound_weight: float = setting(1.0, "weight of the bound residuals per sqrt(pixel) and fringe force",
                                   lo=0.0, hi=1e6)
