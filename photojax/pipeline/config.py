@@ -18,6 +18,7 @@ from pathlib import Path
 from photojax.image.settings import CalibrationSettings, ContactSettings, DetectSettings, ImageSettings
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import PEGS2_F_SIGMA, PEGS2_M_PER_PX, Optics
+from photojax.series.settings import SeriesSettings
 from photojax.settings import Settings, setting, settings_table
 
 __all__ = ["AnalysisSettings", "Config", "DEFAULTS", "OpticsSettings", "OutputSettings", "config_reference",
@@ -76,7 +77,7 @@ class OutputSettings(Settings):
 
 SECTIONS = {"image": ImageSettings, "detect": DetectSettings, "contacts": ContactSettings,
             "optics": OpticsSettings, "solver": SolveSettings, "analysis": AnalysisSettings,
-            "output": OutputSettings, "calibrate": CalibrationSettings}
+            "output": OutputSettings, "calibrate": CalibrationSettings, "series": SeriesSettings}
 
 
 @dataclass(frozen=True)
@@ -91,6 +92,7 @@ class Config:
     analysis: AnalysisSettings = field(default_factory=AnalysisSettings)
     output: OutputSettings = field(default_factory=OutputSettings)
     calibrate: CalibrationSettings = field(default_factory=CalibrationSettings)
+    series: SeriesSettings = field(default_factory=SeriesSettings)
 
     def replace(self, **sections) -> "Config":
         """A copy with whole sections replaced (settings objects or mappings of changes)."""

@@ -4,7 +4,8 @@ Folder names (``OUT/<folder>``): the image's file stem (``Step09-0003.png`` ->
 ``Step09-0003``) where no other input has the same stem; inputs that share a stem are named
 by their path relative to the common parent of those inputs, the suffix kept and ``/``
 written ``__`` (``a/x.tif``, ``b/x.tif``, ``a/x.png`` -> ``a__x.tif``, ``b__x.tif``,
-``a__x.png``). Names that would be hidden or clash with ``run.json`` get a leading ``_``.
+``a__x.png``). Names that would be hidden or clash with the run-level outputs (``run.json``,
+``tables``, ``time_series.png``) get a leading ``_``.
 
 Frame numbers (the contacts table's ``frame`` column, a centres file's ``frame`` column):
 the last integer in the file stem (``Step09-0003`` -> 3), so a file has the same number
@@ -37,6 +38,9 @@ __all__ = ["FramePlan", "RunLog", "clean_stale", "frame_lock", "frame_number", "
 
 RUN_LOG = "run.json"
 LOCKS = ".locks"
+#: names of the run-level outputs beside the frame folders (the run log, the run tables, the
+#: time-series figure): no frame folder takes them
+RUN_OUTPUTS = (RUN_LOG, "tables", "time_series.png")
 
 
 class FramePlan(NamedTuple):
@@ -54,7 +58,7 @@ def frame_number(path, position: int) -> int:
 
 
 def _safe(name: str) -> str:
-    return "_" + name if name.startswith(".") or name == RUN_LOG else name
+    return "_" + name if name.startswith(".") or name in RUN_OUTPUTS else name
 
 
 def _folder_names(paths: list[Path]) -> list[str]:
