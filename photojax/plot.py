@@ -235,3 +235,25 @@ def jamming_figures(df, summary: dict, out_dir, *, prefix: str = "jamming", dphi
     return [jamming_power_laws_figure(d, summary, out / f"{prefix}_fig2.png"),
             jamming_observables_figure(dd, out / f"{prefix}_fig3.png"),
             jamming_pz_rattlers_figure(d, dd, summary, out / f"{prefix}_fig4.png")]
+
+
+def time_series(frames_df, path):
+    """The run's time series: Z, P, number of contacts and mean contact force against the
+    frame number (one panel each), written to ``path`` (PNG); returns the path.
+
+    Args:
+      frames_df: the run's ``frames`` table (:class:`photojax.series.tables.RunTables`):
+        frame, Z, P (N/m), n_contacts, mean_force (N).
+      path: the PNG file (written atomically).
+    """
+    plt = pyplot()
+    df = frames_df.sort_values("frame", kind="stable")
+    panels = [("Z", "Z (contacts per disk)"), ("P", "P (N/m)"), ("n_contacts", "contacts"),
+              ("mean_force", "mean force (N)")]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 7), sharex=True)
+    for ax, (col, label) in zip(axes, panels):
+        ax.plot(df["frame"].to_numpy(), df[col].to_numpy(float), ".-", lw=1, ms=4)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("frame")
+    return save_figure(fig, path, dpi=100)
