@@ -22,7 +22,7 @@ from photojax import cli
 from photojax.pipeline import frame as frame_module
 from photojax.pipeline.config import load_config
 from photojax.pipeline.outputs import exchange_dirs, replace_dir, write_frame
-from photojax.pipeline.run import clean_stale, frame_number, plan_frames
+from photojax.pipeline.run import RUN_OUTPUTS, clean_stale, frame_number, plan_frames
 from photojax.synthetic import Camera, PackingSpec, packing_frame
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,7 +53,7 @@ def _write(path: Path, rgb) -> Path:
 
 
 def _frames(out: Path) -> list[str]:
-    return sorted(n for n in os.listdir(out) if not n.startswith(".") and n != "run.json")
+    return sorted(n for n in os.listdir(out) if not n.startswith(".") and n not in RUN_OUTPUTS)
 
 
 def _litter(out: Path) -> list[str]:

@@ -119,7 +119,7 @@ def test_cli_solve_writes_skips_and_forces(small_image, tmp_path, capsys):
     assert "already solved" in cap.out + cap.err
     assert cli.main(["solve", str(img), "--out", str(out), "--config", str(cfg), "--quiet", "--force"]) == 0
     assert (fd / "summary.json").stat().st_mtime_ns != m
-    assert sorted(os.listdir(out)) == [".locks", "frame_0001", "run.json"]  # no temporaries left
+    assert sorted(os.listdir(out)) == [".locks", "frame_0001", "run.json", "tables", "time_series.png"]  # no temporaries
 
 
 def test_cli_bad_input(small_image, tmp_path, capsys):

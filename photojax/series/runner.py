@@ -50,6 +50,7 @@ class Job(NamedTuple):
     force: bool
     t_start: float  # the file system's clock at the start of the run
     run: str  # this run's id in run.json
+    x64: bool  # JAX float64 mode of the run (set on every worker)
 
 
 class Outcome(NamedTuple):
@@ -136,6 +137,13 @@ def _skip(plan, folder: Path, job: Job) -> tuple[str, str] | None:
     return "skipped", f"already solved in {folder} (use --force to redo)"
 
 
+def _warm_capable(fn) -> bool:
+    import inspect
+
+    return "previous" in inspect.signature(fn).parameters or any(
+        p.kind is p.VAR_KEYWORD and p.name != "overrides" for p in inspect.signature(fn).parameters.values())
+
+
 def _solve(plan, folder: Path, job: Job, previous, bar):
     """Solve and write one frame; its run-log entry, message and result."""
     from photojax.pipeline import frame as frame_module
@@ -145,7 +153,7 @@ def _solve(plan, folder: Path, job: Job, previous, bar):
     c = job.centers
     if c is not None and "frame" in c:
         c = c[c.frame == plan.frame]
-    warm = {} if previous is None else {"previous": previous}
+    warm = {} if previous is None or not _warm_capable(frame_module.solve_image) else {"previous": previous}
     res = frame_module.solve_image(read_frame(plan), job.cfg, frame=plan.frame, progress=bar, centers=c, **warm)
     s = dict(res.summary, image=str(plan.path), page=plan.page, timestamp=plan.timestamp, run=job.run,
              warm_start=previous is not None)
@@ -200,6 +208,15 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
     return outcomes
 
 
+def _block_task(plans: list, job: Job) -> list[Outcome]:
+    """A block as a Dask task: the run's float64 mode, then :func:`solve_block`."""
+    import jax
+
+    if bool(jax.config.jax_enable_x64) != job.x64:
+        jax.config.update("jax_enable_x64", job.x64)
+    return solve_block(plans, job)
+
+
 @contextlib.contextmanager
 def dask_client(settings: SeriesSettings):
     """A ``distributed.Client`` on ``settings.scheduler``, or on a new ``LocalCluster`` of
@@ -221,7 +238,7 @@ def _run_dask(parts: list, job: Job, settings: SeriesSettings, report):
     from distributed import as_completed
 
     with dask_client(settings) as client:
-        futures = {client.submit(solve_block, part, job, pure=False, key=f"photojax-block-{k}-{job.run}"): part
+        futures = {client.submit(_block_task, part, job, pure=False, key=f"photojax-block-{k}-{job.run}"): part
                    for k, part in enumerate(parts)}
         for fut in as_completed(futures):
             try:
@@ -282,6 +299,7 @@ def run_series(plans: list, cfg: Config, out, *, settings: SeriesSettings | None
     Returns:
       :class:`SeriesRun`. A ``KeyboardInterrupt`` stops the run (exit code 130 in run.json).
     """
+    import jax
     from tqdm import tqdm
 
     from photojax.pipeline.run import RunLog, clean_stale
@@ -291,7 +309,7 @@ def run_series(plans: list, cfg: Config, out, *, settings: SeriesSettings | None
     t_start = writable(out)
     clean_stale(out)
     log = RunLog(out, plans, argv=argv)
-    job = Job(out, cfg, centers, bool(force), t_start, log.record["run"])
+    job = Job(out, cfg, centers, bool(force), t_start, log.record["run"], bool(jax.config.jax_enable_x64))
     parts = blocks(plans, settings.block_size)
     rc, tables = 130, None
     bar = tqdm(total=len(plans), desc="frames", unit="frame", disable=quiet, file=sys.stderr)
