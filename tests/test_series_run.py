@@ -1,6 +1,7 @@
 """Run tables and scale-out of `photojax solve`: every frame exactly once in the Parquet
 tables (equal to the frame folders' CSV), after SIGKILLs at several moments, on Dask workers
 (equal to the serial run), and with a Dask worker killed mid-block."""
+import contextlib
 import json
 import os
 import signal
@@ -167,11 +168,18 @@ def test_sigkill_at_several_moments_then_rerun_has_every_frame_once(movie, tmp_p
 
 
 def _children_gone(timeout=120):
+    """Whether this process's children (multiprocessing's resource tracker aside) are gone."""
     import psutil
 
-    me = psutil.Process()
-    return _wait_for(lambda: not [c for c in me.children(recursive=True) if c.is_running()
-                                  and c.status() != psutil.STATUS_ZOMBIE], timeout=timeout, dt=0.2)
+    def alive():
+        left = []
+        for c in psutil.Process().children(recursive=True):
+            with contextlib.suppress(psutil.Error):
+                if c.status() != psutil.STATUS_ZOMBIE and "resource_tracker" not in " ".join(c.cmdline()):
+                    left.append(c)
+        return left
+
+    return _wait_for(lambda: not alive(), timeout=timeout, dt=0.2)
 
 
 def _forces(out: Path) -> pd.DataFrame:

@@ -2,4 +2,5 @@ import sys
 
 from photojax.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when a worker process (multiprocessing spawn) imports it
+    sys.exit(main())

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import sys
 import tempfile
@@ -51,6 +52,7 @@ class Job(NamedTuple):
     t_start: float  # the file system's clock at the start of the run
     run: str  # this run's id in run.json
     x64: bool  # JAX float64 mode of the run (set on every worker)
+    cache: bool  # whether the run uses the persistent compilation cache (then so do the workers)
 
 
 class Outcome(NamedTuple):
@@ -209,11 +211,16 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
 
 
 def _block_task(plans: list, job: Job) -> list[Outcome]:
-    """A block as a Dask task: the run's float64 mode, then :func:`solve_block`."""
+    """A block as a Dask task: the run's float64 mode and compilation cache, then
+    :func:`solve_block`."""
     import jax
+
+    from photojax import runtime
 
     if bool(jax.config.jax_enable_x64) != job.x64:
         jax.config.update("jax_enable_x64", job.x64)
+    if job.cache and not jax.config.jax_compilation_cache_dir:
+        runtime.enable_compilation_cache()
     return solve_block(plans, job)
 
 
@@ -228,7 +235,8 @@ def dask_client(settings: SeriesSettings):
             client = stack.enter_context(Client(settings.scheduler))
         else:
             cluster = stack.enter_context(LocalCluster(n_workers=settings.workers, threads_per_worker=1,
-                                                       processes=True, dashboard_address=None))
+                                                       processes=True, dashboard_address=None,
+                                                       silence_logs=logging.ERROR))
             client = stack.enter_context(Client(cluster))
         yield client
 
@@ -309,7 +317,8 @@ def run_series(plans: list, cfg: Config, out, *, settings: SeriesSettings | None
     t_start = writable(out)
     clean_stale(out)
     log = RunLog(out, plans, argv=argv)
-    job = Job(out, cfg, centers, bool(force), t_start, log.record["run"], bool(jax.config.jax_enable_x64))
+    job = Job(out, cfg, centers, bool(force), t_start, log.record["run"], bool(jax.config.jax_enable_x64),
+              bool(jax.config.jax_compilation_cache_dir))
     parts = blocks(plans, settings.block_size)
     rc, tables = 130, None
     bar = tqdm(total=len(plans), desc="frames", unit="frame", disable=quiet, file=sys.stderr)

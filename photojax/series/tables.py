@@ -225,6 +225,7 @@ def _read_table(path: Path) -> pd.DataFrame:
     part = ds.partitioning(pa.schema([("block", pa.int32())]), flavor="hive")
     df = ds.dataset(path, format="parquet", partitioning=part).to_table().to_pandas()
     if "block" in df:
+        df["block"] = df["block"].astype(int)  # the pandas metadata stored with the files say str
         df = df.iloc[np.argsort(df.block.to_numpy(), kind="stable")].reset_index(drop=True)
     return df
 
