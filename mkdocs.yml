@@ -80,4 +80,5 @@ nav:
       - Inverse problem: api/inverse.md
       - Image: api/image.md
       - Pipeline: api/pipeline.md
+      - Series: api/series.md
       - Analysis and synthetic data: api/analysis.md
