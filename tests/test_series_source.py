@@ -13,7 +13,7 @@ pytest.importorskip("av")
 from photojax.image.io import load_frame  # noqa: E402
 from photojax.pipeline.run import FramePlan, plan_frames  # noqa: E402
 from photojax.series import open_frames  # noqa: E402
-from photojax.series.source import read_frame  # noqa: E402
+from photojax.series.source import close_videos, read_frame  # noqa: E402
 
 
 def _frames(n, h=24, w=40, seed=0):
@@ -36,15 +36,24 @@ def test_video_frames_lossless(tmp_path):
     np.testing.assert_allclose([p.timestamp for p in plans], np.arange(6) / 10, atol=1e-9)
     for k in (4, 1, 5, 0):  # random access
         np.testing.assert_array_equal(read_frame(plans[k]), fr[k])
+    for k in range(6):  # in order, through the reader kept open
+        np.testing.assert_array_equal(read_frame(plans[k]), fr[k])
+    close_videos()
+    np.testing.assert_array_equal(read_frame(plans[3]), fr[3])
 
 
-def test_video_frames_lossy_in_order(tmp_path):
-    """mpeg4 (lossy, inter-coded): each frame read back is the one written at its place."""
+@pytest.mark.parametrize("codec", ["mpeg4", "libx264"])
+def test_video_frames_lossy_in_order(tmp_path, codec):
+    """Lossy, inter-coded (libx264: B-frames, decode order != display order): each frame
+    read back is the one written at its place."""
     levels = np.array([30, 200, 90, 160, 60, 230, 120, 10])
-    yy, xx = np.mgrid[:32, :48]
-    fr = np.stack([np.clip(v + 0.5 * xx[..., None] + 0 * yy[..., None], 0, 255).repeat(3, -1) for v in levels])
+    xx = np.mgrid[:32, :48][1]
+    fr = np.stack([np.clip(v + 0.5 * xx[..., None], 0, 255).repeat(3, -1) for v in levels])
     path = tmp_path / "run.mp4"
-    iio.imwrite(path, fr.astype(np.uint8), plugin="pyav", codec="mpeg4", fps=25)
+    try:
+        iio.imwrite(path, fr.astype(np.uint8), plugin="pyav", codec=codec, fps=25)
+    except Exception as e:  # an FFmpeg build without this encoder
+        pytest.skip(f"cannot encode {codec}: {e}")
     plans = open_frames([path])
     assert len(plans) == len(levels)
     np.testing.assert_allclose([p.timestamp for p in plans], np.arange(len(levels)) / 25, atol=1e-9)
@@ -76,6 +85,19 @@ def test_multipage_rgb_tiff_without_times(tmp_path):
     plans = open_frames(path)
     assert len(plans) == 3 and all(p.timestamp is None for p in plans)
     np.testing.assert_array_equal(read_frame(plans[1]), stack[1])
+
+
+def test_multipage_tiff_page_dates(tmp_path):
+    path = tmp_path / "dated.tif"
+    t0 = datetime.datetime(2024, 1, 2, 3, 4, 5)
+    with tifffile.TiffWriter(path) as w:
+        for k in range(3):
+            w.write(np.full((8, 10), 10 * k, np.uint8), datetime=t0 + datetime.timedelta(seconds=2 * k),
+                    metadata=None, photometric="minisblack")
+    plans = open_frames(path)
+    utc = t0.replace(tzinfo=datetime.timezone.utc).timestamp()
+    np.testing.assert_allclose([p.timestamp for p in plans], utc + 2.0 * np.arange(3))
+    assert [int(read_frame(p).mean()) for p in plans] == [0, 10, 20]
 
 
 def test_single_page_tiff_is_a_plain_image(tmp_path):
@@ -167,3 +189,31 @@ def test_bad_inputs(tmp_path):
     (tmp_path / "m.mkv").unlink()
     with pytest.raises(FileNotFoundError, match="m.mkv"):
         read_frame(plan)
+
+
+@pytest.mark.real
+def test_real_series_as_files_pages_and_video(real_data, tmp_path):
+    """Step09's frames as files, as a multi-page TIFF and as a lossless video load into the
+    same disk and fringe images; Step06's EXIF capture times are 121 s apart."""
+    from photojax.image.io import read_image
+
+    files = sorted((real_data / "step09").glob("Step09-000[1-4].tif"))
+    if len(files) != 4:
+        pytest.skip("Step09 frames absent")
+    plans = open_frames(str(real_data / "step09" / "Step09-000?.tif"))
+    assert plans == plan_frames(files) and [p.frame for p in plans] == [1, 2, 3, 4]
+    stack = np.stack([read_image(f) for f in files])
+    tifffile.imwrite(tmp_path / "step09.tif", stack, photometric="rgb")
+    iio.imwrite(tmp_path / "step09.mkv", stack, plugin="pyav", codec="ffv1", fps=1, out_pixel_format="bgr0")
+    for movie in ("step09.tif", "step09.mkv"):
+        pages = open_frames(tmp_path / movie)
+        assert [p.frame for p in pages] == [1, 2, 3, 4]
+        for plan, page in zip(plans, pages):
+            a, b = load_frame(read_frame(plan)), load_frame(read_frame(page))
+            np.testing.assert_array_equal(a.disk_image, b.disk_image)
+            np.testing.assert_array_equal(a.fringe_image, b.fringe_image)
+    step06 = open_frames(real_data / "step06")
+    if len(step06) == 3:
+        assert [p.frame for p in step06] == [11, 12, 13]
+        t0 = datetime.datetime(2016, 7, 1, 11, 58, 39, tzinfo=datetime.timezone.utc).timestamp()
+        np.testing.assert_allclose([p.timestamp for p in step06], [t0, t0 + 121, t0 + 242])
