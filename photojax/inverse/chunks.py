@@ -13,6 +13,15 @@ The compiled kernels of every chunk shape are traced and compiled ahead in a wor
 stage's before the pixel lists are built, from the few largest disks
 (:func:`photojax.inverse.pixels.early_bucket`). A chunk whose LM is still compiling waits
 while the next chunks' guess stages run. Results do not depend on any of this.
+
+Warm starts (``warm`` disks, whose start is given): the cold disks are fitted first as usual,
+then the warm ones from their start alone (the guess stage only builds the phase basis:
+:class:`~photojax.inverse.guess.GuessSpec` ``warm``); a warm disk whose LM does not converge,
+or whose residual fails the misfit test (:func:`~photojax.inverse.result.misfit`), is refitted
+cold (full guess stage, without the start) and the lower cost kept. Each of these passes
+runs in chunks sized to its disks (the chunk size a frame of that many disks would use), so
+a few new disks do not pay for a full chunk (rescue rounds too); their kernels compile on
+first use, once per process and shape.
 """
 from __future__ import annotations
 
@@ -31,7 +40,7 @@ from photojax.inverse.guess import GuessData, GuessSpec, starts
 from photojax.inverse.model import ModelSpec, residual_fn
 from photojax.inverse.pixels import early_bucket
 from photojax.inverse.plan import N_NEAR
-from photojax.inverse.result import free_forces, misfit
+from photojax.inverse.result import StartKind, free_forces, misfit
 from photojax.scene import balance_matrix, nullspace_basis
 from photojax.status import Status
 
@@ -89,13 +98,15 @@ def lm_inputs(args, p0, pm, gi, *, ns):
 class Best:
     """The best fit so far of every disk (host arrays, updated in place; N disks, K slots):
     ``x`` (N, 2K) forces in fringe units, ``covx`` (N, 2K, 2K), ``I0``, ``bg``, ``cost``,
-    ``status``, ``it``, ``npix`` (N,) and, in Newton's-third-law mode, ``G`` (N, P, 2, 2K)."""
+    ``status``, ``it``, ``npix``, ``start`` (:class:`~photojax.inverse.result.StartKind`) (N,)
+    and, in Newton's-third-law mode, ``G`` (N, P, 2, 2K)."""
 
     def __init__(self, n: int, K: int, npix, G_shape=None):
         self.x, self.covx = np.zeros((n, 2 * K)), np.zeros((n, 2 * K, 2 * K))
         self.I0, self.bg, self.cost = np.zeros(n), np.zeros(n), np.full(n, np.inf)
         self.status, self.it = np.zeros(n, np.int64), np.zeros(n, np.int64)
         self.npix = npix
+        self.start = np.full(n, StartKind.COLD, np.int64)
         self.G = np.zeros(G_shape) if G_shape is not None else None
 
 
@@ -116,17 +127,21 @@ class _Chunk(NamedTuple):
 
 
 class ChunkScheduler:
-    """Runs the independent fits of a frame chunk by chunk (see the module docstring)."""
+    """Runs the independent fits of a frame chunk by chunk (see the module docstring);
+    ``warm`` (N,) bool: the disks fitted from their given start alone (None: none)."""
 
-    def __init__(self, plan):
+    def __init__(self, plan, warm=None):
         self.plan, self.s = plan, plan.settings
         s = self.s
+        self.warm = None if warm is None or not np.any(warm) else np.asarray(warm, bool)
+        self.bs = plan.bs  # the current pass's chunk size
         self.gspec = GuessSpec(plan.dark, plan.blur, plan.side, int(s.n_scales), float(s.span), int(s.n_starts),
                                not s.fit_I0, not s.fit_background, bool(s.newton3), 1 if plan.lattice else 2)
         self.ahead, self.pool, self.classes = {}, None, ()
         self.spec = self.fn = self.pix = self.best = None
         self.done, self.pending, self.deferred, self.pads = [], [], [], []
-        if runtime.PRECOMPILE and s.stage1_steps == 0 and plan.n:
+        # warm fits run several passes of other chunk sizes: kernels compile on first use
+        if runtime.PRECOMPILE and s.stage1_steps == 0 and plan.n and self.warm is None:
             order0 = np.argsort(plan.kcls, kind="stable") if plan.grouped else np.arange(plan.n)
             self.classes = tuple(dict.fromkeys(plan.chunk_class(order0[c:c + plan.bs])
                                                for c in range(0, plan.n, plan.bs)))
@@ -225,28 +240,60 @@ class ChunkScheduler:
         self.pix, self.frame_basis = pix, frame_basis
         G_shape = (p.n, pix.P, 2, 2 * p.K) if s.newton3 else None
         self.best = best = Best(p.n, p.K, pix.w_fit.sum(1).astype(float), G_shape)
-        self._run_pass(np.arange(p.n), x_init, use_init)
+        if self.warm is None:
+            self._run_pass(np.arange(p.n), x_init, use_init)
+        else:
+            self._warm_passes(x_init, use_init)
         for _ in range(int(s.rescue)):
-            nfree = free_forces(p.kmask, s.balance)
-            I0m = np.minimum(np.abs(np.nan_to_num(best.I0)), pix.I0est)
-            bad = np.nonzero(misfit(s, best.cost, best.npix, nfree, pix.sig, I0m) & (nfree > 0))[0]
+            bad = np.nonzero(self._misfits())[0]
             if len(bad) == 0:
                 break
-            self._run_pass(bad, best.x, True)  # the first pass's chunk size: no new compiled shape
+            # the first pass's chunk size (no new compiled shape), except in warm fits
+            self._run_pass(bad, best.x, True, None if self.warm is None else self._pass_size(len(bad)))
         return best
 
-    def _run_pass(self, sel, x0n, use_init):
+    def _pass_size(self, m: int) -> int:
+        """The chunk size of a pass over m disks: the one a frame of m disks would use."""
+        return min(self.plan.bs, max(8, 2 ** int(math.ceil(math.log2(max(m, 1))))))
+
+    def _misfits(self):
+        """Disks whose best fit so far leaves more residual than noise and model error
+        explain (N,) bool (disks with free forces only)."""
+        p, s, best = self.plan, self.s, self.best
+        nfree = free_forces(p.kmask, s.balance)
+        I0m = np.minimum(np.abs(np.nan_to_num(best.I0)), self.pix.I0est)
+        return misfit(s, best.cost, best.npix, nfree, self.pix.sig, I0m) & (nfree > 0)
+
+    def _warm_passes(self, x_init, use_init):
+        """The cold disks as usual, the warm ones from ``x_init`` alone, and a cold refit of
+        the warm fits that did not converge or fail the misfit test (the lower cost kept)."""
+        best, size = self.best, self._pass_size
+        cold, hot = np.nonzero(~self.warm)[0], np.nonzero(self.warm)[0]
+        if len(cold):
+            self._run_pass(cold, x_init, use_init, size(len(cold)))
+        best.start[hot] = StartKind.WARM
+        self._run_pass(hot, x_init, True, size(len(hot)), warm=True)
+        bad = hot[(best.status[hot] != Status.CONVERGED) | self._misfits()[hot]]
+        if len(bad):
+            best.start[bad] = StartKind.REFIT
+            self._run_pass(bad, x_init, False, size(len(bad)))
+        self.bs = self.plan.bs
+
+    def _run_pass(self, sel, x0n, use_init, bs=None, warm=False):
+        """Fit the disks ``sel`` in chunks of ``bs`` (default the frame's), from the guess
+        stage (``warm``: from ``x0n`` alone); each disk keeps its lower cost."""
         p = self.plan
+        self.bs = bs = p.bs if bs is None else bs
         if p.grouped:
             sel = sel[np.argsort(p.kcls[sel], kind="stable")]
         for lst in (self.done, self.pending, self.deferred, self.pads):
             lst.clear()
-        for c in range(max(1, int(math.ceil(len(sel) / p.bs)))):
-            idx = sel[c * p.bs:(c + 1) * p.bs]
+        for c in range(max(1, int(math.ceil(len(sel) / bs)))):
+            idx = sel[c * bs:(c + 1) * bs]
             if len(idx):
-                self.pads.append((idx, np.concatenate([idx, np.full(p.bs - len(idx), idx[-1])])))
+                self.pads.append((idx, np.concatenate([idx, np.full(bs - len(idx), idx[-1])])))
         for idx, pad in self.pads:
-            self.deferred.append(self._guess_chunk(idx, pad, x0n, use_init))
+            self.deferred.append(self._guess_chunk(idx, pad, x0n, use_init, warm))
             # while this class's LM is still compiling, go on with the next chunks' guess stage
             # (at most 4 chunks: each holds its phase bases, ~0.1 GB for 128 disks)
             k = len(self.done) + len(self.deferred)
@@ -273,7 +320,7 @@ class ChunkScheduler:
             nok_c = np.take_along_axis(pix.near_ok[pad], perm[:, :, None], 1)
         else:
             Bm, free, A = self.frame_basis
-            perm = np.broadcast_to(np.arange(p.K), (p.bs, p.K))
+            perm = np.broadcast_to(np.arange(p.K), (len(pad), p.K))
             beta_c, km_c, B_c, free_c, A_c = p.beta[pad], p.kmask[pad], Bm[pad], free[pad], A[pad]
             nidx_c, nok_c = pix.near_idx[pad], pix.near_ok[pad]
         perm2 = np.concatenate([perm, perm + p.K], 1)  # chunk x slots -> frame x slots
@@ -283,16 +330,17 @@ class ChunkScheduler:
         data = GuessData(Jd(np.stack([cut(pix.px), cut(pix.py)], -1)), Jd(p.R[pad]), Jd(beta_c), J(km_c), Jd(B_c),
                          J(free_c), Jd(cut(pix.yv)), J(cut(pix.w_fit)), J(cut(pix.gmask)), J(cut(pix.inside)),
                          Jd(cut(pix.g2c)), Jd(pix.I0est[pad]), Jd(p.excl[pad]), Jd(p.I0_opt[pad]), Jd(p.bg_opt[pad]),
-                         Jd(th0), J(np.full(p.bs, bool(use_init))), J(nidx_c), J(nok_c))
+                         Jd(th0), J(np.full(len(pad), bool(use_init))), J(nidx_c), J(nok_c))
         return Kc, perm2, (beta_c, km_c, B_c, free_c, A_c), (data, J(np.int32(self.s.n_sweeps)))
 
-    def _guess_chunk(self, idx, pad, x0n, use_init) -> _Chunk:
-        """The guess stage of one chunk, and the LM's inputs from it."""
+    def _guess_chunk(self, idx, pad, x0n, use_init, warm=False) -> _Chunk:
+        """The guess stage of one chunk (``warm``: the phase basis and the given start
+        only), and the LM's inputs from it."""
         p, s, pix = self.plan, self.s, self.pix
         Kc, perm2, (beta_c, km_c, B_c, free_c, A_c), sargs = self._prep_chunk(pad, x0n, use_init)
         Mc = B_c.shape[-1]
         self._wait(("starts", Kc), sargs)
-        outs = starts(*sargs, spec=self.gspec)
+        outs = starts(*sargs, spec=self.gspec._replace(warm=bool(warm)))
         S, p0 = outs[:2]
         wv = _adaptive_exclusion(p, pad, (beta_c, km_c, B_c), np.asarray(p0)[:, 0, :Mc], pix.w_fit[pad],
                                  (pix.px[pad], pix.py[pad]))
@@ -310,10 +358,10 @@ class ChunkScheduler:
         dev = lambda a: lsq.to_device(a, p.dtype)
         args = {"S": S, "y": sargs[0].y, "w": lsq.to_device(wv), "B": dev(B_c), "kmask": lsq.to_device(km_c),
                 "pw": dev(s.bound_weight * sw), "bw": dev(s.balance_weight * sw), "A": dev(A_c),
-                "sat": dev(np.full(p.bs, pix.sat if pix.censor else np.inf)), "inside": sargs[0].inside}
+                "sat": dev(np.full(len(pad), pix.sat if pix.censor else np.inf)), "inside": sargs[0].inside}
         if p.side == 0 and p.blur > 0:  # local blur model: spatial derivatives of the basis
             args |= dict(zip(("Sx", "Sy"), outs[-2:]))  # starts appends them last
-        pm = np.concatenate([free_c, np.full((p.bs, 1), s.fit_I0), np.full((p.bs, 1), s.fit_background)], -1)
+        pm = np.concatenate([free_c, np.full((len(pad), 1), s.fit_I0), np.full((len(pad), 1), s.fit_background)], -1)
         return _Chunk(idx, pad, Kc, Mc, B_c, perm2, npx, args, p0, pm, gi)
 
     def _run_lm(self, c: _Chunk):
@@ -332,7 +380,7 @@ class ChunkScheduler:
         self._wait(("lm", c.Kc), (p0f, args, pmf))
         out = lsq.least_squares(self.fn, p0f, args, param_mask=pmf, engine=s.engine, max_steps=p.s1, tol=p.tol)
         rec = {k: np.array(getattr(out, k)) for k in _REC}
-        rows = np.nonzero((rec["status"] == Status.MAX_STEPS) & (np.arange(p.bs * ns) < len(c.idx) * ns))[0]
+        rows = np.nonzero((rec["status"] == Status.MAX_STEPS) & (np.arange(len(c.pad) * ns) < len(c.idx) * ns))[0]
         if len(rows) and s.max_steps > p.s1:
             # host copies of the rows (device gathers would compile one kernel per row count)
             self.pending.append((len(self.done), rows, jax.tree.map(lambda a: np.asarray(a)[rows], (args, pmf))))
@@ -355,7 +403,7 @@ class ChunkScheduler:
         src = np.concatenate([np.stack([np.full(len(q[1]), q[0]), q[1]], 1) for q in grp])
         data = jax.tree.map(lambda *a: np.concatenate(a), *[q[2] for q in grp])
         p0s = np.concatenate([self.done[c][1]["params"][r] for c, r in ((q[0], q[1]) for q in grp)])
-        B_rows, again = p.bs * int(s.n_starts), []
+        B_rows, again = self.bs * int(s.n_starts), []
         for b0 in range(0, len(src), B_rows):
             sl = np.arange(b0, min(b0 + B_rows, len(src)))
             padr = np.concatenate([sl, np.full(B_rows - len(sl), sl[-1])])
@@ -376,8 +424,9 @@ class ChunkScheduler:
 
     def _collect(self):
         """Each disk's best start, kept where it lowers the disk's cost so far."""
-        bs, ns, K, best = self.plan.bs, int(self.s.n_starts), self.plan.K, self.best
+        ns, K, best = int(self.s.n_starts), self.plan.K, self.best
         for c, rec in self.done:
+            bs = len(c.pad)
             cost = rec["cost"].astype(float).reshape(bs, ns)
             st = rec["status"].reshape(bs, ns)
             pick = np.argmin(np.where(np.isfinite(cost) & (st != Status.DIVERGED), cost, np.inf), 1)

@@ -44,6 +44,8 @@ class GuessSpec(NamedTuple):
       want_full: also return the full (P, 2, 2K) basis (Newton's-third-law mode).
       g2_stride: stride of the G^2 calibration through the pixel list (1 when the list is a
         checkerboard already: a stride there can alias with the lattice).
+      warm: warm start: no guess search; the starts are the given ``init_th`` and scalings of
+        it (:func:`_warm_select`).
     """
 
     dark: bool
@@ -56,6 +58,7 @@ class GuessSpec(NamedTuple):
     fix_bg: bool
     want_full: bool
     g2_stride: int = 2
+    warm: bool = False
 
 
 class GuessData(NamedTuple):
@@ -106,8 +109,8 @@ def starts(data: GuessData, n_sweeps, *, spec: GuessSpec):
 
     Returns, per disk: ``S`` (P, 2, M) phase basis, ``p0`` (n_starts, M + 2) starts
     ``[theta, I0, bg]``, ``info`` (2 + 1 + 2K,) the G^2 scales, the G^2 target and the refined
-    magnitudes and directions; then the full basis ``G`` (``want_full``) and the basis' x / y
-    derivatives (local blur model).
+    magnitudes and directions (zeros with ``spec.warm``); then the full basis ``G``
+    (``want_full``) and the basis' x / y derivatives (local blur model).
     """
     return jax.lax.map(partial(_disk_starts, n_sweeps=n_sweeps, spec=spec), data, batch_size=8)
 
@@ -117,14 +120,19 @@ def _disk_starts(d: GuessData, n_sweeps, spec: GuessSpec):
     G = phase_basis(d.pts, d.R, d.beta, d.kmask)  # (P,2,2K) full basis
     S = G @ d.B  # (P,2,M)
     I0lo, I0hi = (d.I0f, d.I0f) if spec.fix_I0 else (0.6 * d.I0est, 1.6 * d.I0est + 1e-6)
-    Sx_f, Sy_f, Sx, Sy = _basis_derivatives(d, spec)
-    splits = _splits(d)
-    thp, sg, target = _g2_scale(d, S, Sx, Sy, splits, spec)
-    xl = _refine(d, G, sg, splits, (I0lo, I0hi), n_sweeps, spec)
-    p0 = _select(d, (S, Sx_f, Sy_f), (sg, thp, xl), (I0lo, I0hi), spec)
     K = d.beta.shape[-1]
-    f_loc, a_loc = jnp.hypot(xl[0, :K], xl[0, K:]), jnp.arctan2(xl[0, K:], xl[0, :K])
-    info = jnp.concatenate([sg, target[None], f_loc, a_loc])
+    # a warm start needs the basis' derivatives only for the local blur model
+    Sx_f, Sy_f, Sx, Sy = (None,) * 4 if spec.warm and not _local_blur(spec) else _basis_derivatives(d, spec)
+    if spec.warm:
+        p0 = _warm_select(d, (S, Sx_f, Sy_f), (I0lo, I0hi), spec)
+        info = jnp.zeros((3 + 2 * K,), d.pts.dtype)
+    else:
+        splits = _splits(d)
+        thp, sg, target = _g2_scale(d, S, Sx, Sy, splits, spec)
+        xl = _refine(d, G, sg, splits, (I0lo, I0hi), n_sweeps, spec)
+        p0 = _select(d, (S, Sx_f, Sy_f), (sg, thp, xl), (I0lo, I0hi), spec)
+        f_loc, a_loc = jnp.hypot(xl[0, :K], xl[0, K:]), jnp.arctan2(xl[0, K:], xl[0, :K])
+        info = jnp.concatenate([sg, target[None], f_loc, a_loc])
     out = (S, p0, info, G) if spec.want_full else (S, p0, info)
     return out + ((Sx_f, Sy_f) if _local_blur(spec) else ())
 
@@ -291,6 +299,22 @@ def _select(d: GuessData, bases, guesses, I0_range, spec: GuessSpec):
     # the init's candidates count only for disks that have one
     cost = cost.at[-fac_l.shape[0]:].set(jnp.where(d.has_init, cost[-fac_l.shape[0]:], jnp.inf))
     order = jnp.argsort(cost)[:spec.n_starts]
+    p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
+    p0 = jnp.where(jnp.isfinite(p0), p0, 0.0)
+    return p0.at[:, :M].multiply(d.free[None].astype(dt))
+
+
+def _warm_select(d: GuessData, bases, I0_range, spec: GuessSpec):
+    """Warm starts: the given start ``init_th`` and, for ``n_starts > 1``, scalings of it by
+    up to +-15 %, the ``n_starts`` cheapest (scored as in :func:`_select`) as
+    ``[theta, I0, bg]``; no grid search."""
+    M = d.B.shape[-1]
+    dt = d.pts.dtype
+    nf = 2 * spec.n_starts - 1  # odd: the start itself (factor 1) is one of them
+    fac = jnp.asarray(np.geomspace(1.0 / 1.15, 1.15, nf) if nf > 1 else np.ones(1), dt)
+    cand = fac[:, None] * d.init_th[None]
+    cost, I0c, bgc = _candidate_costs(d, bases, cand, I0_range, spec)
+    order = jnp.argsort(jnp.where(jnp.isfinite(cost), cost, jnp.inf))[:spec.n_starts]
     p0 = jnp.concatenate([cand[order], I0c[order, None], bgc[order, None]], -1)
     p0 = jnp.where(jnp.isfinite(p0), p0, 0.0)
     return p0.at[:, :M].multiply(d.free[None].astype(dt))

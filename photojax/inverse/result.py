@@ -8,7 +8,16 @@ import numpy as np
 from photojax.scene import Contacts, Forces, balance_matrix, from_fnft
 from photojax.status import Status
 
-__all__ = ["ZERO_FORCE_P", "FitResult", "FrameFit", "condition_on_zero", "contact_table", "finalize", "free_forces", "misfit", "misfit_limit", "zero_force"]
+__all__ = ["ZERO_FORCE_P", "FitResult", "StartKind", "FrameFit", "condition_on_zero", "contact_table", "finalize", "free_forces", "misfit", "misfit_limit", "zero_force"]
+
+
+class StartKind:
+    """How a disk's fit started (:attr:`FitResult.start`)."""
+
+    COLD = 0  #: the guess stage and multi-start search
+    WARM = 1  #: Levenberg-Marquardt from the given start alone
+    REFIT = 2  #: warm start that did not converge or failed the misfit test, refitted cold (the better kept)
+    NAMES = {0: "cold", 1: "warm", 2: "refit_cold"}
 
 
 class FitResult(NamedTuple):
@@ -33,6 +42,7 @@ class FitResult(NamedTuple):
       mode: ``"independent"`` or ``"newton3-exact"`` / ``"newton3-penalty"``.
       cov_x: (N, 2K, 2K) covariance of each disk's ``x = [fn, ft]`` (N^2); in Newton's-third-
         law mode the per-disk block of the frame covariance.
+      start: (N,) int :class:`StartKind` codes (cold, warm, warm refitted cold).
     """
 
     forces: Forces
@@ -52,6 +62,7 @@ class FitResult(NamedTuple):
     pairs: np.ndarray
     mode: str
     cov_x: np.ndarray | None = None
+    start: np.ndarray | None = None
 
 
 class FrameFit(NamedTuple):

@@ -29,15 +29,16 @@ from photojax.inverse.chunks import ChunkScheduler, force_basis
 from photojax.inverse.newton3 import fit_newton3
 from photojax.inverse.pixels import build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
-from photojax.inverse.result import FitResult, FrameFit, condition_on_zero, contact_table, finalize
+from photojax.inverse.result import FitResult, FrameFit, StartKind, condition_on_zero, contact_table, finalize
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import Contacts, Disks, Forces, Optics, balance_matrix
 
-__all__ = ["FitResult", "condition_on_zero", "contact_table", "fit_forces"]
+__all__ = ["FitResult", "StartKind", "condition_on_zero", "contact_table", "fit_forces"]
 
 
 def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings: SolveSettings | None = None, *,
-               init: Forces | None = None, noise: float | None = None, I0=None, background=None) -> FitResult:
+               init: Forces | None = None, warm=None, noise: float | None = None, I0=None,
+               background=None) -> FitResult:
     """Fit the contact forces of every disk in ``image``.
 
     Minimises, per disk, ``1/2 sum_p (I0 s2(phi_p(theta)) + bg - y_p)^2`` over the fitted
@@ -54,7 +55,13 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         ``I0`` / ``background`` are the starting (or fixed) values.
       settings: :class:`SolveSettings` (default: its defaults).
       init: optional starting Forces (N, K); projected onto the balanced subspace and used
-        as the first start (the multi-start grid is still searched).
+        as the first start (the multi-start grid is still searched, except on ``warm`` disks).
+      warm: optional (N,) bool, the disks whose fit starts from ``init`` alone (warm start,
+        e.g. the previous frame's forces: :func:`photojax.series.warm_start`): no guess stage,
+        Levenberg-Marquardt from the start; a warm disk whose fit does not converge or whose
+        residual exceeds what noise and model error explain is refitted cold (full guess stage,
+        ``init`` ignored) and the lower cost kept. ``FitResult.start`` says which happened.
+        Requires ``init``.
       noise: image noise sigma (default: estimated per disk from the image).
       I0, background: optional per-disk (N,) starting (or fixed) brightness and background
         (default: the optics' values).
@@ -72,9 +79,10 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
     if not isinstance(s, SolveSettings):
         raise TypeError(f"settings must be a SolveSettings, got {type(s).__name__}")
     img = validate_inputs(image, disks, contacts, optics, s, init)
+    warm = _warm_mask(warm, init, np.asarray(disks.radii).shape[0])
     plan = plan_frame(img, disks, contacts, optics, s, I0, background)
     frame_basis = (*force_basis(plan.beta, plan.kmask, s.balance), balance_matrix(plan.beta, plan.kmask))
-    sched = ChunkScheduler(plan)
+    sched = ChunkScheduler(plan, warm)
     try:
         sched.compile_early()
         pix = build_pixels(plan, img.astype(np.float64), noise, N_NEAR, on_sizes=sched.compile_rest)
@@ -87,7 +95,19 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
                    best.covx * (F1 ** 2)[:, None, None], np.zeros((0, 4), np.int64), "independent", best.npix)
     if s.newton3:
         fit = fit_newton3(plan, pix, best, sched.spec, fit)
-    return finalize(plan, pix, fit, frame_basis[2])
+    return finalize(plan, pix, fit, frame_basis[2])._replace(start=best.start)
+
+
+def _warm_mask(warm, init, n):
+    """The warm-start mask (N,) bool, or None (``ValueError`` naming the bad input)."""
+    if warm is None:
+        return None
+    w = np.asarray(warm)
+    if w.shape != (n,) or w.dtype != bool:
+        raise ValueError(f"warm must be an ({n},) bool array (one flag per disk), got {w.dtype} {w.shape}")
+    if init is None and w.any():
+        raise ValueError("warm disks start from init: pass init=Forces (N, K) with warm")
+    return w
 
 
 def _start(plan, init):

@@ -7,6 +7,10 @@ and the forward model; the contact points moved to where touching disks meet,
 independent fit, the model-based check, Newton's third law when asked), analysis (Z,
 rattlers, per-disk stress and pressure via :mod:`photojax.analysis`, the fitted image).
 
+With ``previous`` (the previous frame of a series), detection starts from the previous
+centres and the force fit from the previous forces (:mod:`photojax.series.warm`);
+``summary["warm"]`` counts the disks fitted warm, cold and warm-then-refitted-cold.
+
 Default: independent mode (each disk fitted on its own, exactly balanced; the two-sided
 disagreement of shared contacts is reported in ``summary.json``). Newton's third law mode
 (``solver.newton3 = true``): the frame is then refitted jointly with one force per shared
@@ -92,9 +96,9 @@ def _load(image, cfg: Config, disk_image):
                       max_megapixels=ic.max_megapixels)
 
 
-def _detect(fr, cfg: Config, centers):
+def _detect(fr, cfg: Config, centers, previous=None):
     """Disks (DataFrame with edge codes and a ``cut`` flag), the radius classes used and the
-    walls."""
+    walls; without user centres, ``previous`` (a WarmStart) seeds the detection."""
     from photojax.image import disks as D
     from photojax.image.pegs import read_centers
 
@@ -103,7 +107,11 @@ def _detect(fr, cfg: Config, centers):
     if centers is None and dc.centers:
         centers = read_centers(dc.centers, frame=None)
     ranges = None
-    if centers is not None:
+    if centers is None and previous is not None:
+        # the previous centres, refined on this frame's rim
+        ddf = D.user_disks(previous.disks[["x", "y", "r"]], fr.disk_image, refine=True, shape=(H, W),
+                           edge_tol=dc.edge_tol)
+    elif centers is not None:
         ddf = D.user_disks(centers, fr.disk_image, refine=dc.refine_centers, shape=(H, W), edge_tol=dc.edge_tol)
     else:
         levels = D.image_levels(fr.disk_image)
@@ -203,6 +211,7 @@ class _Found(NamedTuple):
     solved: object
     corr: float
     frame: int
+    seeded: bool = False
 
 
 def _summary(fr, cfg, parts: _Found, analysis, timings):
@@ -210,7 +219,7 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
     from photojax import __version__
     from photojax import analysis as A
 
-    ddf, ranges, walls, sig, cand, dr, solved, corr, frame = parts
+    ddf, ranges, walls, sig, cand, dr, solved, corr, frame, seeded = parts
     ci, cj, _ = solved.cand
     res, contacts, (_, rat, _, P) = solved.fit, solved.contacts, analysis
     n = len(ddf)
@@ -227,13 +236,23 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
         "contact_gap_correction_px": float(dr),
-        "g2_noise": sig.noise_g2, "g2_threshold_force_N": sig.f_threshold,
+        "g2_noise": sig.noise_g2, "g2_threshold_force_N": sig.f_threshold, "warm": _warm_counts(solved, seeded),
         "timings_s": timings, "settings": cfg.to_mapping(), "version": __version__,
     }
 
 
+def _warm_counts(solved, seeded: bool) -> dict:
+    """summary.json's ``warm`` entry: how the frame used the previous one."""
+    from photojax.inverse.result import StartKind
+
+    st = np.asarray(solved.start) if solved.start is not None else np.zeros(0, int)
+    count = lambda k: int((st == k).sum())
+    return {"detection_seeded": bool(seeded), "disks_warm": count(StartKind.WARM),
+            "disks_cold": count(StartKind.COLD), "disks_refitted_cold": count(StartKind.REFIT)}
+
+
 def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, progress=None, centers=None,
-                disk_image=None, **overrides) -> FrameResult:
+                disk_image=None, previous=None, **overrides) -> FrameResult:
     """Solve one photograph (path or array).
 
     Args:
@@ -246,6 +265,9 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
       centers: optional DataFrame ``x, y, r`` (0-based px) of user centres.
       disk_image: optional separate unpolarised image (path or array) for the centres
         (overrides ``image.centers_image``).
+      previous: optional previous frame of a series (its :class:`FrameResult` or a
+        :class:`photojax.series.WarmStart`): detection is seeded from its disks (unless
+        ``centers`` are given) and the force fit warm-started from its forces.
       overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
     """
     from photojax.inverse.plan import check_blur
@@ -256,7 +278,12 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     stage = _Timer(progress)
     fr = _load(image, cfg, disk_image)
     stage("load")
-    ddf, ranges, walls = _detect(fr, cfg, centers)
+    warm = None
+    if previous is not None:
+        from photojax.series.warm import WarmStart
+
+        warm = WarmStart.from_frame(previous)
+    ddf, ranges, walls = _detect(fr, cfg, centers, warm)
     check_blur(ddf["r"].to_numpy(float), cfg.optics.blur_sigma_px)  # before the contacts' forward model
     stage("detect")
     cand_kept, sig, cand, dr = _contacts(fr, ddf, cfg, walls)
@@ -268,13 +295,14 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     # disks touch), the fitted pixel domain unchanged (the rim band grows by the same amount)
     disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
     cfg_fit = cfg.replace(solver=cfg.solver.replace(rim_px=cfg.solver.rim_px + dr))
-    solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit)
+    solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit, warm)
     stage("solve")
     analysis = _analysis(disks, solved, walls, fr.fringe_image.shape, cfg)
     ddf_out, cdf = _tables(ddf, solved, analysis, frame)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
-    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame), analysis,
+    seeded = warm is not None and centers is None and not cfg.detect.centers
+    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame, seeded), analysis,
                        stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
     return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, solved.fit,

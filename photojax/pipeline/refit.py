@@ -6,6 +6,10 @@ not positive beyond ``contacts.significance`` standard errors, and conditions ea
 on zero force there (:func:`photojax.inverse.condition_on_zero`, a first-order refit balanced
 on the remaining contacts) instead of fitting those disks again. Newton's third law mode
 (``solver.newton3``) then refits the frame jointly with one force per shared contact.
+
+With the previous frame of a series, the independent fit is warm-started
+(:func:`photojax.series.warm.warm_start`): the disks whose contacts all persisted start from
+the previous forces, the others (and warm fits that fail) are fitted cold.
 """
 from __future__ import annotations
 
@@ -25,7 +29,8 @@ __all__ = ["Solved", "contact_slots", "relayout", "significant", "solve_contacts
 class Solved(NamedTuple):
     """The solve stage's outcome: final contacts (padded), their slots (C, 2), the fit, the
     kept contact list ``(ci, cj, cb)``, the independent fit's two-sided disagreement, the
-    mode and how many contacts the model check dropped."""
+    mode, how many contacts the model check dropped and how each disk's independent fit
+    started ((N,) :class:`~photojax.inverse.result.StartKind` codes)."""
 
     contacts: object
     slots: np.ndarray
@@ -34,6 +39,7 @@ class Solved(NamedTuple):
     two_sided: dict
     mode: str
     n_dropped: int
+    start: np.ndarray | None = None
 
 
 def _build(n, ci, cj, cb, dtype):
@@ -44,11 +50,12 @@ def _build(n, ci, cj, cb, dtype):
     return build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
 
 
-def _checked_independent(fit, n, cand, z, dtype):
-    """The independent fit after the model check: ``(contacts, slots, res, cand, dropped)``."""
+def _checked_independent(fit, n, cand, z, dtype, start):
+    """The independent fit after the model check: ``(contacts, slots, res, cand, dropped)``;
+    ``start(contacts)``: the warm start ``(init, warm)`` of a contact layout, or None."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
-    res = fit(contacts, False)
+    res = fit(contacts, False, *(start(contacts) if start is not None else (None, None)))
     if z is None or not len(ci):
         return contacts, slots, res, cand, 0
     keep = significant(res, slots, ci, cj, z)
@@ -64,14 +71,25 @@ def _checked_independent(fit, n, cand, z, dtype):
     return contacts, slots, res, (ci, cj, cb), int((~keep).sum())
 
 
-def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
+def solve_contacts(img, disks, cand, optics, cfg, previous=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
-    WALL, beta of the first side) with the config's solver and contact checks."""
+    WALL, beta of the first side) with the config's solver and contact checks; ``previous``
+    (a :class:`~photojax.series.warm.WarmStart` or the previous
+    :class:`~photojax.pipeline.frame.FrameResult`): warm-start the independent fit from it."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
-    fit = lambda contacts, n3: fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3))
-    contacts, slots, res, cand, dropped = _checked_independent(fit, n, cand, z, img.dtype)
+
+    def fit(contacts, n3, init=None, warm=None):
+        return fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3), init=init, warm=warm)
+
+    start = None
+    if previous is not None:
+        from photojax.series.warm import warm_start
+
+        start = lambda contacts: warm_start(previous, disks, contacts)
+    contacts, slots, res, cand, dropped = _checked_independent(fit, n, cand, z, img.dtype, start)
     ci, cj, cb = cand
+    started = res.start
     two = two_sided(res, slots, ci, cj)
     mode = "independent"
     if solver.newton3 and len(ci):
@@ -85,7 +103,7 @@ def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started)
 
 
 def contact_slots(ci, cj, slots):
