@@ -68,6 +68,7 @@ nav:
   - Status codes: status.md
   - Configuration: config.md
   - Architecture: architecture.md
+  - Series: series.md
   - Notebooks:
       - "01 Forward model": notebooks/01_forward_model.py
       - "02 Solving": notebooks/02_solving.py
@@ -79,4 +80,5 @@ nav:
       - Inverse problem: api/inverse.md
       - Image: api/image.md
       - Pipeline: api/pipeline.md
+      - Series: api/series.md
       - Analysis and synthetic data: api/analysis.md
