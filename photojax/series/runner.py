@@ -2,9 +2,10 @@
 
 :func:`run_series` cuts the planned frames (in their order) into contiguous blocks of
 ``series.block_size`` frames. A block is solved frame after frame, each frame warm-started
-from the previous frame of its block (``previous=`` of
-:func:`~photojax.pipeline.frame.solve_image`); the first frame of a block, and a frame after
-one that was skipped or failed, starts cold. Blocks run
+(``previous=`` of :func:`~photojax.pipeline.frame.solve_image`) from the frame before it in
+its block as that frame's folder holds it (``disks.csv``, ``contacts.csv``); the first frame
+of a block, and a frame whose predecessor has no complete folder (it failed, or another run
+holds it), start cold. Blocks run
 
 * in this process, one after another (``workers`` 0 or 1, no ``scheduler``);
 * on a Dask ``LocalCluster`` of ``workers`` processes with one thread each;
@@ -20,7 +21,9 @@ the run that solved a frame), so every frame is solved once. At the end, tempora
 workers are removed, and the run tables (:mod:`photojax.series.tables`) and
 ``OUT/time_series.png`` are rewritten from all complete frame folders.
 
-Results do not depend on where a block runs: the same blocks, the same warm starts.
+Results do not depend on where or how often a block runs: the same blocks, and warm starts
+read from the same folders, whether the frame before was solved just now, by a worker that
+died since, or by an earlier run that was killed.
 """
 from __future__ import annotations
 
@@ -139,15 +142,25 @@ def _skip(plan, folder: Path, job: Job) -> tuple[str, str] | None:
     return "skipped", f"already solved in {folder} (use --force to redo)"
 
 
-def _warm_capable(fn) -> bool:
-    import inspect
+def _warm_start(folder: Path):
+    """The warm start a complete frame folder gives the next frame (its ``disks.csv`` and
+    ``contacts.csv``), None when the folder is not complete."""
+    import pandas as pd
 
-    return "previous" in inspect.signature(fn).parameters or any(
-        p.kind is p.VAR_KEYWORD and p.name != "overrides" for p in inspect.signature(fn).parameters.values())
+    from photojax.pipeline.outputs import is_done
+    from photojax.series.warm import WarmStart
+
+    if not is_done(folder):
+        return None
+    try:
+        return WarmStart(pd.read_csv(folder / "disks.csv"), pd.read_csv(folder / "contacts.csv"))
+    except (OSError, ValueError):  # unreadable: start cold
+        return None
 
 
 def _solve(plan, folder: Path, job: Job, previous, bar):
-    """Solve and write one frame; its run-log entry, message and result."""
+    """Solve and write one frame, warm-started from the folder ``previous`` (the frame before
+    it in its block) when that is complete; its run-log entry and message."""
     from photojax.pipeline import frame as frame_module
     from photojax.pipeline.outputs import write_frame
     from photojax.series.source import read_frame
@@ -155,21 +168,22 @@ def _solve(plan, folder: Path, job: Job, previous, bar):
     c = job.centers
     if c is not None and "frame" in c:
         c = c[c.frame == plan.frame]
-    warm = {} if previous is None or not _warm_capable(frame_module.solve_image) else {"previous": previous}
-    res = frame_module.solve_image(read_frame(plan), job.cfg, frame=plan.frame, progress=bar, centers=c, **warm)
+    start = _warm_start(job.out / previous) if previous is not None else None
+    res = frame_module.solve_image(read_frame(plan), job.cfg, frame=plan.frame, progress=bar, centers=c,
+                                   previous=start)
     s = dict(res.summary, image=str(plan.path), page=plan.page, timestamp=plan.timestamp, run=job.run,
-             warm_start=previous is not None)
-    res = res._replace(summary=s)
-    write_frame(res, folder, overlay=job.cfg.output.overlay, adjacency_name=job.cfg.output.adjacency_name)
+             warm_from=previous if start is not None else None)
+    write_frame(res._replace(summary=s), folder, overlay=job.cfg.output.overlay,
+                adjacency_name=job.cfg.output.adjacency_name)
     where = plan.path if plan.page is None else f"{plan.path}[{plan.page}]"
     text = (f"{where}: frame {plan.frame}, {s['n_disks']} disks ({_counts(s)}), {s['n_contacts']} contacts, "
             f"Z = {s['Z']:.3f}, P = {s['P']:.4g} N/m, fit correlation {s['fit_correlation']:.3f} -> {folder}")
-    return {"status": "solved", "status_counts": s["status_counts"]}, text, res
+    return {"status": "solved", "status_counts": s["status_counts"]}, text
 
 
-def solve_frame(plan, job: Job, previous=None, bar=None) -> tuple[Outcome, object]:
-    """Claim, solve and write one frame (warm-started from ``previous``, a FrameResult or
-    None); its outcome and result (None unless solved now)."""
+def solve_frame(plan, job: Job, previous: str | None = None, bar=None) -> Outcome:
+    """Claim, solve and write one frame, warm-started from the folder ``previous`` of ``job.out``
+    (the frame before it in its block) when that folder is complete; its outcome."""
     from photojax.pipeline.run import frame_lock
 
     folder = job.out / plan.folder
@@ -177,20 +191,21 @@ def solve_frame(plan, job: Job, previous=None, bar=None) -> tuple[Outcome, objec
         with frame_lock(job.out, plan.folder) as mine:
             if not mine:
                 return Outcome(plan.folder, {"status": "busy"},
-                               [(f"{plan.path}: another run is solving it into {folder}; skipped", False)]), None
+                               [(f"{plan.path}: another run is solving it into {folder}; skipped", False)])
             why = _skip(plan, folder, job)
             if why is not None:
-                return Outcome(plan.folder, {"status": why[0]}, [(f"{plan.path}: {why[1]}", False)]), None
-            entry, text, res = _solve(plan, folder, job, previous, bar)
-            return Outcome(plan.folder, entry, [(text, False)]), res
+                return Outcome(plan.folder, {"status": why[0]}, [(f"{plan.path}: {why[1]}", False)])
+            entry, text = _solve(plan, folder, job, previous, bar)
+            return Outcome(plan.folder, entry, [(text, False)])
     except Exception as e:  # any failure of one frame; the batch goes on (KeyboardInterrupt stops it)
         msg = str(e) if isinstance(e, (ValueError, OSError)) else f"{type(e).__name__}: {e}"
         return Outcome(plan.folder, {"status": "failed", "error": msg},
-                       [(f"photojax solve: error: {plan.path}: {msg}", True)]), None
+                       [(f"photojax solve: error: {plan.path}: {msg}", True)])
 
 
 def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
-    """Solve a block of frames in order, each warm-started from the one before it.
+    """Solve a block of frames in order, each warm-started from the one before it (from its
+    folder, so a block redone after a crash or on another worker starts from the same data).
 
     Args:
       plans: the block's :class:`~photojax.pipeline.run.FramePlan` list.
@@ -201,9 +216,9 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
     Returns:
       The outcomes, in the block's order.
     """
-    outcomes, previous = [], None
-    for plan in plans:
-        outcome, previous = solve_frame(plan, job, previous, bar)
+    outcomes = []
+    for k, plan in enumerate(plans):
+        outcome = solve_frame(plan, job, plans[k - 1].folder if k else None, bar)
         outcomes.append(outcome)
         if report is not None:
             report(outcome)
