@@ -158,10 +158,14 @@ def test_sigkill_at_several_moments_then_rerun_has_every_frame_once(movie, tmp_p
     # 3: the rerun completes
     r = subprocess.run(_solve_cmd(d, out, cfg), env=_env(), capture_output=True, text=True, timeout=TIMEOUT)
     assert r.returncode == 0, r.stderr
-    _assert_once(out)
-    solved = [f["folder"] for run in json.loads((out / "run.json").read_text())["runs"]
-              for f in run["frames"].values() if f["status"] == "solved"]
-    assert sorted(solved) == FOLDERS  # each frame solved by exactly one of the three runs
+    t = _assert_once(out)
+    runs = json.loads((out / "run.json").read_text())["runs"]
+    assert len(runs) == 3 and runs[-1]["exit_code"] == 0
+    solved = [f["folder"] for run in runs for f in run["frames"].values() if f["status"] == "solved"]
+    assert len(solved) == len(set(solved))  # no frame solved twice (a killed run may not have logged its last)
+    # each frame was solved by one of the three runs, and the last one solved what was left
+    assert set(t.frames.run) <= {r["run"] for r in runs}
+    assert set(t.frames.folder[t.frames.run == runs[-1]["run"]]) <= set(solved)
 
 
 # (c) Dask

@@ -39,7 +39,8 @@ from typing import NamedTuple
 from photojax.pipeline.config import Config
 from photojax.series.settings import SeriesSettings
 
-__all__ = ["Job", "SeriesRun", "Outcome", "blocks", "run_series", "solve_block", "writable"]
+__all__ = ["Job", "Outcome", "SeriesRun", "blocks", "dask_client", "run_series", "solve_block", "solve_frame",
+           "writable"]
 
 #: the time-series figure of a run
 TIME_SERIES = "time_series.png"
@@ -48,7 +49,7 @@ TIME_SERIES = "time_series.png"
 class Job(NamedTuple):
     """What every block of one run needs (sent to each worker)."""
 
-    out: Path
+    out: Path  # absolute: workers may run in another working directory
     cfg: Config
     centers: object  # DataFrame x, y, r (and frame) of user centres, or None
     force: bool
@@ -332,7 +333,7 @@ def run_series(plans: list, cfg: Config, out, *, settings: SeriesSettings | None
     t_start = writable(out)
     clean_stale(out)
     log = RunLog(out, plans, argv=argv)
-    job = Job(out, cfg, centers, bool(force), t_start, log.record["run"], bool(jax.config.jax_enable_x64),
+    job = Job(out.absolute(), cfg, centers, bool(force), t_start, log.record["run"], bool(jax.config.jax_enable_x64),
               bool(jax.config.jax_compilation_cache_dir))
     parts = blocks(plans, settings.block_size)
     rc, tables = 130, None

@@ -26,4 +26,4 @@ class SeriesSettings(Settings):
     workers: int = setting(0, "Dask worker processes on this machine (a LocalCluster, one thread each); "
                            "0 or 1: solve in this process", lo=0, hi=4096, integer=True)
     scheduler: str = setting("", "address of a running Dask scheduler (e.g. tcp://10.0.0.1:8786) whose "
-                             "workers solve the blocks; empty: none (workers decides)")
+                             "workers solve the blocks (workers is then ignored); empty: none")
