@@ -186,9 +186,13 @@ def _children_gone(timeout=120):
     return _wait_for(lambda: not alive(), timeout=timeout, dt=0.2)
 
 
-def _forces(out: Path) -> pd.DataFrame:
-    c = read_run(out).contacts
-    return c.sort_values(["folder", "id1", "id2", "beta"]).reset_index(drop=True)
+def _assert_same_forces(serial: Path, out: Path):
+    """The same contacts with the same forces (float tolerance) as the serial run."""
+    a, b = (read_run(o).contacts.sort_values(["folder", "id1", "id2", "beta"]).reset_index(drop=True)
+            for o in (serial, out))
+    pd.testing.assert_frame_equal(a[["folder", "id1", "id2"]], b[["folder", "id1", "id2"]])
+    np.testing.assert_allclose(b[["fn", "ft", "f", "beta"]].to_numpy(), a[["fn", "ft", "f", "beta"]].to_numpy(),
+                               rtol=1e-5, atol=1e-9)
 
 
 def test_local_cluster_of_two_workers_equals_the_serial_run(movie, serial, tmp_path):
@@ -197,10 +201,7 @@ def test_local_cluster_of_two_workers_equals_the_serial_run(movie, serial, tmp_p
     assert cli.main(["solve", str(d), "--out", str(out), "--config", str(cfg), "--quiet", "--workers", "2"]) == 0
     assert _children_gone(), "worker processes left running"
     _assert_once(out)
-    a, b = _forces(serial), _forces(out)
-    pd.testing.assert_frame_equal(a[["folder", "id1", "id2"]], b[["folder", "id1", "id2"]])
-    np.testing.assert_allclose(b[["fn", "ft", "f", "beta"]].to_numpy(), a[["fn", "ft", "f", "beta"]].to_numpy(),
-                               rtol=1e-5, atol=1e-9)
+    _assert_same_forces(serial, out)
     log = json.loads((out / "run.json").read_text())["runs"][-1]
     assert log["exit_code"] == 0 and {f["status"] for f in log["frames"].values()} == {"solved"}
 
@@ -231,7 +232,7 @@ class KillOnce(WorkerPlugin):
         threading.Thread(target=die, daemon=True).start()
 
 
-def test_a_worker_killed_mid_block_loses_no_frame_and_duplicates_none(movie, tmp_path):
+def test_a_worker_killed_mid_block_loses_no_frame_and_duplicates_none(movie, serial, tmp_path):
     import cloudpickle
     from distributed import Client, LocalCluster
 
@@ -260,3 +261,6 @@ def test_a_worker_killed_mid_block_loses_no_frame_and_duplicates_none(movie, tmp
     log = json.loads((out / "run.json").read_text())["runs"][-1]
     assert {f["status"] for f in log["frames"].values()} == {"solved"}
     assert set(t.frames.run) == {log["run"]}  # all solved by this run, each once
+    # the retried block's second frame was warm-started from the first one's folder, as in the serial run
+    assert json.loads((out / FOLDERS[3] / "summary.json").read_text())["warm_from"] == FOLDERS[2]
+    _assert_same_forces(serial, out)

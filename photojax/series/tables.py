@@ -59,7 +59,8 @@ class RunTables(NamedTuple):
       frames: one row per frame: frame, folder, image, page, timestamp (s, where the input
         gives one), n_disks, n_contacts, Z, P (N/m), mean_force (N, mean of ``f`` over the
         contacts table's rows), ``n_<status>`` per status code, fit_correlation,
-        ``t_<stage>`` timings (s), run (the run that solved it), block.
+        ``t_<stage>`` timings (s), run (the run that solved it), warm_from (the folder of the
+        frame its solve was warm-started from, None: cold), block.
       events: contact openings and closings between tracked disks (see
         :func:`photojax.series.track.contact_events`), ``block``.
     """
@@ -102,7 +103,7 @@ def frames_table(summaries: list[dict], folders: list[str], contacts: pd.DataFra
         row.update({f"n_{Status.name(c)}": counts.get(c, 0) for c in codes})
         row["fit_correlation"] = s.get("fit_correlation")
         row.update({f"t_{k}": s.get("timings_s", {}).get(k) for k in stages})
-        row["run"] = s.get("run")
+        row["run"], row["warm_from"] = s.get("run"), s.get("warm_from")
         rows.append(row)
     df = pd.DataFrame(rows)
     for c in ("Z", "P", "mean_force", "fit_correlation", "timestamp", *(f"t_{k}" for k in stages)):
