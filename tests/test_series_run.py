@@ -122,6 +122,24 @@ def test_run_tables_hold_every_frame_once_with_tracks_and_equal_the_csv(serial):
     assert (serial / "time_series.png").stat().st_size > 1000
 
 
+def test_warm_starts_stay_inside_a_block_and_a_sequence(serial, monkeypatch):
+    from photojax.pipeline.run import FramePlan
+    from photojax.series import runner
+
+    warm = {f: json.loads((serial / f / "summary.json").read_text())["warm_from"] for f in FOLDERS}
+    assert warm == {"f_0001": None, "f_0002": "f_0001", "f_0003": None, "f_0004": "f_0003"}  # blocks of 2
+    seen = []
+    monkeypatch.setattr(runner, "solve_frame", lambda plan, job, previous=None, bar=None: seen.append(
+        (plan.folder, previous)) or runner.Outcome(plan.folder, {"status": "solved"}, []))
+    plans = [FramePlan(Path("/a/x1.png"), 1, "x1"), FramePlan(Path("/a/x2.png"), 2, "x2"),
+             FramePlan(Path("/b/y3.png"), 3, "y3"), FramePlan(Path("/m.tif"), 1, "m-000001", 0),
+             FramePlan(Path("/m.tif"), 2, "m-000002", 1)]
+    runner.solve_block(plans, job=None)
+    # another folder or file is another sequence: a cold start
+    assert seen == [("x1", None), ("x2", "x1"), ("y3", None), ("m-000001", None), ("m-000002", "m-000001")]
+    assert [len(b) for b in runner.blocks(plans, 2)] == [2, 2, 1]
+
+
 def test_read_run_without_tables_names_the_fix(tmp_path):
     with pytest.raises(FileNotFoundError, match="no run tables in .*photojax solve"):
         read_run(tmp_path)

@@ -3,9 +3,10 @@
 :func:`run_series` cuts the planned frames (in their order) into contiguous blocks of
 ``series.block_size`` frames. A block is solved frame after frame, each frame warm-started
 (``previous=`` of :func:`~photojax.pipeline.frame.solve_image`) from the frame before it in
-its block as that frame's folder holds it (``disks.csv``, ``contacts.csv``); the first frame
-of a block, and a frame whose predecessor has no complete folder (it failed, or another run
-holds it), start cold. Blocks run
+its block as that frame's folder holds it (``disks.csv``, ``contacts.csv``), when both come
+from one sequence: pages or video frames of one file, or image files of one folder. The
+first frame of a block or of a sequence, and a frame whose predecessor has no complete
+folder (it failed, or another run holds it), start cold. Blocks run
 
 * in this process, one after another (``workers`` 0 or 1, no ``scheduler``);
 * on a Dask ``LocalCluster`` of ``workers`` processes with one thread each;
@@ -204,9 +205,16 @@ def solve_frame(plan, job: Job, previous: str | None = None, bar=None) -> Outcom
                        [(f"photojax solve: error: {plan.path}: {msg}", True)])
 
 
+def _sequence(plan) -> str:
+    """The sequence a frame belongs to: its file for a page or video frame, else the folder of
+    its image file (a frame is warm-started only from the frame before it in its sequence)."""
+    return str(plan.path) if plan.page is not None else str(Path(plan.path).parent)
+
+
 def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
-    """Solve a block of frames in order, each warm-started from the one before it (from its
-    folder, so a block redone after a crash or on another worker starts from the same data).
+    """Solve a block of frames in order, each warm-started from the one before it when both
+    come from the same file or folder (read from its output folder, so a block redone after a
+    crash or on another worker starts from the same data).
 
     Args:
       plans: the block's :class:`~photojax.pipeline.run.FramePlan` list.
@@ -219,7 +227,8 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
     """
     outcomes = []
     for k, plan in enumerate(plans):
-        outcome = solve_frame(plan, job, plans[k - 1].folder if k else None, bar)
+        warm = k > 0 and _sequence(plans[k - 1]) == _sequence(plan)
+        outcome = solve_frame(plan, job, plans[k - 1].folder if warm else None, bar)
         outcomes.append(outcome)
         if report is not None:
             report(outcome)
