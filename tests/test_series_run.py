@@ -140,6 +140,20 @@ def test_warm_starts_stay_inside_a_block_and_a_sequence(serial, monkeypatch):
     assert [len(b) for b in runner.blocks(plans, 2)] == [2, 2, 1]
 
 
+def test_a_multipage_tiff_is_a_series_like_its_files(movie, serial, tmp_path):
+    d, cfg = movie
+    stack = tmp_path / "stack.tif"
+    tifffile.imwrite(str(stack), np.stack([tifffile.imread(str(d / f"{f}.tif")) for f in FOLDERS]))
+    out = tmp_path / "out"
+    assert cli.main(["solve", str(stack), "--out", str(out), "--config", str(cfg), "--quiet"]) == 0
+    t = read_run(out)
+    assert list(t.frames.folder) == [f"stack-{k:06d}" for k in range(1, N_FRAMES + 1)]
+    assert list(t.frames.page) == list(range(N_FRAMES)) and set(t.frames.image) == {str(stack.resolve())}
+    a, b = read_run(serial).contacts, t.contacts
+    np.testing.assert_allclose(b.f.to_numpy(), a.f.to_numpy(), rtol=1e-5, atol=1e-9)  # same frames, same forces
+    assert list(b.frame) == list(a.frame)
+
+
 def test_read_run_without_tables_names_the_fix(tmp_path):
     with pytest.raises(FileNotFoundError, match="no run tables in .*photojax solve"):
         read_run(tmp_path)
