@@ -107,10 +107,10 @@ def _detect(fr, cfg: Config, centers, previous=None):
     if centers is None and dc.centers:
         centers = read_centers(dc.centers, frame=None)
     ranges = None
-    if centers is None and previous is not None:
-        # the previous centres, refined on this frame's rim
-        ddf = D.user_disks(previous.disks[["x", "y", "r"]], fr.disk_image, refine=True, shape=(H, W),
-                           edge_tol=dc.edge_tol)
+    if centers is None and previous is not None and len(previous.disks):
+        from photojax.image.seeded import seeded_disks
+
+        ddf = seeded_disks(fr.disk_image, previous.disks[["x", "y", "r"]], dc)
     elif centers is not None:
         ddf = D.user_disks(centers, fr.disk_image, refine=dc.refine_centers, shape=(H, W), edge_tol=dc.edge_tol)
     else:
@@ -301,7 +301,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     ddf_out, cdf = _tables(ddf, solved, analysis, frame)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
-    seeded = warm is not None and centers is None and not cfg.detect.centers
+    seeded = warm is not None and len(warm.disks) > 0 and centers is None and not cfg.detect.centers
     summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame, seeded), analysis,
                        stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
