@@ -130,8 +130,10 @@ def test_warm_start_disk_added_and_removed():
     prev = _previous()
     gone = prev.disks.x > 120
     prev = WarmStart(prev.disks.assign(x=np.where(gone, 400.0, prev.disks.x)), prev.contacts)
-    _, warm = warm_start(prev, disks, contacts)
-    assert warm.tolist() == [True, False, False]  # disk 1's contact with it is new too
+    init, warm = warm_start(prev, disks, contacts)
+    assert warm.tolist() == [True, True, False]  # disk 1's contact with it starts at zero
+    assert init.f[1, 1] == 0.0 and init.f[1, 0] == _expected(contacts)[1, 0]
+    assert warm_start(prev, disks, contacts, new_contacts="cold")[1].tolist() == [True, False, False]
     # ... and a previous disk that has left (an extra row far away) changes nothing
     extra = _previous()
     extra = WarmStart(pd.concat([extra.disks, pd.DataFrame([{"x": 300.0, "y": 300.0, "r": 20.0}])],
@@ -144,9 +146,12 @@ def test_warm_start_disk_added_and_removed():
 
 def test_warm_start_contact_opened_closed_and_walls():
     disks, _ = _now()
-    # a contact 0-2 opened (never mind the geometry): disks 0 and 2 cold, disk 1 warm
+    # a contact 0-2 opened (never mind the geometry): it starts at zero force, or its disks cold
     opened, _ = pad_contacts([[np.pi, 0.0, 0.5], [np.pi, 0.0], [np.pi, 2.0]], [[WALL, 1, 2], [0, 2], [1, 0]], K=4)
-    assert warm_start(_previous(), disks, opened)[1].tolist() == [False, True, False]
+    init, warm = warm_start(_previous(), disks, opened)
+    assert warm.all() and init.f[0, 2] == 0.0 and init.f[2, 1] == 0.0
+    np.testing.assert_allclose(np.asarray(init.f)[:, :2], _expected(opened)[:, :2] * (np.arange(4)[:2] < [[3], [2], [1]]))
+    assert warm_start(_previous(), disks, opened, new_contacts="cold")[1].tolist() == [False, True, False]
     # contacts 0-1 closed: every remaining contact persisted, all warm
     closed, _ = pad_contacts([[np.pi], [0.0], [np.pi]], [[WALL], [2], [1]], K=4)
     init, warm = warm_start(_previous(), disks, closed)
@@ -154,7 +159,11 @@ def test_warm_start_contact_opened_closed_and_walls():
     np.testing.assert_allclose(init.f, _expected(closed))
     # the wall contact now on the right wall: not the same contact
     right, _ = pad_contacts([[0.05, 0.0], [np.pi, 0.0], [np.pi]], [[WALL, 1], [0, 2], [1]], K=4)
-    assert warm_start(_previous(), disks, right)[1].tolist() == [False, True, True]
+    init, _ = warm_start(_previous(), disks, right)
+    assert init.f[0, 0] == 0.0 and init.f[0, 1] > 0
+    assert warm_start(_previous(), disks, right, new_contacts="cold")[1].tolist() == [False, True, True]
+    with pytest.raises(ValueError, match="new_contacts"):
+        warm_start(_previous(), disks, right, new_contacts="maybe")
 
 
 def test_warm_start_needs_a_trusted_previous_fit():
@@ -163,7 +172,11 @@ def test_warm_start_needs_a_trusted_previous_fit():
     assert warm.tolist() == [True, False, True]
     prev = _previous()
     nan = prev.contacts.assign(f=np.where(prev.contacts.id1 == 0, np.nan, prev.contacts.f))  # a no-data disk
-    assert warm_start(WarmStart(prev.disks, nan), disks, contacts)[1].tolist() == [True, True, False]
+    nodata = WarmStart(prev.disks.assign(status=np.where(np.arange(3) == 0, Status.NO_DATA, Status.CONVERGED)), nan)
+    assert warm_start(nodata, disks, contacts)[1].tolist() == [True, True, False]
+    # NaN forces are never a start
+    assert warm_start(WarmStart(prev.disks, nan), disks, contacts, new_contacts="cold")[1].tolist() == \
+        [True, True, False]
 
 
 # --------------------------------------------------------------------------- pipeline

@@ -12,9 +12,15 @@ carries the previous frame's forces over:
   contact: with the same wall, the nearest quarter turn of the contact angle: 0 right,
   1 bottom, 2 left, 3 top); its start is the previous force, magnitude and direction
   relative to the contact normal (``f``, ``alpha``);
-* a disk is warm when it matched a previous disk whose fit ``converged`` and every one of
-  its current contacts persisted. New contacts, new disks and disks whose previous fit was
-  not trusted are fitted cold.
+* a disk is warm when it matched a previous disk whose fit ``converged`` and (with
+  ``new_contacts="cold"``) every one of its current contacts persisted. With
+  ``new_contacts="zero"`` (the default) a contact that did not persist starts at zero force
+  and the disk stays warm: the contacts the model check dropped in the previous frame (their
+  force was conditioned on zero there, :mod:`photojax.pipeline.refit`) come back as
+  candidates in every frame, and a contact that has just closed carries little force; a
+  warm fit that fails from such a start is refitted cold anyway
+  (:func:`photojax.inverse.fit_forces`). New disks and disks whose previous fit was not
+  trusted are fitted cold.
 """
 from __future__ import annotations
 
@@ -77,7 +83,8 @@ def _wall_side(beta):
     return np.round(np.asarray(beta, float) / (np.pi / 2)).astype(np.int64) % 4
 
 
-def warm_start(previous, disks_now: Disks, contacts_now: Contacts, *, max_shift: float = MAX_SHIFT):
+def warm_start(previous, disks_now: Disks, contacts_now: Contacts, *, max_shift: float = MAX_SHIFT,
+               new_contacts: str = "zero"):
     """The start of the current frame's fit from the previous frame's forces.
 
     Args:
@@ -86,6 +93,8 @@ def warm_start(previous, disks_now: Disks, contacts_now: Contacts, *, max_shift:
       disks_now: the current frame's disks (px).
       contacts_now: its contacts, padded to K (``partner``: disk index, ``WALL`` or ``NONE``).
       max_shift: largest centre displacement of a matched disk, in radii.
+      new_contacts: ``"zero"`` (a contact that did not persist starts at zero force) or
+        ``"cold"`` (its disk is fitted cold).
 
     Returns:
       ``(init, warm)``: :class:`~photojax.scene.Forces` (N, K), the previous force on each
@@ -93,6 +102,8 @@ def warm_start(previous, disks_now: Disks, contacts_now: Contacts, *, max_shift:
       docstring); the arguments ``init=`` and ``warm=`` of
       :func:`photojax.inverse.fit_forces`.
     """
+    if new_contacts not in ("zero", "cold"):
+        raise ValueError(f"new_contacts must be 'zero' or 'cold', got {new_contacts!r}")
     prev = WarmStart.from_frame(previous)
     pd_, pc = prev.disks, prev.contacts
     xy, r = np.asarray(disks_now.centers, float), np.asarray(disks_now.radii, float)
@@ -115,6 +126,8 @@ def warm_start(previous, disks_now: Disks, contacts_now: Contacts, *, max_shift:
     f[hit.i, hit.k], alpha[hit.i, hit.k], found[hit.i, hit.k] = hit.f, hit.alpha, True
     trusted = np.ones(len(pd_), bool) if "status" not in pd_ else pd_["status"].to_numpy() == Status.CONVERGED
     # match -1 (no previous disk) reads the appended False
-    warm = np.append(trusted, False)[match] & ~np.any(mask & ~found, 1)
+    warm = np.append(trusted, False)[match]
+    if new_contacts == "cold":
+        warm &= ~np.any(mask & ~found, 1)
     dt = np.asarray(contacts_now.beta).dtype
     return Forces(f.astype(dt), alpha.astype(dt)), warm
