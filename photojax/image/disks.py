@@ -20,8 +20,8 @@ from photojax.image.rim import refine_circles
 from photojax.image.settings import DetectSettings
 
 __all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
-           "check_centers", "check_radius_ranges", "find_disks", "hough_circles", "image_levels", "resolve_overlaps", "sort_disks", "user_disks",
-           "walls_from_disks"]
+           "check_centers", "check_radius_ranges", "find_disks", "hough_circles", "image_levels", "radius_classes",
+           "radius_survey", "resolve_overlaps", "sort_disks", "user_disks", "walls_from_disks"]
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -343,35 +343,90 @@ def walls_from_disks(df: pd.DataFrame, margin: float = 0.0) -> tuple[float, floa
             float((y + r).max() + margin))
 
 
-def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) -> list[list[float]]:
-    """Size classes from the image itself: maxima of the distance transform of the bright
-    (disk) pixels, clustered into one or two classes (bidisperse when two clear groups).
-    ``levels``: the image's ``(background, foreground)`` if known (:func:`image_levels`)."""
+def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | None = None, levels=None,
+                  settings: DetectSettings = DetectSettings()) -> pd.DataFrame:
+    """Disks of every size, found without knowing their sizes, coarse to fine: for bands of
+    radii ``[r0, 1.6 r0]`` (``r0 = min_radius 1.4^k`` up to ``max_radius``, default 0.525 of
+    the image's smaller side, a disk filling the view: overlapping bands), largest first, :func:`find_disks` runs on
+    a copy downscaled so that ``r0`` is ~24 px, and the disks it finds (radius inside the
+    band, rim residual under 0.4 px there: a fringe or a patch of background fits worse)
+    are painted over with the background level before the smaller bands run, so that
+    bright patches between the fringes inside a disk are never taken for small disks.
+
+    Returns:
+      DataFrame ``x, y, r, score, cut`` (full-resolution px; ``cut``: the circle crosses the
+      image border).
+    """
     import cv2
 
-    a = np.asarray(disk_image, np.float32)
+    a = np.array(disk_image, np.float32)
+    H, W = a.shape
     bg, fg = image_levels(a) if levels is None else levels
-    m = (a > 0.5 * (bg + fg)).astype(np.uint8)
-    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
-    k = max(int(min_radius), 3)
-    mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
-    peaks = dt[(dt >= mx - 1e-6) & (dt >= min_radius)]
-    if peaks.size < 3:
+    # a disk fits in the view (a lit circle of the light source larger than that is no disk)
+    rmax_all = float(max_radius) if max_radius is not None else 0.525 * min(H, W)
+    bands = [float(min_radius) * 1.4 ** k for k in range(64) if float(min_radius) * 1.4 ** k < rmax_all]
+    cfg = settings.replace(hough_px=24.0)
+    rows = []
+    for r0 in reversed(bands):
+        s = min(1.0, 24.0 / r0)
+        small = cv2.resize(a, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1.0 else a
+        rr = (r0 * s, min(1.6 * r0, rmax_all) * s)
+        if max(small.shape) < 2 * rr[0] or max(small.shape) < 8:
+            continue
+        # the second pass (uncovered foreground) on the downscaled copies only: at full
+        # resolution the small bands' blobs are many and the pass slow
+        det = find_disks(small, [rr], cfg.replace(second_pass=s < 0.5), levels=(bg, fg))
+        det = det[(det.r >= 0.97 * rr[0]) & (det.r <= 1.03 * rr[1]) & (det.rim_rms < 0.4)]
+        for x, y, r, q in zip(det.x / s, det.y / s, det.r / s, det.score):
+            rows.append((x, y, r, q))
+            cv2.circle(a, (int(round(x * 16)), int(round(y * 16))), int(round((r + 3.0) * 16)), float(bg), -1,
+                       lineType=cv2.LINE_8, shift=4)
+    df = pd.DataFrame(rows, columns=["x", "y", "r", "score"]) if rows else \
+        pd.DataFrame({k: pd.Series(dtype=float) for k in ("x", "y", "r", "score")})
+    if len(df):
+        keep = resolve_overlaps(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy(), df.score.to_numpy(), 0.15)
+        df = df.iloc[np.sort(keep)].reset_index(drop=True)
+    df["cut"] = edge_codes(df.x, df.y, df.r, (0.0, 0.0, W - 1.0, H - 1.0), 0.0) != 0
+    return df
+
+
+def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0.04) -> list[list[float]]:
+    """Size classes of a list of disk radii: sorted radii split where one is more than
+    ``gap`` times the previous; a class whose disks cover less than ``min_area`` of the
+    area of all (each disk's area times its weight, e.g. its rim score: default 1) is
+    dropped (stray detections: bright patches inside disks, fringes). Each class
+    ``[lo, hi]`` spans its radii widened to at least its median -12 % / +12 %."""
+    r = np.asarray(radii, float)
+    o = np.argsort(r)
+    r = r[o]
+    w = np.ones_like(r) if weights is None else np.asarray(weights, float)[o]
+    if r.size == 0:
+        return []
+    cuts = np.flatnonzero(r[1:] > gap * r[:-1]) + 1
+    total = float(np.sum(w * r ** 2))
+    out = []
+    for g, wg in zip(np.split(r, cuts), np.split(w, cuts)):
+        if np.sum(wg * g ** 2) < min_area * total:
+            continue
+        m = float(np.median(g))
+        out.append([min(0.88 * m, 0.97 * float(g.min())), max(1.12 * m, 1.03 * float(g.max()))])
+    return out
+
+
+def estimate_radius_ranges(disk_image, *, min_radius: float = 12.0, levels=None,
+                           settings: DetectSettings = DetectSettings()) -> list[list[float]]:
+    """Size classes from the image itself: the radii of the disks :func:`radius_survey`
+    finds (those not cut by the image border, unless every one is), grouped by
+    :func:`radius_classes` (one class per group of similar radii: mono-, bi-, tridisperse).
+    ``levels``: the image's ``(background, foreground)`` if known (:func:`image_levels`).
+
+    Raises ``ValueError`` when no disk is found."""
+    sv = radius_survey(disk_image, min_radius=min_radius, levels=levels, settings=settings)
+    whole = sv[~sv.cut]
+    use = whole if len(whole) else sv
+    classes = radius_classes(use.r.to_numpy(), use.score.to_numpy())
+    if not classes:
         raise ValueError("could not estimate disk sizes (no disks found in the disk image); set "
-                         "detect.radius_ranges = [[rmin, rmax], ...] in the config")
-    lo, hi = np.percentile(peaks, [5, 97])
-    v = peaks[(peaks >= lo) & (peaks <= hi)]
-    # two classes if a 2-means split separates them well
-    t = np.median(v)
-    for _ in range(20):
-        a1, a2 = v[v <= t], v[v > t]
-        if len(a1) == 0 or len(a2) == 0:
-            break
-        t = 0.5 * (a1.mean() + a2.mean())
-    a1, a2 = v[v <= t], v[v > t]
-    if len(a1) > 0.1 * len(v) and len(a2) > 0.1 * len(v) and a2.mean() > 1.2 * a1.mean():
-        c = [np.median(a1) + 1.0, np.median(a2) + 1.0]
-    else:
-        c = [np.median(v) + 1.0]
-    return [[0.85 * ci, 1.15 * ci] for ci in c]
+                         "detect.radius_ranges = [[rmin, rmax], ...] in the config, and check "
+                         "image.disk_channel (the disks must be brighter than the background)")
+    return classes
