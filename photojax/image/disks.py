@@ -21,7 +21,7 @@ from photojax.image.settings import DetectSettings
 
 __all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
            "check_centers", "check_radius_ranges", "find_disks", "hough_circles", "image_levels", "radius_classes",
-           "radius_survey", "resolve_overlaps", "sort_disks", "user_disks", "walls_from_disks"]
+           "radius_survey", "resolve_overlaps", "rim_inside", "sort_disks", "user_disks", "walls_from_disks"]
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -354,8 +354,8 @@ def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | N
     bright patches between the fringes inside a disk are never taken for small disks.
 
     Returns:
-      DataFrame ``x, y, r, score, cut`` (full-resolution px; ``cut``: the circle crosses the
-      image border).
+      DataFrame ``x, y, r, score, inside`` (full-resolution px; ``inside``: the fraction of
+      the rim inside the image, :func:`rim_inside`).
     """
     import cv2
 
@@ -386,8 +386,16 @@ def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | N
     if len(df):
         keep = resolve_overlaps(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy(), df.score.to_numpy(), 0.15)
         df = df.iloc[np.sort(keep)].reset_index(drop=True)
-    df["cut"] = edge_codes(df.x, df.y, df.r, (0.0, 0.0, W - 1.0, H - 1.0), 0.0) != 0
+    df["inside"] = rim_inside(df.x, df.y, df.r, (H, W))
     return df
+
+
+def rim_inside(x, y, r, shape, n: int = 90) -> np.ndarray:
+    """Fraction of each circle's rim (``n`` points) inside an image of ``shape`` (H, W)."""
+    x, y, r = (np.asarray(v, float)[:, None] for v in (x, y, r))
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)[None]
+    px, py = x + r * np.cos(t), y + r * np.sin(t)
+    return ((px >= 0) & (px <= shape[1] - 1) & (py >= 0) & (py <= shape[0] - 1)).mean(1)
 
 
 def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0.04) -> list[list[float]]:
@@ -416,13 +424,13 @@ def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0
 def estimate_radius_ranges(disk_image, *, min_radius: float = 12.0, levels=None,
                            settings: DetectSettings = DetectSettings()) -> list[list[float]]:
     """Size classes from the image itself: the radii of the disks :func:`radius_survey`
-    finds (those not cut by the image border, unless every one is), grouped by
+    finds (those with at least 3/4 of their rim inside the image, unless none has), grouped by
     :func:`radius_classes` (one class per group of similar radii: mono-, bi-, tridisperse).
     ``levels``: the image's ``(background, foreground)`` if known (:func:`image_levels`).
 
     Raises ``ValueError`` when no disk is found."""
     sv = radius_survey(disk_image, min_radius=min_radius, levels=levels, settings=settings)
-    whole = sv[~sv.cut]
+    whole = sv[sv.inside >= 0.75]
     use = whole if len(whole) else sv
     classes = radius_classes(use.r.to_numpy(), use.score.to_numpy())
     if not classes:
