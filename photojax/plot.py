@@ -50,9 +50,14 @@ def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: floa
         ax.add_collection(EllipseCollection(2 * r, 2 * r, np.zeros_like(r), units="xy", offsets=np.stack([x, y], -1),
                                             offset_transform=ax.transData, facecolors="none", edgecolors="0.6",
                                             linewidths=0.4))
-    if walls is not None:
+    if walls is not None and np.all(np.isfinite(walls)):
         x0, y0, x1, y1 = walls
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=0.8, ec=wall_color, ls="--"))
+    elif walls is not None:  # sides without a wall (+-inf): the others only
+        x0, y0, x1, y1 = walls
+        for v, along in ((x0, "x"), (x1, "x"), (y0, "y"), (y1, "y")):
+            if np.isfinite(v):
+                (ax.axvline if along == "x" else ax.axhline)(v, lw=0.8, color=wall_color, ls="--")
     if contacts_df is None or len(contacts_df) == 0:
         return ax
     c = contacts_df

@@ -16,12 +16,12 @@ import numpy as np
 import pandas as pd
 
 from photojax.image.pixels import image_levels, image_noise, to_uint8
-from photojax.image.rim import refine_circles
+from photojax.image.rim import RimSpec, refine_circles
 from photojax.image.settings import DetectSettings
 
 __all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
-           "check_centers", "check_radius_ranges", "find_disks", "hough_circles", "image_levels", "radius_classes",
-           "radius_survey", "resolve_overlaps", "rim_inside", "sort_disks", "user_disks", "walls_from_disks"]
+           "check_centers", "check_radius_ranges", "class_radii", "find_disks", "hough_circles", "image_levels", "radius_classes",
+           "radius_survey", "resolve_overlaps", "rim_inside", "sort_disks", "user_disks", "wall_sides", "walls_from_disks"]
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -170,6 +170,8 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], settings: D
     det = _Found(*(v[keep] for v in det))
     if s.refine_rims and s.second_pass:
         det = _second_pass(a, det, levels, noise, rb, acc, s.max_overlap)
+    if s.refine_rims:
+        det = _class_radius_for_cut(a, det, ranges, levels, noise)
     H, W = a.shape
     b = bounds if bounds is not None else (0.0, 0.0, W - 1.0, H - 1.0)
     df = pd.DataFrame({"x": det.x, "y": det.y, "r": det.r})
@@ -244,6 +246,54 @@ def _rim_quality(fit, acc: _Accept):
     frac = fit.n_valid / np.maximum(fit.n_inside, 1)
     good = (frac >= acc.min_fraction) & (fit.contrast > acc.min_contrast) & (fit.r >= acc.lo) & (fit.r <= acc.hi)
     return good, frac * fit.contrast / (1.0 + fit.rms)
+
+
+def class_radii(r, inside, ranges) -> np.ndarray:
+    """The typical radius of each size class ``ranges`` (K,): the median radius of the
+    disks ``r`` whose rim is whole (``inside`` >= 0.95, :func:`rim_inside`) in its range,
+    else the range's geometric middle."""
+    r, inside = np.asarray(r, float), np.asarray(inside, float)
+    out = []
+    for lo, hi in ranges:
+        m = (r >= lo) & (r <= hi) & (inside >= 0.95)
+        out.append(float(np.median(r[m])) if m.any() else math.sqrt(lo * hi))
+    return np.asarray(out)
+
+
+def _class_radius_for_cut(a, det: _Found, ranges, levels, noise) -> _Found:
+    """Disks cut by the image border keep the radius of their class: a short rim arc (or a
+    rim partly lost in the dark) fixes a centre better than a radius. A disk with under 3/4
+    of its rim inside the image, or cut and with a radius outside every class, gets the
+    nearest class's typical radius (:func:`class_radii`); its centre moves by the radius
+    change towards the image (the rim it was fitted to stays), then a centre-only rim fit
+    (:class:`~photojax.image.rim.RimSpec` ``fix_radius``)."""
+    if len(det.x) == 0:
+        return det
+    ins = rim_inside(det.x, det.y, det.r, a.shape)
+    in_class = np.zeros(len(det.r), bool)
+    for lo, hi in ranges:
+        in_class |= (det.r >= lo) & (det.r <= hi)
+    snap = (ins < 0.75) | ((ins < 1.0) & ~in_class)
+    if not snap.any():
+        return det
+    typ = class_radii(det.r, ins, ranges)
+    i = np.flatnonzero(snap)
+    rc = typ[np.argmin(np.abs(np.log(det.r[i, None] / typ[None])), 1)]
+    t = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    x, y, r = det.x[i, None], det.y[i, None], det.r[i, None]
+    px, py = x + r * np.cos(t), y + r * np.sin(t)
+    H, W = a.shape
+    w = ((px >= 0) & (px <= W - 1) & (py >= 0) & (py <= H - 1)).astype(float)
+    ux, uy = (w * np.cos(t)).sum(1), (w * np.sin(t)).sum(1)
+    n = np.maximum(np.hypot(ux, uy), 1e-12)
+    x0, y0 = det.x[i] + (det.r[i] - rc) * ux / n, det.y[i] + (det.r[i] - rc) * uy / n
+    fit = refine_circles(a, np.stack([x0, y0, rc], -1), levels=levels, noise=noise,
+                         spec=RimSpec(capture=False, fix_radius=True))
+    ok = fit.n_valid >= 6
+    out = [v.astype(float).copy() for v in det]
+    out[0][i], out[1][i], out[2][i] = np.where(ok, fit.x, x0), np.where(ok, fit.y, y0), rc
+    out[4][i] = np.where(ok, fit.rms, det.rms[i])
+    return _Found(*out[:5], det.rays)
 
 
 def _centre_inside(x, y, r, shape):
@@ -336,11 +386,55 @@ def user_disks(centers: pd.DataFrame, disk_image=None, *, refine: bool = False, 
     return df
 
 
-def walls_from_disks(df: pd.DataFrame, margin: float = 0.0) -> tuple[float, float, float, float]:
-    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``."""
+def walls_from_disks(df: pd.DataFrame, margin: float = 0.0, *, shape=None, fringe_image=None,
+                     tol: float = 0.1) -> tuple[float, float, float, float]:
+    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``,
+    with the sides where there is no wall at ``-inf`` / ``+inf`` (:func:`wall_sides`; with
+    neither ``shape`` nor ``fringe_image`` every side is a wall)."""
     x, y, r = df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy()
-    return (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
-            float((y + r).max() + margin))
+    box = (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
+           float((y + r).max() + margin))
+    sides = wall_sides(df, box, shape=shape, fringe_image=fringe_image, tol=tol)
+    inf = (-math.inf, -math.inf, math.inf, math.inf)
+    return tuple(b if w else f for b, w, f in zip(box, sides, inf))
+
+
+def wall_sides(df: pd.DataFrame, box, *, shape=None, fringe_image=None, tol: float = 0.1) -> tuple[bool, ...]:
+    """Which sides ``(left, top, right, bottom)`` of the disk cloud's box are walls.
+
+    A side beyond the image border (``shape`` (H, W) given: the box side more than 1 px
+    outside the image, i.e. the disks there are cut by the border) is none: no wall is
+    seen there. A side that fewer than two disks touch (rim within ``tol r``; a lone disk
+    touches all four sides of its box) is a wall only where the photoelastic image shows a
+    load there (``fringe_image`` given): the mean ``G^2 = |grad I|^2`` in the contact
+    patch (:func:`photojax.image.contacts.patch_g2`) at least 0.3 of the largest of the
+    patches at 24 points around that disk's rim. A lone disk between two loaded platens
+    has two walls."""
+    x, y, r = df.x.to_numpy(float), df.y.to_numpy(float), df.r.to_numpy(float)
+    dist = (x - r - box[0], y - r - box[1], box[2] - x - r, box[3] - y - r)
+    beta = (np.pi, -np.pi / 2, 0.0, np.pi / 2)
+    sides = [True] * 4
+    if shape is not None:
+        H, W = shape
+        sides = [box[0] >= -1.0, box[1] >= -1.0, box[2] <= W, box[3] <= H]
+    if fringe_image is None or not len(x):
+        return tuple(sides)
+    from photojax.image.contacts import g2_image, patch_g2
+
+    g2 = g2_image(fringe_image)
+    for k in range(4):
+        touch = np.flatnonzero(np.abs(dist[k]) <= tol * r)
+        if not sides[k] or len(touch) >= 2:
+            continue
+        ring = np.linspace(-np.pi, np.pi, 24, endpoint=False)
+        sig = []
+        for i in touch:
+            around = patch_g2(g2, np.full(24, x[i]), np.full(24, y[i]), np.full(24, r[i]), ring)
+            at = patch_g2(g2, x[i:i + 1], y[i:i + 1], r[i:i + 1], np.array([beta[k]]))[0]
+            sig.append(bool(at >= 0.3 * np.nanmax(around)) if np.isfinite(around).any() and np.isfinite(at)
+                       else False)
+        sides[k] = bool(sig) and all(sig)
+    return tuple(sides)
 
 
 def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | None = None, levels=None,

@@ -60,6 +60,7 @@ class RimSpec(NamedTuple):
     passes: int = 2  #: robust least-squares passes
     capture: bool = True  #: run the RANSAC consensus capture first
     seed: int = 0  #: seed of the RANSAC draws
+    fix_radius: bool = False  #: fit the centres only, radii kept (disks cut by the image border)
 
 
 class _Rays(NamedTuple):
@@ -74,15 +75,17 @@ class _Rays(NamedTuple):
     step: float  #: sample spacing along a ray, px
 
 
-def _fit_circles(px, py, w, x0, y0, r0, iters: int = 6):
-    """Weighted geometric circle fits, vectorised over disks. px, py, w: (N, M)."""
+def _fit_circles(px, py, w, x0, y0, r0, iters: int = 6, fix_r: bool = False):
+    """Weighted geometric circle fits, vectorised over disks. px, py, w: (N, M);
+    ``fix_r``: centres only (the radius column of the Jacobian is zero, so its step is)."""
     x, y, r = x0.copy(), y0.copy(), r0.copy()
+    free = np.array([1.0, 1.0, 0.0 if fix_r else 1.0])
     for _ in range(iters):
         dx = px - x[:, None]
         dy = py - y[:, None]
         d = np.sqrt(dx * dx + dy * dy) + 1e-12
         res = d - r[:, None]
-        J = np.stack([-dx / d, -dy / d, -np.ones_like(d)], -1)  # d res / d(x, y, r)
+        J = np.stack([-dx / d, -dy / d, -np.ones_like(d)], -1) * free  # d res / d(x, y, r)
         Jw = J * w[..., None]
         A = np.einsum("nmi,nmj->nij", Jw, J) + 1e-9 * np.eye(3)
         b = np.einsum("nmi,nm->ni", Jw, res)
@@ -262,13 +265,14 @@ def consensus_circles(points: RimPoints, start: Circles, rlo: float, rhi: float,
     return Consensus(*out)
 
 
-def _robust_circle_fit(px, py, ok, x, y, r, *, iters: int = 4, k: float = 2.5, floor: float = 0.35):
+def _robust_circle_fit(px, py, ok, x, y, r, *, iters: int = 4, k: float = 2.5, floor: float = 0.35,
+                       fix_r: bool = False):
     """Geometric circle fits with iterative outlier rejection (residual beyond ``k`` robust
     sigmas, MAD, or ``floor`` px), vectorised over disks. Returns ``x, y, r, res, inlier``."""
     w = ok.astype(float)
     for _ in range(iters):
         fit_ok = w.sum(1) >= 6
-        xf, yf, rf, res = _fit_circles(np.where(ok, px, 0.0), np.where(ok, py, 0.0), w, x, y, r)
+        xf, yf, rf, res = _fit_circles(np.where(ok, px, 0.0), np.where(ok, py, 0.0), w, x, y, r, fix_r=fix_r)
         x, y, r = np.where(fit_ok, xf, x), np.where(fit_ok, yf, y), np.where(fit_ok, rf, r)
         a = np.where(ok, np.abs(res), np.nan)
         with np.errstate(all="ignore"):  # all-NaN rows: warnings filtered by the caller
@@ -450,7 +454,7 @@ def _fit_passes(rays: _Rays, start: Circles, tau, spec: RimSpec, workers):
             R0 = rb_[:, None] + np.where(ok, rc, 0.0)
             px = xb[:, None] + R0 * rays.ct[None]
             py = yb[:, None] + R0 * rays.st[None]
-            x1, y1, r1, res, inl = _robust_circle_fit(px, py, ok, xb, yb, rb_)
+            x1, y1, r1, res, inl = _robust_circle_fit(px, py, ok, xb, yb, rb_, fix_r=spec.fix_radius)
             shift = np.hypot(x1 - xb, y1 - yb) + np.abs(r1 - rb_)
             sane = (shift < np.maximum(6.0, 0.15 * rb_)) & (inl.sum(1) >= 6) & (r1 > 0)
             return (np.where(sane, x1, xb), np.where(sane, y1, yb), np.where(sane, r1, rb_), res, inl, sane,

@@ -113,14 +113,24 @@ def _detect(fr, cfg: Config, centers):
     if len(ddf) == 0:
         raise ValueError(f"no disks found in {fr.path or 'the image'}: check detect.radius_ranges and "
                          f"image.disk_channel (the disks must be brighter than the background)")
-    walls = tuple(dc.walls) if isinstance(dc.walls, tuple) else (D.walls_from_disks(ddf) if dc.walls == "auto"
-                                                                 else None)
-    # edge codes: against the walls when given (PeGS), else the image border
+    # "auto": the disk cloud's box, sides without a wall (beyond the image border, or not
+    # loaded where a lone disk touches them) at +-inf
+    walls = tuple(dc.walls) if isinstance(dc.walls, tuple) else (
+        D.walls_from_disks(ddf, shape=(H, W), fringe_image=fr.fringe_image, tol=cfg.contacts.tol)
+        if dc.walls == "auto" else None)
+    # edge codes: against the walls when given (PeGS), else (and on sides without one) the image border
     ddf = ddf.copy()
-    border = D.edge_codes(ddf.x, ddf.y, ddf.r, (0.0, 0.0, W - 1.0, H - 1.0), dc.edge_tol)
-    ddf["edge"] = D.edge_codes(ddf.x, ddf.y, ddf.r, walls, dc.edge_tol) if walls is not None else border
+    frame_box = (0.0, 0.0, W - 1.0, H - 1.0)
+    border = D.edge_codes(ddf.x, ddf.y, ddf.r, frame_box, dc.edge_tol)
+    ddf["edge"] = D.edge_codes(ddf.x, ddf.y, ddf.r, _finite_box(walls, frame_box), dc.edge_tol) \
+        if walls is not None else border
     ddf["cut"] = border != 0
     return ddf, ranges, walls
+
+
+def _finite_box(walls, frame_box):
+    """The walls with the sides that have none (+-inf) at the image border."""
+    return tuple(float(w) if np.isfinite(w) else float(b) for w, b in zip(walls, frame_box))
 
 
 def _contacts(fr, ddf, cfg: Config, walls):
@@ -165,7 +175,7 @@ def _analysis(disks, solved, walls, shape, cfg: Config):
     H, W = shape
     Z = A.contact_counts(contacts)
     rat = A.rattlers(contacts, min_contacts=cfg.analysis.rattler_min_contacts)
-    bnd = walls if walls is not None else (0.0, 0.0, W - 1.0, H - 1.0)
+    bnd = _finite_box(walls, (0.0, 0.0, W - 1.0, H - 1.0)) if walls is not None else (0.0, 0.0, W - 1.0, H - 1.0)
     cen = np.asarray(disks.centers, float)
     try:
         areas = A.voronoi_areas(np.clip(cen, np.array(bnd[:2]) + 1e-6, np.array(bnd[2:]) - 1e-6), bounds=bnd)
