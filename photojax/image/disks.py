@@ -251,12 +251,12 @@ def _rim_quality(fit, acc: _Accept):
 def class_radii(r, inside, ranges) -> np.ndarray:
     """The typical radius of each size class ``ranges`` (K,): the median radius of the
     disks ``r`` whose rim is whole (``inside`` >= 0.95, :func:`rim_inside`) in its range,
-    else the range's geometric middle."""
+    NaN for a class without one."""
     r, inside = np.asarray(r, float), np.asarray(inside, float)
     out = []
     for lo, hi in ranges:
         m = (r >= lo) & (r <= hi) & (inside >= 0.95)
-        out.append(float(np.median(r[m])) if m.any() else math.sqrt(lo * hi))
+        out.append(float(np.median(r[m])) if m.any() else math.nan)
     return np.asarray(out)
 
 
@@ -264,9 +264,10 @@ def _class_radius_for_cut(a, det: _Found, ranges, levels, noise) -> _Found:
     """Disks cut by the image border keep the radius of their class: a short rim arc (or a
     rim partly lost in the dark) fixes a centre better than a radius. A disk with under 3/4
     of its rim inside the image, or cut and with a radius outside every class, gets the
-    nearest class's typical radius (:func:`class_radii`); its centre moves by the radius
-    change towards the image (the rim it was fitted to stays), then a centre-only rim fit
-    (:class:`~photojax.image.rim.RimSpec` ``fix_radius``)."""
+    nearest class's typical radius (:func:`class_radii`; a class without a whole disk: its
+    range's bound nearest the fit, and a disk in range keeps its fitted radius); its centre
+    moves by the radius change towards the image (the rim it was fitted to stays), then a
+    centre-only rim fit (:class:`~photojax.image.rim.RimSpec` ``fix_radius``)."""
     if len(det.x) == 0:
         return det
     ins = rim_inside(det.x, det.y, det.r, a.shape)
@@ -277,8 +278,15 @@ def _class_radius_for_cut(a, det: _Found, ranges, levels, noise) -> _Found:
     if not snap.any():
         return det
     typ = class_radii(det.r, ins, ranges)
+    lo, hi = np.asarray(ranges, float).T
+    ref = np.where(np.isfinite(typ)[None], typ[None], np.clip(det.r[:, None], lo[None], hi[None]))  # (M, K)
+    best = np.argmin(np.abs(np.log(det.r[:, None] / ref)), 1)
+    rc_all = ref[np.arange(len(det.r)), best]
+    snap &= np.abs(rc_all - det.r) > 1e-9  # a radius in a class without a whole disk stays
+    if not snap.any():
+        return det
     i = np.flatnonzero(snap)
-    rc = typ[np.argmin(np.abs(np.log(det.r[i, None] / typ[None])), 1)]
+    rc = rc_all[i]
     t = np.linspace(0, 2 * np.pi, 90, endpoint=False)
     x, y, r = det.x[i, None], det.y[i, None], det.r[i, None]
     px, py = x + r * np.cos(t), y + r * np.sin(t)
@@ -443,9 +451,13 @@ def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | N
     radii ``[r0, 1.6 r0]`` (``r0 = min_radius 1.4^k`` up to ``max_radius``, default 0.525 of
     the image's smaller side, a disk filling the view: overlapping bands), largest first, :func:`find_disks` runs on
     a copy downscaled so that ``r0`` is ~24 px, and the disks it finds (radius inside the
-    band, rim residual under 0.4 px there: a fringe or a patch of background fits worse)
+    band, rim residual under 0.4 px there: a fringe or a patch of background fits worse;
+    at least half the rim inside the image: a short arc fits any circle)
     are painted over with the background level before the smaller bands run, so that
     bright patches between the fringes inside a disk are never taken for small disks.
+    Circles larger than 0.3 of the image's smaller side are not painted over, and are
+    dropped when they hold smaller ones covering 30 % of their area (the lit circle of a
+    light source around the packing, not a disk).
 
     Returns:
       DataFrame ``x, y, r, score, inside`` (full-resolution px; ``inside``: the fraction of
@@ -470,13 +482,16 @@ def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | N
         # the second pass (uncovered foreground) on the downscaled copies only: at full
         # resolution the small bands' blobs are many and the pass slow
         det = find_disks(small, [rr], cfg.replace(second_pass=s < 0.5), levels=(bg, fg))
-        det = det[(det.r >= 0.97 * rr[0]) & (det.r <= 1.03 * rr[1]) & (det.rim_rms < 0.4)]
+        det = det[(det.r >= 0.97 * rr[0]) & (det.r <= 1.03 * rr[1]) & (det.rim_rms < 0.4) &
+                  (rim_inside(det.x, det.y, det.r, small.shape) >= 0.5)]
         for x, y, r, q in zip(det.x / s, det.y / s, det.r / s, det.score):
             rows.append((x, y, r, q))
-            cv2.circle(a, (int(round(x * 16)), int(round(y * 16))), int(round((r + 3.0) * 16)), float(bg), -1,
-                       lineType=cv2.LINE_8, shift=4)
+            if r < 0.3 * min(H, W):  # a larger circle may be the lit area: judged below
+                cv2.circle(a, (int(round(x * 16)), int(round(y * 16))), int(round((r + 3.0) * 16)), float(bg), -1,
+                           lineType=cv2.LINE_8, shift=4)
     df = pd.DataFrame(rows, columns=["x", "y", "r", "score"]) if rows else \
         pd.DataFrame({k: pd.Series(dtype=float) for k in ("x", "y", "r", "score")})
+    df = df[~_holds_disks(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy())]
     if len(df):
         keep = resolve_overlaps(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy(), df.score.to_numpy(), 0.15)
         df = df.iloc[np.sort(keep)].reset_index(drop=True)
@@ -490,6 +505,16 @@ def rim_inside(x, y, r, shape, n: int = 90) -> np.ndarray:
     t = np.linspace(0, 2 * np.pi, n, endpoint=False)[None]
     px, py = x + r * np.cos(t), y + r * np.sin(t)
     return ((px >= 0) & (px <= shape[1] - 1) & (py >= 0) & (py <= shape[0] - 1)).mean(1)
+
+
+def _holds_disks(x, y, r) -> np.ndarray:
+    """Circles that hold other circles covering 30 % of their area or more: no disk (disks
+    do not overlap) but the lit area of a light source, seen as a huge bright disk."""
+    out = np.zeros(len(x), bool)
+    for i in np.flatnonzero(r >= 2.0 * np.median(r)) if len(r) > 1 else []:
+        inner = (r < r[i]) & (np.hypot(x - x[i], y - y[i]) + r <= 1.05 * r[i])
+        out[i] = np.sum(r[inner] ** 2) >= 0.3 * r[i] ** 2
+    return out
 
 
 def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0.04) -> list[list[float]]:

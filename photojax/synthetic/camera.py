@@ -7,7 +7,7 @@ import numpy as np
 
 from photojax.settings import Settings, setting
 
-__all__ = ["Camera", "PackingSpec"]
+__all__ = ["Camera", "PackingSpec", "jpeg_roundtrip"]
 
 
 def _float_dtype(v):
@@ -40,8 +40,13 @@ class Camera(Settings):
 
     Both photographs (fringe and unpolarised disk image) are lit by the radial vignetting
     ``1 - vignetting * rho^2`` (``rho`` = distance from the image centre over the half
-    diagonal), then blurred by a Gaussian of ``blur_sigma_px`` and given Gaussian noise of
-    std ``noise``.
+    diagonal; ``vignetting = 0.7`` leaves 30 % of the light in the corners), then blurred
+    by a Gaussian of ``blur_sigma_px`` and given Gaussian noise of std ``noise``. The
+    fringe image is a dark-field (unloaded disks dark, ``I0 sin^2``) or bright-field
+    (unloaded disks bright, ``I0 cos^2``) circular polariscope's, on a dark background
+    either way. With ``jpeg_quality`` > 0 each photograph is stored as an 8-bit JPEG of
+    that quality (values clipped to [0, 1]) and read back: quantisation and the 8 x 8 block
+    artefacts of a compressed camera file.
     """
 
     section = "camera"
@@ -61,6 +66,10 @@ class Camera(Settings):
                                        "mean)", lo=0.0, hi=1.0)
     disk_level: float = setting(0.75, "brightness of a disk in the unpolarised image (background 0.1)",
                                 lo=0.0, hi=10.0)
+    polariscope: str = setting("dark", "polariscope of the fringe image: 'dark' (unloaded disks dark) or "
+                               "'bright' field", choices=("dark", "bright"))
+    jpeg_quality: int = setting(0, "JPEG quality (1-100) the photographs are compressed with; 0: none", lo=0,
+                                hi=100, integer=True)
     supersample: int = setting(2, "sub-samples per pixel axis of the fringe rendering", lo=1, hi=8, integer=True)
     dtype: object = setting(np.float64, "float type of the rendering and the truth arrays (the images are "
                             "float32)", check=_float_dtype, kind="float32 | float64")
@@ -85,4 +94,17 @@ class Camera(Settings):
         a = image * light
         if self.blur_sigma_px > 0:
             a = np.asarray(gaussian_blur(jnp.asarray(a), float(self.blur_sigma_px)))
-        return (a + self.noise * rng.standard_normal(a.shape)).astype(np.float32)
+        a = (a + self.noise * rng.standard_normal(a.shape)).astype(np.float32)
+        return jpeg_roundtrip(a, self.jpeg_quality) if self.jpeg_quality > 0 else a
+
+
+def jpeg_roundtrip(image, quality: int) -> np.ndarray:
+    """``image`` (H, W) float in [0, 1] (clipped) stored as an 8-bit JPEG of ``quality``
+    (1-100) and decoded: float32 in [0, 1]."""
+    import cv2
+
+    u8 = np.clip(np.rint(np.asarray(image, np.float64) * 255.0), 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", u8, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV encodes any 8-bit image
+        raise ValueError("JPEG encoding failed")
+    return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0

@@ -122,7 +122,7 @@ def packing_frame(rng: np.random.Generator, n: int = 250, *, packing: PackingSpe
     :func:`network_forces` (Newton's third law, exact balance, Coulomb cone, mean ~ ``fringes``
     fringe forces of a small disk). The box's left and top walls lie ``camera.cut_px`` outside
     the image (default 0.3 r_small), so the disks along them are cut by the image border.
-    Lighting, blur and noise: :class:`Camera`.
+    Lighting, polariscope, blur, noise and JPEG compression: :class:`Camera`.
 
     Args:
       rng: random generator (positions, forces, per-disk brightness, noise).
@@ -158,7 +158,8 @@ def packing_frame(rng: np.random.Generator, n: int = 250, *, packing: PackingSpe
     disks = Disks(centers.astype(dtype), radii.astype(dtype))
     I0s = cam.I0 * (1 + cam.I0_spread * rng.standard_normal(n))
     bgs = cam.background * (1 + cam.background_spread * rng.standard_normal(n)).clip(0.2)
-    optics = Optics(f_sigma=f_sigma, m_per_px=m_per_px, I0=cam.I0, background=cam.background * 0.5, blur_sigma_px=0.0)
+    optics = Optics(f_sigma=f_sigma, m_per_px=m_per_px, I0=cam.I0, background=cam.background * 0.5, blur_sigma_px=0.0,
+                    polariscope=cam.polariscope)
     img = np.asarray(render((H, W), disks, contacts, forces, optics, I0=jnp.asarray(I0s), background=jnp.asarray(bgs),
                             supersample=cam.supersample, dtype=jnp.float64 if dtype == np.float64 else jnp.float32))
     light = cam.lighting((H, W))
