@@ -492,8 +492,8 @@ def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | N
     df = pd.DataFrame(rows, columns=["x", "y", "r", "score"]) if rows else \
         pd.DataFrame({k: pd.Series(dtype=float) for k in ("x", "y", "r", "score")})
     df = df[~_holds_disks(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy())]
-    if len(df):
-        keep = resolve_overlaps(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy(), df.score.to_numpy(), 0.15)
+    if len(df):  # of overlapping circles the larger stays (coarse to fine, as the painting)
+        keep = resolve_overlaps(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy(), df.r.to_numpy(), 0.15)
         df = df.iloc[np.sort(keep)].reset_index(drop=True)
     df["inside"] = rim_inside(df.x, df.y, df.r, (H, W))
     return df
