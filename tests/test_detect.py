@@ -329,3 +329,139 @@ def test_consensus_circles_equal_the_per_disk_ransac():
             assert got[3][i] == ref[3]
             assert np.hypot(got[0][i] - xt[i], got[1][i] - yt[i]) < 1.0  # the true rim wins
     assert n_found == m - 2
+
+
+# ---------------------------------------------------------------- other cameras and scales
+# Bright field (unloaded disks bright, the fringe image is the disk image: one channel),
+# strong vignetting, JPEG compression, radii 15-450 px, disks cut by the border with their
+# centres outside the image, a single disk filling the view: the size classes are found
+# from the image itself (estimate_radius_ranges) and every disk is found.
+
+
+def _auto_detect(image):
+    rr = estimate_radius_ranges(image)
+    return rr, D.find_disks(image, rr)
+
+
+def _check_found(df, centers, radii, *, tol_px: float):
+    c, R = np.asarray(centers, float), np.asarray(radii, float)
+    d, k = cKDTree(c).query(df[["x", "y"]].to_numpy())
+    assert len(df) == len(R) and len(set(k)) == len(R), (len(df), len(R))  # every disk, once
+    assert d.max() < tol_px and np.abs(df.r.to_numpy() - R[k]).max() < tol_px, (d.max(), df.r.to_numpy() - R[k])
+
+
+@pytest.mark.parametrize("r_small, n, cut, quality", [(120.0, 8, "auto", 75), (120.0, 8, 156.0, 60), (330.0, 3, -8.0, 80)])
+def test_bright_field_vignetting_jpeg(r_small, n, cut, quality):
+    # bidisperse packings of 8 (r 120 / 162 px) and 3 (330 / 446 px) disks; cut_px = 156:
+    # the disks along the left and top walls have their centres up to 36 px outside the image
+    cam = Camera(noise=0.01, vignetting=0.7, polariscope="bright", jpeg_quality=quality, supersample=1, cut_px=cut,
+                 dtype=np.float32)
+    pf = packing_frame(np.random.default_rng(1), n, packing=PackingSpec(r_small=r_small, phi=0.8), fringes=0.3,
+                       camera=cam)
+    assert pf.image.dtype == np.float32 and np.all(pf.image >= 0) and np.all(pf.image <= 1)
+    fr = load_frame(pf.image, disk_channel="gray", fringe_channel="gray")
+    rr, df = _auto_detect(fr.disk_image)
+    assert len(rr) == 2
+    for r in np.unique(np.asarray(pf.disks.radii)):
+        assert any(lo < r < hi for lo, hi in rr), (r, rr)
+    _check_found(df, pf.disks.centers, pf.disks.radii, tol_px=0.5)
+    if cut != "auto" and cut > r_small:
+        assert (np.asarray(pf.disks.centers)[:, :2].min(1) < 0).any()  # centres outside the image, found
+
+
+def test_small_dark_field_disks_jpeg():
+    # r 15 / 20 px, dark field with a separate unpolarised image, JPEG quality 60
+    cam = Camera(noise=0.01, vignetting=0.5, jpeg_quality=60, supersample=1, dtype=np.float32)
+    pf = packing_frame(np.random.default_rng(1), 40, packing=PackingSpec(r_small=15.0, phi=0.8), fringes=0.3,
+                       camera=cam)
+    fr = load_frame(pf.image, fringe_channel="gray", centers_image=pf.disk_image)
+    rr, df = _auto_detect(fr.disk_image)
+    assert len(rr) == 2
+    _check_found(df, pf.disks.centers, pf.disks.radii, tol_px=0.3)
+
+
+def test_single_disk_filling_the_view():
+    # one bright-field disk of r = 450 px in a 907 px image, three contacts
+    from photojax.forward.render import render
+    from photojax.scene import Optics
+    from photojax.synthetic.scenes import single_disk_scene
+
+    rng = np.random.default_rng(0)
+    shape, disks, cs, fs = single_disk_scene(rng, radius=450.0, k=3, fringes=0.3)
+    cam = Camera(noise=0.01, vignetting=0.6, polariscope="bright", jpeg_quality=80)
+    img = np.asarray(render(shape, disks, cs, fs, Optics(polariscope="bright", I0=0.8, background=0.03),
+                            dtype=np.float32))
+    rr, df = _auto_detect(cam.expose(rng, img, cam.lighting(shape)))
+    assert len(rr) == 1
+    _check_found(df, disks.centers, disks.radii, tol_px=0.5)
+
+
+def test_jpeg_roundtrip_quantises_and_keeps_the_image():
+    from photojax.synthetic.camera import jpeg_roundtrip
+
+    a = np.clip(np.random.default_rng(0).normal(0.5, 0.1, (64, 80)), 0, 1).astype(np.float32)
+    b = jpeg_roundtrip(a, 90)
+    assert b.dtype == np.float32 and b.shape == a.shape
+    assert np.allclose(b * 255, np.round(b * 255), atol=1e-4)  # 8-bit levels
+    assert 0 < np.abs(b - a).mean() < 0.05
+
+
+def test_radius_classes_one_two_three():
+    # groups of radii split at gaps > 10 %; a stray detection covering little area is dropped
+    rng = np.random.default_rng(0)
+    for sizes in ([40.0], [40.0, 55.0], [213.0, 268.0, 322.0]):
+        r = np.concatenate([s * (1 + 0.01 * rng.standard_normal(6)) for s in sizes] + [[0.3 * sizes[0]]])
+        cl = D.radius_classes(r)
+        assert len(cl) == len(sizes)
+        for s, (lo, hi) in zip(sizes, cl):
+            assert lo < s < hi and hi / lo < 1.35
+
+
+def test_lone_disk_between_two_platens_has_two_walls():
+    # a disk loaded at top and bottom by two platens: walls there, none left and right
+    import pandas as pd
+
+    from photojax.forward.render import render
+    from photojax.forward.stress import fringe_force
+    from photojax.scene import WALL, Disks, Optics, pad_contacts
+
+    R = 60.0
+    for pol in ("dark", "bright"):
+        opt = Optics(blur_sigma_px=0.8, polariscope=pol)
+        F = 0.8 * fringe_force(R, opt.f_sigma, opt.m_per_px)
+        cs, fs = pad_contacts([[-np.pi / 2, np.pi / 2]], [[WALL, WALL]], [[(F, 0.0), (F, 0.0)]])
+        img = np.asarray(render((200, 220), Disks(np.array([[110.0, 100.0]]), np.array([R])), cs, fs, opt))
+        img = img + 0.01 * np.random.default_rng(0).standard_normal(img.shape)
+        df = pd.DataFrame({"x": [110.0], "y": [100.0], "r": [R]})
+        w = D.walls_from_disks(df, shape=img.shape, fringe_image=img)
+        assert w == (-np.inf, 40.0, np.inf, 160.0), (pol, w)
+        assert D.walls_from_disks(df) == (50.0, 40.0, 170.0, 160.0)  # without the image: the box
+        c = contacts.contact_candidates(df.x, df.y, df.r, walls=w)
+        assert sorted(c.wall.tolist()) == [1, 3]
+
+
+def test_no_walls_beyond_the_image_border():
+    # disks cut by the top and bottom of the image: walls left and right only
+    import pandas as pd
+
+    df = pd.DataFrame({"x": [100.0, 300.0, 200.0], "y": [50.0, 60.0, 380.0], "r": [100.0, 100.0, 100.0]})
+    w = D.walls_from_disks(df, shape=(400, 400))
+    assert w == (0.0, -np.inf, 400.0, np.inf)
+
+
+def test_cut_disks_keep_their_class_radius():
+    # a disk cut by the border whose short arc fits a radius outside its class gets the
+    # class's radius (the median of the whole disks in it), its centre refitted
+    import pandas as pd
+
+    from photojax.synthetic.photo import disk_coverage
+
+    centers = np.array([[100.0, 100.0], [260.0, 100.0], [100.0, 260.0], [262.0, 330.0]])
+    radii = np.array([70.0, 70.0, 70.0, 70.0])  # the last one: centre 10 px below the image
+    img = (0.1 + 0.7 * disk_coverage((320, 400), centers, radii)).astype(np.float32)
+    img += 0.01 * np.random.default_rng(0).standard_normal(img.shape).astype(np.float32)
+    df = D.find_disks(img, [(60.0, 80.0)])
+    d, k = cKDTree(centers).query(df[["x", "y"]].to_numpy())
+    assert len(df) == 4 and len(set(k)) == 4
+    assert d.max() < 0.5 and np.abs(df.r - 70.0).max() < 0.3
+    assert isinstance(df, pd.DataFrame) and df.y.max() > 319  # the centre outside the image is kept

@@ -519,7 +519,8 @@ def _holds_disks(x, y, r) -> np.ndarray:
 
 def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0.04) -> list[list[float]]:
     """Size classes of a list of disk radii: sorted radii split where one is more than
-    ``gap`` times the previous; a class whose disks cover less than ``min_area`` of the
+    ``gap`` times the previous (neighbouring groups whose medians differ by less than 12 %
+    merged); a class whose disks cover less than ``min_area`` of the
     area of all (each disk's area times its weight, e.g. its rim score: default 1) is
     dropped (stray detections: bright patches inside disks, fringes). Each class
     ``[lo, hi]`` spans its radii widened to at least its median -12 % / +12 %."""
@@ -529,7 +530,16 @@ def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0
     w = np.ones_like(r) if weights is None else np.asarray(weights, float)[o]
     if r.size == 0:
         return []
-    cuts = np.flatnonzero(r[1:] > gap * r[:-1]) + 1
+    cuts = list(np.flatnonzero(r[1:] > gap * r[:-1]) + 1)
+    # neighbouring groups whose medians differ by less than 12 % are one class (a gap in
+    # the scatter of one size)
+    while True:
+        gs = np.split(r, cuts)
+        med = [float(np.median(g)) for g in gs]
+        close = [k for k in range(len(gs) - 1) if med[k + 1] < 1.12 * med[k]]
+        if not close:
+            break
+        cuts.pop(close[0])
     total = float(np.sum(w * r ** 2))
     out = []
     for g, wg in zip(np.split(r, cuts), np.split(w, cuts)):
