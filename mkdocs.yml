@@ -64,6 +64,7 @@ plugins:
 nav:
   - Home: index.md
   - Conventions: conventions.md
+  - Disk detection: detection.md
   - The model: model.md
   - Status codes: status.md
   - Configuration: config.md

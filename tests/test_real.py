@@ -186,3 +186,77 @@ def test_hopper_disks(real_data):
     assert np.all(same | dup) and same.sum() >= len(ref) - 2  # every real PeGS2 disk found
     assert (d < 10).sum() >= 180 and np.median(d[same]) < 3.0
     assert 119 < df.r.median() < 126
+
+
+# ---------------------------------------------------------------- another lab: shoham_day4
+# Six frames of a packing photographed by another lab (github.com/shoham-b/Photoelasticity,
+# BSD-3-Clause): Nikon D7200 JPEGs, green light, bright-field circular polariscope (the
+# green channel carries the disks and the fringes), a lit circle that leaves the image's
+# corners dark, disks cut by the top and bottom, annotation circles drawn on the images.
+# No centre list exists; the expected disks below were established by inspection: every
+# disk visible in the green channel (0.28x overlays of the detected circles on it, each
+# circle checked to follow its rim), centres rounded to 5 px, size class by the measured
+# radius. The disks come in four sizes (the data's README names three; a fourth, r ~ 374
+# px, is seen whole in DSC_0022 and DSC_0024): S 213, M 267, L 321, X 374 px.
+SHOHAM_R = {"S": 213.0, "M": 267.0, "L": 321.0, "X": 374.0}
+# whole disks (rim inside the image, lit): must be found
+SHOHAM_WHOLE = {
+    19: "450 490 M, 1705 580 L, 435 1020 M, 940 845 M, 1390 1125 M, 1920 1120 M, 620 1520 M, 1660 1580 M, "
+        "1135 1640 M, 350 1915 S, 830 2010 S, 1435 2035 S, 1930 1980 S",
+    20: "305 510 M, 1530 590 L, 305 1040 M, 805 865 M, 1275 1120 M, 1815 1100 M, 515 1530 M, 1560 1565 M, "
+        "1035 1635 M, 250 1935 S, 735 2010 S, 1345 2020 S",
+    21: "1055 400 L, 1605 725 L, 910 965 M, 415 1160 M, 1355 1255 M, 1935 1205 M, 635 1645 M, 1155 1745 M, "
+        "1680 1675 M, 380 2050 S, 855 2120 S, 1470 2120 S, 1975 2055 S",
+    22: "780 395 X, 435 930 M, 1260 855 M, 1855 815 L, 910 1255 M, 1535 1310 M, 420 1465 M, 1195 1645 S, "
+        "1865 1725 M, 340 1935 S, 820 1945 M, 1450 1980 S, 1845 2255 M",
+    23: "795 615 M, 1435 580 M, 370 935 M, 1130 1030 M, 350 1470 M, 885 1505 M, 1360 1580 S, 275 1945 S, "
+        "830 2035 M, 1405 2005 S, 1790 2295 M",
+    24: "475 360 L, 1480 770 M, 845 820 M, 395 1110 M, 1190 1225 M, 1825 1305 X, 380 1645 M, 910 1680 M, "
+        "1385 1755 S, 310 2115 S, 1880 1935 M, 870 2210 M, 1445 2180 S, 1835 2470 M",
+}
+# disks cut by the image border, or mostly in the dark corners (may be found; if found,
+# with the radius of their class): the dark ones marked 'dim' are whole disks the detector
+# misses (under a quarter of their rim is lit)
+SHOHAM_OPTIONAL = {
+    19: "1130 295 L, 1120 2390 M, 480 2440 L, 1750 2480 L",
+    20: "960 295 L, 1035 2380 M, 1845 1955 S dim, 1650 2450 L, 410 2490 X",
+    21: "1905 165 L, 1165 2480 M, 1805 2550 L, 375 600 M dim, 420 2590 X",
+    22: "1945 -35 M, 1470 305 L, 505 2495 X, 1245 2525 X",
+    23: "455 115 L, 1095 90 L, 1765 1125 X, 1820 1750 M dim, 400 2505 X, 1205 2550 X",
+    24: "1125 305 L, 1950 410 L, 440 2685 X, 1250 2725 X",
+}
+
+
+def _shoham_list(text):
+    rows = [s.split() for s in text.split(",")]
+    return np.array([[float(a), float(b), SHOHAM_R[c]] for a, b, c, *_ in rows])
+
+
+@pytest.mark.parametrize("frame", sorted(SHOHAM_WHOLE))
+def test_shoham_disks_with_only_the_channel_set(real_data, frame):
+    # what a user sets for these photographs: the channel (green light) and nothing else
+    from photojax.image.disks import estimate_radius_ranges
+
+    path = real_data / "shoham_day4" / f"DSC_00{frame}.jpg"
+    if not path.exists():
+        pytest.skip("shoham_day4 is absent")
+    fr = load_frame(path, disk_channel="green", fringe_channel="green")
+    rr = estimate_radius_ranges(fr.disk_image)
+    df = find_disks(fr.disk_image, rr)
+    whole, opt = _shoham_list(SHOHAM_WHOLE[frame]), _shoham_list(SHOHAM_OPTIONAL[frame])
+    X, r = df[["x", "y"]].to_numpy(), df.r.to_numpy()
+    print(f"\nDSC_00{frame}: classes {np.round(rr).tolist()}, {len(df)} disks ({len(whole)} whole expected, "
+          f"{len(opt)} cut or dim)")
+    # radius classes: three or four, each holding one of the sizes
+    assert 3 <= len(rr) <= 4 and all(any(lo < s < hi for s in SHOHAM_R.values()) for lo, hi in rr)
+    # every whole disk found once: centre within 0.05 r, radius within 2.5 % of its size
+    d, k = cKDTree(X).query(whole[:, :2])
+    assert np.all(d < 0.05 * whole[:, 2]), d / whole[:, 2]
+    assert len(set(k)) == len(whole)
+    assert np.all(np.abs(r[k] / whole[:, 2] - 1) < 0.025), r[k]
+    # no spurious disk: every detection is an expected disk, its radius that of a size class
+    ref = np.concatenate([whole, opt])
+    d2, k2 = cKDTree(ref[:, :2]).query(X)
+    assert np.all(d2 < 0.15 * ref[k2, 2]), X[d2 >= 0.15 * ref[k2, 2]]
+    assert len(set(k2)) == len(df)
+    assert np.all(np.abs(r / ref[k2, 2] - 1) < 0.04), r / ref[k2, 2]
