@@ -465,3 +465,22 @@ def test_cut_disks_keep_their_class_radius():
     assert len(df) == 4 and len(set(k)) == 4
     assert d.max() < 0.5 and np.abs(df.r - 70.0).max() < 0.3
     assert isinstance(df, pd.DataFrame) and df.y.max() > 319  # the centre outside the image is kept
+
+
+@pytest.mark.parametrize("light", ["red", "green"])
+def test_auto_disk_channel_follows_the_light(light):
+    # a photograph in red or green light: the disks are in that channel only (the others hold
+    # a little stray light and noise); 'auto' picks it and the disks are found in it
+    from photojax.image.io import auto_channel
+    from photojax.synthetic.photo import disk_coverage
+
+    rng = np.random.default_rng(0)
+    centers, radii = np.array([[60.0, 60.0], [150.0, 70.0], [100.0, 150.0]]), np.array([40.0, 40.0, 50.0])
+    disk = 0.1 + 0.7 * disk_coverage((210, 220), centers, radii)
+    rgb = np.stack([0.02 + 0.01 * rng.random(disk.shape)] * 3, -1)
+    rgb[..., 0 if light == "red" else 1] = disk + 0.01 * rng.standard_normal(disk.shape)
+    img = (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    assert auto_channel(img / 255.0) == light
+    fr = load_frame(img, disk_channel="auto", fringe_channel=light)
+    np.testing.assert_array_equal(fr.disk_image, fr.fringe_image)
+    _check_found(D.find_disks(fr.disk_image, estimate_radius_ranges(fr.disk_image)), centers, radii, tol_px=0.5)

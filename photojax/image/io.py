@@ -204,6 +204,25 @@ def select_channel(img, spec) -> np.ndarray:
     return np.tensordot(a[..., :3], w.astype(a.dtype), axes=([2], [0]))
 
 
+def auto_channel(img) -> str:
+    """The colour (``'red'``, ``'green'`` or ``'blue'``) in which an RGB(A) photograph's
+    disks stand out the most: the largest difference between the bright and dark Otsu
+    classes' medians (:func:`photojax.image.pixels.image_levels`). Photographs taken in
+    green (or red) light carry the disks in that channel alone; PeGS's dark-field images
+    (the red light almost free of fringes) give red.
+
+    Measured: PeGS Step09 red 0.33 / green 0.17, Step06 0.29 / 0.25, hopper 0.42 / 0.004;
+    shoham_day4 (green light) green 0.18-0.19 / red 0.004-0.06."""
+    from photojax.image.pixels import image_levels
+
+    a = np.asarray(img)
+    seps = []
+    for c in range(3):
+        bg, fg = image_levels(a[..., c])
+        seps.append(fg - bg)
+    return ("red", "green", "blue")[int(np.argmax(seps))]
+
+
 def frame_channel(img, spec, key: str) -> np.ndarray:
     """The channel ``spec`` (config key ``key``) of a photograph, for :func:`load_frame`.
 
@@ -211,9 +230,12 @@ def frame_channel(img, spec, key: str) -> np.ndarray:
     (``'red'``, the default fringe spec ``'green - 0.5*red'``, ...) reads the image itself:
     a single-channel camera records one intensity, used for the disks and the fringes. A
     spec whose weights add up to zero or less (``'green - red'``) has no meaning there and
-    raises ``ValueError`` naming ``key``.
+    raises ``ValueError`` naming ``key``. ``'auto'``: the colour the disks stand out in
+    most (:func:`auto_channel`; a grayscale image itself).
     """
     a = np.asarray(img)
+    if isinstance(spec, str) and spec.strip().lower() == "auto":
+        return a if a.ndim == 2 else select_channel(a, auto_channel(a))
     try:
         w = channel_weights(spec)
         if a.ndim == 2 and w is not None:
@@ -295,7 +317,8 @@ def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", c
 
     Args:
       image: path or array (H, W) / (H, W, 3) RGB.
-      disk_channel, fringe_channel: channel specs (see :func:`channel_weights`). A grayscale
+      disk_channel, fringe_channel: channel specs (see :func:`channel_weights`;
+        ``disk_channel = 'auto'``: :func:`auto_channel`). A grayscale
         image is used as it is for both (any spec with positive total weight, the defaults
         included: :func:`frame_channel`).
       centers_image: optional separate unpolarised image (path/array) for disk detection.

@@ -13,10 +13,10 @@ __all__ = ["CalibrationSettings", "ContactSettings", "DetectSettings", "ImageSet
 MAX_RADIUS_PX = 2000.0
 
 
-def _channel(v, *, allow_empty: bool = False):
+def _channel(v, *, allow_empty: bool = False, allow_auto: bool = False):
     from photojax.image.io import channel_weights
 
-    if allow_empty and v == "":
+    if allow_empty and v == "" or allow_auto and v == "auto":
         return v
     if isinstance(v, list):
         v = tuple(v)
@@ -58,13 +58,14 @@ class ImageSettings(Settings):
     """How a photograph becomes the disk image and the fringe image (config ``[image]``)."""
 
     section = "image"
-    disk_channel: str = setting("red", "channel the disks are found in: red, green, blue, gray, or a combination "
-                                "such as 'green - 0.5*red'", check=_channel, kind="channel")
+    disk_channel: str = setting("red", "channel the disks are found in: red, green, blue, gray, a combination "
+                                "such as 'green - 0.5*red', or 'auto' (the colour the disks stand out in most)",
+                                check=lambda v: _channel(v, allow_auto=True), kind="channel")
     fringe_channel: str = setting("green - 0.5*red", "channel holding the photoelastic fringes (PeGS's "
                                   "'green - 0.5 red')", check=_channel, kind="channel")
     centers_image: str = setting("", "optional separate unpolarised image of the same view for the disks (path)")
     centers_channel: str = setting("", "its channel (default: disk_channel)",
-                                   check=lambda v: _channel(v, allow_empty=True), kind="channel")
+                                   check=lambda v: _channel(v, allow_empty=True, allow_auto=True), kind="channel")
     flat_field: str = setting("", "'' (none), 'auto' (lighting estimated from the disk image) or a flat-field "
                               "image path")
     normalise: str = setting("dtype", "integer images to [0, 1] by their dtype's range, or by percentiles",
