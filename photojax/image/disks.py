@@ -16,12 +16,12 @@ import numpy as np
 import pandas as pd
 
 from photojax.image.pixels import image_levels, image_noise, to_uint8
-from photojax.image.rim import refine_circles
+from photojax.image.rim import RimSpec, refine_circles
 from photojax.image.settings import DetectSettings
 
 __all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
-           "check_centers", "check_radius_ranges", "find_disks", "hough_circles", "image_levels", "resolve_overlaps", "sort_disks", "user_disks",
-           "walls_from_disks"]
+           "check_centers", "check_radius_ranges", "class_radii", "find_disks", "hough_circles", "image_levels", "radius_classes",
+           "radius_survey", "resolve_overlaps", "rim_inside", "sort_disks", "user_disks", "wall_sides", "walls_from_disks"]
 
 EDGE_LEFT, EDGE_RIGHT, EDGE_TOP, EDGE_BOTTOM = -1, 1, -2, 2
 
@@ -170,6 +170,8 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], settings: D
     det = _Found(*(v[keep] for v in det))
     if s.refine_rims and s.second_pass:
         det = _second_pass(a, det, levels, noise, rb, acc, s.max_overlap)
+    if s.refine_rims:
+        det = _class_radius_for_cut(a, det, ranges, levels, noise)
     H, W = a.shape
     b = bounds if bounds is not None else (0.0, 0.0, W - 1.0, H - 1.0)
     df = pd.DataFrame({"x": det.x, "y": det.y, "r": det.r})
@@ -244,6 +246,62 @@ def _rim_quality(fit, acc: _Accept):
     frac = fit.n_valid / np.maximum(fit.n_inside, 1)
     good = (frac >= acc.min_fraction) & (fit.contrast > acc.min_contrast) & (fit.r >= acc.lo) & (fit.r <= acc.hi)
     return good, frac * fit.contrast / (1.0 + fit.rms)
+
+
+def class_radii(r, inside, ranges) -> np.ndarray:
+    """The typical radius of each size class ``ranges`` (K,): the median radius of the
+    disks ``r`` whose rim is whole (``inside`` >= 0.95, :func:`rim_inside`) in its range,
+    NaN for a class without one."""
+    r, inside = np.asarray(r, float), np.asarray(inside, float)
+    out = []
+    for lo, hi in ranges:
+        m = (r >= lo) & (r <= hi) & (inside >= 0.95)
+        out.append(float(np.median(r[m])) if m.any() else math.nan)
+    return np.asarray(out)
+
+
+def _class_radius_for_cut(a, det: _Found, ranges, levels, noise) -> _Found:
+    """Disks cut by the image border keep the radius of their class: a short rim arc (or a
+    rim partly lost in the dark) fixes a centre better than a radius. A disk with under 3/4
+    of its rim inside the image, or cut and with a radius outside every class, gets the
+    nearest class's typical radius (:func:`class_radii`; a class without a whole disk: its
+    range's bound nearest the fit, and a disk in range keeps its fitted radius); its centre
+    moves by the radius change towards the image (the rim it was fitted to stays), then a
+    centre-only rim fit (:class:`~photojax.image.rim.RimSpec` ``fix_radius``)."""
+    if len(det.x) == 0:
+        return det
+    ins = rim_inside(det.x, det.y, det.r, a.shape)
+    in_class = np.zeros(len(det.r), bool)
+    for lo, hi in ranges:
+        in_class |= (det.r >= lo) & (det.r <= hi)
+    snap = (ins < 0.75) | ((ins < 1.0) & ~in_class)
+    if not snap.any():
+        return det
+    typ = class_radii(det.r, ins, ranges)
+    lo, hi = np.asarray(ranges, float).T
+    ref = np.where(np.isfinite(typ)[None], typ[None], np.clip(det.r[:, None], lo[None], hi[None]))  # (M, K)
+    best = np.argmin(np.abs(np.log(det.r[:, None] / ref)), 1)
+    rc_all = ref[np.arange(len(det.r)), best]
+    snap &= np.abs(rc_all - det.r) > 1e-9  # a radius in a class without a whole disk stays
+    if not snap.any():
+        return det
+    i = np.flatnonzero(snap)
+    rc = rc_all[i]
+    t = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    x, y, r = det.x[i, None], det.y[i, None], det.r[i, None]
+    px, py = x + r * np.cos(t), y + r * np.sin(t)
+    H, W = a.shape
+    w = ((px >= 0) & (px <= W - 1) & (py >= 0) & (py <= H - 1)).astype(float)
+    ux, uy = (w * np.cos(t)).sum(1), (w * np.sin(t)).sum(1)
+    n = np.maximum(np.hypot(ux, uy), 1e-12)
+    x0, y0 = det.x[i] + (det.r[i] - rc) * ux / n, det.y[i] + (det.r[i] - rc) * uy / n
+    fit = refine_circles(a, np.stack([x0, y0, rc], -1), levels=levels, noise=noise,
+                         spec=RimSpec(capture=False, fix_radius=True))
+    ok = fit.n_valid >= 6
+    out = [v.astype(float).copy() for v in det]
+    out[0][i], out[1][i], out[2][i] = np.where(ok, fit.x, x0), np.where(ok, fit.y, y0), rc
+    out[4][i] = np.where(ok, fit.rms, det.rms[i])
+    return _Found(*out[:5], det.rays)
 
 
 def _centre_inside(x, y, r, shape):
@@ -336,42 +394,176 @@ def user_disks(centers: pd.DataFrame, disk_image=None, *, refine: bool = False, 
     return df
 
 
-def walls_from_disks(df: pd.DataFrame, margin: float = 0.0) -> tuple[float, float, float, float]:
-    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``."""
+def walls_from_disks(df: pd.DataFrame, margin: float = 0.0, *, shape=None, fringe_image=None,
+                     tol: float = 0.1) -> tuple[float, float, float, float]:
+    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``,
+    with the sides where there is no wall at ``-inf`` / ``+inf`` (:func:`wall_sides`; with
+    neither ``shape`` nor ``fringe_image`` every side is a wall)."""
     x, y, r = df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy()
-    return (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
-            float((y + r).max() + margin))
+    box = (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
+           float((y + r).max() + margin))
+    sides = wall_sides(df, box, shape=shape, fringe_image=fringe_image, tol=tol)
+    inf = (-math.inf, -math.inf, math.inf, math.inf)
+    return tuple(b if w else f for b, w, f in zip(box, sides, inf))
 
 
-def estimate_radius_ranges(disk_image, *, min_radius: float = 6.0, levels=None) -> list[list[float]]:
-    """Size classes from the image itself: maxima of the distance transform of the bright
-    (disk) pixels, clustered into one or two classes (bidisperse when two clear groups).
-    ``levels``: the image's ``(background, foreground)`` if known (:func:`image_levels`)."""
+def wall_sides(df: pd.DataFrame, box, *, shape=None, fringe_image=None, tol: float = 0.1) -> tuple[bool, ...]:
+    """Which sides ``(left, top, right, bottom)`` of the disk cloud's box are walls.
+
+    A side beyond the image border (``shape`` (H, W) given: the box side more than 1 px
+    outside the image, i.e. the disks there are cut by the border) is none: no wall is
+    seen there. A side that fewer than two disks touch (rim within ``tol r``; a lone disk
+    touches all four sides of its box) is a wall only where the photoelastic image shows a
+    load there (``fringe_image`` given): the mean ``G^2 = |grad I|^2`` in the contact
+    patch (:func:`photojax.image.contacts.patch_g2`) at least 0.3 of the largest of the
+    patches at 24 points around that disk's rim. A lone disk between two loaded platens
+    has two walls."""
+    x, y, r = df.x.to_numpy(float), df.y.to_numpy(float), df.r.to_numpy(float)
+    dist = (x - r - box[0], y - r - box[1], box[2] - x - r, box[3] - y - r)
+    beta = (np.pi, -np.pi / 2, 0.0, np.pi / 2)
+    sides = [True] * 4
+    if shape is not None:
+        H, W = shape
+        sides = [box[0] >= -1.0, box[1] >= -1.0, box[2] <= W, box[3] <= H]
+    if fringe_image is None or not len(x):
+        return tuple(sides)
+    from photojax.image.contacts import g2_image, patch_g2
+
+    g2 = g2_image(fringe_image)
+    for k in range(4):
+        touch = np.flatnonzero(np.abs(dist[k]) <= tol * r)
+        if not sides[k] or len(touch) >= 2:
+            continue
+        ring = np.linspace(-np.pi, np.pi, 24, endpoint=False)
+        sig = []
+        for i in touch:
+            around = patch_g2(g2, np.full(24, x[i]), np.full(24, y[i]), np.full(24, r[i]), ring)
+            at = patch_g2(g2, x[i:i + 1], y[i:i + 1], r[i:i + 1], np.array([beta[k]]))[0]
+            sig.append(bool(at >= 0.3 * np.nanmax(around)) if np.isfinite(around).any() and np.isfinite(at)
+                       else False)
+        sides[k] = bool(sig) and all(sig)
+    return tuple(sides)
+
+
+def radius_survey(disk_image, *, min_radius: float = 12.0, max_radius: float | None = None, levels=None,
+                  settings: DetectSettings = DetectSettings()) -> pd.DataFrame:
+    """Disks of every size, found without knowing their sizes, coarse to fine: for bands of
+    radii ``[r0, 1.6 r0]`` (``r0 = min_radius 1.4^k`` up to ``max_radius``, default 0.525 of
+    the image's smaller side, a disk filling the view: overlapping bands), largest first, :func:`find_disks` runs on
+    a copy downscaled so that ``r0`` is ~24 px, and the disks it finds (radius inside the
+    band, rim residual under 0.4 px there: a fringe or a patch of background fits worse;
+    at least half the rim inside the image: a short arc fits any circle)
+    are painted over with the background level before the smaller bands run, so that
+    bright patches between the fringes inside a disk are never taken for small disks.
+    Circles larger than 0.3 of the image's smaller side are not painted over, and are
+    dropped when they hold smaller ones covering 30 % of their area (the lit circle of a
+    light source around the packing, not a disk).
+
+    Returns:
+      DataFrame ``x, y, r, score, inside`` (full-resolution px; ``inside``: the fraction of
+      the rim inside the image, :func:`rim_inside`).
+    """
     import cv2
 
-    a = np.asarray(disk_image, np.float32)
+    a = np.array(disk_image, np.float32)
+    H, W = a.shape
     bg, fg = image_levels(a) if levels is None else levels
-    m = (a > 0.5 * (bg + fg)).astype(np.uint8)
-    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    dt = cv2.distanceTransform(m, cv2.DIST_L2, 5)
-    k = max(int(min_radius), 3)
-    mx = cv2.dilate(dt, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * k + 1, 2 * k + 1)))
-    peaks = dt[(dt >= mx - 1e-6) & (dt >= min_radius)]
-    if peaks.size < 3:
-        raise ValueError("could not estimate disk sizes (no disks found in the disk image); set "
-                         "detect.radius_ranges = [[rmin, rmax], ...] in the config")
-    lo, hi = np.percentile(peaks, [5, 97])
-    v = peaks[(peaks >= lo) & (peaks <= hi)]
-    # two classes if a 2-means split separates them well
-    t = np.median(v)
-    for _ in range(20):
-        a1, a2 = v[v <= t], v[v > t]
-        if len(a1) == 0 or len(a2) == 0:
+    # a disk fits in the view (a lit circle of the light source larger than that is no disk)
+    rmax_all = float(max_radius) if max_radius is not None else 0.525 * min(H, W)
+    bands = [float(min_radius) * 1.4 ** k for k in range(64) if float(min_radius) * 1.4 ** k < rmax_all]
+    cfg = settings.replace(hough_px=24.0)
+    rows = []
+    for r0 in reversed(bands):
+        s = min(1.0, 24.0 / r0)
+        small = cv2.resize(a, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s < 1.0 else a
+        rr = (r0 * s, min(1.6 * r0, rmax_all) * s)
+        if max(small.shape) < 2 * rr[0] or max(small.shape) < 8:
+            continue
+        # the second pass (uncovered foreground) on the downscaled copies only: at full
+        # resolution the small bands' blobs are many and the pass slow
+        det = find_disks(small, [rr], cfg.replace(second_pass=s < 0.5), levels=(bg, fg))
+        det = det[(det.r >= 0.97 * rr[0]) & (det.r <= 1.03 * rr[1]) & (det.rim_rms < 0.4) &
+                  (rim_inside(det.x, det.y, det.r, small.shape) >= 0.5)]
+        for x, y, r, q in zip(det.x / s, det.y / s, det.r / s, det.score):
+            rows.append((x, y, r, q))
+            if r < 0.3 * min(H, W):  # a larger circle may be the lit area: judged below
+                cv2.circle(a, (int(round(x * 16)), int(round(y * 16))), int(round((r + 3.0) * 16)), float(bg), -1,
+                           lineType=cv2.LINE_8, shift=4)
+    df = pd.DataFrame(rows, columns=["x", "y", "r", "score"]) if rows else \
+        pd.DataFrame({k: pd.Series(dtype=float) for k in ("x", "y", "r", "score")})
+    df = df[~_holds_disks(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy())]
+    if len(df):  # of overlapping circles the larger stays (coarse to fine, as the painting)
+        keep = resolve_overlaps(df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy(), df.r.to_numpy(), 0.15)
+        df = df.iloc[np.sort(keep)].reset_index(drop=True)
+    df["inside"] = rim_inside(df.x, df.y, df.r, (H, W))
+    return df
+
+
+def rim_inside(x, y, r, shape, n: int = 90) -> np.ndarray:
+    """Fraction of each circle's rim (``n`` points) inside an image of ``shape`` (H, W)."""
+    x, y, r = (np.asarray(v, float)[:, None] for v in (x, y, r))
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)[None]
+    px, py = x + r * np.cos(t), y + r * np.sin(t)
+    return ((px >= 0) & (px <= shape[1] - 1) & (py >= 0) & (py <= shape[0] - 1)).mean(1)
+
+
+def _holds_disks(x, y, r) -> np.ndarray:
+    """Circles that hold other circles covering 30 % of their area or more: no disk (disks
+    do not overlap) but the lit area of a light source, seen as a huge bright disk."""
+    out = np.zeros(len(x), bool)
+    for i in np.flatnonzero(r >= 2.0 * np.median(r)) if len(r) > 1 else []:
+        inner = (r < r[i]) & (np.hypot(x - x[i], y - y[i]) + r <= 1.05 * r[i])
+        out[i] = np.sum(r[inner] ** 2) >= 0.3 * r[i] ** 2
+    return out
+
+
+def radius_classes(radii, weights=None, *, gap: float = 1.1, min_area: float = 0.04) -> list[list[float]]:
+    """Size classes of a list of disk radii: sorted radii split where one is more than
+    ``gap`` times the previous (neighbouring groups whose medians differ by less than 12 %
+    merged); a class whose disks cover less than ``min_area`` of the
+    area of all (each disk's area times its weight, e.g. its rim score: default 1) is
+    dropped (stray detections: bright patches inside disks, fringes). Each class
+    ``[lo, hi]`` spans its radii widened to at least its median -12 % / +12 %."""
+    r = np.asarray(radii, float)
+    o = np.argsort(r)
+    r = r[o]
+    w = np.ones_like(r) if weights is None else np.asarray(weights, float)[o]
+    if r.size == 0:
+        return []
+    cuts = list(np.flatnonzero(r[1:] > gap * r[:-1]) + 1)
+    # neighbouring groups whose medians differ by less than 12 % are one class (a gap in
+    # the scatter of one size)
+    while True:
+        gs = np.split(r, cuts)
+        med = [float(np.median(g)) for g in gs]
+        close = [k for k in range(len(gs) - 1) if med[k + 1] < 1.12 * med[k]]
+        if not close:
             break
-        t = 0.5 * (a1.mean() + a2.mean())
-    a1, a2 = v[v <= t], v[v > t]
-    if len(a1) > 0.1 * len(v) and len(a2) > 0.1 * len(v) and a2.mean() > 1.2 * a1.mean():
-        c = [np.median(a1) + 1.0, np.median(a2) + 1.0]
-    else:
-        c = [np.median(v) + 1.0]
-    return [[0.85 * ci, 1.15 * ci] for ci in c]
+        cuts.pop(close[0])
+    total = float(np.sum(w * r ** 2))
+    out = []
+    for g, wg in zip(np.split(r, cuts), np.split(w, cuts)):
+        if np.sum(wg * g ** 2) < min_area * total:
+            continue
+        m = float(np.median(g))
+        out.append([min(0.88 * m, 0.97 * float(g.min())), max(1.12 * m, 1.03 * float(g.max()))])
+    return out
+
+
+def estimate_radius_ranges(disk_image, *, min_radius: float = 12.0, levels=None,
+                           settings: DetectSettings = DetectSettings()) -> list[list[float]]:
+    """Size classes from the image itself: the radii of the disks :func:`radius_survey`
+    finds (those with at least 3/4 of their rim inside the image, unless none has), grouped by
+    :func:`radius_classes` (one class per group of similar radii: mono-, bi-, tridisperse).
+    ``levels``: the image's ``(background, foreground)`` if known (:func:`image_levels`).
+
+    Raises ``ValueError`` when no disk is found."""
+    sv = radius_survey(disk_image, min_radius=min_radius, levels=levels, settings=settings)
+    whole = sv[sv.inside >= 0.75]
+    use = whole if len(whole) else sv
+    classes = radius_classes(use.r.to_numpy(), use.score.to_numpy())
+    if not classes:
+        raise ValueError("could not estimate disk sizes (no disks found in the disk image); set "
+                         "detect.radius_ranges = [[rmin, rmax], ...] in the config, and check "
+                         "image.disk_channel (the disks must be brighter than the background)")
+    return classes
