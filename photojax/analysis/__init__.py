@@ -1,6 +1,6 @@
 """Jamming analysis shared by experiments (image pipeline) and simulations (:mod:`photojax.jamming`).
 
-* :mod:`~photojax.analysis.network`: contact numbers, rattlers, Z, the fabric tensor;
+* :mod:`~photojax.analysis.network`: contact numbers, rattlers, Z (with a force threshold), the fabric tensor;
 * :mod:`~photojax.analysis.voronoi`: Voronoi cell areas;
 * :mod:`~photojax.analysis.stress`: per-disk Cauchy stress and pressure, the frame mean, virial
   and wall pressures, the mean overlap;
@@ -22,8 +22,8 @@ do not. Stress is compressive-positive, ``P = tr(sigma)``.
 """
 from photojax.analysis.fit import FitReport
 from photojax.analysis.jamming_laws import bulk_modulus, fit_henkes_chakraborty, fit_rattler_decay, henkes_chakraborty
-from photojax.analysis.network import (contact_counts, coordination, fabric_tensor, live_contacts, rattler_fraction,
-                                       rattlers)
+from photojax.analysis.network import (contact_counts, coordination, fabric_tensor, force_threshold, live_contacts,
+                                       rattler_fraction, rattlers)
 from photojax.analysis.powerlaws import (fit_contact_number, fit_pressure, phi_c_criteria, phi_c_scan, power_law_curve,
                                          table_markdown)
 from photojax.analysis.stress import (contact_vectors, disk_stress, mean_overlap, mean_pressure, mean_stress, pressure,
@@ -33,7 +33,7 @@ from photojax.analysis.voronoi import voronoi_areas
 
 __all__ = ["FitReport", "anisotropy", "bulk_modulus", "contact_counts", "contact_vectors", "coordination",
            "disk_stress", "fabric_tensor", "fit_contact_number", "fit_henkes_chakraborty", "fit_pressure",
-           "fit_rattler_decay", "henkes_chakraborty", "live_contacts", "mean_overlap", "mean_pressure", "mean_stress",
+           "fit_rattler_decay", "force_threshold", "henkes_chakraborty", "live_contacts", "mean_overlap", "mean_pressure", "mean_stress",
            "phi_c_criteria", "phi_c_scan", "power_law_curve", "pressure", "principal_stresses", "rattler_fraction",
            "rattlers", "shear_stress", "table_markdown", "virial_pressure", "virial_stress", "voronoi_areas",
            "wall_pressure"]

@@ -77,6 +77,49 @@ def coordination(contacts: Contacts, *, exclude_rattlers: bool = False, min_cont
     return float(alive[keep].sum() / keep.sum())
 
 
+def force_threshold(contacts: Contacts, forces: Forces, threshold: float, units: str = "mean", *,
+                    iterations: int = 50) -> float:
+    """The force (N, or the forces' unit) above which a contact counts towards Z.
+
+    ``units="N"``: ``threshold`` itself. ``units="mean"``: ``threshold`` times the mean force
+    of the contacts that count, the fixed point of
+
+        t = threshold * mean(f_c | f_c > t),
+
+    iterated from ``t = 0`` (the mean over every live contact). Contacts with a force
+    consistent with zero (near-contacts a photograph cannot tell from touching ones) then do
+    not dilute the mean, so the same rule applied to a simulation's forces and to forces
+    measured in its photographs gives the same threshold. Non-finite forces never count.
+
+    Args:
+      contacts, forces: (N, K) padded contacts and their forces.
+      threshold: the threshold in ``units`` (>= 0).
+      units: ``"mean"`` (a fraction of the counted contacts' mean force) or ``"N"``.
+
+    Returns:
+      the threshold force ``t`` (0 when no contact carries a positive force).
+    """
+    if units not in ("mean", "N"):
+        raise ValueError(f"units must be 'mean' or 'N', got {units!r}")
+    if not threshold >= 0:
+        raise ValueError(f"threshold must be >= 0, got {threshold!r}")
+    if units == "N":
+        return float(threshold)
+    m, _ = live_contacts(contacts)
+    f = np.asarray(forces.f, float)[m]
+    f = f[np.isfinite(f)]
+    t = 0.0
+    for _ in range(iterations):
+        above = f[f > t]
+        if not above.size:
+            return t
+        new = float(threshold * above.mean())
+        if new == t:
+            break
+        t = new
+    return t
+
+
 def rattler_fraction(contacts: Contacts, min_contacts: int = 3, **kw) -> float:
     """Fraction of disks that are rattlers (iterative removal)."""
     r = rattlers(contacts, min_contacts, **kw)

@@ -9,7 +9,8 @@ the smallest force considered produces, rendered through :func:`photojax.forward
 for the disk's radius, blur and measured brightness); the same model calibration converts
 the threshold into a detectable force and gives initial force guesses. After the force fit,
 the pipeline drops contacts whose force is zero within its standard error
-(:func:`significant_contacts`).
+(:func:`significant_contacts`), except those the geometry says touch (:func:`touching`,
+``contacts.keep_touching``): they are kept with the force fitted there, however small.
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from photojax.scene import WALL, Disks, Optics, pad_contacts
 
 __all__ = ["Candidates", "ContactSignal", "build_contacts", "clear_g2_calibration", "contact_candidates",
            "disk_brightness", "g2_calibration", "g2_image", "initial_force_guess", "model_patch_g2",
-           "noise_g2_stats", "patch_g2", "significant_contacts", "validate_candidates"]
+           "noise_g2_stats", "patch_g2", "significant_contacts", "touching", "validate_candidates"]
 
 
 def g2_image(image) -> np.ndarray:
@@ -83,6 +84,14 @@ def contact_candidates(x, y, r, *, tol: float = 0.1, walls=None, wall_tol: float
         return Candidates(z.astype(int), z.astype(int), z, z, z.astype(int))
     cat = lambda L, t: np.concatenate(L).astype(t) if L else np.zeros(0, t)
     return Candidates(cat(I, int), cat(J, int), cat(B, float), cat(G, float), cat(S, int))
+
+
+def touching(cand: Candidates, dr: float = 0.0, touch_px: float = 1.0) -> np.ndarray:
+    """Candidates the geometry says touch, (C,) bool: the rim gap, after growing every radius
+    by the contact-gap correction ``dr`` (px), is at most ``touch_px``:
+    ``gap - 2 dr <= touch_px`` for two disks, ``gap - dr <= touch_px`` for a wall."""
+    gap = np.asarray(cand.gap, float) - np.where(np.asarray(cand.j) >= 0, 2.0, 1.0) * float(dr)
+    return gap <= float(touch_px)
 
 
 def patch_g2(g2, x, y, r, beta, *, depth: float = 0.2, radius: float = 0.12):

@@ -118,6 +118,12 @@ class ContactSettings(Settings):
                                   lo=0.0, hi=100.0)
     recheck: bool = setting(True, "run the model-based check (drop contacts whose force is zero within stderr)")
     walls: bool = setting(True, "look for wall contacts")
+    keep_touching: bool = setting(True, "keep every candidate the geometry says touches (rims within touch_px "
+                                  "after the gap correction) with its fitted force and standard error, whatever "
+                                  "its G^2 or the model check: a force consistent with zero is a measurement; "
+                                  "Z counts contacts above analysis.z_force_threshold")
+    touch_px: float = setting(1.0, "largest rim gap (after the gap correction) at which two disks, or a disk and "
+                              "a wall, touch", units="px", lo=0.0, hi=20.0)
     gap_correction: bool = setting(True, "put contact points where touching disks meet (radii grown by half "
                                    "the median contact gap)")
 

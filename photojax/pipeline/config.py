@@ -53,6 +53,15 @@ class AnalysisSettings(Settings):
     rattler_min_contacts: int = setting(2, "disks with fewer contacts are rattlers (removed iteratively); 2 is "
                                         "the paper's frictional definition, 3 the frictionless one", lo=0, hi=10,
                                         integer=True)
+    z_force_threshold: float = setting(0.1, "Z (and the rattlers) count a contact when its fitted force exceeds "
+                                       "this threshold (the paper's force threshold); every kept contact stays in "
+                                       "the tables and the stress with its force", lo=0.0, hi=1e6)
+    z_force_units: str = setting("mean", "units of z_force_threshold: 'mean' (a fraction of the mean force of "
+                                 "the counted contacts, so weak contacts near the noise do not count whatever "
+                                 "the load) or 'N' (newtons)", choices=("mean", "N"))
+    z_significance: float = setting(3.0, "Z counts a contact only if its force is also this many standard "
+                                    "errors above zero (resolved by the photograph; 0: the threshold alone)",
+                                    lo=0.0, hi=100.0)
 
 
 def _file_name(v):

@@ -2,10 +2,12 @@
 
 Stages (timed separately): load (channels, flat field), detect (Hough + sub-pixel rim fit,
 or user centres), contacts (geometric candidates validated by G^2, thresholds from the image
-and the forward model; the contact points moved to where touching disks meet,
+and the forward model, plus every candidate the geometry says touches,
+``contacts.keep_touching``; the contact points moved to where touching disks meet,
 ``contacts.gap_correction``), solve (:func:`photojax.pipeline.refit.solve_contacts`: the
-independent fit, the model-based check, Newton's third law when asked), analysis (Z,
-rattlers, per-disk stress and pressure via :mod:`photojax.analysis`, the fitted image).
+independent fit, the model-based check, Newton's third law when asked), analysis (Z and
+rattlers counting the contacts whose force exceeds ``analysis.z_force_threshold``, per-disk
+stress and pressure via :mod:`photojax.analysis`, the fitted image).
 
 Default: independent mode (each disk fitted on its own, exactly balanced; the two-sided
 disagreement of shared contacts is reported in ``summary.json``). Newton's third law mode
@@ -18,7 +20,8 @@ Output tables (0-based ids and pixels, see ``docs/conventions.md``):
   pressure, rms, I0, background, status;
 * ``contacts``: one row per disk and contact, as seen from ``id1`` (a shared contact
   appears twice, once from each disk, as in PeGS2's adjacency list): frame, id1, id2
-  (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft.
+  (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft, counted (whether Z counts it:
+  the contact's force, the mean of its two sides, exceeds the Z threshold).
 """
 from __future__ import annotations
 
@@ -33,7 +36,7 @@ from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit
 from photojax.pipeline.config import Config, validate_config
 from photojax.scene import Disks, Forces
 
-__all__ = ["FrameResult", "solve_image"]
+__all__ = ["FrameResult", "counted_forces", "solve_image"]
 
 
 class FrameResult(NamedTuple):
@@ -124,23 +127,25 @@ def _detect(fr, cfg: Config, centers):
 
 
 def _contacts(fr, ddf, cfg: Config, walls):
-    """Validated contact candidates ``(ci, cj, cb)``, the G^2 signal, the candidates and the
-    contact-gap radius correction (px)."""
+    """The contact list ``(ci, cj, cb)`` (candidates validated by G^2, and those that touch
+    when ``contacts.keep_touching``), which of them touch, the G^2 signal, the candidates and
+    the contact-gap radius correction (px)."""
     from photojax.image import contacts as C
 
     cc = cfg.contacts
     cand = C.contact_candidates(ddf.x, ddf.y, ddf.r, tol=cc.tol, walls=walls if cc.walls else None)
     sig = C.validate_candidates(fr.fringe_image, ddf, cand, cfg.optics.optics(), cc)
-    keep = sig.valid
+    dr = contact_gap_correction(ddf, cand.i[sig.valid], cand.j[sig.valid]) if cc.gap_correction else 0.0
+    touch = C.touching(cand, dr, cc.touch_px) if cc.keep_touching else np.zeros(len(cand.i), bool)
+    keep = sig.valid | touch
     ci, cj, cb = cand.i[keep], cand.j[keep], cand.beta[keep]
-    dr = contact_gap_correction(ddf, ci, cj) if cc.gap_correction else 0.0
-    return (ci, cj, cb), sig, cand, dr
+    return (ci, cj, cb), touch[keep], sig, cand, dr
 
 
 def _tables(ddf, solved, analysis, frame: int):
     """The disks and contacts tables."""
     contacts, res = solved.contacts, solved.fit
-    Z, rat, sigma, P = analysis
+    Z, rat, sigma, P = analysis[:4]
     mask = np.asarray(contacts.mask, bool)
     ddf_out = pd.DataFrame({
         "id": np.arange(len(ddf)), "x": ddf.x.to_numpy(), "y": ddf.y.to_numpy(), "r": ddf.r.to_numpy(),
@@ -153,18 +158,66 @@ def _tables(ddf, solved, analysis, frame: int):
         "frame": int(frame), "id1": ii, "id2": partner[ii, kk], "beta": np.asarray(contacts.beta)[ii, kk],
         "fn": res.fn[ii, kk], "ft": res.ft[ii, kk], "f": np.asarray(res.forces.f)[ii, kk],
         "alpha": np.asarray(res.forces.alpha)[ii, kk], "stderr_fn": res.stderr_fn[ii, kk],
-        "stderr_ft": res.stderr_ft[ii, kk]})
+        "stderr_ft": res.stderr_ft[ii, kk],
+        "counted": np.asarray(analysis.counted.f)[ii, kk] > analysis.threshold})
     return ddf_out, cdf
 
 
-def _analysis(disks, solved, walls, shape, cfg: Config):
-    """Z, rattlers, per-disk stress (Voronoi areas clipped to the walls or the image) and P."""
+class _Analysis(NamedTuple):
+    """The analysis stage: per-disk Z, rattlers, stress (N, 2, 2) and pressure; the forces Z
+    counts with (a shared contact: the mean of its two sides) and the threshold (N)."""
+
+    Z: np.ndarray
+    rat: np.ndarray
+    sigma: np.ndarray
+    P: np.ndarray
+    counted: Forces
+    threshold: float
+
+
+def counted_forces(contacts, fit, z: float = 3.0) -> Forces:
+    """The forces Z counts with, (N, K): a shared contact carries the mean of its two fitted
+    sides in both slots (one decision per contact; a NaN side does not count), set to 0 where
+    it is not ``z`` standard errors (``stderr_fn``, combined likewise) above zero, i.e. not
+    resolved from no force by the photograph.
+
+    Args:
+      contacts: the fit's (N, K) :class:`~photojax.scene.Contacts` (``FrameResult.geometry[1]``).
+      fit: its :class:`~photojax.inverse.FitResult` (``FrameResult.fit``).
+      z: the resolution in standard errors (``analysis.z_significance``).
+    """
+    f = np.array(fit.forces.f, float)
+    se = np.array(fit.stderr_fn, float)
+    mask, partner = np.asarray(contacts.mask, bool), np.asarray(contacts.partner)
+    slot = {(i, j): k for i, k, j in zip(*np.nonzero(mask), partner[mask])}
+    pairs = [(i, k, j, slot[(j, i)]) for (i, j), k in slot.items() if 0 <= i < j and (j, i) in slot]
+    if pairs:
+        i, k, j, l = (np.array(v) for v in zip(*pairs))
+        a, b, sa, sb = f[i, k], f[j, l], se[i, k], se[j, l]
+        both = np.isfinite(a) & np.isfinite(b)
+        with np.errstate(all="ignore"):
+            m = np.where(both, 0.5 * (a + b), np.where(np.isfinite(a), a, b))
+            s = np.where(both, 0.5 * np.hypot(sa, sb), np.where(np.isfinite(a), sa, sb))
+        f[i, k] = f[j, l] = m
+        se[i, k] = se[j, l] = s
+    with np.errstate(invalid="ignore"):
+        f = np.where(mask & (f > z * np.nan_to_num(se, nan=np.inf)), f, 0.0)
+    return Forces(f, np.asarray(fit.forces.alpha))
+
+
+def _analysis(disks, solved, walls, shape, cfg: Config) -> _Analysis:
+    """Z and rattlers (contacts above ``analysis.z_force_threshold`` and resolved by
+    ``analysis.z_significance`` standard errors), per-disk stress
+    (Voronoi areas clipped to the walls or the image; every contact) and P."""
     from photojax import analysis as A
 
     contacts, forces = solved.contacts, solved.fit.forces
     H, W = shape
-    Z = A.contact_counts(contacts)
-    rat = A.rattlers(contacts, min_contacts=cfg.analysis.rattler_min_contacts)
+    ac = cfg.analysis
+    counted = counted_forces(contacts, solved.fit, ac.z_significance)
+    t = A.force_threshold(contacts, counted, ac.z_force_threshold, ac.z_force_units)
+    Z = A.contact_counts(contacts, forces=counted, min_force=t)
+    rat = A.rattlers(contacts, min_contacts=ac.rattler_min_contacts, forces=counted, min_force=t)
     bnd = walls if walls is not None else (0.0, 0.0, W - 1.0, H - 1.0)
     cen = np.asarray(disks.centers, float)
     try:
@@ -172,7 +225,7 @@ def _analysis(disks, solved, walls, shape, cfg: Config):
     except Exception:  # degenerate geometry (e.g. one disk): area of the disk
         areas = np.pi * np.asarray(disks.radii, float) ** 2
     sigma = A.disk_stress(disks, contacts, forces, areas, cfg.optics.m_per_px)
-    return Z, rat, sigma, A.pressure(sigma)
+    return _Analysis(Z, rat, sigma, A.pressure(sigma), counted, t)
 
 
 def _fitted(fr, disks, disks_det, solved, optics):
@@ -203,6 +256,7 @@ class _Found(NamedTuple):
     solved: object
     corr: float
     frame: int
+    touch: np.ndarray  #: (C,) bool, kept contacts that touch (geometry)
 
 
 def _summary(fr, cfg, parts: _Found, analysis, timings):
@@ -210,17 +264,21 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
     from photojax import __version__
     from photojax import analysis as A
 
-    ddf, ranges, walls, sig, cand, dr, solved, corr, frame = parts
+    ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch = parts
     ci, cj, _ = solved.cand
-    res, contacts, (_, rat, _, P) = solved.fit, solved.contacts, analysis
+    res, contacts, rat, P = solved.fit, solved.contacts, analysis.rat, analysis.P
     n = len(ddf)
+    ac, zf = cfg.analysis, dict(forces=analysis.counted, min_force=analysis.threshold)
     return {
         "image": fr.path, "frame": int(frame), "shape": list(fr.fringe_image.shape), "n_disks": n,
         "n_cut_disks": int(ddf.cut.sum()), "n_contacts": int(len(ci)), "n_disk_contacts": int((cj >= 0).sum()),
         "n_wall_contacts": int((cj < 0).sum()), "n_candidates": int(len(cand.i)),
         "n_rejected_g2": int((~sig.valid).sum()), "n_dropped_model_check": solved.n_dropped,
-        "Z": float(A.coordination(contacts)), "Z_no_rattlers": float(A.coordination(
-            contacts, exclude_rattlers=True, min_contacts=cfg.analysis.rattler_min_contacts)),
+        "Z": float(A.coordination(contacts, **zf)), "Z_no_rattlers": float(A.coordination(
+            contacts, exclude_rattlers=True, min_contacts=ac.rattler_min_contacts, **zf)),
+        "Z_all_contacts": float(A.coordination(contacts)), "n_touching": int(np.sum(touch)),
+        "z_force_threshold": {"value": ac.z_force_threshold, "units": ac.z_force_units,
+                              "force_N": float(analysis.threshold), "significance": ac.z_significance},
         "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
         "fit_correlation": corr, "two_sided_disagreement": solved.two_sided, "mode": solved.mode,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
@@ -259,7 +317,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     ddf, ranges, walls = _detect(fr, cfg, centers)
     check_blur(ddf["r"].to_numpy(float), cfg.optics.blur_sigma_px)  # before the contacts' forward model
     stage("detect")
-    cand_kept, sig, cand, dr = _contacts(fr, ddf, cfg, walls)
+    cand_kept, touch, sig, cand, dr = _contacts(fr, ddf, cfg, walls)
     stage("contacts")
     # "auto": the fringe image's dtype (float32 from load_frame)
     dtype = fr.fringe_image.dtype if cfg.solver.dtype == "auto" else np.dtype(cfg.solver.dtype)
@@ -268,13 +326,14 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     # disks touch), the fitted pixel domain unchanged (the rim band grows by the same amount)
     disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
     cfg_fit = cfg.replace(solver=cfg.solver.replace(rim_px=cfg.solver.rim_px + dr))
-    solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit)
+    solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit,
+                            keep=touch)
     stage("solve")
     analysis = _analysis(disks, solved, walls, fr.fringe_image.shape, cfg)
     ddf_out, cdf = _tables(ddf, solved, analysis, frame)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
-    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame), analysis,
+    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch), analysis,
                        stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
     return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, solved.fit,

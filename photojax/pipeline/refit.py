@@ -2,7 +2,8 @@
 contacts, and Newton's third law.
 
 The model-based check drops the contacts whose normal force, combined over both sides, is
-not positive beyond ``contacts.significance`` standard errors, and conditions each disk's fit
+not positive beyond ``contacts.significance`` standard errors (except those the geometry says
+touch, ``contacts.keep_touching``: their force, however small, is a measurement), and conditions each disk's fit
 on zero force there (:func:`photojax.inverse.condition_on_zero`, a first-order refit balanced
 on the remaining contacts) instead of fitting those disks again. Newton's third law mode
 (``solver.newton3``) then refits the frame jointly with one force per shared contact.
@@ -44,16 +45,17 @@ def _build(n, ci, cj, cb, dtype):
     return build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
 
 
-def _checked_independent(fit, n, cand, z, dtype):
-    """The independent fit after the model check: ``(contacts, slots, res, cand, dropped)``."""
+def _checked_independent(fit, n, cand, z, dtype, protect):
+    """The independent fit after the model check (contacts where ``protect`` (C,) is True are
+    never dropped): ``(contacts, slots, res, cand, dropped, protect)``."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
     res = fit(contacts, False)
     if z is None or not len(ci):
-        return contacts, slots, res, cand, 0
-    keep = significant(res, slots, ci, cj, z)
+        return contacts, slots, res, cand, 0, protect
+    keep = significant(res, slots, ci, cj, z) | protect
     if keep.all():
-        return contacts, slots, res, cand, 0
+        return contacts, slots, res, cand, 0, protect
     drop = np.zeros(np.asarray(contacts.mask).shape, bool)
     drop[contact_slots(ci[~keep], cj[~keep], slots[~keep])] = True
     res = condition_on_zero(res, contacts, drop)
@@ -61,16 +63,19 @@ def _checked_independent(fit, n, cand, z, dtype):
     ci, cj, cb = ci[keep], cj[keep], cb[keep]
     contacts, slots = _build(n, ci, cj, cb, dtype)
     res = relayout(res, disk, old, contact_slots(ci, cj, slots)[1], np.asarray(contacts.mask).shape[1])
-    return contacts, slots, res, (ci, cj, cb), int((~keep).sum())
+    return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), protect[keep]
 
 
-def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
+def solve_contacts(img, disks, cand, optics, cfg, keep=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
-    WALL, beta of the first side) with the config's solver and contact checks."""
+    WALL, beta of the first side) with the config's solver and contact checks; the contacts
+    where ``keep`` (C,) bool is True (those that touch) stay whatever the model check says,
+    with the force fitted there."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
     fit = lambda contacts, n3: fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3))
-    contacts, slots, res, cand, dropped = _checked_independent(fit, n, cand, z, img.dtype)
+    protect = np.zeros(len(cand[0]), bool) if keep is None else np.asarray(keep, bool)
+    contacts, slots, res, cand, dropped, protect = _checked_independent(fit, n, cand, z, img.dtype, protect)
     ci, cj, cb = cand
     two = two_sided(res, slots, ci, cj)
     mode = "independent"
@@ -79,7 +84,7 @@ def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
         res = fit(contacts, True)
         mode = res.mode
         if z is not None:
-            keep = significant(res, slots, ci, cj, z)
+            keep = significant(res, slots, ci, cj, z) | protect
             if not keep.all():
                 dropped += int((~keep).sum())
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]

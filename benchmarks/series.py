@@ -1,0 +1,325 @@
+"""Series benchmark: a simulated compression through phi_c as a movie of photographs.
+
+The movie (:mod:`photojax.jamming.movie`): one sample of the jamming simulation compressed
+quasi-statically through phi_c, every state rendered as a photograph (noise, blur,
+vignetting and a lighting gradient), the same disks throughout. Every frame is solved from
+its photographs alone (:func:`photojax.solve_image`: detect, contacts, forces) and compared
+with the simulation:
+
+* frames/s cold (every frame solved from scratch, one process), warm (each frame started
+  from the previous one, ``solve_image(previous=...)``) and with 2 Dask workers
+  (``photojax.series.run_series``), when those are available in this checkout; warm and Dask
+  run on ``--speed-frames`` contiguous frames, compared with the cold times of the same frames;
+* per frame: the median force error of the true contacts above the Z threshold, Z and P
+  recovered vs the truth (Z counted with ``analysis.z_force_threshold`` in both);
+* tracking: the recovered disks linked across frames (``photojax.series.link_disks``)
+  against the particle ids (wrong links and broken tracks; zero required);
+* the jamming laws fitted the paper's way, phi_c fixed at the simulation's
+  (:func:`photojax.analysis.fit_contact_number`, :func:`photojax.analysis.fit_pressure`),
+  from the images and from the simulation: beta, Zc (rattlers removed) and psi.
+
+Usage: ``python benchmarks/series.py [--quick] [--n N] [--frames F] [--out FILE]``.
+``--quick``: a small smoke-test movie (60 disks, 12 frames above phi_c). Writes
+``benchmarks/results/series.json`` (``series_quick.json``) and a figure next to it; the
+movie is cached (``--cache``, default under the system's temporary folder).
+"""
+from __future__ import annotations
+
+import argparse
+import inspect
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def movie(spec, cache):
+    """The movie of ``spec``, from ``cache`` when it holds it (else simulated and saved)."""
+    from photojax.jamming.movie import load_movie, make_movie, save_movie
+
+    folder = Path(cache) / f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_{abs(hash(spec)) % 10 ** 8}"
+    mv = load_movie(folder, spec)
+    if mv is None:
+        mv = make_movie(spec)
+        save_movie(folder, mv)
+    return mv
+
+
+def frame_config(mf, args) -> dict:
+    """The pipeline config of a movie frame: its optics, gray channels, the Z threshold."""
+    o = mf.optics
+    return {"image": {"disk_channel": "gray", "fringe_channel": "gray", "flat_field": "auto"},
+            "optics": {"f_sigma": float(o.f_sigma), "m_per_px": float(o.m_per_px),
+                       "blur_sigma_px": float(o.blur_sigma_px)},
+            "solver": {"newton3": False, "subsample": args.subsample},
+            "analysis": {"rattler_min_contacts": 3, "z_force_threshold": args.threshold}}
+
+
+def compare(mf, res) -> dict:
+    """Recovered vs true disks, contacts and forces of one frame (truth ids by nearest centre)."""
+    from scipy.spatial import cKDTree
+
+    t, d = mf.disks, res.disks
+    dist, idx = cKDTree(t[["x", "y"]].to_numpy()).query(d[["x", "y"]].to_numpy())
+    ok = dist < 0.5 * t.r.to_numpy()[idx]
+    rec2true = np.where(ok, idx, -1)
+    c = res.contacts
+    a = rec2true[c.id1.to_numpy()]
+    b = np.where(c.id2.to_numpy() >= 0, rec2true[np.maximum(c.id2.to_numpy(), 0)], -1)
+    good = (a >= 0) & ((c.id2.to_numpy() < 0) | (b >= 0))
+    key = lambda i, j: (min(i, j), max(i, j)) if j >= 0 else (i, -1)
+    rec = pd.DataFrame({"key": [key(i, j) for i, j in zip(a[good], b[good])], "f": c.f.to_numpy()[good],
+                        "se": c.stderr_fn.to_numpy()[good]}).groupby("key").agg(f=("f", "mean"), se=("se", "mean"))
+    tc = mf.contacts
+    tr = pd.DataFrame({"key": [key(i, j) for i, j in zip(tc.id1, tc.id2)], "f_true": tc.f.to_numpy()})
+    m = tr.merge(rec, left_on="key", right_index=True, how="left")
+    thr = mf.truth["threshold_N"]
+    strong = m[m.f_true > thr]
+    err = (strong.f - strong.f_true).abs() / strong.f_true
+    mean_f = float(tc.f.mean()) if len(tc) else float("nan")
+    s = res.summary
+    return {"n_true": len(t), "n_found": int(ok.sum()), "n_detected": len(d), "contacts_true": len(tr),
+            "contacts_true_found": int(m.f.notna().sum()), "contacts_counted_true": int(len(strong)),
+            "contacts_counted_true_found": int(strong.f.notna().sum()),
+            "median_force_err": float(err.median()) if err.notna().any() else float("nan"),
+            "median_abs_force_err_over_mean": float(((m.f - m.f_true).abs() / mean_f).median())
+            if m.f.notna().any() else float("nan"),
+            "weak_within_3se": float(((m.f - m.f_true).abs() <= 3 * m.se)[m.f_true <= thr].mean())
+            if (m.f_true <= thr).any() else float("nan"),
+            "Z_true": mf.truth["Z"], "Z_rec": s["Z"], "Z_nr_true": mf.truth["Z_nr"], "Z_nr_rec": s["Z_no_rattlers"],
+            "Z_all_true": mf.truth["Z_all"], "Z_nr_all_true": mf.truth["Z_nr_all"],
+            "P_true": mf.truth["P"], "P_rec": s["P"], "threshold_N_true": thr,
+            "threshold_N_rec": s["z_force_threshold"]["force_N"], "_rec2true": rec2true}
+
+
+THRESHOLDS = (0.05, 0.1, 0.2, 0.3)
+
+
+def z_by_threshold(mf, res, thresholds=THRESHOLDS) -> dict:
+    """Z without rattlers (fewer than 3 contacts) at other force thresholds (fractions of the
+    counted contacts' mean force), recovered and true: the same counting as the pipeline's."""
+    from photojax import analysis as A
+    from photojax.jamming.movie import truth_observables
+    from photojax.pipeline.frame import counted_forces
+
+    contacts = res.geometry[1]
+    fc = counted_forces(contacts, res.fit, 3.0)
+    out = {}
+    for t in thresholds:
+        tn = A.force_threshold(contacts, fc, t)
+        out[f"Z_nr_rec@{t}"] = A.coordination(contacts, exclude_rattlers=True, min_contacts=3, forces=fc, min_force=tn)
+        out[f"Z_nr_true@{t}"] = truth_observables(mf.render, mf.walls, threshold=t, min_contacts=3)["Z_nr"]
+    return out
+
+
+def solve_cold(mv, frames, args):
+    """Solve every frame from scratch; returns (rows, per-frame detections with truth ids, seconds)."""
+    from photojax.jamming.movie import movie_frame
+    from photojax.pipeline.frame import solve_image
+
+    rows, dets, total = [], [], 0.0
+    for k in frames:
+        mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
+        t0 = time.perf_counter()
+        res = solve_image(mf.fringe, frame_config(mf, args), frame=k, disk_image=mf.disk_image)
+        dt = time.perf_counter() - t0
+        total += dt
+        row = {"frame": k, "phi": mf.phi, "dphi": mf.dphi, "tag": mv.tags[k], **compare(mf, res),
+               **z_by_threshold(mf, res), "time_s": dt, "status_counts": res.summary["status_counts"]}
+        r2t = row.pop("_rec2true")
+        dets.append(res.disks[["id", "x", "y", "r"]].assign(frame=k, true_id=r2t))
+        rows.append(row)
+        print(f"frame {k:3d} phi {mf.phi:.5f} Znr {row['Z_nr_true']:.2f}/{row['Z_nr_rec']:.2f} P "
+              f"{row['P_true']:.3g}/{row['P_rec']:.3g} err {row['median_force_err']:.3f} {dt:.1f}s", flush=True)
+    return rows, pd.concat(dets, ignore_index=True), total
+
+
+def solve_warm(mv, frames, args):
+    """Each frame started from the previous one's result (``solve_image(previous=...)``);
+    None when this checkout's solve_image has no warm start."""
+    from photojax.jamming.movie import movie_frame
+    from photojax.pipeline.frame import solve_image
+
+    if "previous" not in inspect.signature(solve_image).parameters:
+        return None
+    prev, total, errs = None, 0.0, []
+    for k in frames:
+        mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
+        t0 = time.perf_counter()
+        res = solve_image(mf.fringe, frame_config(mf, args), frame=k, disk_image=mf.disk_image, previous=prev)
+        total += time.perf_counter() - t0
+        errs.append(compare(mf, res)["median_force_err"])
+        prev = res
+    return {"seconds": total, "frames_per_s": len(frames) / total, "median_force_err": float(np.nanmedian(errs))}
+
+
+def solve_dask(mv, frames, args, workdir):
+    """The frames written as image files and solved by ``run_series`` with 2 Dask workers;
+    None when this checkout has no ``photojax.series.runner``."""
+    try:
+        from photojax.series.runner import run_series
+    except ImportError:
+        return None
+    import tifffile
+
+    from photojax.jamming.movie import movie_frame
+
+    src = Path(workdir) / "frames"
+    src.mkdir(parents=True, exist_ok=True)
+    cfg = None
+    for k in frames:
+        mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
+        rgb = np.stack([mf.disk_image, mf.fringe, np.zeros_like(mf.fringe)], -1)
+        tifffile.imwrite(src / f"frame_{k:04d}.tif", np.clip(rgb * 65535, 0, 65535).astype(np.uint16))
+        cfg = cfg or frame_config(mf, args)
+    cfg["image"] = {"disk_channel": "red", "fringe_channel": "green"}
+    t0 = time.perf_counter()
+    run_series(sorted(str(p) for p in src.glob("*.tif")), Path(workdir) / "out", config=cfg, workers=2)
+    dt = time.perf_counter() - t0
+    return {"seconds": dt, "frames_per_s": len(frames) / dt, "workers": 2}
+
+
+def tracking(dets) -> dict:
+    """Link the recovered disks across frames (``link_disks``) and count the errors against the
+    particle ids: links joining two different particles, and particles split over tracks."""
+    try:
+        from photojax.series.track import link_disks
+    except ImportError:
+        return {"available": False}
+    d = dets[dets.true_id >= 0]
+    linked = link_disks(d[["frame", "id", "x", "y", "r"]].assign(true_id=d.true_id.to_numpy()))
+    linked = linked.sort_values(["track", "frame"])
+    same = linked.groupby("track").true_id.transform(lambda s: s.ne(s.shift()).cumsum())
+    wrong_links = int((same > 1).groupby(linked.track).any().sum())
+    split = int((linked.groupby("true_id").track.nunique() > 1).sum())
+    return {"available": True, "detections": int(len(linked)), "tracks": int(linked.track.nunique()),
+            "particles": int(d.true_id.nunique()), "tracks_with_wrong_links": wrong_links,
+            "particles_split_over_tracks": split, "errors": wrong_links + split}
+
+
+def fits(df) -> dict:
+    """beta, Zc (rattlers removed) and psi, from the images and from the simulation, phi_c fixed
+    at the simulation's (the paper's Table S-I way); frames above phi_c."""
+    from photojax import analysis as A
+
+    jam = (df.dphi > 0).to_numpy()
+    x = df.dphi.to_numpy()[jam]
+    out = {}
+    for name, col, fn in (("Z_rec", "Z_nr_rec", A.fit_contact_number), ("Z_true", "Z_nr_true", A.fit_contact_number),
+                          ("Z_true_all", "Z_nr_all_true", A.fit_contact_number),
+                          ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
+        r = fn(x, df[col].to_numpy()[jam], phi_c=0.0)
+        out[name] = {"params": r.params, "ci95": {k: list(v) for k, v in r.ci.items()}, "ok": r.ok,
+                     "message": r.message}
+    for t in THRESHOLDS:
+        for side in ("rec", "true"):
+            r = A.fit_contact_number(x, df[f"Z_nr_{side}@{t}"].to_numpy()[jam], phi_c=0.0)
+            out[f"Z_{side}@{t}"] = {"params": r.params, "ok": r.ok, "message": r.message}
+    g = lambda k, p: out[k]["params"].get(p, float("nan"))
+    out["by_threshold"] = {t: {"beta_rec": g(f"Z_rec@{t}", "beta"), "beta_true": g(f"Z_true@{t}", "beta"),
+                               "Zc_rec": g(f"Z_rec@{t}", "Zc"), "Zc_true": g(f"Z_true@{t}", "Zc")}
+                           for t in THRESHOLDS}
+    out["differences"] = {"beta": g("Z_rec", "beta") - g("Z_true", "beta"), "Zc": g("Z_rec", "Zc") - g("Z_true", "Zc"),
+                          "psi": g("P_rec", "psi") - g("P_true", "psi")}
+    d = out["differences"]
+    out["acceptance"] = {"beta_within_0.05": bool(abs(d["beta"]) <= 0.05), "Zc_within_0.1": bool(abs(d["Zc"]) <= 0.1),
+                         "psi_within_0.05": bool(abs(d["psi"]) <= 0.05)}
+    return out
+
+
+def figure(df, ft, path):
+    """Z(phi) and P(phi), recovered vs truth, and the per-frame force error."""
+    from photojax.plot import pyplot, save_figure
+
+    plt = pyplot()
+    fig, ax = plt.subplots(1, 3, figsize=(14, 4))
+    ax[0].plot(df.phi, df.Z_nr_true, "o", ms=3, label="simulation (threshold)")
+    ax[0].plot(df.phi, df.Z_nr_all_true, ".", ms=2, c="gray", label="simulation (every contact)")
+    ax[0].plot(df.phi, df.Z_nr_rec, "x", ms=4, label="from the photographs")
+    ax[0].set_xlabel("phi")
+    ax[0].set_ylabel("Z (rattlers removed)")
+    ax[0].legend(fontsize=7)
+    jam = df.dphi > 0
+    ax[1].loglog(df.dphi[jam], df.P_true[jam], "o", ms=3, label=f"simulation psi={ft['P_true']['params'].get('psi', np.nan):.3f}")
+    ax[1].loglog(df.dphi[jam], df.P_rec[jam], "x", ms=4, label=f"photographs psi={ft['P_rec']['params'].get('psi', np.nan):.3f}")
+    ax[1].set_xlabel("phi - phi_c")
+    ax[1].set_ylabel("P (N/m)")
+    ax[1].legend(fontsize=7)
+    ax[2].semilogx(df.dphi[jam], 100 * df.median_force_err[jam], "o", ms=3)
+    ax[2].set_xlabel("phi - phi_c")
+    ax[2].set_ylabel("median |F| error, counted contacts (%)")
+    return save_figure(fig, path, dpi=110).name
+
+
+def parse(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="small smoke-test movie")
+    ap.add_argument("--n", type=int, default=None, help="disks (default 320; quick 60)")
+    ap.add_argument("--frames", type=int, default=None, help="frames above phi_c (default 84; quick 12)")
+    ap.add_argument("--radius", type=float, default=14.0, help="mean disk radius (px)")
+    ap.add_argument("--subsample", type=int, default=4, help="solver.subsample")
+    ap.add_argument("--threshold", type=float, default=0.1, help="analysis.z_force_threshold (fraction of the mean)")
+    ap.add_argument("--speed-frames", type=int, default=None,
+                    help="contiguous frames (the middle of the movie) timed warm and with Dask (default all)")
+    ap.add_argument("--skip-warm", action="store_true")
+    ap.add_argument("--skip-dask", action="store_true")
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
+    ap.add_argument("--out", default=None)
+    return ap.parse_args(argv)
+
+
+def main(argv=None):
+    from photojax.files import jsonable, write_json_atomic
+    from photojax.jamming.movie import MovieSpec
+
+    args = parse(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # the simulation needs float64; the solver follows the float32 images
+    spec = MovieSpec(n=args.n or (60 if args.quick else 320), n_above=args.frames or (12 if args.quick else 84),
+                     radius_px=args.radius)
+    out = Path(args.out) if args.out else RESULTS / ("series_quick.json" if args.quick else "series.json")
+    t0 = time.perf_counter()
+    mv = movie(spec, args.cache)
+    t_sim = time.perf_counter() - t0
+    frames = list(range(len(mv.states)))
+    print(f"movie: {len(frames)} frames, {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
+    rows, dets, t_cold = solve_cold(mv, frames, args)
+    df = pd.DataFrame(rows)
+    ft = fits(df)
+    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
+                          "PHOTOJAX_THREADS": os.environ.get("PHOTOJAX_THREADS")},
+              "spec": spec.to_mapping(), "phi_c": mv.phi_c, "frames": len(frames),
+              "frames_below_phi_c": int((df.dphi <= 0).sum()), "movie_seconds": t_sim,
+              "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": 3.0,
+                                    "rattler_min_contacts": 3},
+              "cold": {"seconds": t_cold, "frames_per_s": len(frames) / t_cold},
+              "median_force_err": float(df.median_force_err.median()),
+              "tracking": tracking(dets), "fits": ft, "table": rows}
+    write_json_atomic(out, jsonable(result))
+    result["figure"] = figure(df, ft, out.with_suffix(".png"))
+    ns = min(args.speed_frames or len(frames), len(frames))
+    sub = frames[(len(frames) - ns) // 2:][:ns]
+    t_sub = float(df.set_index("frame").time_s.loc[sub].sum())
+    result["speed_frames"] = sub
+    result["cold_on_speed_frames"] = {"seconds": t_sub, "frames_per_s": len(sub) / t_sub}
+    with tempfile.TemporaryDirectory() as wd:
+        result["warm"] = None if args.skip_warm else solve_warm(mv, sub, args)
+        write_json_atomic(out, jsonable(result))
+        result["dask"] = None if args.skip_dask else solve_dask(mv, sub, args, wd)
+    write_json_atomic(out, jsonable(result))
+    print({k: result[k] for k in ("cold", "cold_on_speed_frames", "warm", "dask", "median_force_err", "tracking")})
+    print({k: ft[k] for k in ("differences", "acceptance")})
+    return result
+
+
+if __name__ == "__main__":
+    main()
