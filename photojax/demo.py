@@ -75,7 +75,10 @@ def _pressure(disks, contacts, forces, bounds, m_per_px):
 
 
 def _compare(rs, res, m_per_px, min_contacts=3):
-    """Match recovered disks/contacts to the truth; Z, P and force errors."""
+    """Match recovered disks/contacts to the truth; Z, P and force errors. Z counts the
+    contacts above the pipeline's force threshold (``analysis.z_force_threshold``, in
+    ``summary.json``) in the truth and the images alike; ``Z_nr_all_true`` counts every
+    simulated contact."""
     from scipy.spatial import cKDTree
 
     from photojax import analysis as A
@@ -109,13 +112,16 @@ def _compare(rs, res, m_per_px, min_contacts=3):
     disks_t, contacts_t, forces_t = rs["disks"], rs["contacts"], rs["forces"]
     bounds = res.walls if res.walls is not None else (0, 0, rs["shape"][1] - 1, rs["shape"][0] - 1)
     rdisks, rcontacts = res.geometry
+    zt = res.summary["z_force_threshold"]
+    zf = dict(forces=forces_t, min_force=A.force_threshold(contacts_t, forces_t, zt["value"], zt["units"]))
     return {
         "disks_true": len(t["radii"]), "disks_found": found,
         "contacts_true": n_true, "contacts_found": len(found_keys),
-        "Z_true": float(A.coordination(contacts_t)),
-        "Z_rec": float(A.coordination(rcontacts)),
-        "Z_nr_true": float(A.coordination(contacts_t, exclude_rattlers=True, min_contacts=min_contacts)),
-        "Z_nr_rec": float(A.coordination(rcontacts, exclude_rattlers=True, min_contacts=min_contacts)),
+        "Z_true": float(A.coordination(contacts_t, **zf)),
+        "Z_rec": float(res.summary["Z"]),
+        "Z_nr_true": float(A.coordination(contacts_t, exclude_rattlers=True, min_contacts=min_contacts, **zf)),
+        "Z_nr_rec": float(res.summary["Z_no_rattlers"]),
+        "Z_nr_all_true": float(A.coordination(contacts_t, exclude_rattlers=True, min_contacts=min_contacts)),
         "P_true": _pressure(disks_t, contacts_t, forces_t, bounds, m_per_px),
         "P_rec": _pressure(rdisks, rcontacts, res.fit.forces, bounds, m_per_px),
         "median_force_err": float(np.median(errs)) if errs else float("nan"),
@@ -186,7 +192,8 @@ def run_demo(size: str = "small", out="demo_out", seed: int = 0, progress: bool 
         config = {"image": {"disk_channel": "gray", "fringe_channel": "gray"},
                   "optics": {"f_sigma": float(optics.f_sigma), "m_per_px": float(rs["m_per_px"]),
                              "blur_sigma_px": float(optics.blur_sigma_px)},
-                  "solver": {"newton3": False, "subsample": cfg["subsample"]}}
+                  "solver": {"newton3": False, "subsample": cfg["subsample"]},
+                  "analysis": {"rattler_min_contacts": 3}}  # frictionless disks (the simulation's definition)
         res = solve_image(fringe, config, frame=k + 1, disk_image=disk_img)
         dt = time.perf_counter() - tf
         cmp = _compare(rs, res, float(rs["m_per_px"]))
@@ -218,6 +225,7 @@ def _fit_laws(df) -> dict:
     jam = df.dphi > 0
     fits = {}
     for name, col, fn in (("Z_nr_rec", "Z_nr_rec", A.fit_contact_number), ("Z_nr_true", "Z_nr_true", A.fit_contact_number),
+                          ("Z_nr_all_true", "Z_nr_all_true", A.fit_contact_number),
                           ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
         try:
             r = fn(df.dphi[jam].to_numpy(), df[col][jam].to_numpy(), phi_c=0.0)
@@ -237,7 +245,7 @@ def _print_table(df, fits, summary):
     for _, r in df[cols].iterrows():
         print(f"{r.phi:8.5f} {r.Z_true:7.3f} {r.Z_rec:7.3f} {r.Z_nr_true:7.3f} {r.Z_nr_rec:7.3f} {r.P_true:9.3g} "
               f"{r.P_rec:9.3g} {100 * r.median_force_err:10.2f}% {r.time_s:8.2f}")
-    for k in ("Z_nr_true", "Z_nr_rec", "P_true", "P_rec"):
+    for k in ("Z_nr_true", "Z_nr_rec", "Z_nr_all_true", "P_true", "P_rec"):
         f = fits.get(k, {})
         if f.get("ok"):
             print(f"fit {k:10s}: " + ", ".join(f"{n}={v:.3g}" for n, v in f["params"].items() if v is not None))

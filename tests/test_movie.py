@@ -57,7 +57,8 @@ def test_movie_truth_is_consistent(movie, tmp_path):
         else:
             assert (c.f > 0).all() and mf.truth["P"] > 0
             t = mf.truth["threshold_N"]
-            assert t == pytest.approx(0.1 * c.f[c.f > t].mean())
+            sides = np.where(c.id2 >= 0, 2, 1)  # the mean runs over contact sides, as Z counts them
+            assert t == pytest.approx(0.1 * np.average(c.f[c.f > t], weights=sides[c.f > t]))
     assert len(shapes) == 1  # one camera view for the whole movie
     save_movie(tmp_path / "m", movie)
     again = load_movie(tmp_path / "m", SPEC)

@@ -82,7 +82,8 @@ def force_threshold(contacts: Contacts, forces: Forces, threshold: float, units:
     """The force (N, or the forces' unit) above which a contact counts towards Z.
 
     ``units="N"``: ``threshold`` itself. ``units="mean"``: ``threshold`` times the mean force
-    of the contacts that count, the fixed point of
+    of the contacts that count (over contact sides, as Z counts them: a disk-disk contact twice,
+    a wall contact once), the fixed point of
 
         t = threshold * mean(f_c | f_c > t),
 

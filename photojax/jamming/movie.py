@@ -56,8 +56,8 @@ class MovieSpec(Settings):
     phi_max: float = setting(0.86, "upper bound of the simulated compression (above phi_c + dphi_hi; states "
                              "beyond the last offset are not frames)", lo=0.5, hi=0.95)
     radius_px: float = setting(14.0, "mean disk radius in the photographs", units="px", lo=4.0, hi=200.0)
-    fringes: float = setting(2.0, "fringes at the centre of the most loaded disk of the densest frame (fixes "
-                             "the force scale of every frame; fits from the automatic guess fail above ~2)",
+    fringes: float = setting(3.0, "fringes at the centre of the most loaded disk of the densest frame (fixes "
+                             "the force scale of every frame; fits from the automatic guess start failing above ~3)",
                              lo=0.1, hi=50.0)
     noise: float = setting(0.01, "camera noise (std, image intensity)", lo=0.0, hi=0.5)
     blur_px: float = setting(0.8, "camera blur (Gaussian sigma)", units="px", lo=0.0, hi=10.0)
