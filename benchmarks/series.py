@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import json
 import os
 import platform
 import sys
@@ -162,15 +163,19 @@ def solve_warm(mv, frames, args):
 
 
 def solve_dask(mv, frames, args, workdir):
-    """The frames written as image files and solved by ``run_series`` with 2 Dask workers;
-    None when this checkout has no ``photojax.series.runner``."""
+    """The frames written as 16-bit RGB TIFFs (red: disks, green: fringes) and solved by
+    ``run_series`` on a Dask LocalCluster of 2 workers (one block of contiguous frames each,
+    warm-started inside the block); None when this checkout has no ``photojax.series.runner``."""
     try:
         from photojax.series.runner import run_series
+        from photojax.series.settings import SeriesSettings
+        from photojax.series.source import open_frames
     except ImportError:
         return None
     import tifffile
 
     from photojax.jamming.movie import movie_frame
+    from photojax.pipeline.config import validate_config
 
     src = Path(workdir) / "frames"
     src.mkdir(parents=True, exist_ok=True)
@@ -178,13 +183,16 @@ def solve_dask(mv, frames, args, workdir):
     for k in frames:
         mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
         rgb = np.stack([mf.disk_image, mf.fringe, np.zeros_like(mf.fringe)], -1)
-        tifffile.imwrite(src / f"frame_{k:04d}.tif", np.clip(rgb * 65535, 0, 65535).astype(np.uint16))
+        tifffile.imwrite(src / f"frame_{k:04d}.tif", np.round(np.clip(rgb, 0, 1) * 65535).astype(np.uint16))
         cfg = cfg or frame_config(mf, args)
-    cfg["image"] = {"disk_channel": "red", "fringe_channel": "green"}
+    cfg["image"] = dict(cfg["image"], disk_channel="red", fringe_channel="green")
+    settings = SeriesSettings(workers=2, block_size=max(1, -(-len(frames) // 2)))
     t0 = time.perf_counter()
-    run_series(sorted(str(p) for p in src.glob("*.tif")), Path(workdir) / "out", config=cfg, workers=2)
+    run = run_series(open_frames(str(src)), validate_config(cfg), Path(workdir) / "out", settings=settings, quiet=True)
     dt = time.perf_counter() - t0
-    return {"seconds": dt, "frames_per_s": len(frames) / dt, "workers": 2}
+    return {"seconds": dt, "frames_per_s": len(frames) / dt, "workers": 2, "block_size": settings.block_size,
+            "note": "includes starting the cluster and each worker's compilation", "exit_code": run.exit_code,
+            "failed_frames": len(run.failed)}
 
 
 def tracking(dets) -> dict:
@@ -269,6 +277,8 @@ def parse(argv=None):
     ap.add_argument("--threshold", type=float, default=0.1, help="analysis.z_force_threshold (fraction of the mean)")
     ap.add_argument("--speed-frames", type=int, default=None,
                     help="contiguous frames (the middle of the movie) timed warm and with Dask (default all)")
+    ap.add_argument("--only-speed", action="store_true",
+                    help="rerun warm and Dask on the speed frames of an existing --out JSON (its cold times)")
     ap.add_argument("--skip-warm", action="store_true")
     ap.add_argument("--skip-dask", action="store_true")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
@@ -290,6 +300,8 @@ def main(argv=None):
     t0 = time.perf_counter()
     mv = movie(spec, args.cache)
     t_sim = time.perf_counter() - t0
+    if args.only_speed:
+        return speed(mv, json.loads(out.read_text()), args, out)
     frames = list(range(len(mv.states)))
     print(f"movie: {len(frames)} frames, {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
     rows, dets, t_cold = solve_cold(mv, frames, args)
@@ -306,9 +318,20 @@ def main(argv=None):
               "tracking": tracking(dets), "fits": ft, "table": rows}
     write_json_atomic(out, jsonable(result))
     result["figure"] = figure(df, ft, out.with_suffix(".png"))
+    speed(mv, result, args, out)
+    print({k: ft[k] for k in ("differences", "acceptance")})
+    return result
+
+
+def speed(mv, result, args, out):
+    """Warm and Dask frames/s on ``--speed-frames`` contiguous frames, next to the cold times
+    of the same frames (``result["table"]``); updates ``out``."""
+    from photojax.files import jsonable, write_json_atomic
+
+    frames = [r["frame"] for r in result["table"]]
     ns = min(args.speed_frames or len(frames), len(frames))
     sub = frames[(len(frames) - ns) // 2:][:ns]
-    t_sub = float(df.set_index("frame").time_s.loc[sub].sum())
+    t_sub = float(sum(r["time_s"] for r in result["table"] if r["frame"] in sub))
     result["speed_frames"] = sub
     result["cold_on_speed_frames"] = {"seconds": t_sub, "frames_per_s": len(sub) / t_sub}
     with tempfile.TemporaryDirectory() as wd:
@@ -317,7 +340,6 @@ def main(argv=None):
         result["dask"] = None if args.skip_dask else solve_dask(mv, sub, args, wd)
     write_json_atomic(out, jsonable(result))
     print({k: result[k] for k in ("cold", "cold_on_speed_frames", "warm", "dask", "median_force_err", "tracking")})
-    print({k: ft[k] for k in ("differences", "acceptance")})
     return result
 
 
