@@ -271,10 +271,11 @@ def parse(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small smoke-test movie")
     ap.add_argument("--n", type=int, default=None, help="disks (default 320; quick 60)")
-    ap.add_argument("--frames", type=int, default=None, help="frames above phi_c (default 84; quick 12)")
+    ap.add_argument("--frames", type=int, default=None, help="frames above phi_c (default 92; quick 12)")
     ap.add_argument("--radius", type=float, default=14.0, help="mean disk radius (px)")
     ap.add_argument("--subsample", type=int, default=4, help="solver.subsample")
     ap.add_argument("--threshold", type=float, default=0.1, help="analysis.z_force_threshold (fraction of the mean)")
+    ap.add_argument("--stride", type=int, default=1, help="solve every stride-th frame of the movie (CPU budget)")
     ap.add_argument("--speed-frames", type=int, default=None,
                     help="contiguous frames (the middle of the movie) timed warm and with Dask (default all)")
     ap.add_argument("--only-speed", action="store_true",
@@ -294,7 +295,7 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)  # the simulation needs float64; the solver follows the float32 images
-    spec = MovieSpec(n=args.n or (60 if args.quick else 320), n_above=args.frames or (12 if args.quick else 84),
+    spec = MovieSpec(n=args.n or (60 if args.quick else 320), n_above=args.frames or (12 if args.quick else 92),
                      radius_px=args.radius)
     out = Path(args.out) if args.out else RESULTS / ("series_quick.json" if args.quick else "series.json")
     t0 = time.perf_counter()
@@ -302,14 +303,15 @@ def main(argv=None):
     t_sim = time.perf_counter() - t0
     if args.only_speed:
         return speed(mv, json.loads(out.read_text()), args, out)
-    frames = list(range(len(mv.states)))
-    print(f"movie: {len(frames)} frames, {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
+    frames = list(range(0, len(mv.states), max(args.stride, 1)))
+    print(f"movie: {len(mv.states)} frames (solving {len(frames)}), {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
     rows, dets, t_cold = solve_cold(mv, frames, args)
     df = pd.DataFrame(rows)
     ft = fits(df)
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
                           "PHOTOJAX_THREADS": os.environ.get("PHOTOJAX_THREADS")},
-              "spec": spec.to_mapping(), "phi_c": mv.phi_c, "frames": len(frames),
+              "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states), "stride": args.stride,
+              "frames": len(frames),
               "frames_below_phi_c": int((df.dphi <= 0).sum()), "movie_seconds": t_sim,
               "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": 3.0,
                                     "rattler_min_contacts": 3},

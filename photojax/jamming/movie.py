@@ -48,7 +48,7 @@ class MovieSpec(Settings):
     phi_min: float = setting(0.77, "packing fraction of the dilute start", lo=0.1, hi=0.9)
     coarse_step: float = setting(0.005, "phi step of the coarse compression (below phi_c, and above the "
                                  "largest offset)", lo=1e-4, hi=0.1)
-    n_above: int = setting(88, "frames at log-spaced phi - phi_c in [dphi_lo, dphi_hi]", lo=2, hi=10_000,
+    n_above: int = setting(92, "frames at log-spaced phi - phi_c in [dphi_lo, dphi_hi]", lo=2, hi=10_000,
                            integer=True)
     dphi_lo: float = setting(5e-3, "smallest phi - phi_c above jamming (below ~ dphi_hi / 5 the weakest "
                              "forces fall under the photographs' resolution)", lo=1e-6, hi=0.1)

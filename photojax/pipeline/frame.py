@@ -128,8 +128,8 @@ def _detect(fr, cfg: Config, centers):
 
 def _contacts(fr, ddf, cfg: Config, walls):
     """The contact list ``(ci, cj, cb)`` (candidates validated by G^2, and those that touch
-    when ``contacts.keep_touching``), which of them touch, the G^2 signal, the candidates and
-    the contact-gap radius correction (px)."""
+    when ``contacts.keep_touching``), which of them ``(touch, G^2-valid)`` (two (C,) bool),
+    the G^2 signal, the candidates and the contact-gap radius correction (px)."""
     from photojax.image import contacts as C
 
     cc = cfg.contacts
@@ -139,7 +139,7 @@ def _contacts(fr, ddf, cfg: Config, walls):
     touch = C.touching(cand, dr, cc.touch_px) if cc.keep_touching else np.zeros(len(cand.i), bool)
     keep = sig.valid | touch
     ci, cj, cb = cand.i[keep], cand.j[keep], cand.beta[keep]
-    return (ci, cj, cb), touch[keep], sig, cand, dr
+    return (ci, cj, cb), (touch[keep], sig.valid[keep]), sig, cand, dr
 
 
 def _tables(ddf, solved, analysis, frame: int):
@@ -327,13 +327,13 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
     cfg_fit = cfg.replace(solver=cfg.solver.replace(rim_px=cfg.solver.rim_px + dr))
     solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit,
-                            keep=touch)
+                            keep=touch[0], visible=touch[1])
     stage("solve")
     analysis = _analysis(disks, solved, walls, fr.fringe_image.shape, cfg)
     ddf_out, cdf = _tables(ddf, solved, analysis, frame)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
-    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch), analysis,
+    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch[0]), analysis,
                        stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
     return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, solved.fit,

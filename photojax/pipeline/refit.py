@@ -47,15 +47,17 @@ def _build(n, ci, cj, cb, dtype):
 
 def _checked_independent(fit, n, cand, z, dtype, protect):
     """The independent fit after the model check (contacts where ``protect`` (C,) is True are
-    never dropped): ``(contacts, slots, res, cand, dropped, protect)``."""
+    never dropped): ``(contacts, slots, res, cand, dropped, kept)``, ``kept`` (C,) bool
+    marking the input contacts still in ``cand``."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
     res = fit(contacts, False)
+    everything = np.ones(len(ci), bool)
     if z is None or not len(ci):
-        return contacts, slots, res, cand, 0, protect
+        return contacts, slots, res, cand, 0, everything
     keep = significant(res, slots, ci, cj, z) | protect
     if keep.all():
-        return contacts, slots, res, cand, 0, protect
+        return contacts, slots, res, cand, 0, everything
     drop = np.zeros(np.asarray(contacts.mask).shape, bool)
     drop[contact_slots(ci[~keep], cj[~keep], slots[~keep])] = True
     res = condition_on_zero(res, contacts, drop)
@@ -63,21 +65,25 @@ def _checked_independent(fit, n, cand, z, dtype, protect):
     ci, cj, cb = ci[keep], cj[keep], cb[keep]
     contacts, slots = _build(n, ci, cj, cb, dtype)
     res = relayout(res, disk, old, contact_slots(ci, cj, slots)[1], np.asarray(contacts.mask).shape[1])
-    return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), protect[keep]
+    return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), keep
 
 
-def solve_contacts(img, disks, cand, optics, cfg, keep=None) -> Solved:
+def solve_contacts(img, disks, cand, optics, cfg, keep=None, visible=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
     WALL, beta of the first side) with the config's solver and contact checks; the contacts
     where ``keep`` (C,) bool is True (those that touch) stay whatever the model check says,
-    with the force fitted there."""
+    with the force fitted there. The two-sided disagreement is measured on the contacts where
+    ``visible`` (C,) bool is True (those the photoelastic G^2 test validated; default all)."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
     fit = lambda contacts, n3: fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3))
-    protect = np.zeros(len(cand[0]), bool) if keep is None else np.asarray(keep, bool)
-    contacts, slots, res, cand, dropped, protect = _checked_independent(fit, n, cand, z, img.dtype, protect)
+    C = len(cand[0])
+    protect = np.zeros(C, bool) if keep is None else np.asarray(keep, bool)
+    vis = np.ones(C, bool) if visible is None else np.asarray(visible, bool)
+    contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, protect)
+    protect, vis = protect[kept], vis[kept]
     ci, cj, cb = cand
-    two = two_sided(res, slots, ci, cj)
+    two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
     if solver.newton3 and len(ci):
         contacts, slots = _build(n, ci, cj, cb, img.dtype)

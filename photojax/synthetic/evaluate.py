@@ -31,7 +31,9 @@ def match_frame(frame, disks_df, contacts_df) -> dict:
     Returns:
       dict with ``k`` (truth index of each detected disk), ``centre_err`` and ``radius_err``
       (px, per detected disk), ``precision`` and ``recall`` of the contacts (per disk side),
-      and ``force_err`` (``|F_found - F_true| / |F_true|`` of each matched contact).
+      and ``force_err`` (``|F_found - F_true| / |F_true|`` of each matched contact). With a
+      ``counted`` column (the pipeline keeps touching contacts whose force is consistent with
+      zero), the precision is that of the contacts it counts, the recall that of every row.
     """
     from scipy.spatial import cKDTree
 
@@ -41,7 +43,11 @@ def match_frame(frame, disks_df, contacts_df) -> dict:
     tr = truth_contacts(frame)
     found = {contact_key(k[row.id1], k[row.id2] if row.id2 >= 0 else -1, row.beta): (row.fn, row.ft)
              for row in contacts_df.itertuples()}
+    claimed = set(found) if "counted" not in contacts_df else {
+        contact_key(k[row.id1], k[row.id2] if row.id2 >= 0 else -1, row.beta)
+        for row in contacts_df[contacts_df.counted].itertuples()}
     tp = set(found) & set(tr)
     err = np.array([np.hypot(found[q][0] - tr[q][0], found[q][1] - tr[q][1]) / np.hypot(*tr[q]) for q in tp])
     return {"k": k, "centre_err": d, "radius_err": np.abs(disks_df.r.to_numpy() - r[k]),
-            "precision": len(tp) / max(len(found), 1), "recall": len(tp) / max(len(tr), 1), "force_err": err}
+            "precision": len(claimed & set(tr)) / max(len(claimed), 1), "recall": len(tp) / max(len(tr), 1),
+            "force_err": err}
