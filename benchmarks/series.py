@@ -46,8 +46,13 @@ def movie(spec, cache):
     """The movie of ``spec``, from ``cache`` when it holds it (else simulated and saved)."""
     from photojax.jamming.movie import load_movie, make_movie, save_movie
 
-    folder = Path(cache) / f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_{abs(hash(spec)) % 10 ** 8}"
+    import hashlib
+
+    key = hashlib.sha1(json.dumps(spec.to_mapping(), sort_keys=True).encode()).hexdigest()[:10]
+    folder = Path(cache) / f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_{key}"
     mv = load_movie(folder, spec)
+    for other in sorted(Path(cache).glob(f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_*")):
+        mv = mv or load_movie(other, spec)  # a movie cached under another name, same spec
     if mv is None:
         mv = make_movie(spec)
         save_movie(folder, mv)

@@ -7,6 +7,10 @@ touch, ``contacts.keep_touching``: their force, however small, is a measurement)
 on zero force there (:func:`photojax.inverse.condition_on_zero`, a first-order refit balanced
 on the remaining contacts) instead of fitting those disks again. Newton's third law mode
 (``solver.newton3``) then refits the frame jointly with one force per shared contact.
+
+With the previous frame of a series, the independent fit is warm-started
+(:func:`photojax.series.warm.warm_start`): the disks whose contacts all persisted start from
+the previous forces, the others (and warm fits that fail) are fitted cold.
 """
 from __future__ import annotations
 
@@ -26,7 +30,8 @@ __all__ = ["Solved", "contact_slots", "relayout", "significant", "solve_contacts
 class Solved(NamedTuple):
     """The solve stage's outcome: final contacts (padded), their slots (C, 2), the fit, the
     kept contact list ``(ci, cj, cb)``, the independent fit's two-sided disagreement, the
-    mode and how many contacts the model check dropped."""
+    mode, how many contacts the model check dropped and how each disk's independent fit
+    started ((N,) :class:`~photojax.inverse.result.StartKind` codes)."""
 
     contacts: object
     slots: np.ndarray
@@ -35,6 +40,7 @@ class Solved(NamedTuple):
     two_sided: dict
     mode: str
     n_dropped: int
+    start: np.ndarray | None = None
 
 
 def _build(n, ci, cj, cb, dtype):
@@ -45,13 +51,14 @@ def _build(n, ci, cj, cb, dtype):
     return build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
 
 
-def _checked_independent(fit, n, cand, z, dtype, protect):
+def _checked_independent(fit, n, cand, z, dtype, start, protect):
     """The independent fit after the model check (contacts where ``protect`` (C,) is True are
     never dropped): ``(contacts, slots, res, cand, dropped, kept)``, ``kept`` (C,) bool
-    marking the input contacts still in ``cand``."""
+    marking the input contacts still in ``cand``; ``start(contacts)``: the warm start
+    ``(init, warm)`` of a contact layout, or None."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
-    res = fit(contacts, False)
+    res = fit(contacts, False, *(start(contacts) if start is not None else (None, None)))
     everything = np.ones(len(ci), bool)
     if z is None or not len(ci):
         return contacts, slots, res, cand, 0, everything
@@ -68,21 +75,34 @@ def _checked_independent(fit, n, cand, z, dtype, protect):
     return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), keep
 
 
-def solve_contacts(img, disks, cand, optics, cfg, keep=None, visible=None) -> Solved:
+def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
-    WALL, beta of the first side) with the config's solver and contact checks; the contacts
-    where ``keep`` (C,) bool is True (those that touch) stay whatever the model check says,
-    with the force fitted there. The two-sided disagreement is measured on the contacts where
-    ``visible`` (C,) bool is True (those the photoelastic G^2 test validated; default all)."""
+    WALL, beta of the first side) with the config's solver and contact checks.
+
+    ``previous`` (a :class:`~photojax.series.warm.WarmStart` or the previous
+    :class:`~photojax.pipeline.frame.FrameResult`): warm-start the independent fit from it.
+    The contacts where ``keep`` (C,) bool is True (those that touch) stay whatever the model
+    check says, with the force fitted there. The two-sided disagreement is measured on the
+    contacts where ``visible`` (C,) bool is True (those the photoelastic G^2 test validated;
+    default all)."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
-    fit = lambda contacts, n3: fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3))
+
+    def fit(contacts, n3, init=None, warm=None):
+        return fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3), init=init, warm=warm)
+
+    start = None
+    if previous is not None:
+        from photojax.series.warm import warm_start
+
+        start = lambda contacts: warm_start(previous, disks, contacts)
     C = len(cand[0])
     protect = np.zeros(C, bool) if keep is None else np.asarray(keep, bool)
     vis = np.ones(C, bool) if visible is None else np.asarray(visible, bool)
-    contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, protect)
+    contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, start, protect)
     protect, vis = protect[kept], vis[kept]
     ci, cj, cb = cand
+    started = res.start
     two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
     if solver.newton3 and len(ci):
@@ -96,7 +116,7 @@ def solve_contacts(img, disks, cand, optics, cfg, keep=None, visible=None) -> So
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started)
 
 
 def contact_slots(ci, cj, slots):
