@@ -307,7 +307,7 @@ def main(argv=None):
     mv = movie(spec, args.cache)
     t_sim = time.perf_counter() - t0
     if args.only_speed:
-        return speed(mv, json.loads(out.read_text()), args, out)
+        return speed(mv, dict(json.loads(out.read_text()), simulation_seconds=mv.seconds), args, out)
     frames = list(range(0, len(mv.states), max(args.stride, 1)))
     print(f"movie: {len(mv.states)} frames (solving {len(frames)}), {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
     rows, dets, t_cold = solve_cold(mv, frames, args)
@@ -318,6 +318,7 @@ def main(argv=None):
               "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states), "stride": args.stride,
               "frames": len(frames),
               "frames_below_phi_c": int((df.dphi <= 0).sum()), "movie_seconds": t_sim,
+              "simulation_seconds": mv.seconds,
               "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": 3.0,
                                     "rattler_min_contacts": 3},
               "cold": {"seconds": t_cold, "frames_per_s": len(frames) / t_cold},
