@@ -208,7 +208,8 @@ def tracking(dets) -> dict:
     except ImportError:
         return {"available": False}
     d = dets[dets.true_id >= 0]
-    linked = link_disks(d[["frame", "id", "x", "y", "r"]].assign(true_id=d.true_id.to_numpy()))
+    step = d.frame.rank(method="dense").astype(int) - 1  # consecutive steps (a --stride leaves gaps)
+    linked = link_disks(d[["id", "x", "y", "r"]].assign(frame=step.to_numpy(), true_id=d.true_id.to_numpy()))
     linked = linked.sort_values(["track", "frame"])
     same = linked.groupby("track").true_id.transform(lambda s: s.ne(s.shift()).cumsum())
     wrong_links = int((same > 1).groupby(linked.track).any().sum())
@@ -307,7 +308,13 @@ def main(argv=None):
     mv = movie(spec, args.cache)
     t_sim = time.perf_counter() - t0
     if args.only_speed:
-        return speed(mv, dict(json.loads(out.read_text()), simulation_seconds=mv.seconds), args, out)
+        if out.is_file():
+            return speed(mv, dict(json.loads(out.read_text()), simulation_seconds=mv.seconds), args, out)
+        # no cold run to compare with: time the speed frames cold here first (same conditions)
+        every = list(range(0, len(mv.states), max(args.stride, 1)))
+        ns = min(args.speed_frames or len(every), len(every))
+        rows = solve_cold(mv, every[(len(every) - ns) // 2:][:ns], args)[0]
+        return speed(mv, {"spec": spec.to_mapping(), "stride": args.stride, "table": rows}, args, out)
     frames = list(range(0, len(mv.states), max(args.stride, 1)))
     print(f"movie: {len(mv.states)} frames (solving {len(frames)}), {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
     rows, dets, t_cold = solve_cold(mv, frames, args)
