@@ -2,7 +2,8 @@
 contacts, and Newton's third law.
 
 The model-based check drops the contacts whose normal force, combined over both sides, is
-not positive beyond ``contacts.significance`` standard errors, and conditions each disk's fit
+not positive beyond ``contacts.significance`` standard errors (except those the geometry says
+touch, ``contacts.keep_touching``: their force, however small, is a measurement), and conditions each disk's fit
 on zero force there (:func:`photojax.inverse.condition_on_zero`, a first-order refit balanced
 on the remaining contacts) instead of fitting those disks again. Newton's third law mode
 (``solver.newton3``) then refits the frame jointly with one force per shared contact.
@@ -50,17 +51,20 @@ def _build(n, ci, cj, cb, dtype):
     return build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
 
 
-def _checked_independent(fit, n, cand, z, dtype, start):
-    """The independent fit after the model check: ``(contacts, slots, res, cand, dropped)``;
-    ``start(contacts)``: the warm start ``(init, warm)`` of a contact layout, or None."""
+def _checked_independent(fit, n, cand, z, dtype, start, protect):
+    """The independent fit after the model check (contacts where ``protect`` (C,) is True are
+    never dropped): ``(contacts, slots, res, cand, dropped, kept)``, ``kept`` (C,) bool
+    marking the input contacts still in ``cand``; ``start(contacts)``: the warm start
+    ``(init, warm)`` of a contact layout, or None."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
     res = fit(contacts, False, *(start(contacts) if start is not None else (None, None)))
+    everything = np.ones(len(ci), bool)
     if z is None or not len(ci):
-        return contacts, slots, res, cand, 0
-    keep = significant(res, slots, ci, cj, z)
+        return contacts, slots, res, cand, 0, everything
+    keep = significant(res, slots, ci, cj, z) | protect
     if keep.all():
-        return contacts, slots, res, cand, 0
+        return contacts, slots, res, cand, 0, everything
     drop = np.zeros(np.asarray(contacts.mask).shape, bool)
     drop[contact_slots(ci[~keep], cj[~keep], slots[~keep])] = True
     res = condition_on_zero(res, contacts, drop)
@@ -68,14 +72,19 @@ def _checked_independent(fit, n, cand, z, dtype, start):
     ci, cj, cb = ci[keep], cj[keep], cb[keep]
     contacts, slots = _build(n, ci, cj, cb, dtype)
     res = relayout(res, disk, old, contact_slots(ci, cj, slots)[1], np.asarray(contacts.mask).shape[1])
-    return contacts, slots, res, (ci, cj, cb), int((~keep).sum())
+    return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), keep
 
 
-def solve_contacts(img, disks, cand, optics, cfg, previous=None) -> Solved:
+def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
-    WALL, beta of the first side) with the config's solver and contact checks; ``previous``
-    (a :class:`~photojax.series.warm.WarmStart` or the previous
-    :class:`~photojax.pipeline.frame.FrameResult`): warm-start the independent fit from it."""
+    WALL, beta of the first side) with the config's solver and contact checks.
+
+    ``previous`` (a :class:`~photojax.series.warm.WarmStart` or the previous
+    :class:`~photojax.pipeline.frame.FrameResult`): warm-start the independent fit from it.
+    The contacts where ``keep`` (C,) bool is True (those that touch) stay whatever the model
+    check says, with the force fitted there. The two-sided disagreement is measured on the
+    contacts where ``visible`` (C,) bool is True (those the photoelastic G^2 test validated;
+    default all)."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
 
@@ -87,17 +96,21 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None) -> Solved:
         from photojax.series.warm import warm_start
 
         start = lambda contacts: warm_start(previous, disks, contacts)
-    contacts, slots, res, cand, dropped = _checked_independent(fit, n, cand, z, img.dtype, start)
+    C = len(cand[0])
+    protect = np.zeros(C, bool) if keep is None else np.asarray(keep, bool)
+    vis = np.ones(C, bool) if visible is None else np.asarray(visible, bool)
+    contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, start, protect)
+    protect, vis = protect[kept], vis[kept]
     ci, cj, cb = cand
     started = res.start
-    two = two_sided(res, slots, ci, cj)
+    two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
     if solver.newton3 and len(ci):
         contacts, slots = _build(n, ci, cj, cb, img.dtype)
         res = fit(contacts, True)
         mode = res.mode
         if z is not None:
-            keep = significant(res, slots, ci, cj, z)
+            keep = significant(res, slots, ci, cj, z) | protect
             if not keep.all():
                 dropped += int((~keep).sum())
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
