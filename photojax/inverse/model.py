@@ -23,7 +23,8 @@ import jax.numpy as jnp
 from photojax.forward.optics import cos_sqrt, fast_cos
 from photojax.forward.render import gaussian_blur
 
-__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "model_intensity", "phase_basis", "residual",
+__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "model_intensity", "phase_basis",
+           "phase_basis_arc", "residual",
            "residual_fn", "vp_cost", "vp_cost_clip"]
 
 
@@ -75,6 +76,36 @@ def phase_basis(points, R, beta, mask, B=None):
     G = jnp.stack([jnp.concatenate([g * dcn * D, g * dct * D], -1),
                    jnp.concatenate([g * dcn * E, g * dct * E], -1)], 1)  # (P,2,2K)
     return G if B is None else G @ B  # (P,2,M)
+
+
+def phase_basis_arc(points, R, beta, mask, half_width, nodes, B=None):
+    """:func:`phase_basis` for contacts spread over rim arcs of half-length ``half_width``
+    ((K,) px, or a scalar), each the sum of the point loads of
+    :func:`photojax.forward.stress.arc_geometry`: per unit fn, elements
+    ``g_j = -w_j n_j / c`` at ``beta_j = beta + u_j a / R``; per unit ft,
+    ``g_j = -w_j (t_j + t0) / (1 + c)`` (``c = sum_j w_j cos(u_j a / R)``). ``nodes``: ``(u, w)``
+    of :func:`photojax.forward.stress.arc_nodes`. At ``a = 0`` it is :func:`phase_basis`.
+    Returns (P, 2, M) (or (P, 2, 2K) with ``B=None``)."""
+    dt = jnp.result_type(points, 1.0)
+    u, wq = (jnp.asarray(v, dt) for v in nodes)
+    a = jnp.where(mask, jnp.broadcast_to(half_width, beta.shape), 0.0)
+    phi = (a / R)[:, None] * u  # (K, n)
+    c = jnp.sum(wq * jnp.cos(phi), -1, keepdims=True)
+    bj = beta[:, None] + phi
+    cj, sj = jnp.cos(bj), jnp.sin(bj)
+    c0, s0 = jnp.cos(beta)[:, None], jnp.sin(beta)[:, None]
+    gnx, gny = -wq * cj / c, -wq * sj / c  # (K, n) per unit fn
+    gtx, gty = -wq * (sj + s0) / (1.0 + c), wq * (cj + c0) / (1.0 + c)  # per unit ft
+    dx = points[:, 0, None, None] - R * cj  # (P, K, n)
+    dy = points[:, 1, None, None] - R * sj
+    r2 = dx * dx + dy * dy
+    ok = (r2 > (1e-6 * R) ** 2) & mask[None, :, None]
+    g = jnp.where(ok, -jnp.pi * R / jnp.where(ok, r2, 1.0) ** 2, 0.0)
+    D, E = g * (dx * dx - dy * dy), g * (2.0 * dx * dy)
+    dn, dtn = dx * gnx + dy * gny, dx * gtx + dy * gty
+    G = jnp.stack([jnp.concatenate([(dn * D).sum(-1), (dtn * D).sum(-1)], -1),
+                   jnp.concatenate([(dn * E).sum(-1), (dtn * E).sum(-1)], -1)], 1)  # (P, 2, 2K)
+    return G if B is None else G @ B
 
 
 def fringe_s2(u, dark: bool, fast: bool = False, contrast=None):

@@ -56,6 +56,23 @@ class SolveSettings(Settings):
     saturation: object = setting("auto", "clip level: pixels at or above it are fitted as clipped; 'auto' (the "
                                  "image maximum when > 0.1 % of the disk pixels sit there) or 'none'",
                                  lo=-1e12, hi=1e12, choices=("auto", "none"))
+    # ---- finite contact width (photojax.inverse.width, photojax.inverse.selection)
+    contact_width: str = setting("off", "contacts spread over rim arcs (Hertz-like pressure) instead of point loads: "
+                                 "'off', 'on' (always) or 'auto' (kept where it lowers the frame's BIC by "
+                                 "width_evidence); a refit of the independent fit", choices=("off", "auto", "on"))
+    contact_half_width: object = setting("fit", "arc half-length in units of R ('fit': one value per frame, "
+                                         "fitted)", units="R", lo=0.0, hi=0.5, choices=("fit",))
+    contact_width_law: str = setting("uniform", "'uniform': the same half-width at every contact; 'hertz': "
+                                     "a / R = h sqrt(f / F1) (2-D Hertz, a ~ sqrt(F), h fitted per frame)",
+                                     choices=("uniform", "hertz"))
+    contact_width_max: float = setting(0.15, "largest half-width searched, units of R", units="R", lo=0.001,
+                                       hi=0.5)
+    contact_profile: str = setting("hertz", "pressure profile over the arc: 'hertz' (sqrt(1 - (s/a)^2)) or "
+                                   "'uniform'", choices=("hertz", "uniform"))
+    width_evidence: float = setting(10.0, "'auto' keeps the width term when the frame's BIC drops by more than "
+                                    "this", lo=0.0, hi=1e6)
+    width_exclusion_scale: float = setting(1.0, "exclusion patch around contacts with the width term, as a "
+                                           "fraction of the point-load one", lo=0.0, hi=1.0)
     # ---- balance and bounds
     balance: str = setting("exact", "'exact' (forces in the null space of each disk's balance matrix) or "
                            "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))

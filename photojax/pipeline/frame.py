@@ -177,7 +177,8 @@ def _analysis(disks, solved, walls, shape, cfg: Config):
 
 def _fitted(fr, disks, disks_det, solved, optics):
     """The image rendered from the fitted forces and its correlation with the photograph."""
-    from photojax.forward.render import render
+    from photojax.forward.render import render, render_width
+    from photojax.forward.stress import ArcLoad
 
     res, dtype = solved.fit, disks.radii.dtype
     shape = fr.fringe_image.shape
@@ -186,8 +187,10 @@ def _fitted(fr, disks, disks_det, solved, optics):
         interior = ex.submit(disk_interior, disks_det, shape)  # while the fit is rendered
         # disks with no data (NaN forces) render without fringes
         forces = Forces(np.nan_to_num(res.forces.f), np.nan_to_num(res.forces.alpha))
-        fitted = np.asarray(render(shape, disks, solved.contacts, forces, optics._replace(background=bg_out),
-                                   I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype))
+        scene = (disks, solved.contacts, forces, optics._replace(background=bg_out))
+        kw = dict(I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype)
+        fitted = np.asarray(render(shape, *scene, **kw) if solved.half_width is None else
+                            render_width(shape, *scene, ArcLoad(solved.half_width), **kw))
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
 
 
@@ -223,6 +226,8 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
             contacts, exclude_rattlers=True, min_contacts=cfg.analysis.rattler_min_contacts)),
         "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
         "fit_correlation": corr, "two_sided_disagreement": solved.two_sided, "mode": solved.mode,
+        "model_terms": ["point_loads"] + (["contact_width"] if (solved.width or {}).get("used") else []),
+        "contact_width": solved.width,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,

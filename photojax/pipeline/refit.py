@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from photojax.image.contacts import build_contacts
+from photojax.inverse.selection import select_contact_width
 from photojax.inverse.solve import condition_on_zero, fit_forces
 from photojax.pipeline.compare import per_contact, two_sided
 from photojax.scene import Forces
@@ -25,7 +26,9 @@ __all__ = ["Solved", "contact_slots", "relayout", "significant", "solve_contacts
 class Solved(NamedTuple):
     """The solve stage's outcome: final contacts (padded), their slots (C, 2), the fit, the
     kept contact list ``(ci, cj, cb)``, the independent fit's two-sided disagreement, the
-    mode and how many contacts the model check dropped."""
+    mode, how many contacts the model check dropped, the contact-width selection's evidence
+    and, where the term is used, the contacts' arc half-lengths (N, K) px
+    (:func:`photojax.inverse.selection.select_contact_width`)."""
 
     contacts: object
     slots: np.ndarray
@@ -34,6 +37,8 @@ class Solved(NamedTuple):
     two_sided: dict
     mode: str
     n_dropped: int
+    width: dict | None = None
+    half_width: np.ndarray | None = None
 
 
 def _build(n, ci, cj, cb, dtype):
@@ -71,6 +76,9 @@ def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
     fit = lambda contacts, n3: fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3))
     contacts, slots, res, cand, dropped = _checked_independent(fit, n, cand, z, img.dtype)
+    width, hw = {"mode": solver.contact_width, "used": False}, None
+    if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
+        res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res)
     ci, cj, cb = cand
     two = two_sided(res, slots, ci, cj)
     mode = "independent"
@@ -85,7 +93,7 @@ def solve_contacts(img, disks, cand, optics, cfg) -> Solved:
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, width, hw)
 
 
 def contact_slots(ci, cj, slots):

@@ -1,0 +1,244 @@
+"""Refit of a frame with finite-width contacts: each contact's load spread over a rim arc.
+
+The phase of a disk stays linear in its forces for a given arc half-length ``a``
+(:func:`photojax.inverse.model.phase_basis_arc`), so the refit is the Levenberg-Marquardt fit
+of :mod:`photojax.inverse.model` with the arc basis in place of the point-load one, started
+from the point-load answer. One half-width parameter ``h`` serves the whole frame: either
+``a = h R`` at every contact (law ``"uniform"``) or ``a = h R sqrt(f / F1)`` with the
+point-load fit's force ``f`` (law ``"hertz"``: the 2-D Hertz strip grows as ``sqrt(F)``, see
+:func:`photojax.forward.stress.hertz_half_width`). ``h`` is fitted by a bounded scalar search
+(``scipy.optimize.minimize_scalar``) of the summed cost of the frame's most loaded disks,
+then every disk is refitted at that ``h``; the same refit at ``h = 0`` gives the point-load
+cost on the same pixels for the model selection (:mod:`photojax.inverse.selection`).
+
+The refit models blur with the local plane-wave model on pixel lists (the point-load fit's
+``blur_model = "exact"`` crops are not used here) and runs in independent mode.
+"""
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from photojax.forward.stress import arc_nodes
+from photojax.inverse import lsq
+from photojax.inverse.chunks import _adaptive_exclusion, force_basis
+from photojax.inverse.model import ModelSpec, phase_basis_arc, residual_fn
+from photojax.inverse.pixels import build_pixels, bucket
+from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
+from photojax.inverse.result import FitResult, FrameFit, finalize
+from photojax.scene import balance_matrix
+
+__all__ = ["WidthFit", "WidthProblem", "chunk_bases", "fit_width", "half_widths", "solve_at", "solve_chunk",
+           "width_problem"]
+
+#: most disks per compiled chunk of the refit
+CHUNK = 32
+#: disks of the half-width search (the most loaded ones, in fringe-force units)
+SEARCH_DISKS = 16
+#: LM steps per disk and trial half-width during the search (from the point-load answer)
+SEARCH_STEPS = 4
+#: LM steps of the point-load refit on the width refit's pixels (it starts at its optimum)
+BASELINE_STEPS = 8
+#: quadrature nodes per contact arc
+NODES = 8
+
+
+class WidthProblem(NamedTuple):
+    """Host data of a frame's width refit (N disks, K slots, M parameters, Pl fitted pixels).
+
+    Attributes:
+      plan, pix: the frame's :class:`~photojax.inverse.plan.FramePlan` and pixels.
+      B, free, A: (N, 2K, M) force basis, (N, M) real columns, (N, 3, 2K) balance matrix.
+      pts, y, w, inside: (N, Pl, 2) fitted pixel coordinates (px), (N, Pl) values, valid
+        slots and inside-disk flags.
+      p0: (N, M + 2) the point-load answer ``[theta, I0, bg]`` (fringe units).
+      fk: (N, K) the point-load force magnitudes in fringe units.
+      spec: the :class:`~photojax.inverse.model.ModelSpec`.
+    """
+
+    plan: object
+    pix: object
+    B: np.ndarray
+    free: np.ndarray
+    A: np.ndarray
+    pts: np.ndarray
+    y: np.ndarray
+    w: np.ndarray
+    inside: np.ndarray
+    p0: np.ndarray
+    fk: np.ndarray
+    spec: ModelSpec
+
+
+def width_problem(image, scene, settings, point: FitResult, noise=None) -> WidthProblem:
+    """The refit's data: ``scene = (disks, contacts, optics)``, ``point`` the frame's
+    point-load :class:`FitResult` (its start). The exclusion patch around contacts is
+    ``settings.width_exclusion_scale`` times the point-load one (at least 1 px)."""
+    disks, contacts, optics = scene
+    s = settings.replace(blur_model="local", newton3=False)
+    img = validate_inputs(image, disks, contacts, optics, s, None)
+    plan = plan_frame(img, disks, contacts, optics, s, np.nan_to_num(point.I0), np.nan_to_num(point.background))
+    plan = plan._replace(excl=np.maximum(plan.excl * float(s.width_exclusion_scale), 1.0))
+    pix = build_pixels(plan, img.astype(np.float64), noise, N_NEAR)
+    B, free = force_basis(plan.beta, plan.kmask, s.balance)
+    A = balance_matrix(plan.beta, plan.kmask)
+    x0 = np.nan_to_num(np.concatenate([point.fn, point.ft], -1)) / plan.F1[:, None]
+    th0 = np.einsum("nkm,nk->nm", B, x0)
+    p0 = np.concatenate([th0, np.nan_to_num(point.I0)[:, None], np.nan_to_num(point.background)[:, None]], -1)
+    # the point-load fit's adaptive exclusion (aliased fringes), from its answer
+    wfit = _adaptive_exclusion(plan, np.arange(plan.n), (plan.beta, plan.kmask, B), th0, pix.w_fit, (pix.px, pix.py))
+    Pl = bucket(max(int(wfit.sum(1).max()) if plan.n else 1, 1))
+    order = np.argsort(~wfit, axis=1, kind="stable")[:, :Pl]
+    if order.shape[1] < Pl:  # fewer template pixels than the bucket: repeat the last slot
+        order = np.concatenate([order, np.repeat(order[:, -1:], Pl - order.shape[1], 1)], 1)
+    tk = lambda a: np.take_along_axis(a, order, 1)
+    w = tk(wfit) & (np.arange(Pl)[None, :] < wfit.sum(1)[:, None])
+    pts = np.stack([tk(pix.px), tk(pix.py)], -1)
+    fk = np.hypot(x0[:, :plan.K], x0[:, plan.K:])
+    spec = ModelSpec(plan.dark, plan.blur, 0, bool(pix.censor), bool(s.bounds), float(s.mu), s.balance == "penalty")
+    return WidthProblem(plan, pix, B, free, A, pts, tk(pix.yv), w, tk(pix.inside), p0, fk, spec)
+
+
+def half_widths(prob: WidthProblem, h: float, law: str) -> np.ndarray:
+    """(N, K) arc half-lengths (px) at the frame's half-width parameter ``h`` (units of R):
+    ``h R`` (``"uniform"``) or ``h R sqrt(f / F1)`` (``"hertz"``, f the point-load force)."""
+    R = prob.plan.R[:, None]
+    scale = np.ones_like(prob.fk) if law == "uniform" else np.sqrt(np.maximum(prob.fk, 0.0))
+    return np.where(prob.plan.kmask, float(h) * R * scale, 0.0)
+
+
+@partial(jax.jit, static_argnames=("nodes", "profile", "blur"))
+def _bases(pts, R, beta, kmask, a, B, *, nodes: int, profile: str, blur: bool):
+    """Per-disk arc phase bases (C, Pl, 2, M), and with ``blur`` their x / y derivatives (the
+    local blur model's), by forward-mode differentiation in the pixel coordinates."""
+    q = arc_nodes(nodes, profile)
+
+    def one(p, r, b, m, a_, B_):
+        f = lambda pp: phase_basis_arc(pp, r, b, m, a_, q, B_)
+        S = f(p)
+        if not blur:
+            return S, S, S
+        ex = jnp.broadcast_to(jnp.array([1.0, 0.0], p.dtype), p.shape)
+        return S, jax.jvp(f, (p,), (ex,))[1], jax.jvp(f, (p,), (ex[..., ::-1],))[1]
+
+    return jax.vmap(one)(pts, R, beta, kmask, a, B)
+
+
+def _chunks(n: int):
+    """Chunk size of a refit of n disks (a power of two, 8 to :data:`CHUNK`)."""
+    return min(CHUNK, max(8, 1 << (max(n, 1) - 1).bit_length()))
+
+
+def chunk_bases(prob: WidthProblem, a, pad, settings):
+    """``(S, Sx, Sy)`` of the disks ``pad`` (a full chunk) at arc half-lengths ``a`` (N, K) px
+    (one node per contact where every ``a`` is 0: the point loads, exactly)."""
+    p = prob.plan
+    dev = lambda v: lsq.to_device(np.asarray(v)[pad], p.dtype)
+    return _bases(dev(prob.pts), dev(p.R), dev(p.beta), lsq.to_device(p.kmask[pad]), dev(a), dev(prob.B),
+                  nodes=NODES if np.any(np.asarray(a)[pad]) else 1, profile=settings.contact_profile, blur=p.blur > 0)
+
+
+def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings):
+    """LM refit of the chunk ``pad`` on its phase ``bases`` ``(S, Sx, Sy)`` from the
+    point-load start; the :class:`~photojax.inverse.lsq.LSQResult`."""
+    p, s = prob.plan, settings
+    dev = lambda v: lsq.to_device(np.asarray(v)[pad], p.dtype)
+    sw = np.sqrt(np.maximum(prob.w.sum(1), 1.0))
+    pm = np.concatenate([prob.free, np.full((p.n, 1), s.fit_I0), np.full((p.n, 1), s.fit_background)], -1)
+    args = {"S": bases[0], "y": dev(prob.y), "w": lsq.to_device(prob.w[pad]), "B": dev(prob.B),
+            "kmask": lsq.to_device(p.kmask[pad]), "pw": dev(s.bound_weight * sw), "bw": dev(s.balance_weight * sw),
+            "A": dev(prob.A), "sat": lsq.to_device(np.full(len(pad), prob.pix.sat if prob.pix.censor else np.inf),
+                                                    p.dtype), "inside": lsq.to_device(prob.inside[pad])}
+    if p.blur > 0:
+        args |= {"Sx": bases[1], "Sy": bases[2]}
+    return lsq.least_squares(residual_fn(prob.spec), dev(prob.p0), args, param_mask=lsq.to_device(pm[pad]),
+                             engine=s.engine, max_steps=int(steps), tol=p.tol)
+
+
+def solve_at(prob: WidthProblem, a, idx, steps: int, settings):
+    """LM refit of the disks ``idx`` with arc half-lengths ``a`` (N, K) px from the point-load
+    start, in chunks. Returns a dict of host arrays over ``idx``: ``params`` (n, M + 2),
+    ``cost``, ``status``, ``iterations`` (n,), ``covariance`` (n, M + 2, M + 2)."""
+    out = {k: [] for k in ("params", "cost", "status", "iterations", "covariance")}
+    bs = _chunks(len(idx))
+    for c0 in range(0, len(idx), bs):
+        sel = idx[c0:c0 + bs]
+        pad = np.concatenate([sel, np.full(bs - len(sel), sel[-1])])
+        o = solve_chunk(prob, chunk_bases(prob, a, pad, settings), pad, steps, settings)
+        for k in out:
+            out[k].append(np.asarray(getattr(o, k))[:len(sel)])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+class WidthFit(NamedTuple):
+    """A frame refitted with finite-width contacts and at ``h = 0`` on the same pixels.
+
+    Attributes:
+      result: the width refit's :class:`FitResult`.
+      h: the half-width parameter (units of R, see :func:`half_widths`).
+      cost, cost0: (N,) costs with the width term and with point loads (same pixels, same
+        LM budget); npix: (N,) fitted pixels.
+    """
+
+    result: FitResult
+    h: float
+    cost: np.ndarray
+    cost0: np.ndarray
+    npix: np.ndarray
+
+
+def _search(prob: WidthProblem, settings) -> float:
+    """The frame's half-width parameter: bounded scalar minimisation of the summed cost of the
+    :data:`SEARCH_DISKS` most loaded disks (those with data and two or more contacts).
+
+    The phase basis is even in ``h``: during the search it is the quadratic in ``t = (h /
+    h_max)^2`` through the exact bases at ``t = 0, 1/4, 1`` (three basis evaluations instead
+    of one per trial); the final refit uses the exact basis at the chosen ``h``."""
+    from scipy.optimize import minimize_scalar
+
+    ok = (prob.w.sum(1) > 0) & (prob.plan.kmask.sum(1) >= 2)
+    load = np.where(ok, prob.fk.sum(1), -np.inf)
+    idx = np.sort(np.argsort(-load, kind="stable")[:min(SEARCH_DISKS, int(ok.sum()))])
+    if len(idx) == 0:
+        return 0.0
+    law, hmax = settings.contact_width_law, float(settings.contact_width_max)
+    pad = np.concatenate([idx, np.full(_chunks(len(idx)) - len(idx), idx[-1])])[:_chunks(len(idx))]
+    idx = idx[:len(pad)]
+    S0, S1, S2 = (chunk_bases(prob, half_widths(prob, hmax * np.sqrt(t), law), pad, settings) for t in (0.0, 0.25, 1.0))
+
+    def cost(h):
+        t = (h / hmax) ** 2  # Lagrange weights through t = 0, 1/4, 1
+        l0, l1, l2 = (t - 0.25) * (t - 1.0) / 0.25, t * (t - 1.0) / (-0.1875), t * (t - 0.25) / 0.75
+        bases = tuple(l0 * a + l1 * b + l2 * c for a, b, c in zip(S0, S1, S2))
+        return float(np.asarray(solve_chunk(prob, bases, pad, SEARCH_STEPS, settings).cost)[:len(idx)].sum())
+
+    r = minimize_scalar(cost, bounds=(0.0, hmax), method="bounded", options={"xatol": 0.02 * hmax, "maxiter": 12})
+    return float(r.x) if r.fun <= cost(0.0) else 0.0
+
+
+def _frame_fit(prob: WidthProblem, rec) -> FrameFit:
+    """The refit's :class:`FrameFit` (forces in N) from :func:`solve_at`'s record of all disks."""
+    p = prob.plan
+    M = prob.B.shape[-1]
+    x = np.einsum("nkm,nm->nk", prob.B, rec["params"][:, :M].astype(float)) * p.F1[:, None]
+    cov = np.einsum("nkm,nml,njl->nkj", prob.B, rec["covariance"][:, :M, :M].astype(float), prob.B)
+    return FrameFit(x[:, :p.K], x[:, p.K:], rec["params"][:, M].astype(float), rec["params"][:, M + 1].astype(float),
+                    rec["cost"].astype(float), rec["status"], rec["iterations"], cov * (p.F1 ** 2)[:, None, None],
+                    np.zeros((0, 4), np.int64), "independent", prob.w.sum(1).astype(float))
+
+
+def fit_width(prob: WidthProblem, settings) -> WidthFit:
+    """Fit the frame's half-width (or take ``settings.contact_half_width``), refit every disk
+    there (``settings.max_steps`` LM steps from the point-load answer) and at ``h = 0``
+    (:data:`BASELINE_STEPS`: the point-load optimum moved to the refit's pixels)."""
+    h = _search(prob, settings) if settings.contact_half_width == "fit" else float(settings.contact_half_width)
+    idx = np.arange(prob.plan.n)
+    rec = solve_at(prob, half_widths(prob, h, settings.contact_width_law), idx, settings.max_steps, settings)
+    rec0 = solve_at(prob, np.zeros_like(prob.fk), idx, BASELINE_STEPS, settings)
+    fit = _frame_fit(prob, rec)
+    res = finalize(prob.plan, prob.pix, fit, prob.A)
+    return WidthFit(res, h, rec["cost"].astype(float), rec0["cost"].astype(float), fit.npix)
