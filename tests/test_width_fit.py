@@ -66,10 +66,11 @@ def width_frame():
 def test_width_frame_recovered(width_frame):
     """A frame rendered with arcs of half-width 0.1 R: the selection keeps the term, fits h
     and recovers the forces far better than the point loads do."""
-    img, (d, c, o), f, s, point, (res, ev, hw) = width_frame
+    img, (d, c, o), f, s, point, (res, ev, arcs) = width_frame
+    hw = np.asarray(arcs.half_width)
     assert ev["used"] and ev["delta_bic"] < -100
     assert abs(ev["half_width_R"] - 0.1) < 0.02
-    assert hw.shape == np.shape(c.mask) and np.all(hw[~np.asarray(c.mask)] == 0)
+    assert hw.shape == np.shape(c.mask) and np.all(hw[~np.asarray(c.mask)] == 0) and arcs.profile == s.contact_profile
     e_point, e_width = _err(point, c, f), _err(res, c, f)
     assert e_width < 0.006 and e_point > 2 * e_width
     # statuses stay honest: converged where the forces are right, failed where the point-load

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 
+from photojax.forward.stress import ArcLoad
 from photojax.inverse.result import FitResult
 
 __all__ = ["delta_bic", "select_contact_width"]
@@ -48,10 +49,11 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
       noise: image noise sigma (default: estimated, as in the point-load fit).
 
     Returns:
-      ``(result, evidence, half_width)``: ``point`` itself unless the term is used;
+      ``(result, evidence, arcs)``: ``point`` itself unless the term is used;
       ``evidence`` (for ``summary.json``): ``mode``, ``used``, ``half_width_R`` (the fitted
       ``h``), ``law``, ``profile``, ``delta_bic``, ``rss_ratio``, ``n_pixels``, ``time_s``;
-      ``half_width`` (N, K) the contacts' arc half-lengths (px) where used, else None.
+      ``arcs``: where used, the contacts' :class:`~photojax.forward.stress.ArcLoad` (arc
+      half-lengths (N, K) px and the profile, to render the fit), else None.
     """
     from photojax.inverse.width import fit_width, half_widths, width_problem
 
@@ -71,4 +73,4 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
            "n_pixels": int(wf.npix.sum()), "time_s": time.perf_counter() - t0}
     if not used:
         return point, ev, None
-    return wf.result, ev, half_widths(prob, wf.h, settings.contact_width_law)
+    return wf.result, ev, ArcLoad(half_widths(prob, wf.h, settings.contact_width_law), settings.contact_profile)

@@ -71,8 +71,6 @@ class SolveSettings(Settings):
                                    "'uniform'", choices=("hertz", "uniform"))
     width_evidence: float = setting(10.0, "'auto' keeps the width term when the frame's BIC drops by more than "
                                     "this", lo=0.0, hi=1e6)
-    width_exclusion_scale: float = setting(1.0, "exclusion patch around contacts with the width term, as a "
-                                           "fraction of the point-load one", lo=0.0, hi=1.0)
     # ---- balance and bounds
     balance: str = setting("exact", "'exact' (forces in the null space of each disk's balance matrix) or "
                            "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))

@@ -76,13 +76,14 @@ class WidthProblem(NamedTuple):
 
 def width_problem(image, scene, settings, point: FitResult, noise=None) -> WidthProblem:
     """The refit's data: ``scene = (disks, contacts, optics)``, ``point`` the frame's
-    point-load :class:`FitResult` (its start). The exclusion patch around contacts is
-    ``settings.width_exclusion_scale`` times the point-load one (at least 1 px)."""
+    point-load :class:`FitResult` (its start). The fitted pixels are the point-load fit's:
+    outside the exclusion patch and the aliased-fringe zone around each contact (shrinking the
+    patch to 0.3 of its size changed no fitted pixel at 1.5-4 fringe forces, R = 35-45 px:
+    the aliasing bound is the larger there)."""
     disks, contacts, optics = scene
     s = settings.replace(blur_model="local", newton3=False)
     img = validate_inputs(image, disks, contacts, optics, s, None)
     plan = plan_frame(img, disks, contacts, optics, s, np.nan_to_num(point.I0), np.nan_to_num(point.background))
-    plan = plan._replace(excl=np.maximum(plan.excl * float(s.width_exclusion_scale), 1.0))
     pix = build_pixels(plan, img.astype(np.float64), noise, N_NEAR)
     B, free = force_basis(plan.beta, plan.kmask, s.balance)
     A = balance_matrix(plan.beta, plan.kmask)

@@ -178,7 +178,6 @@ def _analysis(disks, solved, walls, shape, cfg: Config):
 def _fitted(fr, disks, disks_det, solved, optics):
     """The image rendered from the fitted forces and its correlation with the photograph."""
     from photojax.forward.render import render, render_width
-    from photojax.forward.stress import ArcLoad
 
     res, dtype = solved.fit, disks.radii.dtype
     shape = fr.fringe_image.shape
@@ -189,8 +188,8 @@ def _fitted(fr, disks, disks_det, solved, optics):
         forces = Forces(np.nan_to_num(res.forces.f), np.nan_to_num(res.forces.alpha))
         scene = (disks, solved.contacts, forces, optics._replace(background=bg_out))
         kw = dict(I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype)
-        fitted = np.asarray(render(shape, *scene, **kw) if solved.half_width is None else
-                            render_width(shape, *scene, ArcLoad(solved.half_width), **kw))
+        fitted = np.asarray(render(shape, *scene, **kw) if solved.arcs is None else
+                            render_width(shape, *scene, solved.arcs, **kw))
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
 
 

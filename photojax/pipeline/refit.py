@@ -27,7 +27,7 @@ class Solved(NamedTuple):
     """The solve stage's outcome: final contacts (padded), their slots (C, 2), the fit, the
     kept contact list ``(ci, cj, cb)``, the independent fit's two-sided disagreement, the
     mode, how many contacts the model check dropped, the contact-width selection's evidence
-    and, where the term is used, the contacts' arc half-lengths (N, K) px
+    and, where the term is used, the contacts' arcs (an ``ArcLoad``)
     (:func:`photojax.inverse.selection.select_contact_width`)."""
 
     contacts: object
@@ -38,7 +38,7 @@ class Solved(NamedTuple):
     mode: str
     n_dropped: int
     width: dict | None = None
-    half_width: np.ndarray | None = None
+    arcs: object = None
 
 
 def _build(n, ci, cj, cb, dtype):
