@@ -11,9 +11,9 @@
   :func:`photojax.pipeline.frame.solve_image` with ``contact_width`` off and auto: fit
   correlation, fraction of disks with residual rms <= 2x noise, two-sided disagreement.
 
-Writes ``benchmarks/results/contact_width.json``.
+Writes (updates the parts run into) ``benchmarks/results/contact_width.json``.
 
-    python benchmarks/contact_width.py [--quick] [--no-real]
+    python benchmarks/contact_width.py [--quick] [--no-real] [--no-synthetic]
 """
 from __future__ import annotations
 
@@ -130,12 +130,16 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--no-real", action="store_true")
+    p.add_argument("--no-synthetic", action="store_true")
     a = p.parse_args(argv)
-    out = {"synthetic": synthetic(a)}
+    path = RES / "contact_width.json"
+    out = json.loads(path.read_text()) if path.exists() else {}
+    if not a.no_synthetic:
+        out["synthetic"] = synthetic(a)
     if not a.no_real:
         out["step09"] = step09(a)
     RES.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(RES / "contact_width.json", out)
+    write_json_atomic(path, out)
     print("wrote", RES / "contact_width.json")
 
 

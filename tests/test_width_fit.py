@@ -105,3 +105,24 @@ def test_off_and_settings():
     for bad in (dict(contact_width="maybe"), dict(contact_half_width=0.9), dict(contact_width_law="linear")):
         with pytest.raises(ValueError):
             SolveSettings(**bad)
+
+
+def test_blurred_float32_frame():
+    """The refit with camera blur (local model: the basis' spatial derivatives) in float32."""
+    rng = np.random.default_rng(6)
+    shape, d, c, f = random_frame(rng, 2, radii=(30.0, 32.0), k=3, fringes=2.0)
+    o = Optics(blur_sigma_px=0.7)
+    a = 0.1 * np.asarray(d.radii)[:, None] * np.ones(np.shape(c.mask))
+    img = np.asarray(render_width(shape, d, c, f, o, ArcLoad(a), supersample=2)) + 0.01 * rng.normal(size=shape)
+    img = img.astype(np.float32)
+    s = SolveSettings(contact_width="on", contact_width_max=0.2)
+    point = fit_forces(img, d, c, o, s)
+    res, ev, _ = select_contact_width(img, (d, c, o), s, point)
+    assert ev["used"] and abs(ev["half_width_R"] - 0.1) < 0.03 and ev["delta_bic"] < 0
+    assert np.all(np.isfinite(res.fn)) and np.all(np.isfinite(res.stderr_fn))
+    # where the point-load start is in the right basin (disk 0 here; disk 1's is not, and the
+    # refit starts from it) the width refit recovers the forces
+    m = np.asarray(c.mask)
+    worst = lambda r: np.max(np.where(m, np.abs(np.asarray(r.forces.f) - f.f) / np.where(m, f.f, 1.0), 0.0), 1)
+    good = worst(point) < 0.05
+    assert good.any() and np.all(worst(res)[good] < 0.01) and np.all(worst(res)[good] < worst(point)[good])

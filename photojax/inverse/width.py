@@ -41,8 +41,6 @@ CHUNK = 32
 SEARCH_DISKS = 16
 #: LM steps per disk and trial half-width during the search (from the point-load answer)
 SEARCH_STEPS = 4
-#: LM steps of the point-load refit on the width refit's pixels (it starts at its optimum)
-BASELINE_STEPS = 8
 #: quadrature nodes per contact arc
 NODES = 8
 
@@ -212,7 +210,7 @@ def _search(prob: WidthProblem, settings) -> float:
     S0, S1, S2 = (chunk_bases(prob, half_widths(prob, hmax * np.sqrt(t), law), pad, settings) for t in (0.0, 0.25, 1.0))
 
     def cost(h):
-        t = (h / hmax) ** 2  # Lagrange weights through t = 0, 1/4, 1
+        t = float(h / hmax) ** 2  # Lagrange weights through t = 0, 1/4, 1 (Python floats: weak types)
         l0, l1, l2 = (t - 0.25) * (t - 1.0) / 0.25, t * (t - 1.0) / (-0.1875), t * (t - 0.25) / 0.75
         bases = tuple(l0 * a + l1 * b + l2 * c for a, b, c in zip(S0, S1, S2))
         return float(np.asarray(solve_chunk(prob, bases, pad, SEARCH_STEPS, settings).cost)[:len(idx)].sum())
@@ -234,12 +232,14 @@ def _frame_fit(prob: WidthProblem, rec) -> FrameFit:
 
 def fit_width(prob: WidthProblem, settings) -> WidthFit:
     """Fit the frame's half-width (or take ``settings.contact_half_width``), refit every disk
-    there (``settings.max_steps`` LM steps from the point-load answer) and at ``h = 0``
-    (:data:`BASELINE_STEPS`: the point-load optimum moved to the refit's pixels)."""
+    there and at ``h = 0`` (``settings.max_steps`` LM steps each from the point-load answer;
+    measured: with 8 steps at ``h = 0`` the extra steps of the width refit alone gave
+    ``delta_BIC`` down to -3900 on a point-load frame)."""
     h = _search(prob, settings) if settings.contact_half_width == "fit" else float(settings.contact_half_width)
     idx = np.arange(prob.plan.n)
     rec = solve_at(prob, half_widths(prob, h, settings.contact_width_law), idx, settings.max_steps, settings)
-    rec0 = solve_at(prob, np.zeros_like(prob.fk), idx, BASELINE_STEPS, settings)
+    # the same LM budget: extra steps alone must not count as evidence for the width
+    rec0 = solve_at(prob, np.zeros_like(prob.fk), idx, settings.max_steps, settings)
     fit = _frame_fit(prob, rec)
     res = finalize(prob.plan, prob.pix, fit, prob.A)
     return WidthFit(res, h, rec["cost"].astype(float), rec0["cost"].astype(float), fit.npix)
