@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from photojax.image.contacts import build_contacts
+from photojax.inverse.selection import select_contact_width
 from photojax.inverse.solve import condition_on_zero, fit_forces
 from photojax.pipeline.compare import per_contact, two_sided
 from photojax.scene import Forces
@@ -30,8 +31,10 @@ __all__ = ["Solved", "contact_slots", "relayout", "significant", "solve_contacts
 class Solved(NamedTuple):
     """The solve stage's outcome: final contacts (padded), their slots (C, 2), the fit, the
     kept contact list ``(ci, cj, cb)``, the independent fit's two-sided disagreement, the
-    mode, how many contacts the model check dropped and how each disk's independent fit
-    started ((N,) :class:`~photojax.inverse.result.StartKind` codes)."""
+    mode, how many contacts the model check dropped, how each disk's independent fit started
+    ((N,) :class:`~photojax.inverse.result.StartKind` codes), the contact-width selection's
+    evidence and, where the term is used, the contacts' arcs (an ``ArcLoad``)
+    (:func:`photojax.inverse.selection.select_contact_width`)."""
 
     contacts: object
     slots: np.ndarray
@@ -41,6 +44,8 @@ class Solved(NamedTuple):
     mode: str
     n_dropped: int
     start: np.ndarray | None = None
+    width: dict | None = None
+    arcs: object = None
 
 
 def _build(n, ci, cj, cb, dtype):
@@ -101,8 +106,11 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     vis = np.ones(C, bool) if visible is None else np.asarray(visible, bool)
     contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, start, protect)
     protect, vis = protect[kept], vis[kept]
+    started = res.start  # how the point-load fit started (the width refit starts from it)
+    width, hw = {"mode": solver.contact_width, "used": False}, None
+    if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
+        res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res)
     ci, cj, cb = cand
-    started = res.start
     two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
     if solver.newton3 and len(ci):
@@ -116,7 +124,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw)
 
 
 def contact_slots(ci, cj, slots):
