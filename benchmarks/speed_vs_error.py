@@ -223,7 +223,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     n = 48 if a.quick else 200
     frames = suite(n)
-    settings = [("default", {}), ("fast preset", dict(preset="fast")), ("2 starts", dict(n_starts=2)),
+    settings = [("default", {}), ("bounds off", dict(bounds=False)), ("fast preset", dict(preset="fast")), ("2 starts", dict(n_starts=2)),
                 ("sub2", dict(subsample=2)), ("f32", dict(dtype=np.float32)),
                 ("fast preset f32", dict(preset="fast", dtype=np.float32)), ("no rescue", dict(rescue=0)),
                 ("jaxopt", dict(engine="jaxopt"))]
