@@ -19,6 +19,9 @@ with the simulation:
   from the images and from the simulation: beta, Zc (rattlers removed) and psi.
 
 Usage: ``python benchmarks/series.py [--quick] [--n N] [--frames F] [--out FILE]``.
+``--only-tracking``: detection alone on every frame (no force solve), linked and checked
+against the particle ids, unjammed steps and quasi-static sequence apart; writes
+``benchmarks/results/series_tracking.json``.
 ``--quick``: a small smoke-test movie (60 disks, 12 frames above phi_c). Writes
 ``benchmarks/results/series.json`` (``series_quick.json``) and a figure next to it; the
 movie is cached (``--cache``, default under the system's temporary folder).
@@ -219,6 +222,121 @@ def tracking(dets) -> dict:
             "particles_split_over_tracks": split, "errors": wrong_links + split}
 
 
+def detect_all(mv, args):
+    """Disks of every frame, detected as ``solve_image`` detects them (its ``_load`` and
+    ``_detect``, the benchmark's frame config; no force solve), each with its particle id
+    (nearest true centre within half its radius, else -1), and the true centres (px) by
+    particle id. Returns (detections, truth)."""
+    from scipy.spatial import cKDTree
+
+    from photojax.jamming.movie import movie_frame
+    from photojax.pipeline.config import validate_config
+    from photojax.pipeline.frame import _detect, _load
+
+    dets, truth = [], []
+    for k in range(len(mv.states)):
+        mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
+        cfg = validate_config(frame_config(mf, args))
+        ddf, _, _ = _detect(_load(mf.fringe, cfg, mf.disk_image), cfg, None)
+        t = mf.disks
+        dist, idx = cKDTree(t[["x", "y"]].to_numpy()).query(ddf[["x", "y"]].to_numpy())
+        ok = dist < 0.5 * t.r.to_numpy()[idx]
+        dets.append(pd.DataFrame({"frame": k, "id": np.arange(len(ddf)), "x": ddf.x.to_numpy(), "y": ddf.y.to_numpy(),
+                                  "r": ddf.r.to_numpy(), "true_id": np.where(ok, idx, -1)}))
+        truth.append(t[["id", "x", "y", "r"]].assign(frame=k, P=mf.truth["P"], phi=mf.phi))
+        print(f"frame {k:3d} {mv.tags[k]:6s} phi {mf.phi:.5f} detected {len(ddf)} matched {int(ok.sum())}/{len(t)}",
+              flush=True)
+    return pd.concat(dets, ignore_index=True), pd.concat(truth, ignore_index=True)
+
+
+def _part_errors(linked, truth, steps) -> dict:
+    """Tracking errors over the frame transitions ``steps`` (k -> k + 1): wrong links (one track
+    joining two different particles), broken links (one particle's detections in k and k + 1
+    in different tracks), the particles split (at least one broken link), missed detections in
+    the part's frames, and the largest true and detected displacement per transition over the
+    particle's radius (overall and per transition, keyed by k)."""
+    frames = sorted({k for k in steps} | {k + 1 for k in steps})
+    m = linked[linked.true_id >= 0]
+    a = m.assign(frame=m.frame + 1).merge(m, on=["frame", "track"], suffixes=("_a", "_b"))  # same track, k -> k+1
+    a = a[(a.frame - 1).isin(steps)]
+    b = m.assign(frame=m.frame + 1).merge(m, on=["frame", "true_id"], suffixes=("_a", "_b"))  # same particle
+    b = b[(b.frame - 1).isin(steps)]
+    broken = b[b.track_a != b.track_b]
+    t = truth.assign(frame=truth.frame + 1).merge(truth, on=["frame", "id"], suffixes=("_a", "_b"))
+    t = t[(t.frame - 1).isin(steps)]
+    dt = np.hypot(t.x_b - t.x_a, t.y_b - t.y_a) / t.r_b
+    dd = np.hypot(b.x_b - b.x_a, b.y_b - b.y_a) / b.r_b
+    sr = default_range(linked)
+    ours = linked[linked.frame.isin(frames)]
+    dup = ours[ours.true_id >= 0].duplicated(["frame", "true_id"]).sum()
+    return {"frames": [int(frames[0]), int(frames[-1])], "transitions": len(steps),
+            "wrong_links": int((a.true_id_a != a.true_id_b).sum()), "broken_links": int(len(broken)),
+            "particles_split": int(broken.true_id.nunique()),
+            "missed_detections": int(len(truth[truth.frame.isin(frames)]) - ours[ours.true_id >= 0]
+                                     .drop_duplicates(["frame", "true_id"]).shape[0]),
+            "spurious_detections": int((ours.true_id < 0).sum()), "duplicate_detections": int(dup),
+            "max_true_displacement_over_r": float(dt.max()), "p99_true_displacement_over_r": float(dt.quantile(0.99)),
+            "max_detected_displacement_over_r": float(dd.max()),
+            "true_displacements_beyond_search_range": int((np.hypot(t.x_b - t.x_a, t.y_b - t.y_a) > sr).sum()),
+            "max_true_displacement_over_r_by_transition": {int(k - 1): float(v) for k, v in dt.groupby(t.frame).max()
+                                                           .items()},
+            "broken_links_by_transition": {int(k - 1): int(v) for k, v in broken.groupby("frame").size().items()},
+            "largest_step": _largest_step(t, dt),
+            "broken_link_displacement_over_r": sorted(float(v) for v in
+                                                      np.hypot(broken.x_b - broken.x_a, broken.y_b - broken.y_a)
+                                                      / broken.r_b)[-10:]}
+
+
+def _largest_step(t, dt) -> dict:
+    """The transition with the largest true displacement: k, and the fractions of the disks
+    that move more than a tenth and more than half of their radius in it."""
+    k = int(t.frame.to_numpy()[int(np.argmax(dt.to_numpy()))])
+    d = dt[t.frame == k]
+    return {"transition": k - 1, "fraction_over_0.1r": float((d > 0.1).mean()), "fraction_over_0.5r": float((d > 0.5).mean())}
+
+
+def default_range(linked) -> float:
+    """The linking range ``link_disks`` used (its default: half the median radius, px)."""
+    from photojax.series.track import default_search_range
+
+    return default_search_range(linked["r"])
+
+
+def only_tracking(mv, spec, args, out):
+    """``--only-tracking``: detect every frame, link them all with ``link_disks`` and count
+    the errors against the particle ids, separately for the unjammed part (coarse compression
+    steps and the bisection's trials, independent relaxations with large rearrangements
+    between them: not a movie) and the quasi-static sequence (tag ``fine``)."""
+    from photojax.files import jsonable, write_json_atomic
+    from photojax.series.track import link_disks
+
+    t0 = time.perf_counter()
+    dets, truth = detect_all(mv, args)
+    t_det = time.perf_counter() - t0
+    linked = link_disks(dets)
+    fine = [k for k, tag in enumerate(mv.tags) if tag == "fine"]
+    quasi = [k for k in fine[:-1] if k + 1 in fine]
+    unjammed = [k for k in range(len(mv.tags) - 1) if k not in quasi]
+    m = linked[linked.true_id >= 0]
+    result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0]},
+              "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states),
+              "detection_seconds": t_det, "search_range_px": default_range(linked),
+              "median_radius_px": float(np.median(dets.r)), "detections": int(len(linked)),
+              "tracks": int(linked.track.nunique()), "particles": int(truth.id.nunique()),
+              "tracks_with_several_particles": int((m.groupby("track").true_id.nunique() > 1).sum()),
+              "particles_over_several_tracks": int((m.groupby("true_id").track.nunique() > 1).sum()),
+              "unjammed_steps": {"note": "coarse compression steps and bisection trials below phi_c, then the jump "
+                                         "to the first quasi-static frame: independent relaxations with large "
+                                         "rearrangements between them, not a movie",
+                                 **_part_errors(linked, truth, unjammed)},
+              "quasi_static": {"note": "consecutive frames of the compression above phi_c (tag fine)",
+                               **_part_errors(linked, truth, quasi)},
+              "per_frame_truth": truth.groupby("frame")[["phi", "P"]].first().reset_index().to_dict("records")}
+    write_json_atomic(out, jsonable(result))
+    print(json.dumps(jsonable(result), indent=1))
+    return result
+
+
 def fits(df) -> dict:
     """beta, Zc (rattlers removed) and psi, from the images and from the simulation, phi_c fixed
     at the simulation's (the paper's Table S-I way); frames above phi_c."""
@@ -286,6 +404,8 @@ def parse(argv=None):
                     help="contiguous frames (the middle of the movie) timed warm and with Dask (default all)")
     ap.add_argument("--only-speed", action="store_true",
                     help="rerun warm and Dask on the speed frames of an existing --out JSON (its cold times)")
+    ap.add_argument("--only-tracking", action="store_true",
+                    help="detect and link every frame (no force solve); writes results/series_tracking.json")
     ap.add_argument("--skip-warm", action="store_true")
     ap.add_argument("--skip-dask", action="store_true")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
@@ -303,10 +423,13 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)  # the simulation needs float64; the solver follows the float32 images
     spec = MovieSpec(n=args.n or (60 if args.quick else 320), n_above=args.frames or (12 if args.quick else 92),
                      radius_px=args.radius)
-    out = Path(args.out) if args.out else RESULTS / ("series_quick.json" if args.quick else "series.json")
+    name = "series_tracking" if args.only_tracking else "series"
+    out = Path(args.out) if args.out else RESULTS / (f"{name}_quick.json" if args.quick else f"{name}.json")
     t0 = time.perf_counter()
     mv = movie(spec, args.cache)
     t_sim = time.perf_counter() - t0
+    if args.only_tracking:
+        return only_tracking(mv, spec, args, out)
     if args.only_speed:
         if out.is_file():
             return speed(mv, dict(json.loads(out.read_text()), simulation_seconds=mv.seconds), args, out)
