@@ -312,3 +312,13 @@ def test_one_bad_frame_is_reported_and_the_others_are_solved(tiny, tmp_path, cap
     with pytest.raises(KeyboardInterrupt):  # a user's interrupt stops the batch
         cli.main(["solve", str(crash), "--out", str(out), "--config", str(cfg), "--quiet"])
     assert json.loads((out / "run.json").read_text())["runs"][-1]["exit_code"] == 130
+
+
+def test_runs_of_one_process_within_a_second_have_distinct_ids(tmp_path):
+    # a run id equal to an earlier run's would take that run's frames for a retried block's own
+    from photojax.pipeline.run import RunLog
+
+    a, b = RunLog(tmp_path, []), RunLog(tmp_path, [])
+    assert a.record["run"] != b.record["run"]
+    runs = json.loads((tmp_path / "run.json").read_text())["runs"]
+    assert [r["run"] for r in runs] == [a.record["run"], b.record["run"]]  # both records kept

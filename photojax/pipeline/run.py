@@ -31,6 +31,7 @@ import json
 import os
 import re
 import shutil
+import uuid
 from pathlib import Path
 from typing import NamedTuple
 
@@ -150,7 +151,9 @@ class RunLog:
 
     def __init__(self, out, plans: list[FramePlan], argv=None):
         self.out = Path(out)
-        self.record = {"run": f"{os.getpid()}-{_now()}", "pid": os.getpid(), "started": _now(),
+        # unique even for two runs of one process within a second (the run id tells a retried
+        # block's own frames from another run's)
+        self.record = {"run": f"{os.getpid()}-{_now()}-{uuid.uuid4().hex[:8]}", "pid": os.getpid(), "started": _now(),
                        "argv": list(argv) if argv is not None else None, "finished": None, "exit_code": None,
                        "frames": {p.folder: {"image": str(p.path), "frame": p.frame, "folder": p.folder,
                                              "status": "pending", "error": None} for p in plans}}
