@@ -23,7 +23,6 @@ from photojax.pipeline import frame as frame_module
 from photojax.pipeline.config import load_config
 from photojax.pipeline.outputs import exchange_dirs, replace_dir, write_frame
 from photojax.pipeline.run import RUN_OUTPUTS, clean_stale, frame_number, plan_frames
-from photojax.synthetic import Camera, PackingSpec, packing_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ('[image]\nfringe_channel = "green"\n[solver]\npreset = "fast"\nsubsample = 4\nnewton3 = false\n'
@@ -31,16 +30,13 @@ CFG = ('[image]\nfringe_channel = "green"\n[solver]\npreset = "fast"\nsubsample 
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
+def tiny(tmp_path_factory, rgb_packing):
     """An 8-disk frame (RGB: red disks, green fringes) and a fast config."""
-    pf = packing_frame(np.random.default_rng(3), 8, packing=PackingSpec(r_small=12.0, phi=0.83), fringes=0.5,
-                       camera=Camera(noise=0.005, blur_sigma_px=0.0, vignetting=0.0, margin_px=8.0, cut_px=-6.0,
-                                     dtype=np.float32))
+    _, rgb = rgb_packing(8, 12.0, 8.0)
     d = tmp_path_factory.mktemp("tiny")
     cfg = d / "cfg.toml"
     cfg.write_text(CFG)
-    rgb = np.clip(np.stack([pf.disk_image, pf.image, np.zeros_like(pf.image)], -1) * 65535, 0, 65535)
-    return rgb.astype(np.uint16), cfg
+    return rgb, cfg
 
 
 def _write(path: Path, rgb) -> Path:

@@ -84,14 +84,11 @@ def test_config_defaults_and_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def small_image(tmp_path_factory):
-    pf = packing_frame(np.random.default_rng(3), 24, packing=PackingSpec(r_small=20.0, phi=0.83), fringes=0.5,
-                       camera=Camera(noise=0.005, blur_sigma_px=0.0, vignetting=0.0, margin_px=12.0, cut_px=-6.0,
-                                     dtype=np.float32))
+def small_image(tmp_path_factory, rgb_packing):
+    pf, rgb = rgb_packing(24, 20.0, 12.0)  # red: disks, green: fringes
     d = tmp_path_factory.mktemp("small")
-    rgb = np.stack([pf.disk_image, pf.image, np.zeros_like(pf.image)], -1)  # red: disks, green: fringes
     p = d / "frame_0001.tif"
-    tifffile.imwrite(str(p), np.clip(rgb * 65535, 0, 65535).astype(np.uint16))  # 16-bit RGB TIFF
+    tifffile.imwrite(str(p), rgb)  # 16-bit RGB TIFF
     cfg = d / "cfg.toml"
     cfg.write_text('[image]\nfringe_channel = "green"\n[solver]\nsubsample = 4\nnewton3 = false\n'
                    '[detect]\nradius_ranges = [[17, 23], [23, 31]]\n')

@@ -18,7 +18,6 @@ from distributed import WorkerPlugin
 
 from photojax import cli, read_run
 from photojax.series.settings import SeriesSettings
-from photojax.synthetic import Camera, PackingSpec, packing_frame
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = ('[image]\nfringe_channel = "green"\n[solver]\npreset = "fast"\nsubsample = 4\nnewton3 = false\n'
@@ -29,16 +28,13 @@ TIMEOUT = 900  # s: generous, for a loaded 2-core machine
 
 
 @pytest.fixture(scope="module")
-def movie(tmp_path_factory):
+def movie(tmp_path_factory, rgb_packing):
     """Four frames of an 8-disk packing drifting 1 px per frame (TIFF, red disks, green
     fringes) and a fast config with blocks of 2 frames."""
-    pf = packing_frame(np.random.default_rng(3), 8, packing=PackingSpec(r_small=12.0, phi=0.83), fringes=0.5,
-                       camera=Camera(noise=0.005, blur_sigma_px=0.0, vignetting=0.0, margin_px=8.0, cut_px=-6.0,
-                                     dtype=np.float32))
-    rgb = np.clip(np.stack([pf.disk_image, pf.image, np.zeros_like(pf.image)], -1) * 65535, 0, 65535)
+    _, rgb = rgb_packing(8, 12.0, 8.0)
     d = tmp_path_factory.mktemp("movie")
     for k in range(1, N_FRAMES + 1):
-        tifffile.imwrite(str(d / f"f_{k:04d}.tif"), np.roll(rgb.astype(np.uint16), k, axis=1))
+        tifffile.imwrite(str(d / f"f_{k:04d}.tif"), np.roll(rgb, k, axis=1))
     (d / "cfg.toml").write_text(CFG)
     return d, d / "cfg.toml"
 
