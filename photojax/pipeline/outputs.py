@@ -12,7 +12,6 @@ means the frame is complete.
 """
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import errno
 import os
@@ -143,12 +142,3 @@ def write_frame(result, folder, *, overlay: bool = True, adjacency_name: str = "
 def is_done(folder) -> bool:
     """Whether ``folder`` holds a complete frame (its ``summary.json``)."""
     return (Path(folder) / "summary.json").is_file()
-
-
-def done_image(folder) -> str | None:
-    """The image a complete frame folder was solved from (``summary.json``'s ``image``)."""
-    import json
-
-    with contextlib.suppress(OSError, ValueError):
-        return json.loads((Path(folder) / "summary.json").read_text()).get("image")
-    return None
