@@ -63,6 +63,10 @@ class AnalysisSettings(Settings):
     z_significance: float = setting(3.0, "Z counts a contact only if its force is also this many standard "
                                     "errors above zero (resolved by the photograph; 0: the threshold alone)",
                                     lo=0.0, hi=100.0)
+    trusted_sides: bool = setting(True, "Z, the rattlers, the stress and P take a shared contact's force from "
+                                  "the side whose disk's fit converged when the other disk's fit did not "
+                                  "(Newton's third law; a failed fit is not a measurement); false: the mean of "
+                                  "both sides for Z, each disk's own forces for its stress")
 
 
 def _file_name(v):

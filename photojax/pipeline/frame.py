@@ -44,7 +44,7 @@ from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit
 from photojax.pipeline.config import Config, validate_config
 from photojax.scene import Disks, Forces
 
-__all__ = ["FrameResult", "counted_forces", "solve_image"]
+__all__ = ["FrameResult", "counted_forces", "solve_image", "trusted_disks"]
 
 
 class FrameResult(NamedTuple):
@@ -200,9 +200,18 @@ class _Analysis(NamedTuple):
     threshold: float
 
 
-def counted_forces(contacts, fit, z: float = 3.0) -> Forces:
-    """The forces Z counts with, (N, K): a shared contact carries the mean of its two fitted
-    sides in both slots (one decision per contact; a NaN side does not count), set to 0 where
+def trusted_disks(fit) -> np.ndarray:
+    """(N,) bool: the disks whose fitted forces are measurements (status ``converged``)."""
+    from photojax.status import Status
+
+    return np.asarray(fit.status) == Status.CONVERGED
+
+
+def counted_forces(contacts, fit, z: float = 3.0, trusted=None) -> Forces:
+    """The forces Z counts with, (N, K): a shared contact carries one value in both slots (one
+    decision per contact), the mean of its sides whose disk is ``trusted`` (default: the
+    converged fits; both finite sides where neither or both are,
+    :func:`photojax.analysis.pairs.pair_mean`; a NaN side does not count), set to 0 where
     it is not ``z`` standard errors (``stderr_fn``, combined likewise) above zero, i.e. not
     resolved from no force by the photograph.
 
@@ -210,21 +219,13 @@ def counted_forces(contacts, fit, z: float = 3.0) -> Forces:
       contacts: the fit's (N, K) :class:`~photojax.scene.Contacts` (``FrameResult.geometry[1]``).
       fit: its :class:`~photojax.inverse.FitResult` (``FrameResult.fit``).
       z: the resolution in standard errors (``analysis.z_significance``).
+      trusted: optional (N,) bool (``analysis.trusted_sides = false``: every disk).
     """
-    f = np.array(fit.forces.f, float)
-    se = np.array(fit.stderr_fn, float)
-    mask, partner = np.asarray(contacts.mask, bool), np.asarray(contacts.partner)
-    slot = {(i, j): k for i, k, j in zip(*np.nonzero(mask), partner[mask])}
-    pairs = [(i, k, j, slot[(j, i)]) for (i, j), k in slot.items() if 0 <= i < j and (j, i) in slot]
-    if pairs:
-        i, k, j, l = (np.array(v) for v in zip(*pairs))
-        a, b, sa, sb = f[i, k], f[j, l], se[i, k], se[j, l]
-        both = np.isfinite(a) & np.isfinite(b)
-        with np.errstate(all="ignore"):
-            m = np.where(both, 0.5 * (a + b), np.where(np.isfinite(a), a, b))
-            s = np.where(both, 0.5 * np.hypot(sa, sb), np.where(np.isfinite(a), sa, sb))
-        f[i, k] = f[j, l] = m
-        se[i, k] = se[j, l] = s
+    from photojax.analysis.pairs import pair_mean
+
+    trusted = trusted_disks(fit) if trusted is None else trusted
+    mask = np.asarray(contacts.mask, bool)
+    f, se = pair_mean(contacts, fit.forces.f, fit.stderr_fn, trusted)
     with np.errstate(invalid="ignore"):
         f = np.where(mask & (f > z * np.nan_to_num(se, nan=np.inf)), f, 0.0)
     return Forces(f, np.asarray(fit.forces.alpha))
@@ -235,11 +236,13 @@ def _analysis(disks, solved, walls, shape, cfg: Config) -> _Analysis:
     ``analysis.z_significance`` standard errors), per-disk stress
     (Voronoi areas clipped to the walls or the image; every contact) and P."""
     from photojax import analysis as A
+    from photojax.analysis.pairs import repair_forces
 
     contacts, forces = solved.contacts, solved.fit.forces
     H, W = shape
     ac = cfg.analysis
-    counted = counted_forces(contacts, solved.fit, ac.z_significance)
+    trusted = trusted_disks(solved.fit) if ac.trusted_sides else np.ones(len(disks.radii), bool)
+    counted = counted_forces(contacts, solved.fit, ac.z_significance, trusted)
     t = A.force_threshold(contacts, counted, ac.z_force_threshold, ac.z_force_units)
     Z = A.contact_counts(contacts, forces=counted, min_force=t)
     rat = A.rattlers(contacts, min_contacts=ac.rattler_min_contacts, forces=counted, min_force=t)
@@ -249,7 +252,7 @@ def _analysis(disks, solved, walls, shape, cfg: Config) -> _Analysis:
         areas = A.voronoi_areas(np.clip(cen, np.array(bnd[:2]) + 1e-6, np.array(bnd[2:]) - 1e-6), bounds=bnd)
     except Exception:  # degenerate geometry (e.g. one disk): area of the disk
         areas = np.pi * np.asarray(disks.radii, float) ** 2
-    sigma = A.disk_stress(disks, contacts, forces, areas, cfg.optics.m_per_px)
+    sigma = A.disk_stress(disks, contacts, repair_forces(contacts, forces, trusted), areas, cfg.optics.m_per_px)
     return _Analysis(Z, rat, sigma, A.pressure(sigma), counted, t)
 
 
