@@ -10,7 +10,7 @@
    every recovered quantity with the simulation's truth.
 
 Writes to ``--out``: ``demo_table.csv``, ``demo_summary.json``, ``frame_overlay.png`` (one
-frame: observed | fitted | force network), ``jamming_recovered.png`` (Z and P vs
+frame: observed | fitted | residual | force network), ``jamming_recovered.png`` (Z and P vs
 phi - phi_c, truth and recovered, with fits) and ``speed_vs_error.png``.
 """
 from __future__ import annotations
@@ -286,7 +286,7 @@ def _figures(out, df, fits, first):
         res = first[0]
         p = out / "frame_overlay.png"
         frame_overlay(res.observed, res.fitted, res.disks, res.contacts, p, walls=res.walls,
-                      title="synthetic frame: observed | fitted | force network")
+                      title="synthetic frame: observed | fitted | residual | force network")
         paths.append(p.name)
     jam = df.dphi > 0
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))

@@ -1,7 +1,7 @@
 """Figures: image overlays and force networks (matplotlib, Agg backend).
 
 Pipeline figures (``photojax solve``): :func:`frame_overlay` draws observed | fitted |
-force network side by side, the network on top of the photograph with line width
+residual | force network side by side, the network on top of the photograph with line width
 proportional to the contact force.
 """
 from __future__ import annotations
@@ -83,32 +83,44 @@ def draw_force_network(ax, disks_df, contacts_df, *, image=None, max_width: floa
     return ax
 
 
+def _residual_limit(residual) -> float:
+    """Symmetric colour limit of a residual panel: its 99th percentile of |r| (1 if empty)."""
+    r = np.abs(np.asarray(residual, float))
+    r = r[np.isfinite(r)]
+    v = float(np.percentile(r, 99)) if r.size else 0.0
+    return v if v > 0 else 1.0
+
+
 def frame_overlay(observed, fitted, disks_df, contacts_df, path=None, *, title: str | None = None, walls=None,
                   dpi: int = 110, max_px: int = 1400):
-    """Three panels: observed fringe image | fitted (rendered) image | force network drawn
-    on the observed image. Saved to ``path`` (atomically) when given; returns the figure."""
+    """Four panels: observed fringe image | fitted (rendered) image | residual (observed -
+    fitted, blue negative, red positive, limits +-99th percentile of |residual|) | force
+    network drawn on the observed image. Saved to ``path`` (atomically) when given; returns
+    the figure."""
     plt = pyplot()
     H, W = np.shape(observed)
     scale = min(1.0, max_px / max(H, W))
-    fig_w = 3 * W * scale / dpi + 0.6
-    fig, axes = plt.subplots(1, 3, figsize=(fig_w, H * scale / dpi + 0.6), dpi=dpi)
+    fig, axes = plt.subplots(1, 4, figsize=(4 * W * scale / dpi + 0.8, H * scale / dpi + 0.6), dpi=dpi)
     # the panels are drawn at most max_px wide: resample the images once (area average) and
     # keep pixel coordinates through the extent, instead of letting matplotlib resample
-    # full-size arrays three times
+    # full-size arrays several times
     ext = (-0.5, W - 0.5, H - 0.5, -0.5)
+    residual = np.asarray(observed, np.float32) - np.asarray(fitted, np.float32)
     if scale < 1.0:
         import cv2
 
         size = (max(1, int(round(W * scale))), max(1, int(round(H * scale))))
         small = lambda a: cv2.resize(np.nan_to_num(np.asarray(a, np.float32)), size, interpolation=cv2.INTER_AREA)
-        observed, fitted = small(observed), small(fitted)
+        observed, fitted, residual = small(observed), small(fitted), small(residual)
     lo, hi = np.nanpercentile(observed, [0.5, 99.5])
-    for ax, im, t in ((axes[0], observed, "observed"), (axes[1], fitted, "fitted")):
-        ax.imshow(im, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest", extent=ext)
+    rl = _residual_limit(residual)
+    panels = ((observed, "observed", "gray", lo, hi), (fitted, "fitted", "gray", lo, hi),
+              (residual, f"residual (observed - fitted, +-{rl:.3g})", "RdBu_r", -rl, rl),
+              (observed, "force network (width ~ |F|)", "gray", lo, hi))
+    for ax, (im, t, cmap, a, b) in zip(axes, panels):
+        ax.imshow(im, cmap=cmap, vmin=a, vmax=b, interpolation="nearest", extent=ext)
         ax.set_title(t, fontsize=8)
-    axes[2].imshow(observed, cmap="gray", vmin=lo, vmax=hi, interpolation="nearest", extent=ext)
-    draw_force_network(axes[2], disks_df, contacts_df, walls=walls)
-    axes[2].set_title("force network (width ~ |F|)", fontsize=8)
+    draw_force_network(axes[3], disks_df, contacts_df, walls=walls)
     for ax in axes:
         ax.set_xlim(-0.5, W - 0.5)
         ax.set_ylim(H - 0.5, -0.5)

@@ -106,7 +106,8 @@ def test_cli_solve_writes_skips_and_forces(small_image, tmp_path, capsys):
     assert s["n_disks"] == len(pf.disks.radii) and s["version"] and "solve" in s["timings_s"]
     assert s["settings"]["solver"]["subsample"] == 4
     ov = cv2.imread(str(fd / "overlay.png"))
-    assert ov is not None and ov.shape[1] > 2 * ov.shape[0]  # three panels side by side
+    H, W = tifffile.imread(str(img)).shape[:2]
+    assert ov is not None and ov.shape[1] / ov.shape[0] > 3.2 * W / H  # four panels side by side
     adj = (fd / "adjacency.txt").read_text().splitlines()
     assert len(adj) == s["n_contacts"] + s["n_disk_contacts"]  # both sides of shared contacts, like PeGS2
     m = (fd / "summary.json").stat().st_mtime_ns
