@@ -49,9 +49,11 @@ def test_synthetic_frame_disks_contacts_forces_Z(solved):
     assert fr.summary["two_sided_disagreement"]["median"] < 0.02  # independent fits of shared contacts agree
     assert fr.summary["fit_correlation"] > 0.98
     # tables have the documented columns
-    for col in ("id", "x", "y", "r", "edge", "Z", "rattler", "sxx", "syy", "sxy", "pressure", "rms", "I0",
-                "background", "status"):
+    for col in ("id", "x", "y", "r", "edge", "Z", "rattler", "sxx", "syy", "sxy", "pressure", "rms", "noise",
+                "chi2_red", "I0", "background", "status"):
         assert col in fr.disks
+    ok = fr.disks.status == 0
+    assert 0.8 < fr.disks.chi2_red[ok].median() < 1.25  # converged fits explain their pixels down to the noise
     for col in ("frame", "id1", "id2", "beta", "fn", "ft", "f", "alpha", "stderr_fn", "stderr_ft"):
         assert col in fr.contacts
     assert (fr.contacts.id2 == -1).sum() > 0  # wall contacts

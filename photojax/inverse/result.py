@@ -112,12 +112,34 @@ def misfit_limit(settings, noise, I0):
                                                   np.square(float(settings.model_error) * I0))
 
 
+def _mean_square(cost, npix, n_free):
+    """Residual mean square per degree of freedom, ``2 cost / max(n_pix - M, 1)`` (N,), M the
+    fitted parameters (forces, I0, background)."""
+    dof = np.maximum(np.asarray(npix, float) - np.asarray(n_free, float) - 2.0, 1.0)
+    return np.maximum(2.0 * np.asarray(cost, float), 0.0) / dof
+
+
 def misfit(settings, cost, npix, n_free, noise, I0):
     """Which fits leave far more residual than noise and model error explain: ``2 cost /
     (n_pix - M) > misfit_limit^2`` (M fitted parameters: forces, I0, background), (N,) bool."""
-    dof = np.maximum(np.asarray(npix, float) - np.asarray(n_free, float) - 2.0, 1.0)
     with np.errstate(invalid="ignore"):
-        return ~(np.maximum(2.0 * np.asarray(cost, float), 0.0) / dof <= np.square(misfit_limit(settings, noise, I0)))
+        return ~(_mean_square(cost, npix, n_free) <= np.square(misfit_limit(settings, noise, I0)))
+
+
+def reduced_chi2(result, kmask, balance: str = "exact") -> np.ndarray:
+    """Per-disk reduced chi^2 of a fit against its noise estimate, (N,):
+    ``chi2_red = 2 cost / (sigma^2 (n_pix - M))``, ``sigma`` = ``result.noise``. About 1 where
+    the model explains a disk's pixels down to the noise; NaN for a disk without pixels.
+
+    Args:
+      result: a :class:`FitResult`.
+      kmask: (N, K) bool, the fit's active contacts (``Contacts.mask``).
+      balance: the fit's ``SolveSettings.balance`` (it sets the number of free forces).
+    """
+    ms = _mean_square(result.cost, result.n_pixels, free_forces(kmask, balance))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = ms / np.square(np.asarray(result.noise, float))
+    return np.where(np.asarray(result.n_pixels) > 0, out, np.nan)
 
 
 def free_forces(kmask, balance: str):

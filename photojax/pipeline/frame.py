@@ -21,7 +21,9 @@ contact (a dense frame-level solve: seconds for 30 disks, minutes for 1000).
 Output tables (0-based ids and pixels, see ``docs/conventions.md``):
 
 * ``disks``: id, x, y, r, edge, cut, Z, rattler, sxx, syy, sxy (N/m, compressive positive),
-  pressure, rms, I0, background, status;
+  pressure, rms, noise (the noise estimate), chi2_red (``2 cost / (noise^2 (n_pix - M))``,
+  M fitted parameters: about 1 where the model explains the disk's pixels down to the noise),
+  I0, background, status;
 * ``contacts``: one row per disk and contact, as seen from ``id1`` (a shared contact
   appears twice, once from each disk, as in PeGS2's adjacency list): frame, id1, id2
   (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft, counted (whether Z counts it:
@@ -164,17 +166,21 @@ def _contacts(fr, ddf, cfg: Config, walls):
     return (ci, cj, cb), (touch[keep], sig.valid[keep]), sig, cand, dr
 
 
-def _tables(ddf, solved, analysis, frame: int, mu: float):
-    """The disks and contacts tables (the contacts with their physical-bounds code, friction
-    coefficient ``mu``)."""
+def _tables(ddf, solved, analysis, frame: int, solver):
+    """The disks and contacts tables (the disks with their reduced chi^2, the contacts with
+    their physical-bounds code, friction coefficient ``solver.mu``)."""
+    from photojax.inverse.result import reduced_chi2
+
     contacts, res = solved.contacts, solved.fit
+    mu = solver.mu
     Z, rat, sigma, P = analysis[:4]
     mask = np.asarray(contacts.mask, bool)
     ddf_out = pd.DataFrame({
         "id": np.arange(len(ddf)), "x": ddf.x.to_numpy(), "y": ddf.y.to_numpy(), "r": ddf.r.to_numpy(),
         "edge": ddf.edge.to_numpy(int), "cut": ddf.cut.to_numpy(bool), "Z": Z, "rattler": rat,
         "sxx": sigma[:, 0, 0], "syy": sigma[:, 1, 1], "sxy": sigma[:, 0, 1], "pressure": P,
-        "rms": res.rms, "I0": res.I0, "background": res.background, "status": res.status})
+        "rms": res.rms, "noise": res.noise, "chi2_red": reduced_chi2(res, contacts.mask, solver.balance),
+        "I0": res.I0, "background": res.background, "status": res.status})
     ii, kk = np.nonzero(mask)
     partner = np.asarray(contacts.partner)
     cdf = pd.DataFrame({
@@ -392,7 +398,7 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
                             keep=touch[0], visible=touch[1])
     stage("solve")
     analysis = _analysis(disks, solved, walls, fr.fringe_image.shape, cfg)
-    ddf_out, cdf = _tables(ddf, solved, analysis, frame, cfg.solver.mu)
+    ddf_out, cdf = _tables(ddf, solved, analysis, frame, cfg.solver)
     fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
     stage("analysis")
     seeded = warm is not None and len(warm.disks) > 0 and centers is None and not cfg.detect.centers

@@ -50,8 +50,8 @@ class RunTables(NamedTuple):
 
     Attributes:
       disks: one row per disk and frame: ``frame``, ``folder``, the frame's ``disks.csv``
-        columns (id, x, y, r, edge, cut, Z, rattler, sxx, syy, sxy, pressure, rms, I0,
-        background, status), ``track`` (the disk's id over the run), ``block``.
+        columns (id, x, y, r, edge, cut, Z, rattler, sxx, syy, sxy, pressure, rms, noise,
+        chi2_red, I0, background, status), ``track`` (the disk's id over the run), ``block``.
       contacts: one row per disk and contact as seen from ``id1`` (both directions of a
         shared contact, as in ``contacts.csv``): the ``contacts.csv`` columns, ``folder``,
         ``track1`` and ``track2`` (the tracks of ``id1`` and ``id2``; -1 for walls),
