@@ -400,6 +400,7 @@ def parse(argv=None):
     ap.add_argument("--subsample", type=int, default=4, help="solver.subsample")
     ap.add_argument("--threshold", type=float, default=0.1, help="analysis.z_force_threshold (fraction of the mean)")
     ap.add_argument("--stride", type=int, default=1, help="solve every stride-th frame of the movie (CPU budget)")
+    ap.add_argument("--first", type=int, default=0, help="first frame solved (e.g. the first above phi_c)")
     ap.add_argument("--speed-frames", type=int, default=None,
                     help="contiguous frames (the middle of the movie) timed warm and with Dask (default all)")
     ap.add_argument("--only-speed", action="store_true",
@@ -438,7 +439,7 @@ def main(argv=None):
         ns = min(args.speed_frames or len(every), len(every))
         rows = solve_cold(mv, every[(len(every) - ns) // 2:][:ns], args)[0]
         return speed(mv, {"spec": spec.to_mapping(), "stride": args.stride, "table": rows}, args, out)
-    frames = list(range(0, len(mv.states), max(args.stride, 1)))
+    frames = list(range(args.first, len(mv.states), max(args.stride, 1)))
     print(f"movie: {len(mv.states)} frames (solving {len(frames)}), {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
     rows, dets, t_cold = solve_cold(mv, frames, args)
     df = pd.DataFrame(rows)
@@ -446,7 +447,7 @@ def main(argv=None):
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
                           "PHOTOJAX_THREADS": os.environ.get("PHOTOJAX_THREADS")},
               "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states), "stride": args.stride,
-              "frames": len(frames),
+              "frames": len(frames), "first": args.first,
               "frames_below_phi_c": int((df.dphi <= 0).sum()), "movie_seconds": t_sim,
               "simulation_seconds": mv.seconds,
               "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": 3.0,
