@@ -361,9 +361,30 @@ def fits(df) -> dict:
                            for t in THRESHOLDS}
     out["differences"] = {"beta": g("Z_rec", "beta") - g("Z_true", "beta"), "Zc": g("Z_rec", "Zc") - g("Z_true", "Zc"),
                           "psi": g("P_rec", "psi") - g("P_true", "psi")}
+    out["resolution"] = z_fit_resolution(x, df.Z_nr_true.to_numpy()[jam], df.Z_nr_rec.to_numpy()[jam])
     d = out["differences"]
     out["acceptance"] = {"beta_within_0.05": bool(abs(d["beta"]) <= 0.05), "Zc_within_0.1": bool(abs(d["Zc"]) <= 0.1),
                          "psi_within_0.05": bool(abs(d["psi"]) <= 0.05)}
+    return out
+
+
+def z_fit_resolution(x, z_true, z_rec, reps: int = 40, seed: int = 0) -> dict:
+    """How far beta and Zc move when the simulation's own Z(phi) is perturbed by per-frame
+    noise: the spread (std over ``reps`` replicates) of the fitted beta and Zc for Gaussian
+    noise of 0.01 per frame and of the recovered Z's measured rms error per frame. The
+    recovered fit cannot be expected closer to the simulation's than this spread."""
+    from photojax import analysis as A
+
+    rms = float(np.sqrt(np.nanmean(np.square(z_rec - z_true))))
+    rng = np.random.default_rng(seed)
+    out = {"z_rms_error_per_frame": rms, "frames": int(len(x))}
+    for name, sig in (("noise_0.01", 0.01), ("noise_measured", rms)):
+        p = [A.fit_contact_number(x, z_true + rng.normal(0.0, sig, len(x)), phi_c=0.0) for _ in range(reps)]
+        b = np.array([r.params["beta"] for r in p if r.ok])
+        zc = np.array([r.params["Zc"] for r in p if r.ok])
+        out[name] = {"sigma": sig, "fits_ok": int(len(b)), "beta_std": float(np.std(b)) if len(b) else None,
+                     "Zc_std": float(np.std(zc)) if len(zc) else None,
+                     "beta_p90_abs_shift": float(np.percentile(np.abs(b - np.median(b)), 90)) if len(b) else None}
     return out
 
 
