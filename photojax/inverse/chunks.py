@@ -22,6 +22,10 @@ cold (full guess stage, without the start) and the lower cost kept. Each of thes
 runs in chunks sized to its disks (the chunk size a frame of that many disks would use), so
 a few new disks do not pay for a full chunk (rescue rounds too); their kernels compile on
 first use, once per process and shape.
+
+Neighbour rescue (``neighbour_rescue`` rounds): after the rescue rounds, each disk that still
+did not converge or fails the misfit test is refitted warm from its converged neighbours'
+forces on the contacts they share (:mod:`photojax.inverse.neighbours`), the lower cost kept.
 """
 from __future__ import annotations
 
@@ -38,6 +42,7 @@ from photojax import runtime
 from photojax.inverse import lsq
 from photojax.inverse.guess import GuessData, GuessSpec, starts
 from photojax.inverse.model import ModelSpec, residual_fn
+from photojax.inverse.neighbours import neighbour_start
 from photojax.inverse.pixels import early_bucket
 from photojax.inverse.plan import N_NEAR
 from photojax.inverse.result import StartKind, free_forces, misfit
@@ -250,7 +255,26 @@ class ChunkScheduler:
                 break
             # the first pass's chunk size (no new compiled shape), except in warm fits
             self._run_pass(bad, best.x, True, None if self.warm is None else self._pass_size(len(bad)))
+        for _ in range(int(s.neighbour_rescue)):
+            if not self._neighbour_round():
+                break
         return best
+
+    def _neighbour_round(self) -> bool:
+        """One neighbour rescue round: the disks that did not converge or fail the misfit
+        test, restarted (warm, no guess stage) from their trusted neighbours' forces on shared
+        contacts (:func:`~photojax.inverse.neighbours.neighbour_start`), the lower cost kept.
+        True when some disk's cost went down."""
+        p, best = self.plan, self.best
+        trusted = (best.status == Status.CONVERGED) & ~self._misfits()
+        x0, seeded = neighbour_start(best.x, p.partner, p.kmask, p.F1, trusted)
+        sel = np.nonzero(seeded & (free_forces(p.kmask, self.s.balance) > 0))[0]
+        if not len(sel):
+            return False
+        before = best.cost[sel].copy()
+        self._run_pass(sel, x0, True, self._pass_size(len(sel)), warm=True)
+        self.bs = p.bs
+        return bool(np.any(best.cost[sel] < before * (1.0 - 1e-9)))
 
     def _pass_size(self, m: int) -> int:
         """The chunk size of a pass over m disks: the one a frame of m disks would use."""

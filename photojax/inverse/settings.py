@@ -91,6 +91,9 @@ class SolveSettings(Settings):
                             lo=1, hi=16, integer=True)
     rescue: int = setting(1, "extra rounds for disks whose residual stays far above the noise", lo=0, hi=10,
                           integer=True)
+    neighbour_rescue: int = setting(4, "rounds restarting the disks that still fail from their converged "
+                                    "neighbours' forces on shared contacts (warm, lower cost kept; 0: off)",
+                                    lo=0, hi=10, integer=True)
     stage1_steps: int = setting(0, "optional LM steps with I0 held at the image estimate before the full fit",
                                 lo=0, hi=1000, integer=True)
     # ---- Levenberg-Marquardt
