@@ -126,6 +126,13 @@ class _Chunk(NamedTuple):
     gi: object
 
 
+#: LM steps of a warm pass's first round: a fit started at the previous frame's optimum
+#: mostly stops after 3 steps (of the drift benchmark's warm disks, 85 % within 4), so a
+#: longer round only makes a chunk wait for its slowest disk; the rest continue in rounds
+#: of ``s1`` steps, in batches sized to them
+WARM_ROUND = 4
+
+
 class ChunkScheduler:
     """Runs the independent fits of a frame chunk by chunk (see the module docstring);
     ``warm`` (N,) bool: the disks fitted from their given start alone (None: none)."""
@@ -256,6 +263,18 @@ class ChunkScheduler:
         """The chunk size of a pass over m disks: the one a frame of m disks would use."""
         return min(self.plan.bs, max(8, 2 ** int(math.ceil(math.log2(max(m, 1))))))
 
+    def _chunk_sizes(self, m: int, bs: int) -> list:
+        """Chunk sizes of a pass over m disks in chunks of ``bs``. In warm frames the chunk
+        of the remainder splits into powers of two (>= 8; 71 disks: 64 + 8, not 128), a
+        bounded set of compiled shapes; in cold frames every chunk is ``bs`` (the shapes
+        compiled ahead)."""
+        full, rest = divmod(m, bs)
+        sizes = [bs] * full
+        while self.warm is not None and rest > 8 and self._pass_size(rest) > rest:
+            sizes.append(self._pass_size(rest) // 2)
+            rest -= sizes[-1]
+        return sizes + [self._pass_size(rest) if self.warm is not None else bs] * (rest > 0 or m == 0)
+
     def _misfits(self):
         """Disks whose best fit so far leaves more residual than noise and model error
         explain (N,) bool (disks with free forces only)."""
@@ -284,14 +303,17 @@ class ChunkScheduler:
         stage (``warm``: from ``x0n`` alone); each disk keeps its lower cost."""
         p = self.plan
         self.bs = bs = p.bs if bs is None else bs
+        self.round1 = min(WARM_ROUND, p.s1) if warm else p.s1
         if p.grouped:
             sel = sel[np.argsort(p.kcls[sel], kind="stable")]
         for lst in (self.done, self.pending, self.deferred, self.pads):
             lst.clear()
-        for c in range(max(1, int(math.ceil(len(sel) / bs)))):
-            idx = sel[c * bs:(c + 1) * bs]
+        c0 = 0
+        for size in self._chunk_sizes(len(sel), bs):
+            idx = sel[c0:c0 + size]
+            c0 += size
             if len(idx):
-                self.pads.append((idx, np.concatenate([idx, np.full(bs - len(idx), idx[-1])])))
+                self.pads.append((idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])))
         for idx, pad in self.pads:
             self.deferred.append(self._guess_chunk(idx, pad, x0n, use_init, warm))
             # while this class's LM is still compiling, go on with the next chunks' guess stage
@@ -378,18 +400,20 @@ class ChunkScheduler:
                                    engine=s.engine, max_steps=int(s.stage1_steps), tol=p.tol, covariance=False)
             p0f = o1.params
         self._wait(("lm", c.Kc), (p0f, args, pmf))
-        out = lsq.least_squares(self.fn, p0f, args, param_mask=pmf, engine=s.engine, max_steps=p.s1, tol=p.tol)
+        out = lsq.least_squares(self.fn, p0f, args, param_mask=pmf, engine=s.engine, max_steps=self.round1,
+                                tol=p.tol)
         rec = {k: np.array(getattr(out, k)) for k in _REC}
         rows = np.nonzero((rec["status"] == Status.MAX_STEPS) & (np.arange(len(c.pad) * ns) < len(c.idx) * ns))[0]
-        if len(rows) and s.max_steps > p.s1:
+        if len(rows) and s.max_steps > self.round1:
             # host copies of the rows (device gathers would compile one kernel per row count)
             self.pending.append((len(self.done), rows, jax.tree.map(lambda a: np.asarray(a)[rows], (args, pmf))))
         self.done.append((c, rec))
 
     def _stragglers(self):
         """The rows still iterating after s1 steps continue, regrouped into full batches of the
-        same shape (same compiled solver), s1 steps a round."""
-        left = self.s.max_steps - self.plan.s1
+        same shape (same compiled solver), s1 steps a round; in warm frames, batches sized to
+        the rows left (:meth:`_pass_size`): a few slow disks do not pay for a full chunk."""
+        left = self.s.max_steps - self.round1
         while self.pending and left > 0:
             again = []
             for Mc in sorted({int(q[2][0]["S"].shape[-1]) for q in self.pending}):
@@ -403,7 +427,9 @@ class ChunkScheduler:
         src = np.concatenate([np.stack([np.full(len(q[1]), q[0]), q[1]], 1) for q in grp])
         data = jax.tree.map(lambda *a: np.concatenate(a), *[q[2] for q in grp])
         p0s = np.concatenate([self.done[c][1]["params"][r] for c, r in ((q[0], q[1]) for q in grp)])
-        B_rows, again = self.bs * int(s.n_starts), []
+        ns = int(s.n_starts)
+        B_rows = ns * (self.bs if self.warm is None else self._pass_size(-(-len(src) // ns)))
+        again = []
         for b0 in range(0, len(src), B_rows):
             sl = np.arange(b0, min(b0 + B_rows, len(src)))
             padr = np.concatenate([sl, np.full(B_rows - len(sl), sl[-1])])
