@@ -212,11 +212,15 @@ DEFAULT_ENGINE = "lm"
 
 
 @partial(jax.jit, static_argnames=("fn", "engine", "max_steps", "with_cov"), compiler_options=JIT_OPTIONS)
-def _solve(fn, params0, args, param_mask, *, engine, max_steps, tol, lam0, with_cov):
+def _solve(fn, params0, args, param_mask, steps, *, engine, max_steps, tol, lam0, with_cov):
+    """The batched solve; photojax's LM takes its iteration budget ``steps`` traced (one
+    compiled solver serves every budget: LM rounds of different lengths), the other engines
+    the static ``max_steps``."""
     single = ENGINES[engine]
+    budget = steps if engine == "lm" else max_steps
 
     def one(p0, a, pm):
-        p, c, st, it, *normal = single(fn, p0, a, pm, max_steps, tol, lam0)
+        p, c, st, it, *normal = single(fn, p0, a, pm, budget, tol, lam0)
         bad = ~jnp.all(jnp.isfinite(p))
         p = jnp.where(bad, p0, p)
         st = jnp.where(bad, Status.DIVERGED, st)
@@ -269,8 +273,15 @@ def least_squares(fn: Callable[[jnp.ndarray, Any], Any], params0, args=None, *, 
         raise ValueError(f"param_mask must have shape {(B, n)}, got {pm.shape}")
     if args is None:
         args = jnp.zeros((B,), params0.dtype)
-    return _solve(fn, params0, args, pm, engine=engine, max_steps=int(max_steps), tol=tol, lam0=lam0,
-                  with_cov=bool(covariance))
+    steps, static = _budget(engine, max_steps)
+    return _solve(fn, params0, args, pm, steps, **static, tol=tol, lam0=lam0, with_cov=bool(covariance))
+
+
+def _budget(engine: str, max_steps: int):
+    """``_solve``'s iteration budget: ``(steps, {engine, max_steps})``, traced for photojax's LM
+    (``max_steps`` 0, so that every budget shares one compiled solver), static otherwise."""
+    lm = engine == "lm"
+    return jnp.asarray(int(max_steps), jnp.int32), {"engine": engine, "max_steps": 0 if lm else int(max_steps)}
 
 
 def precompile(fn, params0, args=None, *, param_mask=None, engine: str | None = None, max_steps: int = 50,
@@ -285,7 +296,8 @@ def precompile(fn, params0, args=None, *, param_mask=None, engine: str | None = 
     engine = engine or DEFAULT_ENGINE
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {sorted(ENGINES)}, got {engine!r}")
-    return _solve.lower(fn, params0, args, param_mask, engine=engine, max_steps=int(max_steps), tol=tol, lam0=lam0,
+    steps, static = _budget(engine, max_steps)
+    return _solve.lower(fn, params0, args, param_mask, steps, **static, tol=tol, lam0=lam0,
                         with_cov=bool(covariance)).compile()
 
 
