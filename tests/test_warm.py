@@ -207,3 +207,47 @@ def test_solve_image_previous_two_frames():
     assert mw["centre_err"].max() < 0.5 and mw["recall"] == mc["recall"]
     assert np.median(mw["force_err"]) <= 1.2 * np.median(mc["force_err"]) + 1e-3
     assert np.mean(warm.disks.status == Status.CONVERGED) >= np.mean(cold.disks.status == Status.CONVERGED) - 0.05
+
+
+def _exp_decay(x, p):
+    import jax.numpy as jnp
+
+    return p[0] * jnp.exp(-p[1] * x)
+
+
+def test_lm_rounds_of_any_length_share_one_compiled_solver():
+    """The warm passes' short first round and the longer rounds run one compiled LM: its
+    step budget is traced, and a budget too small to converge says so."""
+    from photojax.inverse import lsq
+
+    x = np.linspace(0.0, 3.0, 40)
+    y = np.stack([2.0 * np.exp(-0.7 * x), 0.5 * np.exp(-1.3 * x)])
+    p0 = np.array([[1.0, 0.1], [1.0, 0.1]])
+    x = np.stack([x, x])
+    lsq.fit_curves(_exp_decay, x, y, p0, max_steps=4)
+    n0 = lsq._solve._cache_size()
+    short = lsq.fit_curves(_exp_decay, x, y, p0, max_steps=2)
+    full = lsq.fit_curves(_exp_decay, x, y, p0, max_steps=60)
+    assert lsq._solve._cache_size() == n0
+    assert np.all(np.asarray(short.status) == Status.MAX_STEPS) and np.all(np.asarray(short.iterations) == 2)
+    assert np.all(np.asarray(full.status) == Status.CONVERGED)
+    np.testing.assert_allclose(np.asarray(full.params), [[2.0, 0.7], [0.5, 1.3]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("m", [0, 1, 7, 8, 9, 71, 128, 199, 300])
+def test_warm_chunk_sizes_cover_the_disks_with_little_padding(m):
+    """Warm frames: full chunks, then the remainder in powers of two >= 8 (71: 64 + 8);
+    cold frames: every chunk full-size (the shapes compiled ahead)."""
+    from types import SimpleNamespace
+
+    from photojax.inverse.chunks import ChunkScheduler
+
+    def sizes(warm):
+        fake = SimpleNamespace(warm=np.ones(1, bool) if warm else None, plan=SimpleNamespace(bs=128))
+        fake._pass_size = lambda k: ChunkScheduler._pass_size(fake, k)
+        return ChunkScheduler._chunk_sizes(fake, m, 128)
+
+    w, c = sizes(True), sizes(False)
+    assert sum(w) >= m and (sum(w) - m < 8 or m == 0) and all(s >= 8 and s & (s - 1) == 0 for s in w)
+    assert sum(w[:-1]) < m or m == 0  # no chunk is empty
+    assert all(s == 128 for s in c) and (sum(c) - m < 128 or m == 0) and (sum(c[:-1]) < m or m == 0)

@@ -19,9 +19,14 @@ then the warm ones from their start alone (the guess stage only builds the phase
 :class:`~photojax.inverse.guess.GuessSpec` ``warm``); a warm disk whose LM does not converge,
 or whose residual fails the misfit test (:func:`~photojax.inverse.result.misfit`), is refitted
 cold (full guess stage, without the start) and the lower cost kept. Each of these passes
-runs in chunks sized to its disks (the chunk size a frame of that many disks would use), so
-a few new disks do not pay for a full chunk (rescue rounds too); their kernels compile on
-first use, once per process and shape.
+runs in chunks sized to its disks (the chunk size a frame of that many disks would use; the
+remainder after full chunks in powers of two), so a few new disks do not pay for a full
+chunk (rescue rounds too); their kernels compile on first use, once per process and shape.
+A vmapped LM runs until its slowest problem stops, and a fit started at the previous
+frame's optimum mostly stops after 3 steps: the warm pass's first round is
+:data:`WARM_ROUND` steps, and in warm frames the problems still iterating regroup into
+batches sized to them, not full chunks. The LM's step budget is traced, so rounds of any
+length share one compiled solver.
 """
 from __future__ import annotations
 
