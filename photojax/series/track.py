@@ -26,7 +26,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-__all__ = ["contact_events", "default_search_range", "link_disks", "track_contacts"]
+from photojax.series.linking import LinkSettings, relink
+
+__all__ = ["LinkSettings", "contact_events", "default_search_range", "link_disks", "track_contacts"]
 
 
 def _check_columns(df, needed, what: str) -> pd.DataFrame:
@@ -50,9 +52,10 @@ def _check_disks(disks) -> pd.DataFrame:
     return df
 
 
-def default_search_range(r) -> float:
-    """Default linking range: half the median radius (px); see the module docstring."""
-    return 0.5 * float(np.median(np.asarray(r, float)))
+def default_search_range(r, settings: LinkSettings = LinkSettings()) -> float:
+    """Default linking range (px): ``settings.search_range`` (half) times the median radius; see
+    the module docstring."""
+    return settings.search_range * float(np.median(np.asarray(r, float)))
 
 
 def _first_appearance_order(frame, x, y, r, particle) -> np.ndarray:
@@ -65,15 +68,19 @@ def _first_appearance_order(frame, x, y, r, particle) -> np.ndarray:
     return np.array([new[p] for p in particle], int)
 
 
-def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: int = 0) -> pd.DataFrame:
-    """Link per-frame disk detections into tracks (trackpy).
+def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: int = 0,
+               settings: LinkSettings = LinkSettings()) -> pd.DataFrame:
+    """Link per-frame disk detections into tracks (trackpy, then the second pass of
+    :mod:`photojax.series.linking` for displacements beyond the search range).
 
     Args:
       disks: DataFrame with at least ``frame, id, x, y, r`` (one row per disk per frame;
         0-based px, ``id`` unique within a frame); other columns are kept.
-      search_range: largest displacement between two frames (px); default
-        :func:`default_search_range` (half the median radius).
+      search_range: trackpy's largest displacement between two frames (px); default
+        :func:`default_search_range` (``settings.search_range`` median radii).
       memory: frames a disk may be missing (undetected) and still keep its track.
+      settings: :class:`~photojax.series.linking.LinkSettings` (the search range in radii,
+        the second pass on or off and its gates).
     Returns:
       a copy of ``disks`` (same rows, same order) with an int column ``track``
       (``0 .. n_tracks - 1`` by first appearance, see the module docstring).
@@ -88,7 +95,7 @@ def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: i
     if len(df) == 0:
         out["track"] = pd.Series(dtype=int)
         return out
-    sr = default_search_range(df["r"]) if search_range is None else float(search_range)
+    sr = default_search_range(df["r"], settings) if search_range is None else float(search_range)
     if not np.isfinite(sr) or sr <= 0:
         raise ValueError(f"search_range = {search_range!r} must be a positive number of px")
     if int(memory) != memory or memory < 0:
@@ -99,6 +106,9 @@ def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: i
     linked = trackpy.link(feats, sr, pos_columns=["x", "y"], t_column="frame", memory=int(memory))
     particle = np.empty(len(df), int)
     particle[linked["row"].to_numpy()] = linked["particle"].to_numpy()
+    if settings.relink:
+        particle = relink(feats["frame"].to_numpy(), feats[["x", "y"]].to_numpy(), df["r"].to_numpy(float), particle,
+                          settings)
     out["track"] = _first_appearance_order(feats["frame"].to_numpy(), feats["x"].to_numpy(), feats["y"].to_numpy(),
                                            df["r"].to_numpy(float), particle)
     return out
