@@ -241,3 +241,62 @@ def test_links_match_pegs2_on_real_frames(case, real_data):
     m["ref_track"] = ref_track.loc[m["ref"]].to_numpy()
     assert _same_partition(m["track"], m["ref_track"])
     assert m["track"].nunique() == ref_track.nunique() == 29
+
+
+# ----------------------------------------------------------------------------- second pass
+
+def _triangular(n_side, spacing):
+    """Centres of a triangular lattice (neighbours ``spacing`` apart)."""
+    i, j = np.meshgrid(np.arange(n_side), np.arange(n_side))
+    return np.stack([30.0 + spacing * (i + 0.5 * (j % 2)), 30.0 + spacing * np.sqrt(0.75) * j], -1).reshape(-1, 2)
+
+
+def test_second_pass_links_a_collective_rearrangement():
+    """A shear band: between frames 2 and 3 the upper rows slide sideways by up to 1.4 radii
+    (a third of the disks by more than one radius), the lower rows barely move. trackpy's
+    pass alone breaks those tracks; the second pass, predicting each broken track from its
+    linked neighbours, links all of them and no wrong one."""
+    from photojax.series.linking import LinkSettings
+
+    rng = np.random.default_rng(4)
+    r, base = 10.0, _triangular(9, 21.0)  # neighbours 2.1 radii apart
+    y = (base[:, 1] - base[:, 1].min()) / np.ptp(base[:, 1])
+    slide = 14.0 * np.clip((y - 0.3) / 0.4, 0.0, 1.0)  # px: 0 below 30 % of the height, 1.4 r above 70 %
+    xy = np.stack([base, base + rng.normal(0, 0.3, base.shape),
+                   base + np.c_[slide, 0.3 * slide] + rng.normal(0, 0.3, base.shape),
+                   base + np.c_[slide, 0.3 * slide] + rng.normal(0, 0.3, base.shape)])
+    assert (np.hypot(*(xy[2] - xy[1]).T) > r).mean() > 0.3
+    df = _movie(4, xy, np.ones((4, len(base)), bool), rng, r=r)
+    broken = link_disks(df, settings=LinkSettings(relink=False))
+    assert not _same_partition(broken["truth"], broken["track"])  # the first pass alone splits tracks
+    out = link_disks(df)
+    assert _same_partition(out["truth"], out["track"]) and out["track"].nunique() == len(base)
+
+
+def _lone_disk_moves(starts, r_new=10.0, drift=4.0):
+    """A 4 x 4 lattice (r = 10, 30 px apart) drifting by ``drift`` px in x, and one more disk
+    far from it that vanishes between frames 1 and 2 where new detections appear at
+    ``starts`` (px, relative to where the drift takes it)."""
+    base = _lattice(4, 30.0)
+    lone, shift = np.array([300.0, 300.0]), np.array([drift, 0.0])
+    rows = [(1, k, *p, 10.0) for k, p in enumerate(base)] + [(1, len(base), *lone, 10.0)]
+    rows += [(2, k, *(p + shift), 10.0) for k, p in enumerate(base)]
+    rows += [(2, len(base) + n, *(lone + shift + s), r_new) for n, s in enumerate(starts)]
+    return pd.DataFrame(rows, columns=["frame", "id", "x", "y", "r"]), len(base)
+
+
+def test_second_pass_refuses_ambiguous_and_resized_links():
+    """A track end 0.9 r from its predicted place (the frame's drift: no linked neighbour
+    nearby) is linked when it has one candidate of its size while the disks around move; it
+    stays an end with two equally likely successors, with a candidate of another size, with
+    one beyond the widest gate, or when nothing else moves (the gate stays at half a radius)."""
+    df, n = _lone_disk_moves([(9.0, 0.0)])
+    assert link_disks(df)["track"].nunique() == n + 1  # linked
+    df, n = _lone_disk_moves([(9.0, 5.0), (9.0, -5.0)])
+    assert link_disks(df)["track"].nunique() == n + 3  # two successors as likely: neither
+    df, n = _lone_disk_moves([(9.0, 0.0)], r_new=13.0)
+    assert link_disks(df)["track"].nunique() == n + 2  # another size: not the same disk
+    df, n = _lone_disk_moves([(14.0, 0.0)])
+    assert link_disks(df)["track"].nunique() == n + 2  # beyond the widest gate (1.25 r)
+    df, n = _lone_disk_moves([(9.0, 0.0)], drift=0.0)
+    assert link_disks(df)["track"].nunique() == n + 2  # nothing moves: a 0.9 r jump is not trusted

@@ -47,8 +47,7 @@ class LinkSettings(Settings):
                                   "alone (unambiguous below about one radius: neighbours are two radii apart)",
                                   units="median radii", lo=0.0, hi=2.0, open_lo=True)
     relink: bool = setting(True, "second pass: join track ends to track starts of the next frame from the "
-                           "displacements of the linked neighbours (off: trackpy's links alone)",
-                           check=lambda v: _bool(v), kind="bool")
+                           "displacements of the linked neighbours (off: trackpy's links alone)")
     gate: float = setting(0.5, "second pass: largest distance between a disk and its predicted position "
                           "at first", units="radii", lo=0.0, hi=2.0, open_lo=True)
     max_gate: float = setting(1.25, "second pass: when no link is added within gate, the gate widens in three "
@@ -57,6 +56,9 @@ class LinkSettings(Settings):
     margin: float = setting(0.5, "second pass: a link is refused when another candidate's distance to the "
                             "prediction is within this of the chosen one's (ambiguous)",
                             units="radii", lo=0.0, hi=2.0)
+    motion_factor: float = setting(3.0, "second pass: the gate widens beyond gate only where the linked "
+                                   "neighbours move, to at most this times their RMS displacement",
+                                   lo=0.0, hi=100.0)
     neighbourhood: float = setting(5.0, "second pass: linked disks within this distance predict a disk's "
                                    "displacement", units="median radii", lo=1.0, hi=50.0)
     radius_tolerance: float = setting(0.08, "second pass: largest relative change of the radius along a "
@@ -64,22 +66,18 @@ class LinkSettings(Settings):
                                       lo=0.0, hi=1.0)
 
 
-def _bool(v):
-    if not isinstance(v, bool):
-        raise ValueError(f"must be true or false, got {v!r}")
-    return v
-
-
-def _predict(xe, xl, dl, scale: float, reach: float) -> np.ndarray:
+def _predict(xe, xl, dl, scale: float, reach: float) -> tuple[np.ndarray, np.ndarray]:
     """Predicted displacements (n_e, 2) of the ends at ``xe`` from the linked disks at ``xl``
     with displacements ``dl`` (px): weighted affine fit within ``reach`` px (see the module
-    docstring); ``scale`` the weights' length (px)."""
+    docstring); ``scale`` the weights' length (px). Also the neighbours' weighted RMS
+    displacement (n_e,) px, how much the neighbourhood moves."""
     from scipy.spatial import cKDTree
 
     glob = np.median(dl, 0) if len(dl) else np.zeros(2)
     out = np.tile(glob, (len(xe), 1))
+    motion = np.full(len(xe), np.sqrt((dl ** 2).sum(1).mean()) if len(dl) else 0.0)
     if not len(dl):
-        return out
+        return out, motion
     tree = cKDTree(xl)
     for n, (p, nb) in enumerate(zip(xe, tree.query_ball_point(xe, reach))):
         if not nb:
@@ -87,12 +85,13 @@ def _predict(xe, xl, dl, scale: float, reach: float) -> np.ndarray:
         X, D = xl[nb] - p, dl[nb]
         w = np.exp(-0.5 * (np.hypot(X[:, 0], X[:, 1]) / scale) ** 2)
         out[n] = (w[:, None] * D).sum(0) / w.sum()
+        motion[n] = np.sqrt((w * (D ** 2).sum(1)).sum() / w.sum())
         if len(nb) >= 4:
             sw = np.sqrt(w)[:, None]
             A = np.c_[np.ones(len(nb)), X] * sw
             if np.linalg.matrix_rank(A) == 3:
                 out[n] = np.linalg.lstsq(A, D * sw, rcond=None)[0][0]
-    return out
+    return out, motion
 
 
 def _costs(xe, re, xs, rs, pred, s: LinkSettings) -> np.ndarray:
@@ -104,14 +103,14 @@ def _costs(xe, re, xs, rs, pred, s: LinkSettings) -> np.ndarray:
     return np.where(ok, c, np.inf)
 
 
-def _unambiguous(c_open, c_all_b, s: LinkSettings, gate: float) -> list[tuple[int, int]]:
+def _unambiguous(c_open, c_all_b, s: LinkSettings, gate: np.ndarray) -> list[tuple[int, int]]:
     """Pairs (end, start) of the gated least-cost assignment that pass the ambiguity test.
 
     ``c_open``: costs ends x open starts; ``c_all_b``: costs ends x every detection of the
     next frame (the open starts first, in the same order)."""
     from scipy.optimize import linear_sum_assignment
 
-    gated = np.where(c_open < gate, c_open, np.inf)
+    gated = np.where(c_open < gate[:, None], c_open, np.inf)
     rows = np.flatnonzero(np.isfinite(gated).any(1))
     cols = np.flatnonzero(np.isfinite(gated).any(0))
     if not len(rows):
@@ -121,7 +120,7 @@ def _unambiguous(c_open, c_all_b, s: LinkSettings, gate: float) -> list[tuple[in
     pairs = []
     for e, t in zip(rows[i], cols[j]):
         c = c_open[e, t]
-        if not c < gate:
+        if not c < gate[e]:
             continue
         rivals_b = np.sum(c_all_b[e] < c + s.margin) - 1  # other detections of the next frame
         rivals_e = np.sum(c_open[:, t] < c + s.margin) - 1  # other ends
@@ -142,13 +141,14 @@ def _relink_step(xa, ra, la, xb, rb, lb, open_ab, s: LinkSettings, r_med: float)
     joins = {}
     gates = np.linspace(s.gate, max(s.gate, s.max_gate), 3)
     while len(ends) and len(starts):
-        pred = _predict(xa[ends], xa[link_a], xb[link_b] - xa[link_a], 1.5 * r_med, s.neighbourhood * r_med)
+        pred, motion = _predict(xa[ends], xa[link_a], xb[link_b] - xa[link_a], 1.5 * r_med, s.neighbourhood * r_med)
+        widest = np.clip(s.motion_factor * motion / ra[ends], s.gate, s.max_gate)  # wide only where things move
         others = np.setdiff1d(np.arange(len(lb)), starts)
         order = np.r_[starts, others]
         c_all = _costs(xa[ends], ra[ends], xb[order], rb[order], pred, s)
         pairs = []
         for gate in gates:  # the narrowest gate that links anything
-            pairs = _unambiguous(c_all[:, :len(starts)], c_all, s, gate)
+            pairs = _unambiguous(c_all[:, :len(starts)], c_all, s, np.minimum(gate, widest))
             if pairs:
                 break
         if not pairs:
