@@ -302,35 +302,51 @@ def default_range(linked) -> float:
     return default_search_range(linked["r"])
 
 
+def _whole_errors(linked) -> dict:
+    """Tracks, and the tracks holding several particles / particles over several tracks."""
+    m = linked[linked.true_id >= 0]
+    return {"tracks": int(linked.track.nunique()),
+            "tracks_with_several_particles": int((m.groupby("track").true_id.nunique() > 1).sum()),
+            "particles_over_several_tracks": int((m.groupby("true_id").track.nunique() > 1).sum())}
+
+
 def only_tracking(mv, spec, args, out):
-    """``--only-tracking``: detect every frame, link them all with ``link_disks`` and count
-    the errors against the particle ids, separately for the unjammed part (coarse compression
+    """``--only-tracking``: detect every frame, link them all with ``link_disks`` (its default
+    settings: trackpy, then the second pass of ``photojax.series.linking``) and count the
+    errors against the particle ids, separately for the unjammed part (coarse compression
     steps and the bisection's trials, independent relaxations with large rearrangements
-    between them: not a movie) and the quasi-static sequence (tag ``fine``)."""
+    between them: not a movie) and the quasi-static sequence (tag ``fine``); trackpy's pass
+    alone (``relink=False``) is reported next to it."""
     from photojax.files import jsonable, write_json_atomic
+    from photojax.series.linking import LinkSettings
     from photojax.series.track import link_disks
 
     t0 = time.perf_counter()
     dets, truth = detect_all(mv, args)
     t_det = time.perf_counter() - t0
+    t0 = time.perf_counter()
     linked = link_disks(dets)
+    t_link = time.perf_counter() - t0
+    first = link_disks(dets, settings=LinkSettings(relink=False))
     fine = [k for k, tag in enumerate(mv.tags) if tag == "fine"]
     quasi = [k for k in fine[:-1] if k + 1 in fine]
     unjammed = [k for k in range(len(mv.tags) - 1) if k not in quasi]
-    m = linked[linked.true_id >= 0]
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0]},
               "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states),
-              "detection_seconds": t_det, "search_range_px": default_range(linked),
+              "detection_seconds": t_det, "linking_seconds": t_link, "link_settings": LinkSettings().to_mapping(),
+              "search_range_px": default_range(linked),
               "median_radius_px": float(np.median(dets.r)), "detections": int(len(linked)),
-              "tracks": int(linked.track.nunique()), "particles": int(truth.id.nunique()),
-              "tracks_with_several_particles": int((m.groupby("track").true_id.nunique() > 1).sum()),
-              "particles_over_several_tracks": int((m.groupby("true_id").track.nunique() > 1).sum()),
+              "particles": int(truth.id.nunique()), **_whole_errors(linked),
               "unjammed_steps": {"note": "coarse compression steps and bisection trials below phi_c, then the jump "
                                          "to the first quasi-static frame: independent relaxations with large "
                                          "rearrangements between them, not a movie",
                                  **_part_errors(linked, truth, unjammed)},
               "quasi_static": {"note": "consecutive frames of the compression above phi_c (tag fine)",
                                **_part_errors(linked, truth, quasi)},
+              "trackpy_pass_alone": {"note": "link_disks(relink=False): trackpy within the search range only",
+                                     **_whole_errors(first),
+                                     "unjammed_broken_links": _part_errors(first, truth, unjammed)["broken_links"],
+                                     "quasi_static_broken_links": _part_errors(first, truth, quasi)["broken_links"]},
               "per_frame_truth": truth.groupby("frame")[["phi", "P"]].first().reset_index().to_dict("records")}
     write_json_atomic(out, jsonable(result))
     print(json.dumps(jsonable(result), indent=1))

@@ -4,6 +4,7 @@ Public names are imported lazily from their modules:
 
 * :mod:`~photojax.series.source`: ``open_frames`` (folders, globs, multi-page TIFF, video);
 * :mod:`~photojax.series.track`: ``link_disks``, ``track_contacts``, ``contact_events``;
+* :mod:`~photojax.series.linking`: ``LinkSettings`` (how ``link_disks`` links);
 * :mod:`~photojax.series.warm`: ``WarmStart``, ``warm_start``;
 * :mod:`~photojax.series.tables`: ``read_run``, ``RunTables``;
 * :mod:`~photojax.series.runner`: ``run_series``.
@@ -14,7 +15,7 @@ import importlib
 
 _NAMES = {
     "open_frames": "source",
-    "link_disks": "track", "track_contacts": "track", "contact_events": "track",
+    "link_disks": "track", "track_contacts": "track", "contact_events": "track", "LinkSettings": "linking",
     "WarmStart": "warm", "warm_start": "warm",
     "read_run": "tables", "RunTables": "tables",
     "run_series": "runner",

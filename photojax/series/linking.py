@@ -13,14 +13,20 @@ second pass joins the track ends of one frame to the track starts of the next:
    neighbours; the median displacement of the frame's links without any);
 2. the cost of joining end ``e`` to start ``s`` is :math:`|\\mathbf x_s - \\mathbf x_e - \\mathbf u| / r_e`
    for a start whose radius is within ``radius_tolerance`` of the end's (disks keep their
-   size), and only below ``gate``; ends and starts are paired by the least total cost
+   size), and only below a gate; ends and starts are paired by the least total cost
    (:func:`scipy.optimize.linear_sum_assignment`);
-3. a pair is kept only when it is unambiguous: no other detection of the next frame is
-   within ``margin`` radii of the chosen one's cost to the end, and no other end is within
-   ``margin`` of the chosen cost to the start. An ambiguous end stays an end: a wrong link
-   is worse than a broken track;
+3. a pair is kept only when it is unambiguous: no other detection of the next frame (of the
+   end's size) is within ``margin`` radii of the chosen one's cost to the end, and no other
+   end is within ``margin`` of the chosen cost to the start. An ambiguous end stays an end:
+   a wrong link is worse than a broken track;
 4. the kept links join the linked disks, which sharpens the predictions of the ends still
    open around them; steps 1 to 3 repeat until no link is added.
+
+The gate is ``gate`` radii; when nothing links, it widens in three steps to ``max_gate``,
+but for each end only up to ``motion_factor`` times the RMS displacement of its linked
+neighbours (weighted as the fit): where nothing moves, a detection a radius away is more
+likely a missed disk next to a spurious detection than a disk that jumped alone. A kept
+link brings the gate back to ``gate``.
 """
 from __future__ import annotations
 
@@ -175,21 +181,23 @@ def relink(frame, xy, r, label, settings: LinkSettings = LinkSettings()) -> np.n
     Returns:
       (n,) int labels, tracks joined (a joined track keeps the earlier track's label).
     """
-    frame, label = np.asarray(frame, int), np.asarray(label, int).copy()
+    import pandas as pd
+
+    frame, label = np.asarray(frame, int), np.asarray(label, int)
     xy, r = np.asarray(xy, float), np.asarray(r, float)
     r_med = float(np.median(r)) if len(r) else 1.0
-    frames = np.unique(frame)
-    rows = {f: np.flatnonzero(frame == f) for f in frames}
-    for fa, fb in zip(frames, frames[1:]):
-        a, b = rows[fa], rows[fb]
-        # a track ends in fa when it has no later detection (memory may bridge a gap), starts in fb
-        # when it has no earlier one
-        ends = ~np.isin(label[a], label[frame > fa])
-        starts = ~np.isin(label[b], label[frame < fb])
+    span = pd.DataFrame({"label": label, "frame": frame}).groupby("label").frame.agg(["min", "max"])
+    first, last = span["min"], span["max"]
+    order = np.argsort(frame, kind="stable")
+    frames, cut = np.unique(frame[order], return_index=True)
+    rows = np.split(order, cut[1:])
+    root = {}  # a joined start's label -> the label of the track it continues
+    for fa, fb, a, b in zip(frames, frames[1:], rows, rows[1:]):
+        # the first pass's labels: a track ends in fa when it has no later detection (memory may
+        # bridge a gap), starts in fb when it has no earlier one
+        ends = last.loc[label[a]].to_numpy() == fa
+        starts = first.loc[label[b]].to_numpy() == fb
         joins = _relink_step(xy[a], r[a], label[a], xy[b], r[b], label[b], (ends, starts), settings, r_med)
-        if joins:
-            new = label.copy()
-            for end, start in joins.items():
-                new[label == start] = end
-            label = new
-    return label
+        for end, start in joins.items():
+            root[start] = root.get(end, end)
+    return np.array([root.get(v, v) for v in label.tolist()], int)

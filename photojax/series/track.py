@@ -3,13 +3,16 @@ contacts opening and closing.
 
 A detector numbers the disks of each frame afresh (reading order), so disk ``id`` 7 of one
 frame need not be disk 7 of the next. :func:`link_disks` links the detections of successive
-frames into tracks with trackpy (minimum total displacement, no disk used twice); the
-default search range is half the median radius: between two photographs of a quasi-static
-packing a disk moves far less than a radius, while two distinct disks' centres are at least
-about two radii apart, so every detection has at most one candidate and the link is
-unambiguous. A detection with no predecessor within the range starts a new track (a disk
-entering the view); a track with no successor ends (a disk leaving), unless it reappears
-within ``memory`` frames.
+frames into tracks in two passes. First trackpy (minimum total displacement, no disk used
+twice) within a search range of half the median radius: between two photographs of a
+quasi-static packing a disk mostly moves far less than a radius, while two distinct disks'
+centres are at least about two radii apart, so every detection has at most one candidate and
+the link is unambiguous. Then, for the disks that moved farther (a rearrangement: disks
+sliding together by a radius or more), :func:`photojax.series.linking.relink` joins the
+tracks broken between two frames, each predicted from the displacements of its linked
+neighbours, and refuses the joins it cannot tell apart (see that module). A detection with
+no predecessor starts a new track (a disk entering the view); a track with no successor
+ends (a disk leaving), unless it reappears within ``memory`` frames.
 
 Track ids are ``0 .. n_tracks - 1`` in order of first appearance (first frame, then the
 first position in reading order: rows of one radius, top to bottom, then left to right),
@@ -28,7 +31,7 @@ import pandas as pd
 
 from photojax.series.linking import LinkSettings, relink
 
-__all__ = ["LinkSettings", "contact_events", "default_search_range", "link_disks", "track_contacts"]
+__all__ = ["contact_events", "default_search_range", "link_disks", "track_contacts"]
 
 
 def _check_columns(df, needed, what: str) -> pd.DataFrame:
