@@ -300,3 +300,17 @@ def test_second_pass_refuses_ambiguous_and_resized_links():
     assert link_disks(df)["track"].nunique() == n + 2  # beyond the widest gate (1.25 r)
     df, n = _lone_disk_moves([(9.0, 0.0)], drift=0.0)
     assert link_disks(df)["track"].nunique() == n + 2  # nothing moves: a 0.9 r jump is not trusted
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), jump=st.floats(0.3, 0.8))
+def test_second_pass_makes_no_wrong_link_on_independent_jumps(seed, jump):
+    """Disks of a dense packing jumping independently up to ``jump`` radii (no collective
+    motion to predict from): links may be refused, but none joins two different disks.
+    (Beyond about 0.9 radii such jumps can defeat the prediction: docs/series.md.)"""
+    rng = np.random.default_rng(seed)
+    r, base = 10.0, _triangular(6, 21.0)
+    angle, size = rng.uniform(0, 2 * np.pi, len(base)), jump * r * np.sqrt(rng.random(len(base)))
+    xy = np.stack([base, base + size[:, None] * np.c_[np.cos(angle), np.sin(angle)]])
+    out = link_disks(_movie(2, xy, np.ones((2, len(base)), bool), rng, r=r))
+    assert out.groupby("track")["truth"].nunique().max() == 1

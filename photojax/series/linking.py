@@ -10,7 +10,8 @@ second pass joins the track ends of one frame to the track starts of the next:
    displacements, :math:`\\mathbf d(\\mathbf x) = \\mathbf u + G(\\mathbf x - \\mathbf x_e)`,
    weights :math:`w = \\exp(-|\\mathbf x - \\mathbf x_e|^2 / (2 (1.5 \\bar r)^2))`, the
    prediction :math:`\\mathbf x_e + \\mathbf u` (their weighted mean with fewer than 4
-   neighbours; the median displacement of the frame's links without any);
+   neighbours, or when the fit's :math:`|\\mathbf u|` exceeds every neighbour's displacement;
+   the median displacement of the frame's links without any);
 2. the cost of joining end ``e`` to start ``s`` is :math:`|\\mathbf x_s - \\mathbf x_e - \\mathbf u| / r_e`
    for a start whose radius is within ``radius_tolerance`` of the end's (disks keep their
    size), and only below a gate; ends and starts are paired by the least total cost
@@ -62,7 +63,7 @@ class LinkSettings(Settings):
     margin: float = setting(0.5, "second pass: a link is refused when another candidate's distance to the "
                             "prediction is within this of the chosen one's (ambiguous)",
                             units="radii", lo=0.0, hi=2.0)
-    motion_factor: float = setting(3.0, "second pass: the gate widens beyond gate only where the linked "
+    motion_factor: float = setting(2.0, "second pass: the gate widens beyond gate only where the linked "
                                    "neighbours move, to at most this times their RMS displacement",
                                    lo=0.0, hi=100.0)
     neighbourhood: float = setting(5.0, "second pass: linked disks within this distance predict a disk's "
@@ -96,7 +97,9 @@ def _predict(xe, xl, dl, scale: float, reach: float) -> tuple[np.ndarray, np.nda
             sw = np.sqrt(w)[:, None]
             A = np.c_[np.ones(len(nb)), X] * sw
             if np.linalg.matrix_rank(A) == 3:
-                out[n] = np.linalg.lstsq(A, D * sw, rcond=None)[0][0]
+                u = np.linalg.lstsq(A, D * sw, rcond=None)[0][0]
+                if np.hypot(*u) <= np.hypot(D[:, 0], D[:, 1]).max():  # an extrapolation beyond the data: not trusted
+                    out[n] = u
     return out, motion
 
 
@@ -148,7 +151,7 @@ def _relink_step(xa, ra, la, xb, rb, lb, open_ab, s: LinkSettings, r_med: float)
     gates = np.linspace(s.gate, max(s.gate, s.max_gate), 3)
     while len(ends) and len(starts):
         pred, motion = _predict(xa[ends], xa[link_a], xb[link_b] - xa[link_a], 1.5 * r_med, s.neighbourhood * r_med)
-        widest = np.clip(s.motion_factor * motion / ra[ends], s.gate, s.max_gate)  # wide only where things move
+        widest = np.minimum(s.gate + s.motion_factor * motion / ra[ends], s.max_gate)  # wide only where things move
         others = np.setdiff1d(np.arange(len(lb)), starts)
         order = np.r_[starts, others]
         c_all = _costs(xa[ends], ra[ends], xb[order], rb[order], pred, s)
