@@ -24,8 +24,8 @@ second pass joins the track ends of one frame to the track starts of the next:
    open around them; steps 1 to 3 repeat until no link is added.
 
 The gate is ``gate`` radii; when nothing links, it widens in three steps to ``max_gate``,
-but for each end only up to ``motion_factor`` times the RMS displacement of its linked
-neighbours (weighted as the fit): where nothing moves, a detection a radius away is more
+but for each end only to ``gate`` plus ``motion_factor`` times the RMS displacement of its
+linked neighbours (weighted as the fit): where nothing moves, a detection a radius away is more
 likely a missed disk next to a spurious detection than a disk that jumped alone. A kept
 link brings the gate back to ``gate``.
 """
@@ -64,7 +64,7 @@ class LinkSettings(Settings):
                             "prediction is within this of the chosen one's (ambiguous)",
                             units="radii", lo=0.0, hi=2.0)
     motion_factor: float = setting(2.0, "second pass: the gate widens beyond gate only where the linked "
-                                   "neighbours move, to at most this times their RMS displacement",
+                                   "neighbours move, by at most this times their RMS displacement",
                                    lo=0.0, hi=100.0)
     neighbourhood: float = setting(5.0, "second pass: linked disks within this distance predict a disk's "
                                    "displacement", units="median radii", lo=1.0, hi=50.0)
