@@ -77,6 +77,8 @@ def test_link_disks_bad_input():
         link_disks(df.assign(id=[0, 1], x=[1.0, np.nan]))
     with pytest.raises(ValueError, match="search_range"):
         link_disks(df.assign(id=[0, 1]), search_range=0.0)
+    with pytest.raises(ValueError, match="LinkSettings"):
+        link_disks(df.assign(id=[0, 1]), settings={"gate": 1.0})
     assert link_disks(df.iloc[:0])["track"].size == 0
 
 

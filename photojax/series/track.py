@@ -89,10 +89,12 @@ def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: i
       (``0 .. n_tracks - 1`` by first appearance, see the module docstring).
     Raises:
       ValueError: missing columns, non-finite values, duplicate ids in a frame, a
-        non-positive search range or negative memory.
+        non-positive search range, negative memory or settings of another type.
     """
     import trackpy
 
+    if not isinstance(settings, LinkSettings):
+        raise ValueError(f"settings must be a photojax.series.LinkSettings, got {type(settings).__name__}")
     df = _check_disks(disks)
     out = df.copy()
     if len(df) == 0:
