@@ -113,8 +113,9 @@ def validate_inputs(image, disks: Disks, contacts: Contacts, optics: Optics, set
     validate_contacts(contacts, n)
     validate_optics(optics)
     check_against_image(img, disks, contacts, optics)
-    if settings.newton3 and settings.blur_model == "local" and float(optics.blur_sigma_px) > 0:
-        raise ValueError("newton3=True models blur exactly: use blur_model='auto' or 'exact'")
+    if settings.newton3 and settings.newton3_solver == "dense" and settings.blur_model == "local" and \
+            float(optics.blur_sigma_px) > 0:
+        raise ValueError("newton3_solver='dense' models blur exactly: use blur_model='auto' or 'exact'")
     shape = np.asarray(contacts.beta).shape
     if init is not None:
         if np.asarray(init.f).shape != shape or np.asarray(init.alpha).shape != shape:

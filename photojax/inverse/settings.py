@@ -111,6 +111,10 @@ class SolveSettings(Settings):
     newton3_exact_max: int = setting(6000, "largest number of frame force unknowns for an exact frame null "
                                      "space (above it, balance is a penalty)", lo=1, hi=1_000_000, integer=True)
     newton3_steps: int = setting(30, "iterations of the joint blocked LM", lo=1, hi=1000, integer=True)
+    newton3_solver: str = setting("sparse", "the joint fit's linear algebra: 'sparse' (per-disk blocks, brightness "
+                                  "and background eliminated per disk, sparse LU; the independent fit's pixels and "
+                                  "blur model) or 'dense' (the frame's dense normal matrix, exact blur: small "
+                                  "frames)", choices=("sparse", "dense"))
 
     @staticmethod
     def preset(name: str) -> "SolveSettings":

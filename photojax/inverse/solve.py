@@ -11,7 +11,7 @@ The method (each step its own module):
    :func:`photojax.inverse.lsq.least_squares`), scheduled by
    :mod:`~photojax.inverse.chunks`; a rescue round for disks whose residual stays high;
 4. optionally Newton's third law: one force per shared contact, the frame fitted jointly
-   (:mod:`~photojax.inverse.newton3`);
+   (:mod:`~photojax.inverse.newton3_sparse`, or the dense :mod:`~photojax.inverse.newton3`);
 5. per-disk status and uncertainty (:mod:`~photojax.inverse.result`).
 
 Forces are parametrised in the null space of each disk's 3 x 2K balance matrix
@@ -27,6 +27,7 @@ import numpy as np
 
 from photojax.inverse.chunks import ChunkScheduler, force_basis
 from photojax.inverse.newton3 import fit_newton3
+from photojax.inverse.newton3_sparse import fit_newton3_sparse
 from photojax.inverse.pixels import build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
 from photojax.inverse.result import FitResult, FrameFit, StartKind, condition_on_zero, contact_table, finalize
@@ -80,7 +81,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         raise TypeError(f"settings must be a SolveSettings, got {type(s).__name__}")
     img = validate_inputs(image, disks, contacts, optics, s, init)
     warm = _warm_mask(warm, init, np.asarray(disks.radii).shape[0])
-    plan = plan_frame(img, disks, contacts, optics, s, I0, background)
+    # the sparse joint fit starts from the plain independent fit (its chunks, pixels, blur model)
+    sparse_n3 = s.newton3 and s.newton3_solver == "sparse"
+    plan = plan_frame(img, disks, contacts, optics, s.replace(newton3=False) if sparse_n3 else s, I0, background)
     frame_basis = (*force_basis(plan.beta, plan.kmask, s.balance), balance_matrix(plan.beta, plan.kmask))
     sched = ChunkScheduler(plan, warm)
     try:
@@ -93,7 +96,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
     x = best.x * F1[:, None]
     fit = FrameFit(x[:, :K], x[:, K:], best.I0, best.bg, best.cost, best.status, best.it,
                    best.covx * (F1 ** 2)[:, None, None], np.zeros((0, 4), np.int64), "independent", best.npix)
-    if s.newton3:
+    if sparse_n3:
+        fit = fit_newton3_sparse(plan, pix, sched.spec, fit)
+    elif s.newton3:
         fit = fit_newton3(plan, pix, best, sched.spec, fit)
     return finalize(plan, pix, fit, frame_basis[2])._replace(start=best.start)
 
