@@ -9,9 +9,11 @@ paper's density) of 100, 400 and 1200 disks are fitted with their true disks and
 * ``newton3``: ``solver.newton3 = True`` with the sparse joint fit
   (:mod:`photojax.inverse.newton3_sparse`), which includes its own independent fit.
 
-Each mode is timed ``--repeat`` times after one untimed warm-up solve of the same frame (the
-compiled kernels are then cached, as for every frame of a folder after the first); the
-warm-up's time is recorded too (``first_s``: compilation included). Reported per frame: the
+Each mode is timed ``--repeat`` times after one warm-up solve of the same frame (the compiled
+kernels are then cached, as for every frame of a folder after the first); the warm-up's time
+is recorded too (``first_s``: compilation included). Wall and process CPU time are both
+recorded (on a loaded machine the CPU time is the steadier measure), and the joint stage's own
+share (``joint_stage``). Reported per frame: the
 times and their ratio, median / p90 of ``|F_fit - F_true| / |F_true|`` over the active
 contacts (and relative to each disk's mean true force), the two-sided disagreement of the
 shared contacts (:func:`photojax.pipeline.compare.two_sided_stats`; 0 by construction in the
@@ -82,16 +84,39 @@ def synthetic_case(n: int, repeat: int):
     out = {"case": f"synthetic_{n}", "n_disks": n, "shape": list(pf.image.shape), "generate_s": time.perf_counter() - t,
            "n_contacts": int(np.asarray(pf.contacts.mask).sum())}
     for name, s in (("independent", SolveSettings()), ("newton3", SolveSettings(newton3=True))):
-        times = []
+        times, cpu, joint = [], [], []
         for r in range(repeat + 1):
-            t = time.perf_counter()
+            JOINT.clear()
+            t, c = time.perf_counter(), time.process_time()
             res = fit_forces(pf.image, pf.disks, pf.contacts, pf.optics, s)
             times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
+            joint.append(dict(JOINT))
         out[name] = {"first_s": times[0], "times_s": times[1:], "time_s": float(np.min(times[1:])),
+                     "first_cpu_s": cpu[0], "cpu_s": float(np.min(cpu[1:])), "joint_stage": joint[1:],
                      **accuracy(res, pf)}
-    out["time_ratio_newton3_over_independent"] = out["newton3"]["time_s"] / out["independent"]["time_s"]
-    out["first_ratio_newton3_over_independent"] = out["newton3"]["first_s"] / out["independent"]["first_s"]
+    for k in ("time_s", "cpu_s", "first_s"):
+        out[f"ratio_{k}"] = out["newton3"][k] / out["independent"][k]
     return out
+
+
+#: wall / CPU seconds of the last sparse joint stage (fit_newton3_sparse), set by _timed_joint
+JOINT: dict = {}
+
+
+def _timed_joint():
+    """Time the joint stage inside fit_forces (the solver's own function, wrapped)."""
+    import photojax.inverse.solve as solve
+
+    inner = solve.fit_newton3_sparse
+
+    def timed(*a, **k):
+        t, c = time.perf_counter(), time.process_time()
+        r = inner(*a, **k)
+        JOINT.update(wall_s=time.perf_counter() - t, cpu_s=time.process_time() - c)
+        return r
+
+    solve.fit_newton3_sparse = timed
 
 
 def real_case():
@@ -134,6 +159,7 @@ def main(argv=None):
 
     from photojax.files import write_json_atomic
 
+    _timed_joint()
     res = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
                        "device": str(jax.devices()[0]), "load_avg_at_start": os.getloadavg()},
            "note": "wall times on a shared machine (see load_avg); ratios from the same process", "cases": []}

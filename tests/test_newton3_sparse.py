@@ -29,6 +29,13 @@ def lattice():
     return img + rng.normal(0.0, 0.03, img.shape), disks, contacts, forces
 
 
+@pytest.fixture(scope="module")
+def fits(lattice):
+    """The lattice's independent and sparse joint fits."""
+    img, disks, contacts, _ = lattice
+    return fit_forces(img, disks, contacts, OPT), fit_forces(img, disks, contacts, OPT, SPARSE)
+
+
 def _rel_err(res, forces, contacts):
     m = np.asarray(contacts.mask)
     return np.abs(res.forces.f - forces.f)[m] / np.asarray(forces.f)[m]
@@ -50,10 +57,9 @@ def test_sparse_equals_dense_on_the_same_pixels(lattice, monkeypatch):
     assert np.array_equal(sp.pairs, dense.pairs)
 
 
-def test_shared_contacts_balance_and_recovery(lattice):
+def test_shared_contacts_balance_and_recovery(lattice, fits):
     img, disks, contacts, forces = lattice
-    ind = fit_forces(img, disks, contacts, OPT)
-    sp = fit_forces(img, disks, contacts, OPT, SPARSE)
+    ind, sp = fits
     for a in (sp.fn, sp.ft, sp.stderr_fn, sp.stderr_ft, sp.cov_x, sp.I0, sp.background):
         assert np.all(np.isfinite(a))
     p = sp.pairs
@@ -69,12 +75,12 @@ def test_shared_contacts_balance_and_recovery(lattice):
     assert np.all(sp.status == Status.CONVERGED)
 
 
-def test_padded_contacts_change_nothing(lattice):
+def test_padded_contacts_change_nothing(lattice, fits):
     img, disks, contacts, forces = lattice
     n = len(disks.radii)
     pad = lambda a, v: np.concatenate([np.asarray(a), np.full((n, 2), v, np.asarray(a).dtype)], 1)
     c2 = scene.Contacts(pad(contacts.beta, 1.234), pad(contacts.mask, False), pad(contacts.partner, scene.NONE))
-    a = fit_forces(img, disks, contacts, OPT, SPARSE)
+    a = fits[1]
     b = fit_forces(img, disks, c2, OPT, SPARSE)
     assert np.allclose(b.fn[:, :4], a.fn, rtol=1e-7, atol=1e-12 * np.abs(a.fn).max())
     assert np.allclose(b.stderr_fn[:, :4], a.stderr_fn, rtol=1e-6)

@@ -299,7 +299,7 @@ def test_newton3_frame():
     ind = fit_forces(img, disks, contacts, OPT)
     n3 = fit_forces(img, disks, contacts, OPT, SolveSettings(newton3=True))
     _no_nan(n3)
-    assert n3.mode == "newton3-exact"
+    assert n3.mode == "newton3-sparse"
     assert len(n3.pairs) == 24  # 4x4 lattice: 2 * 4 * 3 shared contacts, each once
     assert len(contact_table(n3, contacts)) == 24 + 16
     p = n3.pairs
@@ -326,7 +326,7 @@ def test_newton3_stderr_zscore():
         m = np.asarray(contacts.mask)
         for newton3 in (False, True):
             r = fit_forces(img, disks, contacts, OPT, SolveSettings(newton3=newton3))
-            assert r.mode == ("newton3-exact" if newton3 else "independent")
+            assert r.mode == ("newton3-sparse" if newton3 else "independent")
             z = np.concatenate([(r.fn - fn_t)[m] / r.stderr_fn[m], (r.ft - ft_t)[m] / r.stderr_ft[m]])
             assert 0.7 <= np.std(z) <= 1.4, (seed, newton3, np.std(z))
             pooled[newton3].append(z)

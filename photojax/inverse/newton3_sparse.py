@@ -50,8 +50,9 @@ __all__ = ["BALANCE_STIFFNESS", "MAX_REJECTS", "ContactMap", "SparseJoint", "con
 BALANCE_STIFFNESS = 1e4
 #: consecutive rejected steps after which the joint LM stops (converged)
 MAX_REJECTS = 4
-#: columns of the identity solved at once for the covariance blocks
-_COV_BATCH = 512
+#: columns of the identity solved at once for the covariance blocks (SuperLU's solve slows
+#: down sharply with wide right-hand sides: 468 columns took 0.04 s in batches of 8, 1.3 s in 128)
+_COV_BATCH = 8
 
 
 class ContactMap(NamedTuple):
@@ -271,7 +272,7 @@ class SparseJoint:
         import scipy.sparse as sp
 
         du = np.maximum(np.diagonal(nm.Huu, 0, 1, 2), 1e-12 * max(float(np.max(nm.Huu, initial=0.0)), 1e-300))
-        Hinv = np.linalg.inv(nm.Huu + lam * du[:, :, None] * np.eye(2))
+        Hinv = np.linalg.inv(nm.Huu + (lam + 1e-12) * du[:, :, None] * np.eye(2))  # ridge: I0 with no fringe
         HzuHi = nm.Hzu @ Hinv
         Sd = nm.Hz - HzuHi @ nm.Hzu.transpose(0, 2, 1)
         gd = nm.gz - np.einsum("nab,nb->na", HzuHi, nm.gu)
@@ -290,10 +291,8 @@ class SparseJoint:
 
     def step(self, nm: _Normal, lam: float):
         """The damped step ``(dz, du)`` and its predicted cost decrease."""
-        from scipy.sparse.linalg import splu
-
         S, g, Hinv = self.reduced(nm, lam)
-        dz = -splu(S, permc_spec="MMD_AT_PLUS_A").solve(g) if len(g) else g
+        dz = -_factor(S).solve(g) if len(g) else g
         dzl = dz[self.cols] * np.repeat(self.plan.kmask, 2, axis=1)
         du = -np.einsum("nab,nb->na", Hinv, nm.gu + np.einsum("nab,na->nb", nm.Hzu, dzl)) * self.act_u
         # predicted decrease of the Gauss-Newton model: -g.d - 1/2 d^T H d, per disk summed
@@ -337,8 +336,6 @@ class SparseJoint:
     def covariance(self):
         """Covariance of every disk's x (N, 2K, 2K), fringe units squared: blocks of
         ``s^2 S^-1`` (``S`` the undamped Schur complement, ``s^2 = 2 cost / dof``)."""
-        from scipy.sparse.linalg import splu
-
         nm, n, K2 = self.nm, self.n, 2 * self.K
         S, _, _ = self.reduced(nm, 0.0)
         nz = S.shape[0]
@@ -347,7 +344,7 @@ class SparseJoint:
         s2 = 2.0 * float(nm.cost.sum()) / dof
         Sl = np.zeros((n, K2, K2))
         if nz:
-            lu = splu(S, permc_spec="MMD_AT_PLUS_A")
+            lu = _factor(S)
             owner = [np.nonzero((self.cols >= c0) & (self.cols < c0 + _COV_BATCH)) for c0 in range(0, nz, _COV_BATCH)]
             for b, c0 in enumerate(range(0, nz, _COV_BATCH)):
                 m = min(_COV_BATCH, nz - c0)
@@ -357,6 +354,14 @@ class SparseJoint:
                 ii, bb = owner[b]
                 Sl[ii, :, bb] = X[self.cols[ii], (self.cols[ii, bb] - c0)[:, None]]
         return self.L @ (Sl * s2) @ self.L.transpose(0, 2, 1)
+
+
+def _factor(S):
+    """Sparse LU of the symmetric positive definite ``S`` (CSC): a symmetric fill-reducing
+    ordering, diagonal pivots (stable for SPD; half the fill of threshold pivoting)."""
+    from scipy.sparse.linalg import splu
+
+    return splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
 
 def _fitted_pixels(plan, pix, start: FrameFit):
