@@ -87,13 +87,6 @@ def test_padded_contacts_change_nothing(lattice, fits):
     assert np.all(b.fn[:, 4:] == 0.0) and np.all(b.stderr_fn[:, 4:] == 0.0)
 
 
-def test_float32_image_runs_finite(lattice):
-    img, disks, contacts, forces = lattice
-    r = fit_forces(img.astype(np.float32), disks, contacts, OPT, SPARSE)
-    assert r.mode == "newton3-sparse" and np.all(np.isfinite(r.fn)) and np.all(np.isfinite(r.stderr_fn))
-    assert np.median(_rel_err(r, forces, contacts)) <= 0.01
-
-
 def test_contact_map_is_newton3_by_construction():
     # for any unknowns z the Cartesian forces of both sides of a shared contact are opposite
     rng = np.random.default_rng(1)
@@ -130,30 +123,37 @@ def test_pixelwise_jacobian_matches_autodiff(blur, censor):
     w = jnp.asarray(rng.uniform(size=150) > 0.2)
     spec = ModelSpec(dark=True, blur=blur, side=0, censor=censor)
     d = ns.DiskData(pts, y, w, jnp.ones(150, bool), jnp.asarray(R), beta, kmask, jnp.asarray(0.9))
+    lin = jax.jit(lambda q: ns._disk_linearise(spec, q, d))
+
+    def res(q):
+        S = phase_basis(pts, R, beta, kmask)
+        args = {"S": S, "y": y, "sat": 0.9, "inside": d.inside}
+        if blur:
+            bas = lambda pp: phase_basis(pp, R, beta, kmask)
+            args |= {"Sx": jax.jvp(bas, (pts,), (jnp.zeros_like(pts).at[:, 0].set(1.0),))[1],
+                     "Sy": jax.jvp(bas, (pts,), (jnp.zeros_like(pts).at[:, 1].set(1.0),))[1]}
+        return jnp.where(w, model_intensity(spec, q, args) - y, 0.0)
+
+    res_jac = jax.jit(lambda q: (res(q), jax.jacfwd(res)(q)))
     for x in (rng.normal(0.0, 0.5, 2 * K), np.zeros(2 * K)):
         p = jnp.asarray(np.concatenate([x, [0.8, 0.1]]))
-        c, JTJ, JTr = ns._disk_linearise(spec, p, d)
-
-        def res(q):
-            S = phase_basis(pts, R, beta, kmask)
-            args = {"S": S, "y": y, "sat": 0.9, "inside": d.inside}
-            if blur:
-                bas = lambda pp: phase_basis(pp, R, beta, kmask)
-                args |= {"Sx": jax.jvp(bas, (pts,), (jnp.zeros_like(pts).at[:, 0].set(1.0),))[1],
-                         "Sy": jax.jvp(bas, (pts,), (jnp.zeros_like(pts).at[:, 1].set(1.0),))[1]}
-            return jnp.where(w, model_intensity(spec, q, args) - y, 0.0)
-
-        J = jax.jacfwd(res)(p)
+        c, JTJ, JTr = lin(p)
+        r, J = res_jac(p)
         assert np.all(np.isfinite(JTJ)) and np.all(np.isfinite(JTr))
-        assert np.allclose(c, 0.5 * jnp.sum(res(p) ** 2), rtol=1e-12)
-        assert np.allclose(JTr, J.T @ res(p), rtol=1e-9, atol=1e-12)
+        assert np.allclose(c, 0.5 * jnp.sum(r ** 2), rtol=1e-12)
+        assert np.allclose(JTr, J.T @ r, rtol=1e-9, atol=1e-12)
         assert np.allclose(JTJ, J.T @ J, rtol=1e-9, atol=1e-12)
 
 
-def test_local_blur_model_allowed_with_sparse_only(lattice):
+def test_float32_local_blur_sparse_only(lattice):
+    # float32 works, and the sparse fit accepts the local blur model (the dense one models blur
+    # exactly only)
     img, disks, contacts, forces = lattice
     opt = OPT._replace(blur_sigma_px=0.6)
-    r = fit_forces(img, disks, contacts, opt, SPARSE.replace(blur_model="local"))
-    assert r.mode == "newton3-sparse" and np.all(np.isfinite(r.fn))
+    r = fit_forces(img.astype(np.float32), disks, contacts, opt, SPARSE.replace(blur_model="local"))
+    assert r.mode == "newton3-sparse"
+    for a in (r.fn, r.ft, r.stderr_fn, r.stderr_ft, r.I0):
+        assert np.all(np.isfinite(a))
+    assert np.median(_rel_err(r, forces, contacts)) <= 0.02  # the image has no blur: a small bias
     with pytest.raises(ValueError, match="newton3_solver='dense'"):
         fit_forces(img, disks, contacts, opt, DENSE.replace(blur_model="local"))
