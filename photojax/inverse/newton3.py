@@ -1,5 +1,6 @@
-"""Newton's third law mode: every shared disk-disk contact carries one force, the frame is
-fitted jointly.
+"""Newton's third law mode, dense (``solver.newton3_solver = "dense"``): every shared
+disk-disk contact carries one force, the frame is fitted jointly through its dense normal
+matrix (small frames; the default is the block-sparse :mod:`~photojax.inverse.newton3_sparse`).
 
 Each disk-disk contact carries one Cartesian force shared (equal and opposite) by both disks;
 walls are one-sided. The frame's unknowns ``z`` map linearly onto every disk's

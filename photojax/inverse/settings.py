@@ -108,8 +108,8 @@ class SolveSettings(Settings):
     dtype: str = setting("auto", "computation dtype; 'auto' follows the image (float32 or float64)",
                          choices=("auto", "float32", "float64"))
     # ---- Newton's third law
-    newton3_exact_max: int = setting(6000, "largest number of frame force unknowns for an exact frame null "
-                                     "space (above it, balance is a penalty)", lo=1, hi=1_000_000, integer=True)
+    newton3_exact_max: int = setting(6000, "dense joint fit: largest number of frame force unknowns for an exact "
+                                     "frame null space (above it, balance is a penalty)", lo=1, hi=1_000_000, integer=True)
     newton3_steps: int = setting(30, "iterations of the joint blocked LM", lo=1, hi=1000, integer=True)
     newton3_solver: str = setting("sparse", "the joint fit's linear algebra: 'sparse' (per-disk blocks, brightness "
                                   "and background eliminated per disk, sparse LU; the independent fit's pixels and "
