@@ -153,7 +153,8 @@ def finalize(plan, pix, fit: FrameFit, A) -> FitResult:
 
     Per disk: non-finite values are flagged ``DIVERGED`` (zeroed, stderr inf); a disk with no
     fitted pixel is ``NO_DATA`` with NaN forces and stderr on its contacts; forces
-    indistinguishable from zero (:data:`ZERO_FORCE_P`) are reported as 0; ``FAILED`` where the
+    indistinguishable from zero (:data:`ZERO_FORCE_P`) are reported as 0 (independent fits only:
+    in Newton's-third-law mode each shared force belongs to two disks); ``FAILED`` where the
     residual exceeds what noise and model error explain (:func:`misfit`). Also the rms
     residual over the fitted pixels and the balance residual."""
     fnv, ftv, I0f, bgf, cost, status, it, covx, pairs, mode, npix = fit
@@ -172,7 +173,7 @@ def finalize(plan, pix, fit: FrameFit, A) -> FitResult:
     rms = np.nan_to_num(rms, nan=np.inf)
     I0m = np.minimum(np.abs(np.nan_to_num(I0f)), pix.I0est)  # the fit's I0, at most the image's
     zero = zero_force(pix, cost, npix, nfree, misfit_limit(plan.settings, pix.sig, I0m) / plan.settings.fail_factor)
-    zero &= ~bad
+    zero &= ~bad & (len(pairs) == 0)  # Newton's third law: a shared force is not one disk's to zero
     fnv, ftv = np.where(zero[:, None], 0.0, fnv), np.where(zero[:, None], 0.0, ftv)
     status[zero] = Status.CONVERGED
     failed = misfit(plan.settings, cost, npix, nfree, pix.sig, I0m) & (status != Status.DIVERGED)
