@@ -79,8 +79,10 @@ def contact_map(beta, kmask, F1, pairs, fref: float) -> ContactMap:
     unknowns in units of ``fref`` (N).
 
     For a pair ``(i, k, j, l)`` with force ``F`` on disk i, ``fn_ik = -F . n_ik``,
-    ``ft_ik = -F . t_ik`` (``n = (cos b, sin b)``, ``t = (sin b, -cos b)``) and disk j, which
-    carries ``-F``, the opposite signs."""
+    ``ft_ik = -F . t_ik`` (``n = (cos b, sin b)``, ``t = (sin b, -cos b)``); disk j carries
+    ``-F`` in the frame ``n_jl = -n_ik``, so ``(fn, ft)`` are the same numbers on both sides
+    (detected betas of one contact differ from exactly opposite by rounding, 1e-7 rad in
+    float32: the frame is not taken from them)."""
     n, K = kmask.shape
     nb = np.stack([np.cos(beta), np.sin(beta)], -1)
     tb = np.stack([np.sin(beta), -np.cos(beta)], -1)
@@ -91,7 +93,7 @@ def contact_map(beta, kmask, F1, pairs, fref: float) -> ContactMap:
     if Q:
         i, k, j, l = pairs.T
         idx[i, k] = idx[j, l] = np.arange(Q)
-        T[i, k], T[j, l] = -rot[i, k], rot[j, l]
+        T[i, k] = T[j, l] = -rot[i, k]  # disk j's contact frame: exactly the opposite of disk i's
     paired = np.zeros((n, K), bool)
     if Q:
         paired[pairs[:, 0], pairs[:, 1]] = paired[pairs[:, 2], pairs[:, 3]] = True
