@@ -136,7 +136,8 @@ class ChunkScheduler:
         self.warm = None if warm is None or not np.any(warm) else np.asarray(warm, bool)
         self.bs = plan.bs  # the current pass's chunk size
         self.gspec = GuessSpec(plan.dark, plan.blur, plan.side, int(s.n_scales), float(s.span), int(s.n_starts),
-                               not s.fit_I0, not s.fit_background, bool(s.newton3), 1 if plan.lattice else 2)
+                               not s.fit_I0, not s.fit_background, bool(s.newton3), 1 if plan.lattice else 2,
+                               grid=(int(s.grid_magnitudes), int(s.grid_directions)))
         self.ahead, self.pool, self.classes = {}, None, ()
         self.spec = self.fn = self.pix = self.best = None
         self.done, self.pending, self.deferred, self.pads = [], [], [], []
@@ -244,12 +245,15 @@ class ChunkScheduler:
             self._run_pass(np.arange(p.n), x_init, use_init)
         else:
             self._warm_passes(x_init, use_init)
+        first, self.gspec = self.gspec, self.gspec._replace(grid=(int(s.rescue_grid_magnitudes),
+                                                                  int(s.rescue_grid_directions)))
         for _ in range(int(s.rescue)):
             bad = np.nonzero(self._misfits())[0]
             if len(bad) == 0:
                 break
             # the first pass's chunk size (no new compiled shape), except in warm fits
             self._run_pass(bad, best.x, True, None if self.warm is None else self._pass_size(len(bad)))
+        self.gspec = first
         return best
 
     def _pass_size(self, m: int) -> int:

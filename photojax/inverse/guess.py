@@ -46,6 +46,8 @@ class GuessSpec(NamedTuple):
         checkerboard already: a stride there can alias with the lattice).
       warm: warm start: no guess search; the starts are the given ``init_th`` and scalings of
         it (:func:`_warm_select`).
+      grid: magnitudes and directions of the coarse contact-refinement grid
+        (:func:`_refine`); denser grids resolve the narrower basins of high loads.
     """
 
     dark: bool
@@ -59,6 +61,7 @@ class GuessSpec(NamedTuple):
     want_full: bool
     g2_stride: int = 2
     warm: bool = False
+    grid: tuple = (36, 9)
 
 
 class GuessData(NamedTuple):
@@ -223,14 +226,16 @@ def _refine(d: GuessData, G, sg, splits, I0_range, n_sweeps, spec: GuessSpec):
     """Contact-by-contact refinement (Gauss-Seidel over the active contacts, in slot order):
     for contact k a magnitude x direction grid on its near-field pixels, the other contacts'
     fields included, from the two G^2 starts (the second replaced by the init where there is
-    one); ``n_sweeps`` coarse sweeps, then one fine sweep. Returns the two refined
+    one); ``n_sweeps`` coarse sweeps on the ``spec.grid`` grid (magnitudes log-spaced over
+    ``[0.1, 4]`` times the G^2 scale, directions over +-0.8 rad), then one fine sweep. Returns the two refined
     ``x = [fn, ft]`` (2, 2K) (fringe units)."""
     K = d.beta.shape[-1]
     km = d.kmask
     dt = d.pts.dtype
     Gnear = G[d.near_idx]  # (K,Pn,2,2K)
     yk = d.y[d.near_idx]  # (K,Pn)
-    grids = (jnp.asarray(np.geomspace(0.1, 4.0, 36), dt), jnp.asarray(np.linspace(-0.8, 0.8, 9), dt),
+    n_mag, n_dir = spec.grid
+    grids = (jnp.asarray(np.geomspace(0.1, 4.0, n_mag), dt), jnp.asarray(np.linspace(-0.8, 0.8, n_dir), dt),
              jnp.asarray(np.geomspace(0.85, 1.18, 7), dt), jnp.asarray(np.linspace(-0.12, 0.12, 5), dt))
     kmm = jnp.concatenate([km, km])
     sweep = partial(_sweep_contact, d=d, near=(Gnear, yk), sg0=sg[0], grids=grids, I0_range=I0_range, dark=spec.dark)
