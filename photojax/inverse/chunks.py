@@ -245,14 +245,17 @@ class ChunkScheduler:
             self._run_pass(np.arange(p.n), x_init, use_init)
         else:
             self._warm_passes(x_init, use_init)
-        first, self.gspec = self.gspec, self.gspec._replace(grid=(int(s.rescue_grid_magnitudes),
-                                                                  int(s.rescue_grid_directions)))
-        for _ in range(int(s.rescue)):
+        first = self.gspec
+        for r in range(int(s.rescue)):
             bad = np.nonzero(self._misfits())[0]
             if len(bad) == 0:
                 break
+            # rounds after the first: a fresh search on the dense refinement grid (GuessSpec.grid),
+            # without the misfitted answer as a start (its basin would win the selection again)
+            if r == 1:
+                self.gspec = first._replace(grid=(int(s.rescue_grid_magnitudes), int(s.rescue_grid_directions)))
             # the first pass's chunk size (no new compiled shape), except in warm fits
-            self._run_pass(bad, best.x, True, None if self.warm is None else self._pass_size(len(bad)))
+            self._run_pass(bad, best.x, r == 0, None if self.warm is None else self._pass_size(len(bad)))
         self.gspec = first
         return best
 

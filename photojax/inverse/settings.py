@@ -93,12 +93,14 @@ class SolveSettings(Settings):
                                    "(log-spaced over 0.1-4 times the G^2 scale)", lo=4, hi=1024, integer=True)
     grid_directions: int = setting(9, "contact refinement of the guess: directions of its coarse grid (over "
                                    "+-0.8 rad)", lo=3, hi=129, integer=True)
-    rescue: int = setting(1, "extra rounds for disks whose residual stays far above the noise", lo=0, hi=10,
-                          integer=True)
-    rescue_grid_magnitudes: int = setting(128, "grid_magnitudes of the rescue rounds: a denser grid finds the "
-                                          "narrow basins of high loads (8-20 rim fringes)", lo=4, hi=1024,
-                                          integer=True)
-    rescue_grid_directions: int = setting(17, "grid_directions of the rescue rounds", lo=3, hi=129, integer=True)
+    rescue: int = setting(2, "extra rounds for disks whose residual stays far above the noise, each from the "
+                          "guess stage and the disk's best fit so far (the lower cost kept); the first on the "
+                          "guess grid, the others on the rescue grid", lo=0, hi=10, integer=True)
+    rescue_grid_magnitudes: int = setting(141, "grid_magnitudes of the rescue rounds after the first: a denser "
+                                          "grid finds the narrow basins of high loads (8-20 rim fringes)", lo=4,
+                                          hi=1024, integer=True)
+    rescue_grid_directions: int = setting(17, "grid_directions of the rescue rounds after the first", lo=3,
+                                          hi=129, integer=True)
     stage1_steps: int = setting(0, "optional LM steps with I0 held at the image estimate before the full fit",
                                 lo=0, hi=1000, integer=True)
     # ---- Levenberg-Marquardt

@@ -1,0 +1,63 @@
+"""Convergence from the automatic guess at high loads (issue 21): the dense rescue round.
+
+Two R = 40 px disks at 14 rim fringes (``synthetic.rim_fringes_to_scale``), 3-5 contacts,
+rendered with ``supersample=2`` plus noise 0.015 I0. The seeded frame's first disk lands in a
+wrong basin from the guess on the guess stage's 36 x 9 refinement grid, with or without one
+rescue round on it; the second rescue round, on the denser grid (``rescue_grid_magnitudes`` x
+``rescue_grid_directions``), finds the right one. Error: the disk's worst contact over its
+mean force (as ``tests/test_status.py``).
+"""
+import numpy as np
+import pytest
+
+from photojax import scene, synthetic
+from photojax.forward.render import render
+from photojax.forward.stress import fringe_force
+from photojax.inverse.guess import GuessSpec
+from photojax.inverse.settings import SolveSettings
+from photojax.inverse.solve import fit_forces
+from photojax.status import Status
+
+OPT = scene.Optics()
+
+
+@pytest.fixture(scope="module")
+def frame():
+    rng = np.random.default_rng(1009)
+    shape, disks, contacts, forces = synthetic.random_frame(rng, 2, radii=40.0, k=(3, 5),
+                                                            fringes=synthetic.rim_fringes_to_scale(14.0), K=5)
+    img = np.asarray(render(shape, disks, contacts, forces, OPT, supersample=2)) + rng.normal(0, 0.015, shape)
+    return img, disks, contacts, forces
+
+
+def _worst(res, forces, contacts):
+    m = np.asarray(contacts.mask)
+    f = np.asarray(forces.f)
+    mean = np.where(m, f, 0.0).sum(1) / m.sum(1)
+    return np.where(m, np.abs(np.asarray(res.forces.f) - f), 0.0).max(1) / np.maximum(
+        mean, 0.5 * fringe_force(40.0, OPT.f_sigma, OPT.m_per_px))
+
+
+def test_dense_rescue_converges(frame):
+    """One rescue round leaves disk 0 in a wrong basin, flagged ``failed``; the default second
+    round (dense grid) converges it within 2 %; both disks honest either way."""
+    img, disks, contacts, forces = frame
+    one = fit_forces(img, disks, contacts, OPT, SolveSettings(rescue=1))
+    e1 = _worst(one, forces, contacts)
+    assert e1[0] > 0.10 and one.status[0] == Status.FAILED
+    res = fit_forces(img, disks, contacts, OPT)
+    e = _worst(res, forces, contacts)
+    assert np.all(e <= 0.02) and np.all(res.status == Status.CONVERGED)
+    for r, err in ((one, e1), (res, e)):  # never converged while wrong, never failed while right
+        assert not np.any((r.status == Status.CONVERGED) & (err > 0.10))
+        assert not np.any((r.status == Status.FAILED) & (err <= 0.01))
+
+
+def test_grid_setting_reaches_guess():
+    """The grid settings reach the guess stage's static spec; defaults: 36 x 9, rescue 141 x 17."""
+    s = SolveSettings()
+    assert (s.grid_magnitudes, s.grid_directions, s.rescue) == (36, 9, 2)
+    assert (s.rescue_grid_magnitudes, s.rescue_grid_directions) == (141, 17)
+    assert GuessSpec(True, 0.0, 0, 12, 3.0, 1, False, False, False).grid == (36, 9)
+    with pytest.raises(ValueError):
+        SolveSettings(rescue_grid_directions=1)
