@@ -254,9 +254,11 @@ class ChunkScheduler:
             # without the misfitted answer as a start (its basin would win the selection again)
             if r == 1:
                 self.gspec = first._replace(grid=(int(s.rescue_grid_magnitudes), int(s.rescue_grid_directions)))
-            # the first pass's chunk size (no new compiled shape), except in warm fits
-            self._run_pass(bad, best.x, r == 0, None if self.warm is None else self._pass_size(len(bad)))
-        self.gspec = first
+            # the first pass's chunk size (no new compiled shape), except in warm fits and on the
+            # dense grid (new kernels anyway: chunks sized to the disks, not padded to the frame's)
+            small = self.warm is not None or r > 0
+            self._run_pass(bad, best.x, r == 0, self._pass_size(len(bad)) if small else None)
+        self.gspec, self.bs = first, self.plan.bs
         return best
 
     def _pass_size(self, m: int) -> int:
