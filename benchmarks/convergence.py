@@ -7,8 +7,9 @@ Cases (each small enough for a few minutes on a loaded 2-core machine):
   ``supersample=2`` plus noise 0.02 I0;
 * ``moderate``: the same at 1.5-4 rim fringes (ordinary frames: point-load accuracy and time);
 * ``movie_<k>``: frames of the benchmark movie (:mod:`photojax.jamming.movie`, 320 disks of
-  R ~ 14 px, blur 0.8 px, noise, vignetting) fitted with their true disks and contacts (the
-  solver alone, no detection), from the movie cached by ``benchmarks/series.py``.
+  R ~ 14 px, blur 0.8 px, noise, vignetting; the default :class:`~photojax.jamming.movie.MovieSpec`) fitted with their
+  true disks and contacts (the solver alone, no detection), from the movie cached by
+  ``benchmarks/series.py``.
 
 Per disk: the worst contact's force error relative to the disk's mean force (at least half a
 fringe force, as ``tests/test_status.py``), and its status. Per case and setting: the fraction
@@ -61,10 +62,11 @@ def synthetic_case(name, n, seed):
 
 def movie_case(k, cache):
     """A movie frame with its true disks, contacts and forces (None when no movie is cached)."""
-    from photojax.jamming.movie import load_movie, movie_frame
+    from photojax.jamming.movie import MovieSpec, load_movie, movie_frame
 
+    # the movie of this checkout's default spec (others may share the folder prefix)
     folders = sorted(Path(cache).glob("movie_n320_a92_s0_*"))
-    mv = next((m for m in (load_movie(f) for f in folders) if m is not None), None)
+    mv = next((m for m in (load_movie(f, MovieSpec()) for f in folders) if m is not None), None)
     if mv is None:
         return None
     mf = movie_frame(mv, k)
@@ -115,6 +117,7 @@ def main(argv=None):
     names = list(SYNTH) + [f"movie_{k}" for k in (MOVIE_FRAMES[1:2] if a.quick else MOVIE_FRAMES)]
     if a.cases:
         names = [c for c in names if c in a.cases.split(",")]
+    path = Path(a.out) if a.out else RES / ("convergence_quick.json" if a.quick else "convergence.json")
     out = {"settings": {k: {f: getattr(v, f) for f in ("grid_magnitudes", "grid_directions", "rescue",
                                                         "rescue_grid_magnitudes", "rescue_grid_directions")}
                         for k, v in SETTINGS.items()}, "cases": {}}
@@ -128,8 +131,7 @@ def main(argv=None):
         for k, r in out["cases"][name].items():
             print(f"{name:12s} {k:7s} " + " ".join(f"{q}={v:.4g}" if isinstance(v, float) else f"{q}={v}"
                                                   for q, v in r.items()), flush=True)
-    path = Path(a.out) if a.out else RES / ("convergence_quick.json" if a.quick else "convergence.json")
-    write_json_atomic(path, out)
+        write_json_atomic(path, out)  # after every case: an interrupted run keeps the cases done
     print(f"wrote {path}")
 
 
