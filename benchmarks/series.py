@@ -302,35 +302,51 @@ def default_range(linked) -> float:
     return default_search_range(linked["r"])
 
 
+def _whole_errors(linked) -> dict:
+    """Tracks, and the tracks holding several particles / particles over several tracks."""
+    m = linked[linked.true_id >= 0]
+    return {"tracks": int(linked.track.nunique()),
+            "tracks_with_several_particles": int((m.groupby("track").true_id.nunique() > 1).sum()),
+            "particles_over_several_tracks": int((m.groupby("true_id").track.nunique() > 1).sum())}
+
+
 def only_tracking(mv, spec, args, out):
-    """``--only-tracking``: detect every frame, link them all with ``link_disks`` and count
-    the errors against the particle ids, separately for the unjammed part (coarse compression
+    """``--only-tracking``: detect every frame, link them all with ``link_disks`` (its default
+    settings: trackpy, then the second pass of ``photojax.series.linking``) and count the
+    errors against the particle ids, separately for the unjammed part (coarse compression
     steps and the bisection's trials, independent relaxations with large rearrangements
-    between them: not a movie) and the quasi-static sequence (tag ``fine``)."""
+    between them: not a movie) and the quasi-static sequence (tag ``fine``); trackpy's pass
+    alone (``relink=False``) is reported next to it."""
     from photojax.files import jsonable, write_json_atomic
+    from photojax.series.linking import LinkSettings
     from photojax.series.track import link_disks
 
     t0 = time.perf_counter()
     dets, truth = detect_all(mv, args)
     t_det = time.perf_counter() - t0
+    t0 = time.perf_counter()
     linked = link_disks(dets)
+    t_link = time.perf_counter() - t0
+    first = link_disks(dets, settings=LinkSettings(relink=False))
     fine = [k for k, tag in enumerate(mv.tags) if tag == "fine"]
     quasi = [k for k in fine[:-1] if k + 1 in fine]
     unjammed = [k for k in range(len(mv.tags) - 1) if k not in quasi]
-    m = linked[linked.true_id >= 0]
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0]},
               "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states),
-              "detection_seconds": t_det, "search_range_px": default_range(linked),
+              "detection_seconds": t_det, "linking_seconds": t_link, "link_settings": LinkSettings().to_mapping(),
+              "search_range_px": default_range(linked),
               "median_radius_px": float(np.median(dets.r)), "detections": int(len(linked)),
-              "tracks": int(linked.track.nunique()), "particles": int(truth.id.nunique()),
-              "tracks_with_several_particles": int((m.groupby("track").true_id.nunique() > 1).sum()),
-              "particles_over_several_tracks": int((m.groupby("true_id").track.nunique() > 1).sum()),
+              "particles": int(truth.id.nunique()), **_whole_errors(linked),
               "unjammed_steps": {"note": "coarse compression steps and bisection trials below phi_c, then the jump "
                                          "to the first quasi-static frame: independent relaxations with large "
                                          "rearrangements between them, not a movie",
                                  **_part_errors(linked, truth, unjammed)},
               "quasi_static": {"note": "consecutive frames of the compression above phi_c (tag fine)",
                                **_part_errors(linked, truth, quasi)},
+              "trackpy_pass_alone": {"note": "link_disks(relink=False): trackpy within the search range only",
+                                     **_whole_errors(first),
+                                     "unjammed_broken_links": _part_errors(first, truth, unjammed)["broken_links"],
+                                     "quasi_static_broken_links": _part_errors(first, truth, quasi)["broken_links"]},
               "per_frame_truth": truth.groupby("frame")[["phi", "P"]].first().reset_index().to_dict("records")}
     write_json_atomic(out, jsonable(result))
     print(json.dumps(jsonable(result), indent=1))
@@ -361,9 +377,30 @@ def fits(df) -> dict:
                            for t in THRESHOLDS}
     out["differences"] = {"beta": g("Z_rec", "beta") - g("Z_true", "beta"), "Zc": g("Z_rec", "Zc") - g("Z_true", "Zc"),
                           "psi": g("P_rec", "psi") - g("P_true", "psi")}
+    out["resolution"] = z_fit_resolution(x, df.Z_nr_true.to_numpy()[jam], df.Z_nr_rec.to_numpy()[jam])
     d = out["differences"]
     out["acceptance"] = {"beta_within_0.05": bool(abs(d["beta"]) <= 0.05), "Zc_within_0.1": bool(abs(d["Zc"]) <= 0.1),
                          "psi_within_0.05": bool(abs(d["psi"]) <= 0.05)}
+    return out
+
+
+def z_fit_resolution(x, z_true, z_rec, reps: int = 40, seed: int = 0) -> dict:
+    """How far beta and Zc move when the simulation's own Z(phi) is perturbed by per-frame
+    noise: the spread (std over ``reps`` replicates) of the fitted beta and Zc for Gaussian
+    noise of 0.01 per frame and of the recovered Z's measured rms error per frame. The
+    recovered fit cannot be expected closer to the simulation's than this spread."""
+    from photojax import analysis as A
+
+    rms = float(np.sqrt(np.nanmean(np.square(z_rec - z_true))))
+    rng = np.random.default_rng(seed)
+    out = {"z_rms_error_per_frame": rms, "frames": int(len(x))}
+    for name, sig in (("noise_0.01", 0.01), ("noise_measured", rms)):
+        p = [A.fit_contact_number(x, z_true + rng.normal(0.0, sig, len(x)), phi_c=0.0) for _ in range(reps)]
+        b = np.array([r.params["beta"] for r in p if r.ok])
+        zc = np.array([r.params["Zc"] for r in p if r.ok])
+        out[name] = {"sigma": sig, "fits_ok": int(len(b)), "beta_std": float(np.std(b)) if len(b) else None,
+                     "Zc_std": float(np.std(zc)) if len(zc) else None,
+                     "beta_p90_abs_shift": float(np.percentile(np.abs(b - np.median(b)), 90)) if len(b) else None}
     return out
 
 
@@ -400,6 +437,7 @@ def parse(argv=None):
     ap.add_argument("--subsample", type=int, default=4, help="solver.subsample")
     ap.add_argument("--threshold", type=float, default=0.1, help="analysis.z_force_threshold (fraction of the mean)")
     ap.add_argument("--stride", type=int, default=1, help="solve every stride-th frame of the movie (CPU budget)")
+    ap.add_argument("--first", type=int, default=0, help="first frame solved (e.g. the first above phi_c)")
     ap.add_argument("--speed-frames", type=int, default=None,
                     help="contiguous frames (the middle of the movie) timed warm and with Dask (default all)")
     ap.add_argument("--only-speed", action="store_true",
@@ -438,7 +476,7 @@ def main(argv=None):
         ns = min(args.speed_frames or len(every), len(every))
         rows = solve_cold(mv, every[(len(every) - ns) // 2:][:ns], args)[0]
         return speed(mv, {"spec": spec.to_mapping(), "stride": args.stride, "table": rows}, args, out)
-    frames = list(range(0, len(mv.states), max(args.stride, 1)))
+    frames = list(range(args.first, len(mv.states), max(args.stride, 1)))
     print(f"movie: {len(mv.states)} frames (solving {len(frames)}), {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
     rows, dets, t_cold = solve_cold(mv, frames, args)
     df = pd.DataFrame(rows)
@@ -446,7 +484,7 @@ def main(argv=None):
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
                           "PHOTOJAX_THREADS": os.environ.get("PHOTOJAX_THREADS")},
               "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states), "stride": args.stride,
-              "frames": len(frames),
+              "frames": len(frames), "first": args.first,
               "frames_below_phi_c": int((df.dphi <= 0).sum()), "movie_seconds": t_sim,
               "simulation_seconds": mv.seconds,
               "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": 3.0,

@@ -49,9 +49,11 @@ def test_synthetic_frame_disks_contacts_forces_Z(solved):
     assert fr.summary["two_sided_disagreement"]["median"] < 0.02  # independent fits of shared contacts agree
     assert fr.summary["fit_correlation"] > 0.98
     # tables have the documented columns
-    for col in ("id", "x", "y", "r", "edge", "Z", "rattler", "sxx", "syy", "sxy", "pressure", "rms", "I0",
-                "background", "status"):
+    for col in ("id", "x", "y", "r", "edge", "Z", "rattler", "sxx", "syy", "sxy", "pressure", "rms", "noise",
+                "chi2_red", "I0", "background", "status"):
         assert col in fr.disks
+    ok = fr.disks.status == 0
+    assert 0.8 < fr.disks.chi2_red[ok].median() < 1.25  # converged fits explain their pixels down to the noise
     for col in ("frame", "id1", "id2", "beta", "fn", "ft", "f", "alpha", "stderr_fn", "stderr_ft"):
         assert col in fr.contacts
     assert (fr.contacts.id2 == -1).sum() > 0  # wall contacts
@@ -106,7 +108,8 @@ def test_cli_solve_writes_skips_and_forces(small_image, tmp_path, capsys):
     assert s["n_disks"] == len(pf.disks.radii) and s["version"] and "solve" in s["timings_s"]
     assert s["settings"]["solver"]["subsample"] == 4
     ov = cv2.imread(str(fd / "overlay.png"))
-    assert ov is not None and ov.shape[1] > 2 * ov.shape[0]  # three panels side by side
+    H, W = tifffile.imread(str(img)).shape[:2]
+    assert ov is not None and ov.shape[1] / ov.shape[0] > 3.2 * W / H  # four panels side by side
     adj = (fd / "adjacency.txt").read_text().splitlines()
     assert len(adj) == s["n_contacts"] + s["n_disk_contacts"]  # both sides of shared contacts, like PeGS2
     m = (fd / "summary.json").stat().st_mtime_ns

@@ -101,6 +101,9 @@ class SolveSettings(Settings):
                                           hi=1024, integer=True)
     rescue_grid_directions: int = setting(17, "grid_directions of the rescue rounds after the first", lo=3,
                                           hi=129, integer=True)
+    neighbour_rescue: int = setting(4, "rounds restarting the disks that still fail from their converged "
+                                    "neighbours' forces on shared contacts (warm, lower cost kept; 0: off)",
+                                    lo=0, hi=10, integer=True)
     stage1_steps: int = setting(0, "optional LM steps with I0 held at the image estimate before the full fit",
                                 lo=0, hi=1000, integer=True)
     # ---- Levenberg-Marquardt

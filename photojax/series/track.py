@@ -3,13 +3,16 @@ contacts opening and closing.
 
 A detector numbers the disks of each frame afresh (reading order), so disk ``id`` 7 of one
 frame need not be disk 7 of the next. :func:`link_disks` links the detections of successive
-frames into tracks with trackpy (minimum total displacement, no disk used twice); the
-default search range is half the median radius: between two photographs of a quasi-static
-packing a disk moves far less than a radius, while two distinct disks' centres are at least
-about two radii apart, so every detection has at most one candidate and the link is
-unambiguous. A detection with no predecessor within the range starts a new track (a disk
-entering the view); a track with no successor ends (a disk leaving), unless it reappears
-within ``memory`` frames.
+frames into tracks in two passes. First trackpy (minimum total displacement, no disk used
+twice) within a search range of half the median radius: between two photographs of a
+quasi-static packing a disk mostly moves far less than a radius, while two distinct disks'
+centres are at least about two radii apart, so every detection has at most one candidate and
+the link is unambiguous. Then, for the disks that moved farther (a rearrangement: disks
+sliding together by a radius or more), :func:`photojax.series.linking.relink` joins the
+tracks broken between two frames, each predicted from the displacements of its linked
+neighbours, and refuses the joins it cannot tell apart (see that module). A detection with
+no predecessor starts a new track (a disk entering the view); a track with no successor
+ends (a disk leaving), unless it reappears within ``memory`` frames.
 
 Track ids are ``0 .. n_tracks - 1`` in order of first appearance (first frame, then the
 first position in reading order: rows of one radius, top to bottom, then left to right),
@@ -25,6 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+
+from photojax.series.linking import LinkSettings, relink
 
 __all__ = ["contact_events", "default_search_range", "link_disks", "track_contacts"]
 
@@ -50,9 +55,10 @@ def _check_disks(disks) -> pd.DataFrame:
     return df
 
 
-def default_search_range(r) -> float:
-    """Default linking range: half the median radius (px); see the module docstring."""
-    return 0.5 * float(np.median(np.asarray(r, float)))
+def default_search_range(r, settings: LinkSettings = LinkSettings()) -> float:
+    """Default linking range (px): ``settings.search_range`` (half) times the median radius; see
+    the module docstring."""
+    return settings.search_range * float(np.median(np.asarray(r, float)))
 
 
 def _first_appearance_order(frame, x, y, r, particle) -> np.ndarray:
@@ -65,30 +71,36 @@ def _first_appearance_order(frame, x, y, r, particle) -> np.ndarray:
     return np.array([new[p] for p in particle], int)
 
 
-def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: int = 0) -> pd.DataFrame:
-    """Link per-frame disk detections into tracks (trackpy).
+def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: int = 0,
+               settings: LinkSettings = LinkSettings()) -> pd.DataFrame:
+    """Link per-frame disk detections into tracks (trackpy, then the second pass of
+    :mod:`photojax.series.linking` for displacements beyond the search range).
 
     Args:
       disks: DataFrame with at least ``frame, id, x, y, r`` (one row per disk per frame;
         0-based px, ``id`` unique within a frame); other columns are kept.
-      search_range: largest displacement between two frames (px); default
-        :func:`default_search_range` (half the median radius).
+      search_range: trackpy's largest displacement between two frames (px); default
+        :func:`default_search_range` (``settings.search_range`` median radii).
       memory: frames a disk may be missing (undetected) and still keep its track.
+      settings: :class:`~photojax.series.linking.LinkSettings` (the search range in radii,
+        the second pass on or off and its gates).
     Returns:
       a copy of ``disks`` (same rows, same order) with an int column ``track``
       (``0 .. n_tracks - 1`` by first appearance, see the module docstring).
     Raises:
       ValueError: missing columns, non-finite values, duplicate ids in a frame, a
-        non-positive search range or negative memory.
+        non-positive search range, negative memory or settings of another type.
     """
     import trackpy
 
+    if not isinstance(settings, LinkSettings):
+        raise ValueError(f"settings must be a photojax.series.LinkSettings, got {type(settings).__name__}")
     df = _check_disks(disks)
     out = df.copy()
     if len(df) == 0:
         out["track"] = pd.Series(dtype=int)
         return out
-    sr = default_search_range(df["r"]) if search_range is None else float(search_range)
+    sr = default_search_range(df["r"], settings) if search_range is None else float(search_range)
     if not np.isfinite(sr) or sr <= 0:
         raise ValueError(f"search_range = {search_range!r} must be a positive number of px")
     if int(memory) != memory or memory < 0:
@@ -99,6 +111,9 @@ def link_disks(disks: pd.DataFrame, search_range: float | None = None, memory: i
     linked = trackpy.link(feats, sr, pos_columns=["x", "y"], t_column="frame", memory=int(memory))
     particle = np.empty(len(df), int)
     particle[linked["row"].to_numpy()] = linked["particle"].to_numpy()
+    if settings.relink:
+        particle = relink(feats["frame"].to_numpy(), feats[["x", "y"]].to_numpy(), df["r"].to_numpy(float), particle,
+                          settings)
     out["track"] = _first_appearance_order(feats["frame"].to_numpy(), feats["x"].to_numpy(), feats["y"].to_numpy(),
                                            df["r"].to_numpy(float), particle)
     return out
