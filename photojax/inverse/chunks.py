@@ -251,9 +251,10 @@ class ChunkScheduler:
     def fit(self, pix, frame_basis, x_init, use_init: bool) -> Best:
         """First pass over every disk from ``x_init`` (N, 2K) (fringe units; used as a start
         where ``use_init``), then ``rescue`` rounds for the disks whose residual stays above
-        what noise and model error explain (:func:`~photojax.inverse.result.misfit`), restarted
-        from their current answer (the lower cost is
-        kept). ``frame_basis``: ``(B, free, A)`` of the whole frame."""
+        what noise and model error explain (:func:`~photojax.inverse.result.misfit`): the first
+        restarted from their current answer; then the neighbour rounds; then the further
+        rounds, a fresh search on the dense grid; then the neighbour rounds again. Each disk
+        keeps its lower cost. ``frame_basis``: ``(B, free, A)`` of the whole frame."""
         p, s = self.plan, self.s
         self.pix, self.frame_basis = pix, frame_basis
         G_shape = (p.n, pix.P, 2, 2 * p.K) if s.newton3 else None
@@ -264,6 +265,8 @@ class ChunkScheduler:
             self._warm_passes(x_init, use_init)
         first = self.gspec
         for r in range(int(s.rescue)):
+            if r == 1:  # the neighbours' forces first: a warm restart is cheaper than the dense grid
+                self._neighbour_rounds()
             bad = np.nonzero(self._misfits())[0]
             if len(bad) == 0:
                 break
@@ -276,10 +279,14 @@ class ChunkScheduler:
             small = self.warm is not None or r > 0
             self._run_pass(bad, best.x, r == 0, self._pass_size(len(bad)) if small else None)
         self.gspec, self.bs = first, self.plan.bs
-        for _ in range(int(s.neighbour_rescue)):
+        self._neighbour_rounds()  # and again after the dense round: disks it fixed seed their neighbours
+        return best
+
+    def _neighbour_rounds(self):
+        """Up to ``neighbour_rescue`` neighbour rounds, while they lower some disk's cost."""
+        for _ in range(int(self.s.neighbour_rescue)):
             if not self._neighbour_round():
                 break
-        return best
 
     def _neighbour_round(self) -> bool:
         """One neighbour rescue round: the disks that did not converge or fail the misfit
