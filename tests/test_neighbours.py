@@ -34,7 +34,8 @@ def test_neighbour_rescue_recovers_failed_disks_and_never_hurts():
     their neighbours they converge to within 2 %, no disk's cost goes up and no disk is
     reported converged while wrong."""
     img, d, c, F, optics = _lattice()
-    fits = [pj.fit_forces(img, d, c, optics, pj.SolveSettings(neighbour_rescue=n)) for n in (0, 3)]
+    # one rescue round (no dense-grid round, which fixes these disks too): the neighbours alone
+    fits = [pj.fit_forces(img, d, c, optics, pj.SolveSettings(neighbour_rescue=n, rescue=1)) for n in (0, 3)]
     f, m = np.asarray(F.f), np.asarray(c.mask)
     err = [np.where(m, np.abs(r.forces.f - f) / f[m].mean(), 0).max(1) for r in fits]
     failed = [int((r.status == pj.Status.FAILED).sum()) for r in fits]
