@@ -16,7 +16,8 @@ centres and the force fit from the previous forces (:mod:`photojax.series.warm`)
 Default: independent mode (each disk fitted on its own, exactly balanced; the two-sided
 disagreement of shared contacts is reported in ``summary.json``). Newton's third law mode
 (``solver.newton3 = true``): the frame is then refitted jointly with one force per shared
-contact (a dense frame-level solve: seconds for 30 disks, minutes for 1000).
+contact (a sparse joint solve, ``solver.newton3_solver``: about 1.7x the independent fit's
+time on 1200 disks).
 
 Output tables (0-based ids and pixels, see ``docs/conventions.md``):
 
