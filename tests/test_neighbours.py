@@ -3,6 +3,7 @@ import numpy as np
 
 import photojax as pj
 from photojax.inverse.neighbours import neighbour_start
+from photojax.inverse.newton3 import pair_contacts
 from photojax.synthetic.scenes import lattice_frame
 
 
@@ -14,7 +15,9 @@ def test_neighbour_start_takes_the_trusted_partners_slots_in_own_units():
     K = 3
     x = np.arange(3 * 2 * K, dtype=float).reshape(3, 2 * K)
     F1 = np.array([1.0, 2.0, 4.0])
-    out, seeded = neighbour_start(x, partner, kmask, F1, np.array([False, True, False]))
+    pairs = pair_contacts(partner, kmask, np.zeros(partner.shape))
+    assert sorted(pairs.tolist()) == [[0, 0, 2, 1], [0, 1, 1, 0]]
+    out, seeded = neighbour_start(x, pairs, F1, np.array([False, True, False]))
     assert seeded.tolist() == [True, False, False]
     assert out[0, 1] == x[1, 0] * 2.0 and out[0, K + 1] == x[1, K + 0] * 2.0  # fn and ft, in disk 0's F1
     keep = np.ones_like(x, bool)

@@ -30,14 +30,15 @@ def shared_slots(contacts):
 
     Returns:
       ``(i, k, j, l)``: four (C,) int arrays, ``i < j``, slot ``k`` of disk ``i`` and slot ``l``
-      of disk ``j`` are the same contact (walls and one-sided slots are left out).
+      of disk ``j`` are the same contact (walls and one-sided slots are left out; two contacts
+      between the same disks are matched by angle,
+      :func:`photojax.inverse.newton3.pair_contacts`).
     """
-    mask, partner = np.asarray(contacts.mask, bool), np.asarray(contacts.partner)
-    slot = {(i, j): k for i, k, j in zip(*np.nonzero(mask), partner[mask])}
-    pairs = [(i, k, j, slot[(j, i)]) for (i, j), k in slot.items() if 0 <= i < j and (j, i) in slot]
-    if not pairs:
-        return tuple(np.zeros(0, np.int64) for _ in range(4))
-    return tuple(np.array(v, np.int64) for v in zip(*pairs))
+    from photojax.inverse.newton3 import pair_contacts
+
+    pairs = pair_contacts(np.asarray(contacts.partner), np.asarray(contacts.mask, bool),
+                          np.asarray(contacts.beta, float))
+    return tuple(pairs[:, c] for c in range(4))
 
 
 def _weights(a, b, ta, tb):

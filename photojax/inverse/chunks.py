@@ -48,6 +48,7 @@ from photojax.inverse import lsq
 from photojax.inverse.guess import GuessData, GuessSpec, starts
 from photojax.inverse.model import ModelSpec, residual_fn
 from photojax.inverse.neighbours import neighbour_start
+from photojax.inverse.newton3 import pair_contacts
 from photojax.inverse.pixels import early_bucket
 from photojax.inverse.plan import N_NEAR
 from photojax.inverse.result import StartKind, free_forces, misfit
@@ -152,6 +153,7 @@ class ChunkScheduler:
         s = self.s
         self.warm = None if warm is None or not np.any(warm) else np.asarray(warm, bool)
         self.bs = plan.bs  # the current pass's chunk size
+        self.pairs = None  # the shared contacts (Q, 4), for the neighbour rounds
         self.gspec = GuessSpec(plan.dark, plan.blur, plan.side, int(s.n_scales), float(s.span), int(s.n_starts),
                                not s.fit_I0, not s.fit_background, bool(s.newton3), 1 if plan.lattice else 2,
                                grid=(int(s.grid_magnitudes), int(s.grid_directions)))
@@ -294,8 +296,10 @@ class ChunkScheduler:
         contacts (:func:`~photojax.inverse.neighbours.neighbour_start`), the lower cost kept.
         True when some disk's cost went down."""
         p, best = self.plan, self.best
+        if self.pairs is None:  # the shared contacts, matched once per fit
+            self.pairs = pair_contacts(p.partner, p.kmask, p.beta)
         trusted = (best.status == Status.CONVERGED) & ~self._misfits()
-        x0, seeded = neighbour_start(best.x, p.partner, p.kmask, p.F1, trusted)
+        x0, seeded = neighbour_start(best.x, self.pairs, p.F1, trusted)
         sel = np.nonzero(seeded & (free_forces(p.kmask, self.s.balance) > 0))[0]
         if not len(sel):
             return False

@@ -14,17 +14,17 @@ import numpy as np
 __all__ = ["neighbour_start"]
 
 
-def neighbour_start(x, partner, kmask, F1, trusted):
+def neighbour_start(x, pairs, F1, trusted):
     """Starts ``x`` for the untrusted disks from their trusted partners' forces.
 
-    ``x_i[k] = x_j[l] F1_j / F1_i`` for slot ``k`` of an untrusted disk ``i`` whose partner
-    ``j`` is trusted and holds the contact in slot ``l`` (both ``fn`` and ``ft``; ``x`` is in
-    each disk's fringe units ``F1``); every other slot keeps ``x``.
+    ``x_i[k] = x_j[l] F1_j / F1_i`` for each shared contact ``(i, k, j, l)`` (either way
+    round) of an untrusted disk ``i`` whose partner ``j`` is trusted (both ``fn`` and ``ft``;
+    ``x`` is in each disk's fringe units ``F1``); every other slot keeps ``x``.
 
     Args:
       x: (N, 2K) per-disk parameters ``[fn / F1, ft / F1]``.
-      partner: (N, K) int partner disk (``< 0``: wall or padding).
-      kmask: (N, K) bool active slots.
+      pairs: (Q, 4) int, each shared contact once
+        (:func:`~photojax.inverse.newton3.pair_contacts`).
       F1: (N,) fringe force of each disk (N).
       trusted: (N,) bool, the disks whose fit is a measurement.
 
@@ -33,17 +33,13 @@ def neighbour_start(x, partner, kmask, F1, trusted):
       least one slot taken from a trusted partner.
     """
     x = np.array(x, float)
-    partner, kmask = np.asarray(partner), np.asarray(kmask, bool)
-    trusted = np.asarray(trusted, bool)
-    n, K = kmask.shape
-    i, k = np.nonzero(kmask & (partner >= 0))
-    j = partner[i, k]
-    use = ~trusted[i] & trusted[j]
-    i, k, j = i[use], k[use], j[use]
-    back = (partner[j] == i[:, None]) & kmask[j]  # (M, K): the partner's slot of the contact
-    has = back.any(1)
-    i, k, j, l = i[has], k[has], j[has], np.argmax(back[has], 1)
-    scale = np.asarray(F1, float)[j] / np.asarray(F1, float)[i]
+    n, K = x.shape[0], x.shape[1] // 2
+    trusted, F1 = np.asarray(trusted, bool), np.asarray(F1, float)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 4)
+    # both directions: (untrusted disk, its slot, trusted partner, the partner's slot)
+    sides = np.concatenate([pairs, pairs[:, [2, 3, 0, 1]]])
+    i, k, j, l = sides[~trusted[sides[:, 0]] & trusted[sides[:, 2]]].T
+    scale = F1[j] / F1[i]
     out = x.copy()
     out[i, k] = x[j, l] * scale
     out[i, K + k] = x[j, K + l] * scale
