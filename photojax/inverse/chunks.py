@@ -265,10 +265,11 @@ class ChunkScheduler:
             self._run_pass(np.arange(p.n), x_init, use_init)
         else:
             self._warm_passes(x_init, use_init)
-        first = self.gspec
+        first, after_neighbours = self.gspec, None
         for r in range(int(s.rescue)):
             if r == 1:  # the neighbours' forces first: a warm restart is cheaper than the dense grid
                 self._neighbour_rounds()
+                after_neighbours = best.cost.copy()
             bad = np.nonzero(self._misfits())[0]
             if len(bad) == 0:
                 break
@@ -281,7 +282,10 @@ class ChunkScheduler:
             small = self.warm is not None or r > 0
             self._run_pass(bad, best.x, r == 0, self._pass_size(len(bad)) if small else None)
         self.gspec, self.bs = first, self.plan.bs
-        self._neighbour_rounds()  # and again after the dense round: disks it fixed seed their neighbours
+        # (again) after the dense round, if it fixed any disk: those seed their neighbours; were
+        # nothing changed, the rounds would restart the same disks from the same forces
+        if after_neighbours is None or np.any(best.cost < after_neighbours * (1.0 - 1e-9)):
+            self._neighbour_rounds()
         return best
 
     def _neighbour_rounds(self):
