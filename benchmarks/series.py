@@ -2,29 +2,36 @@
 
 The movie (:mod:`photojax.jamming.movie`): one sample of the jamming simulation compressed
 quasi-statically through phi_c, every state rendered as a photograph (noise, blur,
-vignetting and a lighting gradient), the same disks throughout. Every frame is solved from
-its photographs alone (:func:`photojax.solve_image`: detect, contacts, forces) and compared
-with the simulation:
+vignetting and a lighting gradient), the same disks throughout. By default 320 disks of
+28 px, ``phi - phi_c`` from 5e-3 to 5e-2 (92 frames above phi_c, 15 below), the most loaded
+disk of the densest frame at 6 fringes, so that the weakest frame's forces are still resolved.
+Every frame is solved from its photographs alone (:func:`photojax.solve_image`: detect,
+contacts, forces), as a series run solves it: ``--chain warm`` (default) starts each frame
+from the frame solved before it, ``--chain cold`` solves each from scratch. Compared with the
+simulation:
 
-* frames/s cold (every frame solved from scratch, one process), warm (each frame started
-  from the previous one, ``solve_image(previous=...)``) and with 2 Dask workers
-  (``photojax.series.run_series``), when those are available in this checkout; warm and Dask
-  run on ``--speed-frames`` contiguous frames, compared with the cold times of the same frames;
+* frames/s of the measured chain, and on ``--speed-frames`` contiguous frames warm vs cold
+  (the same frames, one process) and with 2 Dask workers (``photojax.series.run_series``);
 * per frame: the median force error of the true contacts above the Z threshold, Z and P
-  recovered vs the truth (Z counted with ``analysis.z_force_threshold`` in both);
+  recovered vs the truth (Z counted with ``analysis.z_force_threshold`` in both, by the
+  threshold alone: ``--significance 0``), and ``threshold_se``, the median standard error of
+  the recovered contacts near the threshold in units of it (from the fit alone);
 * tracking: the recovered disks linked across frames (``photojax.series.link_disks``)
   against the particle ids (wrong links and broken tracks; zero required);
 * the jamming laws fitted the paper's way, phi_c fixed at the simulation's
   (:func:`photojax.analysis.fit_contact_number`, :func:`photojax.analysis.fit_pressure`),
-  from the images and from the simulation: beta, Zc (rattlers removed) and psi.
+  from the images and from the simulation, on the same frames: those above phi_c whose
+  photographs resolve the threshold (``threshold_se <= 1/3``; the fits over every frame
+  above phi_c are reported too): beta, Zc (rattlers removed) and psi.
 
-Usage: ``python benchmarks/series.py [--quick] [--n N] [--frames F] [--out FILE]``.
+Usage: ``python benchmarks/series.py [--quick] [--stride S] [--first K] [--out FILE]``.
 ``--only-tracking``: detection alone on every frame (no force solve), linked and checked
 against the particle ids, unjammed steps and quasi-static sequence apart; writes
 ``benchmarks/results/series_tracking.json``.
-``--quick``: a small smoke-test movie (60 disks, 12 frames above phi_c). Writes
+``--quick``: a small smoke-test movie (60 disks of 14 px, 12 frames above phi_c). Writes
 ``benchmarks/results/series.json`` (``series_quick.json``) and a figure next to it; the
-movie is cached (``--cache``, default under the system's temporary folder).
+simulated path is cached (``--cache``, default under the system's temporary folder) and can
+be photographed with another camera (``--radius``, ``--fringes``) without simulating again.
 """
 from __future__ import annotations
 
@@ -46,12 +53,16 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 
 def movie(spec, cache):
-    """The movie of ``spec``, from ``cache`` when it holds it (else simulated and saved)."""
+    """The movie of ``spec``, from ``cache`` when it holds its simulated path (photographed
+    with ``spec``'s camera), else simulated and saved."""
     from photojax.jamming.movie import load_movie, make_movie, save_movie
 
     import hashlib
 
-    key = hashlib.sha1(json.dumps(spec.to_mapping(), sort_keys=True).encode()).hexdigest()[:10]
+    from photojax.jamming.movie import CAMERA_FIELDS
+
+    path = {k: v for k, v in spec.to_mapping().items() if k not in CAMERA_FIELDS}  # the camera is not cached
+    key = hashlib.sha1(json.dumps(path, sort_keys=True).encode()).hexdigest()[:10]
     folder = Path(cache) / f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_{key}"
     mv = load_movie(folder, spec)
     for other in sorted(Path(cache).glob(f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_*")):
@@ -69,7 +80,8 @@ def frame_config(mf, args) -> dict:
             "optics": {"f_sigma": float(o.f_sigma), "m_per_px": float(o.m_per_px),
                        "blur_sigma_px": float(o.blur_sigma_px)},
             "solver": {"newton3": False, "subsample": args.subsample},
-            "analysis": {"rattler_min_contacts": 3, "z_force_threshold": args.threshold}}
+            "analysis": {"rattler_min_contacts": 3, "z_force_threshold": args.threshold,
+                         "z_significance": args.significance}}
 
 
 def compare(mf, res) -> dict:
@@ -95,6 +107,8 @@ def compare(mf, res) -> dict:
     err = (strong.f - strong.f_true).abs() / strong.f_true
     mean_f = float(tc.f.mean()) if len(tc) else float("nan")
     s = res.summary
+    t_rec = s["z_force_threshold"]["force_N"]
+    near = ((c.f > t_rec) & (c.f < 3 * t_rec)).to_numpy()
     return {"n_true": len(t), "n_found": int(ok.sum()), "n_detected": len(d), "contacts_true": len(tr),
             "contacts_true_found": int(m.f.notna().sum()), "contacts_counted_true": int(len(strong)),
             "contacts_counted_true_found": int(strong.f.notna().sum()),
@@ -106,13 +120,15 @@ def compare(mf, res) -> dict:
             "Z_true": mf.truth["Z"], "Z_rec": s["Z"], "Z_nr_true": mf.truth["Z_nr"], "Z_nr_rec": s["Z_no_rattlers"],
             "Z_all_true": mf.truth["Z_all"], "Z_nr_all_true": mf.truth["Z_nr_all"],
             "P_true": mf.truth["P"], "P_rec": s["P"], "threshold_N_true": thr,
-            "threshold_N_rec": s["z_force_threshold"]["force_N"], "_rec2true": rec2true}
+            "threshold_N_rec": t_rec, "_rec2true": rec2true,
+            "threshold_se": float(np.nanmedian(c.stderr_fn.to_numpy()[near]) / t_rec) if near.any() and t_rec > 0
+            else float("inf")}
 
 
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3)
 
 
-def z_by_threshold(mf, res, thresholds=THRESHOLDS) -> dict:
+def z_by_threshold(mf, res, significance: float, thresholds=THRESHOLDS) -> dict:
     """Z without rattlers (fewer than 3 contacts) at other force thresholds (fractions of the
     counted contacts' mean force), recovered and true: the same counting as the pipeline's."""
     from photojax import analysis as A
@@ -120,7 +136,7 @@ def z_by_threshold(mf, res, thresholds=THRESHOLDS) -> dict:
     from photojax.pipeline.frame import counted_forces
 
     contacts = res.geometry[1]
-    fc = counted_forces(contacts, res.fit, 3.0)
+    fc = counted_forces(contacts, res.fit, significance)
     out = {}
     for t in thresholds:
         tn = A.force_threshold(contacts, fc, t)
@@ -129,23 +145,30 @@ def z_by_threshold(mf, res, thresholds=THRESHOLDS) -> dict:
     return out
 
 
-def solve_cold(mv, frames, args):
-    """Solve every frame from scratch; returns (rows, per-frame detections with truth ids, seconds)."""
+def solve_frames(mv, frames, args, warm: bool = False):
+    """Solve the frames in order, each from scratch or (``warm``) started from the frame solved
+    before it, as a series run does; returns (rows, per-frame detections with truth ids, seconds)."""
     from photojax.jamming.movie import movie_frame
     from photojax.pipeline.frame import solve_image
 
-    rows, dets, total = [], [], 0.0
+    rows, dets, total, prev = [], [], 0.0, None
     for k in frames:
         mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
         t0 = time.perf_counter()
-        res = solve_image(mf.fringe, frame_config(mf, args), frame=k, disk_image=mf.disk_image)
+        res = solve_image(mf.fringe, frame_config(mf, args), frame=k, disk_image=mf.disk_image,
+                          **({"previous": prev} if warm else {}))
         dt = time.perf_counter() - t0
         total += dt
+        prev = res
         row = {"frame": k, "phi": mf.phi, "dphi": mf.dphi, "tag": mv.tags[k], **compare(mf, res),
-               **z_by_threshold(mf, res), "time_s": dt, "status_counts": res.summary["status_counts"]}
+               **z_by_threshold(mf, res, args.significance), "time_s": dt,
+               "status_counts": res.summary["status_counts"]}
         r2t = row.pop("_rec2true")
         dets.append(res.disks[["id", "x", "y", "r"]].assign(frame=k, true_id=r2t))
         rows.append(row)
+        if args.rows:  # one JSON line per frame as it is solved (a long run's partial table)
+            with open(args.rows, "a") as fh:
+                fh.write(json.dumps(row, default=float) + "\n")
         print(f"frame {k:3d} phi {mf.phi:.5f} Znr {row['Z_nr_true']:.2f}/{row['Z_nr_rec']:.2f} P "
               f"{row['P_true']:.3g}/{row['P_rec']:.3g} err {row['median_force_err']:.3f} {dt:.1f}s", flush=True)
     return rows, pd.concat(dets, ignore_index=True), total
@@ -353,14 +376,35 @@ def only_tracking(mv, spec, args, out):
     return result
 
 
+#: a frame's Z is measured when its photograph resolves the force threshold: the median standard
+#: error of the contacts near it (between 1 and 3 thresholds) at most a third of the threshold
+RESOLVED_SE = 1.0 / 3.0
+
+
+def resolved(df) -> np.ndarray:
+    """(frames,) bool: above phi_c and ``threshold_se <= RESOLVED_SE`` (judged from the fit's
+    own standard errors, never from the truth)."""
+    se = df.threshold_se.to_numpy() if "threshold_se" in df else np.zeros(len(df))
+    return (df.dphi > 0).to_numpy() & (se <= RESOLVED_SE)
+
+
 def fits(df) -> dict:
     """beta, Zc (rattlers removed) and psi, from the images and from the simulation, phi_c fixed
-    at the simulation's (the paper's Table S-I way); frames above phi_c."""
+    at the simulation's (the paper's Table S-I way), over the frames above phi_c whose
+    photographs resolve the force threshold (:func:`resolved`; the same frames for both); the
+    same fits over every frame above phi_c under ``"all_frames"``."""
+    out = _fits(df, resolved(df))
+    every = _fits(df, (df.dphi > 0).to_numpy())
+    out["all_frames"] = {k: every[k] for k in ("differences", "acceptance", "frames")}
+    return out
+
+
+def _fits(df, jam) -> dict:
     from photojax import analysis as A
 
-    jam = (df.dphi > 0).to_numpy()
     x = df.dphi.to_numpy()[jam]
-    out = {}
+    out = {"frames": int(jam.sum()), "dphi_range": [float(x.min()), float(x.max())] if len(x) else None,
+           "rule": f"frames above phi_c with threshold_se <= {RESOLVED_SE:.3f}"}
     for name, col, fn in (("Z_rec", "Z_nr_rec", A.fit_contact_number), ("Z_true", "Z_nr_true", A.fit_contact_number),
                           ("Z_true_all", "Z_nr_all_true", A.fit_contact_number),
                           ("P_rec", "P_rec", A.fit_pressure), ("P_true", "P_true", A.fit_pressure)):
@@ -413,6 +457,9 @@ def figure(df, ft, path):
     ax[0].plot(df.phi, df.Z_nr_true, "o", ms=3, label="simulation (threshold)")
     ax[0].plot(df.phi, df.Z_nr_all_true, ".", ms=2, c="gray", label="simulation (every contact)")
     ax[0].plot(df.phi, df.Z_nr_rec, "x", ms=4, label="from the photographs")
+    res = resolved(df)
+    ax[0].plot(df.phi[~res & (df.dphi > 0)], df.Z_nr_rec[~res & (df.dphi > 0)], "s", ms=6, mfc="none", c="r",
+               label="threshold not resolved (not fitted)")
     ax[0].set_xlabel("phi")
     ax[0].set_ylabel("Z (rattlers removed)")
     ax[0].legend(fontsize=7)
@@ -433,9 +480,18 @@ def parse(argv=None):
     ap.add_argument("--quick", action="store_true", help="small smoke-test movie")
     ap.add_argument("--n", type=int, default=None, help="disks (default 320; quick 60)")
     ap.add_argument("--frames", type=int, default=None, help="frames above phi_c (default 92; quick 12)")
-    ap.add_argument("--radius", type=float, default=14.0, help="mean disk radius (px)")
+    ap.add_argument("--radius", type=float, default=28.0, help="mean disk radius (px)")
+    ap.add_argument("--fringes", type=float, default=6.0,
+                    help="fringes on the most loaded disk of the densest frame (the force scale)")
+    ap.add_argument("--dphi-lo", type=float, default=5e-3, help="smallest phi - phi_c of the movie")
+    ap.add_argument("--dphi-hi", type=float, default=5e-2, help="largest phi - phi_c of the movie")
     ap.add_argument("--subsample", type=int, default=4, help="solver.subsample")
     ap.add_argument("--threshold", type=float, default=0.1, help="analysis.z_force_threshold (fraction of the mean)")
+    ap.add_argument("--significance", type=float, default=0.0,
+                    help="analysis.z_significance: 0 counts a contact by the threshold alone (unbiased where the "
+                         "photograph resolves the threshold; a 3-standard-error gate drops weak real contacts)")
+    ap.add_argument("--chain", choices=("cold", "warm"), default="warm",
+                    help="the measured run: every frame from scratch, or each from the previous frame solved")
     ap.add_argument("--stride", type=int, default=1, help="solve every stride-th frame of the movie (CPU budget)")
     ap.add_argument("--first", type=int, default=0, help="first frame solved (e.g. the first above phi_c)")
     ap.add_argument("--speed-frames", type=int, default=None,
@@ -446,9 +502,20 @@ def parse(argv=None):
                     help="detect and link every frame (no force solve); writes results/series_tracking.json")
     ap.add_argument("--skip-warm", action="store_true")
     ap.add_argument("--skip-dask", action="store_true")
+    ap.add_argument("--rows", default=None, help="append each solved frame's row to this JSON-lines file")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
     ap.add_argument("--out", default=None)
     return ap.parse_args(argv)
+
+
+def movie_range(args) -> dict:
+    """The MovieSpec's dphi range and fringes from ``--dphi-lo/--dphi-hi/--fringes`` (the quick
+    movie: the MovieSpec's); the simulation runs past the last offset (phi_max = 0.83 + 2 dphi_hi,
+    at most 0.93)."""
+    if args.quick:
+        return {}
+    return {"dphi_lo": args.dphi_lo, "dphi_hi": args.dphi_hi, "fringes": args.fringes,
+            "phi_max": min(0.93, 0.83 + 2 * args.dphi_hi)}
 
 
 def main(argv=None):
@@ -460,7 +527,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)  # the simulation needs float64; the solver follows the float32 images
     spec = MovieSpec(n=args.n or (60 if args.quick else 320), n_above=args.frames or (12 if args.quick else 92),
-                     radius_px=args.radius)
+                     radius_px=14.0 if args.quick else args.radius, **movie_range(args))
     name = "series_tracking" if args.only_tracking else "series"
     out = Path(args.out) if args.out else RESULTS / (f"{name}_quick.json" if args.quick else f"{name}.json")
     t0 = time.perf_counter()
@@ -474,22 +541,23 @@ def main(argv=None):
         # no cold run to compare with: time the speed frames cold here first (same conditions)
         every = list(range(0, len(mv.states), max(args.stride, 1)))
         ns = min(args.speed_frames or len(every), len(every))
-        rows = solve_cold(mv, every[(len(every) - ns) // 2:][:ns], args)[0]
+        rows = solve_frames(mv, every[(len(every) - ns) // 2:][:ns], args)[0]
         return speed(mv, {"spec": spec.to_mapping(), "stride": args.stride, "table": rows}, args, out)
     frames = list(range(args.first, len(mv.states), max(args.stride, 1)))
     print(f"movie: {len(mv.states)} frames (solving {len(frames)}), {spec.n} disks, phi_c {mv.phi_c:.5f} ({t_sim:.0f} s)", flush=True)
-    rows, dets, t_cold = solve_cold(mv, frames, args)
+    rows, dets, t_run = solve_frames(mv, frames, args, warm=args.chain == "warm")
     df = pd.DataFrame(rows)
     ft = fits(df)
     result = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0],
                           "PHOTOJAX_THREADS": os.environ.get("PHOTOJAX_THREADS")},
+              "argv": sys.argv[1:] if argv is None else list(argv),
               "spec": spec.to_mapping(), "phi_c": mv.phi_c, "movie_frames": len(mv.states), "stride": args.stride,
               "frames": len(frames), "first": args.first,
               "frames_below_phi_c": int((df.dphi <= 0).sum()), "movie_seconds": t_sim,
               "simulation_seconds": mv.seconds,
-              "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": 3.0,
+              "z_force_threshold": {"value": args.threshold, "units": "mean", "significance": args.significance,
                                     "rattler_min_contacts": 3},
-              "cold": {"seconds": t_cold, "frames_per_s": len(frames) / t_cold},
+              "chain": args.chain, args.chain: {"seconds": t_run, "frames_per_s": len(frames) / t_run},
               "median_force_err": float(df.median_force_err.median()),
               "tracking": tracking(dets), "fits": ft, "table": rows}
     write_json_atomic(out, jsonable(result))
@@ -509,13 +577,19 @@ def speed(mv, result, args, out):
     sub = frames[(len(frames) - ns) // 2:][:ns]
     t_sub = float(sum(r["time_s"] for r in result["table"] if r["frame"] in sub))
     result["speed_frames"] = sub
-    result["cold_on_speed_frames"] = {"seconds": t_sub, "frames_per_s": len(sub) / t_sub}
+    chain = result.get("chain", "cold")
+    result[f"{chain}_on_speed_frames"] = {"seconds": t_sub, "frames_per_s": len(sub) / t_sub}
+    if chain == "warm" and not args.skip_warm:  # the same frames cold, in this (warm) process
+        t_cold = solve_frames(mv, sub, args)[2]
+        result["cold_on_speed_frames"] = {"seconds": t_cold, "frames_per_s": len(sub) / t_cold}
     with tempfile.TemporaryDirectory() as wd:
-        result["warm"] = None if args.skip_warm else solve_warm(mv, sub, args)
+        if chain == "cold":
+            result["warm"] = None if args.skip_warm else solve_warm(mv, sub, args)
         write_json_atomic(out, jsonable(result))
         result["dask"] = None if args.skip_dask else solve_dask(mv, sub, args, wd)
     write_json_atomic(out, jsonable(result))
-    print({k: result[k] for k in ("cold", "cold_on_speed_frames", "warm", "dask", "median_force_err", "tracking")})
+    print({k: result.get(k) for k in ("cold", "cold_on_speed_frames", "warm", "warm_on_speed_frames", "dask",
+                                      "median_force_err", "tracking")})
     return result
 
 

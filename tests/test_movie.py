@@ -6,7 +6,7 @@ import pytest
 pytest.importorskip("jax_md")
 
 from photojax import analysis as A  # noqa: E402
-from photojax.jamming.movie import MovieSpec, load_movie, make_movie, movie_frame, save_movie  # noqa: E402
+from photojax.jamming.movie import MovieSpec, load_movie, make_movie, movie_frame, rephotograph, save_movie  # noqa: E402
 from photojax.scene import Contacts, Forces  # noqa: E402
 
 SPEC = MovieSpec(n=30, n_above=3, dphi_lo=3e-3, dphi_hi=0.02, phi_min=0.74, coarse_step=0.01, phi_max=0.84,
@@ -65,6 +65,22 @@ def test_movie_truth_is_consistent(movie, tmp_path):
     assert again is not None and again.phi_c == movie.phi_c and len(again.states) == len(movie.states)
     np.testing.assert_array_equal(again.states[-1].positions, movie.states[-1].positions)
     assert load_movie(tmp_path / "m", SPEC.replace(seed=1)) is None
+    # another camera on the saved path: the same states, the force scale follows the fringes
+    other = load_movie(tmp_path / "m", SPEC.replace(fringes=8.0, noise=0.02))
+    assert other.spec.fringes == 8.0 and other.phi_c == movie.phi_c
+    assert other.newton_per_unit == pytest.approx(2 * movie.newton_per_unit, rel=1e-9)
+    np.testing.assert_array_equal(other.states[-1].positions, movie.states[-1].positions)
+
+
+def test_rephotograph_changes_only_the_camera(movie):
+    big = rephotograph(movie, radius_px=28.0)
+    mf, mf2 = movie_frame(movie, len(movie.states) - 1), movie_frame(big, len(movie.states) - 1)
+    assert mf2.fringe.shape[0] > 1.8 * mf.fringe.shape[0]
+    np.testing.assert_allclose(mf2.disks.r, 2 * mf.disks.r, rtol=1e-9)
+    # the same fringes at the densest frame: the same forces in N are scaled by f_sigma's units
+    np.testing.assert_allclose(mf2.truth["Z_nr"], mf.truth["Z_nr"])
+    with pytest.raises(ValueError, match="make_movie"):
+        rephotograph(movie, seed=3)
 
 
 @pytest.fixture(scope="module")

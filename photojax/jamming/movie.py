@@ -32,8 +32,11 @@ import pandas as pd
 
 from photojax.settings import Settings, setting
 
-__all__ = ["Movie", "MovieFrame", "MovieSpec", "load_movie", "make_movie", "movie_frame", "save_movie",
-           "truth_observables"]
+__all__ = ["CAMERA_FIELDS", "Movie", "MovieFrame", "MovieSpec", "load_movie", "make_movie", "movie_frame",
+           "rephotograph", "save_movie", "truth_observables"]
+
+#: the MovieSpec fields that only change the photographs, not the simulated path
+CAMERA_FIELDS = ("radius_px", "fringes", "noise", "blur_px", "vignetting", "gradient")
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,6 @@ def make_movie(spec: MovieSpec = MovieSpec(), *, progress=None) -> Movie:
     Returns:
       :class:`Movie` (the converged states of the path, sorted by phi).
     """
-    from photojax.jamming.photographs import render_state
     from photojax.jamming.protocols import sweep
 
     if spec.dphi_hi <= spec.dphi_lo:
@@ -134,8 +136,27 @@ def make_movie(spec: MovieSpec = MovieSpec(), *, progress=None) -> Movie:
     top = sw.phi_c + spec.dphi_hi * (1 + 1e-9)  # the movie ends at the largest offset
     keep = sorted((i for i, s in enumerate(sw.states) if s.converged and s.phi <= top), key=lambda i: sw.states[i].phi)
     states, tags = [sw.states[i] for i in keep], [sw.tags[i] for i in keep]
-    densest = render_state(states[-1], radius_px=spec.radius_px, fringes=spec.fringes, quantile=1.0, render=False)
-    return Movie(states, tags, sw.phi_c, float(densest["newton_per_unit"]), spec, time.perf_counter() - t0)
+    return _with_camera(Movie(states, tags, sw.phi_c, 0.0, spec, time.perf_counter() - t0), spec)
+
+
+def _with_camera(movie: Movie, spec: MovieSpec) -> Movie:
+    """``movie`` photographed with the camera of ``spec``: its force scale set so the most
+    loaded disk of the densest frame shows ``spec.fringes`` fringes at ``spec.radius_px``."""
+    from photojax.jamming.photographs import render_state
+
+    densest = render_state(movie.states[-1], radius_px=spec.radius_px, fringes=spec.fringes, quantile=1.0,
+                           render=False)
+    return movie._replace(spec=spec, newton_per_unit=float(densest["newton_per_unit"]))
+
+
+def rephotograph(movie: Movie, **camera) -> Movie:
+    """The same simulated path seen by another camera (any of :data:`CAMERA_FIELDS`), e.g.
+    larger disks in the image or more fringes on the densest frame; no simulation is rerun."""
+    bad = sorted(set(camera) - set(CAMERA_FIELDS))
+    if bad:
+        raise ValueError(f"rephotograph changes only the camera ({', '.join(CAMERA_FIELDS)}), not {bad}: "
+                         "simulate a new movie (make_movie) for another path")
+    return _with_camera(movie, movie.spec.replace(**camera))
 
 
 def save_movie(folder, movie: Movie) -> Path:
@@ -155,7 +176,9 @@ def save_movie(folder, movie: Movie) -> Path:
 
 
 def load_movie(folder, spec: MovieSpec | None = None) -> Movie | None:
-    """The movie saved in ``folder``, or None when it is absent or was made with another spec."""
+    """The movie saved in ``folder``, or None when it is absent or its path was simulated with
+    another spec; a spec that differs only in :data:`CAMERA_FIELDS` gets the saved path
+    photographed with its camera."""
     from photojax.jamming.state import load_state
 
     folder = Path(folder)
@@ -164,11 +187,13 @@ def load_movie(folder, spec: MovieSpec | None = None) -> Movie | None:
         return None
     d = json.loads(meta.read_text())
     saved = MovieSpec.from_mapping(d["spec"])
-    if spec is not None and saved != spec:
+    path = lambda sp: {k: v for k, v in sp.to_mapping().items() if k not in CAMERA_FIELDS}
+    if spec is not None and path(saved) != path(spec):
         return None
     states = [load_state(folder / f"state_{k:04d}.npz") for k in range(len(d["tags"]))]
-    return Movie(states, list(d["tags"]), float(d["phi_c"]), float(d["newton_per_unit"]), saved,
-                 float(d["seconds"]))
+    movie = Movie(states, list(d["tags"]), float(d["phi_c"]), float(d["newton_per_unit"]), saved,
+                  float(d["seconds"]))
+    return movie if spec is None or spec == saved else _with_camera(movie, spec)
 
 
 def truth_observables(rs: dict, walls, *, threshold: float = 0.1, units: str = "mean",
