@@ -220,7 +220,15 @@ def test_duplicates_walls_and_empty():
     import pandas as pd
 
     w = D.walls_from_disks(pd.DataFrame({"x": x[1:], "y": y[1:], "r": r[1:]}))
-    assert w == pytest.approx((70.5, 70.0, 190.0, 130.2))
+    assert w == pytest.approx((70.5, 70.1, 190.0, 130.1))  # top, bottom: the median of two rims 0.2 px apart
+    # disks pressed into a wall by different amounts: the wall at the median of the rims near
+    # it, so the lightly touching disks (rim 3 px inside the outermost one) keep their contacts
+    rims = np.array([104.0, 103.5, 101.0, 101.2, 100.8, 100.5, 70.0])
+    w = D.wall_line(rims, np.full(7, 28.0), 1)
+    assert w == pytest.approx(101.2)  # the median of the near rims, at most 0.1 r inside the outermost
+    assert D.wall_line(-rims, np.full(7, 28.0), -1) == pytest.approx(-w)
+    c = contacts.contact_candidates(rims - 28.0, np.arange(7) * 60.0, np.full(7, 28.0), walls=(-1e3, -1e3, w, 1e4))
+    assert sorted(c.i[c.wall == 2].tolist()) == [0, 1, 2, 3, 4, 5]
     codes = D.edge_codes([5.0, 50.0, 95.0, 50.0], [50.0, 4.0, 50.0, 97.0], [6.0] * 4, (0, 0, 99, 99), 1.0)
     assert list(codes) == [-1, -2, 1, 2]
     blank = np.full((120, 160), 0.1, np.float32) + 0.01 * np.random.default_rng(0).standard_normal((120, 160))

@@ -394,14 +394,36 @@ def user_disks(centers: pd.DataFrame, disk_image=None, *, refine: bool = False, 
     return df
 
 
+def wall_line(rim, r, outer: float, tol: float = 0.1) -> float:
+    """A wall's position from the rims that face it (px): the median rim of the disks whose rim
+    lies within ``tol r`` of it, iterated from the outermost rim (``outer`` +1: the largest rim,
+    a right or bottom wall; -1: the smallest) and kept within ``tol r`` of the outermost rim for
+    every disk whose rim lies that close to it.
+
+    Soft disks pressed into a wall overlap it by different amounts (a few px in a dense
+    packing), so the outermost rim alone puts the wall outside every disk that touches it more
+    lightly, and their wall contacts (within ``tol r`` of the wall) are missed. Every disk
+    within ``tol r`` of the outermost rim is still within ``tol r`` of the wall."""
+    rim, r = np.asarray(rim, float), np.asarray(r, float)
+    ext = float(outer * np.max(outer * rim))
+    reach = tol * float(r[np.abs(rim - ext) <= tol * r].min())  # kept within every outermost disk's reach
+    w = ext
+    for _ in range(3):
+        near = np.abs(rim - w) <= tol * r
+        w = float(np.clip(np.median(rim[near]), ext - reach, ext) if outer > 0 else
+                  np.clip(np.median(rim[near]), ext, ext + reach))
+    return w
+
+
 def walls_from_disks(df: pd.DataFrame, margin: float = 0.0, *, shape=None, fringe_image=None,
                      tol: float = 0.1) -> tuple[float, float, float, float]:
-    """Wall rectangle from the disk cloud's extent ``(min(x - r), min(y - r), max(x + r), max(y + r))``,
-    with the sides where there is no wall at ``-inf`` / ``+inf`` (:func:`wall_sides`; with
-    neither ``shape`` nor ``fringe_image`` every side is a wall)."""
+    """Wall rectangle ``(xmin, ymin, xmax, ymax)`` from the rims that face each side of the disk
+    cloud (:func:`wall_line`: the median of the rims within ``tol r`` of the side), with the
+    sides where there is no wall at ``-inf`` / ``+inf`` (:func:`wall_sides`; with neither
+    ``shape`` nor ``fringe_image`` every side is a wall)."""
     x, y, r = df.x.to_numpy(), df.y.to_numpy(), df.r.to_numpy()
-    box = (float((x - r).min() - margin), float((y - r).min() - margin), float((x + r).max() + margin),
-           float((y + r).max() + margin))
+    box = (wall_line(x - r, r, -1, tol) - margin, wall_line(y - r, r, -1, tol) - margin,
+           wall_line(x + r, r, 1, tol) + margin, wall_line(y + r, r, 1, tol) + margin)
     sides = wall_sides(df, box, shape=shape, fringe_image=fringe_image, tol=tol)
     inf = (-math.inf, -math.inf, math.inf, math.inf)
     return tuple(b if w else f for b, w, f in zip(box, sides, inf))
