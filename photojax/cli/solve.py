@@ -56,6 +56,9 @@ def add_arguments(p):
     p.add_argument("--block-size", type=int, default=None,
                    help=f"frames per block (warm starts inside a block; one task per block) "
                         f"(series.block_size, default {d.block_size})")
+    p.add_argument("--frames-per-solve", type=int, default=None,
+                   help=f"frames of a block fitted in one batched solve (keeps a GPU busy on small frames) "
+                        f"(series.frames_per_solve, default {d.frames_per_solve})")
     p.add_argument("--workers", type=int, default=None,
                    help=f"Dask worker processes on this machine; 0 or 1: this process (series.workers, "
                         f"default {d.workers})")
@@ -64,15 +67,15 @@ def add_arguments(p):
 
 
 def _series(args, cfg):
-    """The config with --block-size, --workers, --scheduler applied (checked)."""
-    changes = {k: v for k, v in (("block_size", args.block_size), ("workers", args.workers),
-                                 ("scheduler", args.scheduler)) if v is not None}
+    """The config with --block-size, --frames-per-solve, --workers, --scheduler applied (checked)."""
+    changes = {k: v for k, v in (("block_size", args.block_size), ("frames_per_solve", args.frames_per_solve),
+                                 ("workers", args.workers), ("scheduler", args.scheduler)) if v is not None}
     if not changes:
         return cfg
     try:
         return cfg.replace(series=changes)
     except ValueError as e:  # name the option, not only the config key
-        raise ValueError(f"{e} (--block-size, --workers, --scheduler)") from None
+        raise ValueError(f"{e} (--block-size, --frames-per-solve, --workers, --scheduler)") from None
 
 
 def _inputs(args):

@@ -26,7 +26,8 @@ What cannot be batched is refused with :class:`NotBatchable` (a ``ValueError``):
   disks, and a joint solve over several frames would share its damping and its acceptance of
   steps; fit the frames independently here and refit each with ``newton3`` on its own, as
   :func:`photojax.pipeline.refit.solve_contacts` does;
-* frames whose frame-level model choices differ: the blur model (exact on crops or local,
+* frames whose frame-level model choices differ (the rim band may differ: it selects each
+  frame's pixels, built per frame): the blur model (exact on crops or local,
   chosen from the median radius), the crop side, the checkerboard lattice, the computation
   dtype (``dtype = "auto"`` follows each image), or the clip level of saturated pixels
   (``saturation = "auto"`` is each image's top value where it is reached).
@@ -53,7 +54,7 @@ from photojax.scene import NONE, Contacts, Disks, Forces, Optics, balance_matrix
 __all__ = ["FrameProblem", "NotBatchable", "fit_frames"]
 
 #: plan fields every frame of one batched solve must share (frame-level model choices)
-SHARED_PLAN = ("dtype", "tol", "rim", "blur", "dark", "exact_blur", "margin", "side", "rho_max", "grouped", "s1",
+SHARED_PLAN = ("dtype", "tol", "blur", "dark", "exact_blur", "margin", "side", "rho_max", "grouped", "s1",
                "lattice")
 
 
@@ -69,6 +70,9 @@ class FrameProblem(NamedTuple):
       disks, contacts: geometry (px) and contacts padded to the frame's K.
       init, warm: optional start Forces (N, K) and (N,) bool warm disks.
       noise: optional image noise sigma; I0, background: optional (N,) starting values.
+      rim_px: optional rim band of this frame (px; default ``settings.rim_px``): it selects
+        the frame's pixels only, so frames of different rim bands share a solve (the frame
+        pipeline grows it by each frame's contact-gap correction).
     """
 
     image: object
@@ -79,6 +83,7 @@ class FrameProblem(NamedTuple):
     noise: float | None = None
     I0: object = None
     background: object = None
+    rim_px: float | None = None
 
 
 class _Frame(NamedTuple):
@@ -128,6 +133,7 @@ def fit_frames(problems, optics: Optics, settings: SolveSettings | None = None) 
 
 def _prepare(p: FrameProblem, optics: Optics, s: SolveSettings, k: int) -> _Frame:
     """One frame validated, planned and its pixels built, exactly as ``fit_forces`` does."""
+    s = s if p.rim_px is None else s.replace(rim_px=float(p.rim_px))
     try:
         img = validate_inputs(p.image, p.disks, p.contacts, optics, s, p.init)
         warm = _warm_mask(p.warm, p.init, np.asarray(p.disks.radii).shape[0])
@@ -207,7 +213,6 @@ def _solve(frames: list[_Frame], optics: Optics, s: SolveSettings) -> list[FitRe
     basis = (*force_basis(plan.beta, plan.kmask, s.balance), balance_matrix(plan.beta, plan.kmask))
     sched = ChunkScheduler(plan, warm)
     try:
-        sched.compile_early()
         sched.compile_rest(pix.P, pix.Pl, pix.censor)
         best = sched.fit(pix, basis, x0, frames[0].use_init)
     finally:

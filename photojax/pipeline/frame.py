@@ -47,7 +47,8 @@ from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit
 from photojax.pipeline.config import Config, validate_config
 from photojax.scene import Disks, Forces
 
-__all__ = ["FrameResult", "counted_forces", "solve_image", "trusted_disks"]
+__all__ = ["FrameResult", "Prepared", "counted_forces", "finish_image", "fit_problem", "prepare_image", "solve_image",
+           "trusted_disks"]
 
 
 class FrameResult(NamedTuple):
@@ -351,27 +352,28 @@ def _warm_counts(solved, seeded: bool) -> dict:
             "disks_cold": count(StartKind.COLD), "disks_refitted_cold": count(StartKind.REFIT)}
 
 
-def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, progress=None, centers=None,
-                disk_image=None, previous=None, **overrides) -> FrameResult:
-    """Solve one photograph (path or array).
+class Prepared(NamedTuple):
+    """A frame after the stages before the solve (:func:`prepare_image`): its config, the
+    loaded frame, what detection and the contact stage found, the fit's disks (radii grown by
+    the contact-gap correction) and config, the warm start and the stage timer."""
 
-    Args:
-      image: path, or an array (H, W) / (H, W, 3) RGB.
-      config: a :class:`~photojax.pipeline.config.Config`, or a nested dict
-        ``{section: {key: value}}`` validated into one (e.g. from
-        :func:`~photojax.pipeline.config.load_config`); default: the defaults.
-      frame: frame number written into the contacts table.
-      progress: optional tqdm bar updated by stage.
-      centers: optional DataFrame ``x, y, r`` (0-based px) of user centres.
-      disk_image: optional separate unpolarised image (path or array) for the centres
-        (overrides ``image.centers_image``).
-      previous: optional previous frame of a series (its :class:`FrameResult` or a
-        :class:`photojax.series.WarmStart`): detection is seeded from its disks (unless
-        ``centers`` are given) and the force fit warm-started from its forces.
-      overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
-    """
+    cfg: Config
+    fr: Any
+    found: _Found  #: ``solved``, ``corr`` and ``touch`` still None
+    cand: tuple  #: the contact list ``(ci, cj, cb)``
+    touch: tuple  #: (C,) bool each: contacts that touch, contacts G^2 validated
+    disks_det: Disks
+    disks: Disks
+    cfg_fit: Config
+    warm: Any
+    stage: _Timer
+
+
+def prepare_image(image, config: Config | dict | None = None, *, frame: int = 1, progress=None, centers=None,
+                  disk_image=None, previous=None, **overrides) -> Prepared:
+    """The stages of :func:`solve_image` before the solve: load, detect, contacts (same
+    arguments)."""
     from photojax.inverse.plan import check_blur
-    from photojax.pipeline.refit import solve_contacts
 
     cfg = _config(config, overrides)
     runtime.preimport()
@@ -395,17 +397,68 @@ def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, p
     # disks touch), the fitted pixel domain unchanged (the rim band grows by the same amount)
     disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
     cfg_fit = cfg.replace(solver=cfg.solver.replace(rim_px=cfg.solver.rim_px + dr))
-    solved = solve_contacts(fr.fringe_image.astype(dtype), disks, cand_kept, cfg.optics.optics(), cfg_fit, warm,
-                            keep=touch[0], visible=touch[1])
-    stage("solve")
-    analysis = _analysis(disks, solved, walls, fr.fringe_image.shape, cfg)
-    ddf_out, cdf = _tables(ddf, solved, analysis, frame, cfg.solver)
-    fitted, corr = _fitted(fr, disks, disks_det, solved, cfg.optics.optics())
-    stage("analysis")
     seeded = warm is not None and len(warm.disks) > 0 and centers is None and not cfg.detect.centers
-    summary = _summary(fr, cfg, _Found(ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch[0], seeded),
-                       analysis,
-                       stage.timings)
+    found = _Found(ddf, ranges, walls, sig, cand, dr, None, None, frame, None, seeded)
+    return Prepared(cfg, fr, found, cand_kept, touch, disks_det, disks, cfg_fit, warm, stage)
+
+
+def _fit_args(prep: Prepared):
+    """The solve stage's image (in the fit's dtype), disks, contact list and config."""
+    return prep.fr.fringe_image.astype(prep.disks.radii.dtype), prep.disks, prep.cand, prep.cfg_fit
+
+
+def fit_problem(prep: Prepared):
+    """The solve stage's first (independent) fit of a prepared frame as a
+    :class:`~photojax.inverse.batch.FrameProblem` (:func:`photojax.pipeline.refit.independent_problem`),
+    e.g. for :func:`photojax.inverse.batch.fit_frames` with settings
+    ``prep.cfg_fit.solver.replace(newton3=False)``."""
+    from photojax.pipeline.refit import independent_problem
+
+    img, disks, cand, cfg_fit = _fit_args(prep)
+    return independent_problem(img, disks, cand, cfg_fit, prep.warm)
+
+
+def finish_image(prep: Prepared, first=None) -> FrameResult:
+    """The solve stage (``first``: its first fit, done elsewhere, e.g. batched with other
+    frames; :func:`fit_problem`), analysis and the summary of a prepared frame."""
+    from photojax.pipeline.refit import solve_contacts
+
+    cfg, fr, stage = prep.cfg, prep.fr, prep.stage
+    img, disks, cand, cfg_fit = _fit_args(prep)
+    touch = prep.touch
+    solved = solve_contacts(img, disks, cand, cfg.optics.optics(), cfg_fit, prep.warm, keep=touch[0],
+                            visible=touch[1], first=first)
+    stage("solve")
+    analysis = _analysis(disks, solved, prep.found.walls, fr.fringe_image.shape, cfg)
+    ddf = prep.found.ddf
+    ddf_out, cdf = _tables(ddf, solved, analysis, prep.found.frame, cfg.solver)
+    fitted, corr = _fitted(fr, disks, prep.disks_det, solved, cfg.optics.optics())
+    stage("analysis")
+    found = prep.found._replace(solved=solved, corr=corr, touch=touch[0])
+    summary = _summary(fr, cfg, found, analysis, stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
-    return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, walls, solved.fit,
+    return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, prep.found.walls, solved.fit,
                        (disks, solved.contacts))
+
+
+def solve_image(image, config: Config | dict | None = None, *, frame: int = 1, progress=None, centers=None,
+                disk_image=None, previous=None, **overrides) -> FrameResult:
+    """Solve one photograph (path or array): :func:`prepare_image` then :func:`finish_image`.
+
+    Args:
+      image: path, or an array (H, W) / (H, W, 3) RGB.
+      config: a :class:`~photojax.pipeline.config.Config`, or a nested dict
+        ``{section: {key: value}}`` validated into one (e.g. from
+        :func:`~photojax.pipeline.config.load_config`); default: the defaults.
+      frame: frame number written into the contacts table.
+      progress: optional tqdm bar updated by stage.
+      centers: optional DataFrame ``x, y, r`` (0-based px) of user centres.
+      disk_image: optional separate unpolarised image (path or array) for the centres
+        (overrides ``image.centers_image``).
+      previous: optional previous frame of a series (its :class:`FrameResult` or a
+        :class:`photojax.series.WarmStart`): detection is seeded from its disks (unless
+        ``centers`` are given) and the force fit warm-started from its forces.
+      overrides: ``section__key=value`` shortcuts, e.g. ``solver__newton3=False``.
+    """
+    return finish_image(prepare_image(image, config, frame=frame, progress=progress, centers=centers,
+                                      disk_image=disk_image, previous=previous, **overrides))

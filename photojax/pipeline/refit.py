@@ -25,7 +25,7 @@ from photojax.inverse.solve import condition_on_zero, fit_forces
 from photojax.pipeline.compare import per_contact, two_sided
 from photojax.scene import Forces
 
-__all__ = ["Solved", "contact_slots", "relayout", "significant", "solve_contacts"]
+__all__ = ["Solved", "contact_slots", "independent_problem", "relayout", "significant", "solve_contacts"]
 
 
 class Solved(NamedTuple):
@@ -56,14 +56,17 @@ def _build(n, ci, cj, cb, dtype):
     return build_contacts(n, ci, cj, cb, K=K, dtype=dtype)
 
 
-def _checked_independent(fit, n, cand, z, dtype, start, protect):
+def _checked_independent(fit, n, cand, z, dtype, start, protect, first=None):
     """The independent fit after the model check (contacts where ``protect`` (C,) is True are
     never dropped): ``(contacts, slots, res, cand, dropped, kept)``, ``kept`` (C,) bool
     marking the input contacts still in ``cand``; ``start(contacts)``: the warm start
-    ``(init, warm)`` of a contact layout, or None."""
+    ``(init, warm)`` of a contact layout, or None; ``first``: the fit of the first layout,
+    already done (None: fitted here)."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
-    res = fit(contacts, False, *(start(contacts) if start is not None else (None, None)))
+    if first is None:
+        first = fit(contacts, False, *(start(contacts) if start is not None else (None, None)))
+    res = first
     everything = np.ones(len(ci), bool)
     if z is None or not len(ci):
         return contacts, slots, res, cand, 0, everything
@@ -80,7 +83,24 @@ def _checked_independent(fit, n, cand, z, dtype, start, protect):
     return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), keep
 
 
-def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None) -> Solved:
+def independent_problem(img, disks, cand, cfg, previous=None):
+    """The first fit of :func:`solve_contacts` (independent, on the contact list ``cand``
+    laid out as it lays it out, warm-started from ``previous`` the same way) as a
+    :class:`~photojax.inverse.batch.FrameProblem`, to fit it with other frames' in one solve
+    (:func:`~photojax.inverse.batch.fit_frames`, settings ``cfg.solver`` with ``newton3``
+    off); its result is ``solve_contacts``'s ``first=``."""
+    from photojax.inverse.batch import FrameProblem
+
+    contacts, _ = _build(len(np.asarray(disks.radii)), *cand, img.dtype)
+    init, warm = (None, None)
+    if previous is not None:
+        from photojax.series.warm import warm_start
+
+        init, warm = warm_start(previous, disks, contacts)
+    return FrameProblem(img, disks, contacts, init, warm, rim_px=cfg.solver.rim_px)
+
+
+def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None, first=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
     WALL, beta of the first side) with the config's solver and contact checks.
 
@@ -89,7 +109,8 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     The contacts where ``keep`` (C,) bool is True (those that touch) stay whatever the model
     check says, with the force fitted there. The two-sided disagreement is measured on the
     contacts where ``visible`` (C,) bool is True (those the photoelastic G^2 test validated;
-    default all)."""
+    default all). ``first``: the result of the first, independent fit when it was done
+    elsewhere (on :func:`independent_problem`, e.g. batched with other frames)."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
 
@@ -104,7 +125,8 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     C = len(cand[0])
     protect = np.zeros(C, bool) if keep is None else np.asarray(keep, bool)
     vis = np.ones(C, bool) if visible is None else np.asarray(visible, bool)
-    contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, start, protect)
+    contacts, slots, res, cand, dropped, kept = _checked_independent(fit, n, cand, z, img.dtype, start, protect,
+                                                                          first)
     protect, vis = protect[kept], vis[kept]
     started = res.start  # how the point-load fit started (the width refit starts from it)
     width, hw = {"mode": solver.contact_width, "used": False}, None

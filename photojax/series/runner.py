@@ -34,6 +34,7 @@ import logging
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import NamedTuple
 
@@ -41,7 +42,7 @@ from photojax.pipeline.config import Config
 from photojax.series.settings import SeriesSettings
 
 __all__ = ["Job", "Outcome", "SeriesRun", "blocks", "dask_client", "run_series", "solve_block", "solve_frame",
-           "writable"]
+           "solve_group", "warm_sources", "writable"]
 
 #: the time-series figure of a run
 TIME_SERIES = "time_series.png"
@@ -58,6 +59,7 @@ class Job(NamedTuple):
     run: str  # this run's id in run.json
     x64: bool  # JAX float64 mode of the run (set on every worker)
     cache: bool  # whether the run uses the persistent compilation cache (then so do the workers)
+    frames_per_solve: int = 1  # frames whose first fits share one batched solve
 
 
 class Outcome(NamedTuple):
@@ -160,21 +162,28 @@ def _warm_start(folder: Path):
         return None
 
 
-def _solve(plan, folder: Path, job: Job, previous, bar):
-    """Solve and write one frame, warm-started from the folder ``previous`` (the frame before
-    it in its block) when that is complete; its run-log entry and message."""
+def _prepare(plan, job: Job, previous, bar):
+    """The stages of one frame before its solve (:func:`~photojax.pipeline.frame.prepare_image`),
+    warm-started from the folder ``previous`` when that is complete; also whether it was."""
     from photojax.pipeline import frame as frame_module
-    from photojax.pipeline.outputs import write_frame
     from photojax.series.source import read_frame
 
     c = job.centers
     if c is not None and "frame" in c:
         c = c[c.frame == plan.frame]
     start = _warm_start(job.out / previous) if previous is not None else None
-    res = frame_module.solve_image(read_frame(plan), job.cfg, frame=plan.frame, progress=bar, centers=c,
-                                   previous=start)
+    prep = frame_module.prepare_image(read_frame(plan), job.cfg, frame=plan.frame, progress=bar, centers=c,
+                                      previous=start)
+    return prep, start is not None
+
+
+def _write(plan, folder: Path, job: Job, res, warm_from: str | None, extra: dict | None = None):
+    """Write one solved frame atomically; its run-log entry and message (``extra``: more
+    summary entries)."""
+    from photojax.pipeline.outputs import write_frame
+
     s = dict(res.summary, image=str(plan.path), page=plan.page, timestamp=plan.timestamp, run=job.run,
-             warm_from=previous if start is not None else None)
+             warm_from=warm_from, **(extra or {}))
     write_frame(res._replace(summary=s), folder, overlay=job.cfg.output.overlay,
                 adjacency_name=job.cfg.output.adjacency_name)
     where = plan.path if plan.page is None else f"{plan.path}[{plan.page}]"
@@ -183,26 +192,97 @@ def _solve(plan, folder: Path, job: Job, previous, bar):
     return {"status": "solved", "status_counts": s["status_counts"]}, text
 
 
-def solve_frame(plan, job: Job, previous: str | None = None, bar=None) -> Outcome:
-    """Claim, solve and write one frame, warm-started from the folder ``previous`` of ``job.out``
-    (the frame before it in its block) when that folder is complete; its outcome."""
+def _failed(plan, e: Exception) -> Outcome:
+    """The outcome of a frame whose solve raised ``e``."""
+    msg = str(e) if isinstance(e, (ValueError, OSError)) else f"{type(e).__name__}: {e}"
+    return Outcome(plan.folder, {"status": "failed", "error": msg}, [(f"photojax solve: error: {plan.path}: {msg}", True)])
+
+
+def _claim(stack: contextlib.ExitStack, plan, job: Job) -> Outcome | None:
+    """Claim a frame with its lock (held until ``stack`` closes): None when this run solves
+    it, else its outcome (busy: another run holds it; skipped or solved before)."""
     from photojax.pipeline.run import frame_lock
 
     folder = job.out / plan.folder
+    if not stack.enter_context(frame_lock(job.out, plan.folder)):
+        return Outcome(plan.folder, {"status": "busy"},
+                       [(f"{plan.path}: another run is solving it into {folder}; skipped", False)])
+    why = _skip(plan, folder, job)
+    if why is not None:
+        return Outcome(plan.folder, {"status": why[0]}, [(f"{plan.path}: {why[1]}", False)])
+    return None
+
+
+def solve_frame(plan, job: Job, previous: str | None = None, bar=None) -> Outcome:
+    """Claim, solve and write one frame, warm-started from the folder ``previous`` of ``job.out``
+    (the frame before it in its block) when that folder is complete; its outcome."""
+    from photojax.pipeline.frame import finish_image
+
     try:
-        with frame_lock(job.out, plan.folder) as mine:
-            if not mine:
-                return Outcome(plan.folder, {"status": "busy"},
-                               [(f"{plan.path}: another run is solving it into {folder}; skipped", False)])
-            why = _skip(plan, folder, job)
-            if why is not None:
-                return Outcome(plan.folder, {"status": why[0]}, [(f"{plan.path}: {why[1]}", False)])
-            entry, text = _solve(plan, folder, job, previous, bar)
+        with contextlib.ExitStack() as stack:
+            done = _claim(stack, plan, job)
+            if done is not None:
+                return done
+            prep, warm = _prepare(plan, job, previous, bar)
+            entry, text = _write(plan, job.out / plan.folder, job, finish_image(prep), previous if warm else None)
             return Outcome(plan.folder, entry, [(text, False)])
     except Exception as e:  # any failure of one frame; the batch goes on (KeyboardInterrupt stops it)
-        msg = str(e) if isinstance(e, (ValueError, OSError)) else f"{type(e).__name__}: {e}"
-        return Outcome(plan.folder, {"status": "failed", "error": msg},
-                       [(f"photojax solve: error: {plan.path}: {msg}", True)])
+        return _failed(plan, e)
+
+
+def _first_fits(preps: list) -> tuple[list, float]:
+    """The first (independent) fits of the prepared frames in one batched solve
+    (:func:`photojax.inverse.batch.fit_frames`), and its time (s); Nones (each frame then fits
+    on its own in its solve stage) when fewer than two frames or they cannot be batched."""
+    from photojax.inverse.batch import fit_frames
+    from photojax.pipeline.frame import fit_problem
+
+    if len(preps) < 2:
+        return [None] * len(preps), 0.0
+    t = time.perf_counter()
+    try:
+        fits = fit_frames([fit_problem(p) for p in preps], preps[0].cfg.optics.optics(),
+                          preps[0].cfg_fit.solver.replace(newton3=False))
+    except ValueError:  # not batchable, or one frame's bad input (it then fails on its own)
+        return [None] * len(preps), 0.0
+    return fits, time.perf_counter() - t
+
+
+def solve_group(plans: list, job: Job, previous: list, bar=None) -> list[Outcome]:
+    """Claim every frame of a group, prepare them, fit their first independent fits in one
+    batched solve (:func:`_first_fits`), then finish and write each frame atomically; frame
+    ``k`` warm-started from the folder ``previous[k]`` (or None) when that is complete. The
+    locks are held until the whole group is written; a frame that fails fails alone."""
+    from photojax.pipeline.frame import finish_image
+
+    outcomes: dict = {}
+    with contextlib.ExitStack() as stack:
+        preps = {}
+        for plan, prev in zip(plans, previous):
+            try:
+                outcomes[plan.folder] = _claim(stack, plan, job)
+                if outcomes[plan.folder] is None:
+                    preps[plan.folder] = (*_prepare(plan, job, prev, bar), prev)
+            except Exception as e:  # this frame fails; the group goes on
+                outcomes[plan.folder] = _failed(plan, e)
+        fits, t_fit = _first_fits([p[0] for p in preps.values()])
+        together = [f for f, fit in zip(preps, fits) if fit is not None]
+        for plan in plans:
+            if plan.folder not in preps:
+                continue
+            prep, warm, prev = preps[plan.folder]
+            first = fits[list(preps).index(plan.folder)]
+            try:
+                prep.stage.t = time.perf_counter()  # the solve stage's time: this frame's own
+                res = finish_image(prep, first)
+                extra = {"solved_with": together if first is not None else [plan.folder]}
+                if first is not None:
+                    res.summary["timings_s"]["batched_fit"] = t_fit
+                entry, text = _write(plan, job.out / plan.folder, job, res, prev if warm else None, extra)
+                outcomes[plan.folder] = Outcome(plan.folder, entry, [(text, False)])
+            except Exception as e:
+                outcomes[plan.folder] = _failed(plan, e)
+    return [outcomes[p.folder] for p in plans]
 
 
 def _sequence(plan) -> str:
@@ -211,10 +291,21 @@ def _sequence(plan) -> str:
     return str(plan.path) if plan.page is not None else str(Path(plan.path).parent)
 
 
+def warm_sources(plans: list, m: int = 1) -> list:
+    """The folder each frame of a block is warm-started from: that of the frame ``m`` before
+    it (``m = frames_per_solve``: the same place in the group before; the frames of one group
+    are solved together) when both come from the same file or folder, else None (cold)."""
+    return [plans[k - m].folder if k >= m and _sequence(plans[k - m]) == _sequence(plans[k]) else None
+            for k in range(len(plans))]
+
+
 def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
-    """Solve a block of frames in order, each warm-started from the one before it when both
-    come from the same file or folder (read from its output folder, so a block redone after a
-    crash or on another worker starts from the same data).
+    """Solve a block of frames in order, each warm-started from the one ``m =
+    job.frames_per_solve`` frames before it when both come from the same file or folder (read
+    from its output folder, so a block redone after a crash or on another worker starts from
+    the same data). With ``m`` > 1 the block is solved in groups of ``m`` frames
+    (:func:`solve_group`), frame ``k`` of a group warm-started from frame ``k`` of the group
+    before.
 
     Args:
       plans: the block's :class:`~photojax.pipeline.run.FramePlan` list.
@@ -225,13 +316,16 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
     Returns:
       The outcomes, in the block's order.
     """
+    m = job.frames_per_solve
+    prev = warm_sources(plans, m)
     outcomes = []
-    for k, plan in enumerate(plans):
-        warm = k > 0 and _sequence(plans[k - 1]) == _sequence(plan)
-        outcome = solve_frame(plan, job, plans[k - 1].folder if warm else None, bar)
-        outcomes.append(outcome)
-        if report is not None:
-            report(outcome)
+    for g in range(0, len(plans), m):
+        group = solve_group(plans[g:g + m], job, prev[g:g + m], bar) if m > 1 else [
+            solve_frame(plans[g], job, prev[g], bar)]
+        for outcome in group:
+            outcomes.append(outcome)
+            if report is not None:
+                report(outcome)
     return outcomes
 
 
@@ -343,7 +437,7 @@ def run_series(plans: list, cfg: Config, out, *, settings: SeriesSettings | None
     clean_stale(out)
     log = RunLog(out, plans, argv=argv)
     job = Job(out.absolute(), cfg, centers, bool(force), t_start, log.record["run"], bool(jax.config.jax_enable_x64),
-              bool(jax.config.jax_compilation_cache_dir))
+              bool(jax.config.jax_compilation_cache_dir), settings.frames_per_solve)
     parts = blocks(plans, settings.block_size)
     rc, tables = 130, None
     bar = tqdm(total=len(plans), desc="frames", unit="frame", disable=quiet, file=sys.stderr)
