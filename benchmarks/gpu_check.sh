@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One-shot GPU check: GPU-relevant tests + forward, speed-vs-error and frame benchmarks at
-# the paper's scale, writing JSON under benchmarks/results/gpu/ (or $OUT if set).
+# One-shot GPU check: GPU-relevant tests + forward, speed-vs-error, frame and batched-frames
+# benchmarks at the paper's scale, writing JSON under benchmarks/results/gpu/ (or $OUT if set).
 #
 #   bash benchmarks/gpu_check.sh          # on a machine with an NVIDIA GPU and jax[cuda]
 #   bash benchmarks/gpu_check.sh --cpu    # CI-size mode on the CPU (small, quick)
@@ -48,6 +48,12 @@ if [[ $MODE == cpu ]]; then
 else
   run speed_vs_error 200 $PY benchmarks/speed_vs_error.py --no-pepe --out "$DEST/speed_vs_error"
   run frame 150 $PY benchmarks/frame.py --subsample 2 --out "$DEST/frame.json"
+fi
+# several small frames in one batched solve vs one by one (issue 20)
+if [[ $MODE == cpu ]]; then
+  run batch_frames 300 $PY benchmarks/batch_frames.py --quick --out "$DEST/batch_frames.json"
+else
+  run batch_frames 150 $PY benchmarks/batch_frames.py --k 8 --n 256 --out "$DEST/batch_frames.json"
 fi
 for f in benchmarks/results/forward*.json; do [[ -f $f ]] && cp "$f" "$DEST/"; done
 $PY - "$DEST" "${RC[@]}" <<'PY'

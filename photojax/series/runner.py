@@ -6,7 +6,11 @@
 its block as that frame's folder holds it (``disks.csv``, ``contacts.csv``), when both come
 from one sequence: pages or video frames of one file, or image files of one folder. The
 first frame of a block or of a sequence, and a frame whose predecessor has no complete
-folder (it failed, or another run holds it), start cold. Blocks run
+folder (it failed, or another run holds it), start cold. With ``series.frames_per_solve``
+m > 1, a block is solved in groups of m frames (:func:`solve_group`): the first independent
+force fits of a group's frames run as one batched solve (:mod:`photojax.inverse.batch`; each
+frame's result is the one it gets alone), and frame k is warm-started from frame k - m (the
+same place in the group before), since the frames of a group are solved together. Blocks run
 
 * in this process, one after another (``workers`` 0 or 1, no ``scheduler``);
 * on a Dask ``LocalCluster`` of ``workers`` processes with one thread each;
@@ -230,29 +234,32 @@ def solve_frame(plan, job: Job, previous: str | None = None, bar=None) -> Outcom
         return _failed(plan, e)
 
 
-def _first_fits(preps: list) -> tuple[list, float]:
+def _first_fits(preps: list) -> tuple[list, float, str | None]:
     """The first (independent) fits of the prepared frames in one batched solve
-    (:func:`photojax.inverse.batch.fit_frames`), and its time (s); Nones (each frame then fits
-    on its own in its solve stage) when fewer than two frames or they cannot be batched."""
+    (:func:`photojax.inverse.batch.fit_frames`), its time (s) and None; Nones (each frame then
+    fits on its own in its solve stage) when fewer than two frames, or they cannot be batched
+    (then the reason)."""
     from photojax.inverse.batch import fit_frames
     from photojax.pipeline.frame import fit_problem
 
     if len(preps) < 2:
-        return [None] * len(preps), 0.0
+        return [None] * len(preps), 0.0, None
     t = time.perf_counter()
     try:
         fits = fit_frames([fit_problem(p) for p in preps], preps[0].cfg.optics.optics(),
                           preps[0].cfg_fit.solver.replace(newton3=False))
-    except ValueError:  # not batchable, or one frame's bad input (it then fails on its own)
-        return [None] * len(preps), 0.0
-    return fits, time.perf_counter() - t
+    except ValueError as e:  # not batchable, or one frame's bad input (it then fails on its own)
+        return [None] * len(preps), 0.0, str(e)
+    return fits, time.perf_counter() - t, None
 
 
 def solve_group(plans: list, job: Job, previous: list, bar=None) -> list[Outcome]:
     """Claim every frame of a group, prepare them, fit their first independent fits in one
     batched solve (:func:`_first_fits`), then finish and write each frame atomically; frame
     ``k`` warm-started from the folder ``previous[k]`` (or None) when that is complete. The
-    locks are held until the whole group is written; a frame that fails fails alone."""
+    locks are held until the whole group is written; a frame that fails fails alone.
+    ``summary.json`` records ``solved_with`` (the folders whose first fits shared the solve),
+    ``timings_s.batched_fit`` and, where the frames could not share one, ``not_batched`` (why)."""
     from photojax.pipeline.frame import finish_image
 
     outcomes: dict = {}
@@ -265,7 +272,7 @@ def solve_group(plans: list, job: Job, previous: list, bar=None) -> list[Outcome
                     preps[plan.folder] = (*_prepare(plan, job, prev, bar), prev)
             except Exception as e:  # this frame fails; the group goes on
                 outcomes[plan.folder] = _failed(plan, e)
-        fits, t_fit = _first_fits([p[0] for p in preps.values()])
+        fits, t_fit, why = _first_fits([p[0] for p in preps.values()])
         together = [f for f, fit in zip(preps, fits) if fit is not None]
         for plan in plans:
             if plan.folder not in preps:
@@ -276,6 +283,8 @@ def solve_group(plans: list, job: Job, previous: list, bar=None) -> list[Outcome
                 prep.stage.t = time.perf_counter()  # the solve stage's time: this frame's own
                 res = finish_image(prep, first)
                 extra = {"solved_with": together if first is not None else [plan.folder]}
+                if why is not None:
+                    extra["not_batched"] = why
                 if first is not None:
                     res.summary["timings_s"]["batched_fit"] = t_fit
                 entry, text = _write(plan, job.out / plan.folder, job, res, prev if warm else None, extra)
@@ -316,7 +325,7 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
     Returns:
       The outcomes, in the block's order.
     """
-    m = job.frames_per_solve
+    m = 1 if job is None else job.frames_per_solve  # no job: only the order (solve_frame replaced)
     prev = warm_sources(plans, m)
     outcomes = []
     for g in range(0, len(plans), m):
