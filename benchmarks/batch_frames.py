@@ -10,7 +10,7 @@ difference between the two ways' forces (N) and statuses (there should be none b
 round-off). A GPU is kept busy by more disks per chunk; on a CPU, where every chunk already
 keeps the cores busy, batching is not expected to help much.
 
-Usage: ``python benchmarks/batch_frames.py [--k 4] [--n 48] [--repeats 3] [--out benchmarks/results/batch_frames.json]``
+Usage: ``python benchmarks/batch_frames.py [--k 4] [--n 48] [--repeats 3] [--batch-size 128] [--out benchmarks/results/batch_frames.json]``
 (``--quick``: k 2, n 16, one repeat).
 """
 from __future__ import annotations
@@ -50,15 +50,15 @@ def _timed(fn):
     return time.perf_counter() - t, res
 
 
-def measure(problems, repeats: int) -> dict:
+def measure(problems, repeats: int, settings=None) -> dict:
     """Wall times of the two ways (first call and median of ``repeats``), and their agreement."""
     from photojax import scene
     from photojax.inverse.batch import fit_frames
     from photojax.inverse.solve import fit_forces
 
     opt = scene.Optics()
-    ways = {"one_by_one": lambda: [fit_forces(p.image, p.disks, p.contacts, opt) for p in problems],
-            "batched": lambda: fit_frames(problems, opt)}
+    ways = {"one_by_one": lambda: [fit_forces(p.image, p.disks, p.contacts, opt, settings) for p in problems],
+            "batched": lambda: fit_frames(problems, opt, settings)}
     first, times, results = {}, {w: [] for w in ways}, {}
     for w, fn in ways.items():
         first[w], results[w] = _timed(fn)
@@ -81,6 +81,8 @@ def main(argv=None):
     ap.add_argument("--k", type=int, default=4, help="frames")
     ap.add_argument("--n", type=int, default=48, help="disks per frame")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--batch-size", type=int, default=None,
+                    help="solver.batch_size, disks per chunk (default the solver's, 128)")
     ap.add_argument("--quick", action="store_true", help="k 2, n 16, one repeat")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "batch_frames.json"))
     a = ap.parse_args(argv)
@@ -88,9 +90,12 @@ def main(argv=None):
         a.k, a.n, a.repeats = 2, 16, 1
     import jax
 
+    from photojax.inverse.settings import SolveSettings
+
+    s = SolveSettings() if a.batch_size is None else SolveSettings(batch_size=a.batch_size)
     problems = make_frames(a.k, a.n)
-    res = measure(problems, a.repeats)
-    res |= {"k": a.k, "n_per_frame": a.n, "repeats": a.repeats, "backend": jax.default_backend(),
+    res = measure(problems, a.repeats, s)
+    res |= {"k": a.k, "n_per_frame": a.n, "repeats": a.repeats, "batch_size": s.batch_size, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()], "machine": platform.processor() or platform.machine(),
             "x64": bool(jax.config.jax_enable_x64)}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
