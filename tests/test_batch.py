@@ -7,6 +7,8 @@ its disks change, which moves an answer by round-off (measured: at most 4e-13 N 
 0.1 N, 1e-16 on standard errors of 5e-5; the tolerances below leave three decades for other
 BLAS builds and platforms while staying far below any solver tolerance, 1e-8 relative).
 """
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -127,30 +129,41 @@ def test_warm_sources():
     assert warm_sources(plans, 2) == [None, None, "f1", None, None, "f4"]
 
 
-def test_series_frames_per_solve(tmp_path, rgb_packing):
-    """A run with series.frames_per_solve = 2 gives the run tables of frames_per_solve = 1.
-    The frames lie in separate folders, so no frame is warm-started in either run (a warm
-    start from another frame is another start, not a batching effect)."""
+DATA_CFG = ('[image]\nfringe_channel = "green"\n[solver]\npreset = "fast"\nsubsample = 4\n'
+            '[output]\noverlay = false\n[detect]\nradius_ranges = [[10, 14], [14, 19]]\n')
+
+
+def _solve(files, out, cfg, m):
+    return cli.main(["solve", *map(str, files), "--out", str(out), "--config", str(cfg), "--quiet",
+                     "--frames-per-solve", str(m)])
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, rgb_packing):
+    """Three frames in separate folders (so no frame is warm-started: a warm start from
+    another frame is another start, not a batching effect), solved with frames_per_solve 1
+    and 2: ``(files, cfg, out1, out2)``."""
     _, rgb = rgb_packing(8, 12.0, 8.0)
+    d = tmp_path_factory.mktemp("batch_series")
     files = []
     for k in range(1, 4):
-        (tmp_path / f"s{k}").mkdir()
-        files.append(tmp_path / f"s{k}" / f"f_{k:04d}.tif")
+        (d / f"s{k}").mkdir()
+        files.append(d / f"s{k}" / f"f_{k:04d}.tif")
         tifffile.imwrite(str(files[-1]), np.roll(rgb, k, axis=1))
-    cfg = tmp_path / "cfg.toml"
-    cfg.write_text('[image]\nfringe_channel = "green"\n[solver]\npreset = "fast"\nsubsample = 4\n'
-                   '[output]\noverlay = false\n[detect]\nradius_ranges = [[10, 14], [14, 19]]\n')
-    tables = []
+    cfg = d / "cfg.toml"
+    cfg.write_text(DATA_CFG)
     for m in (1, 2):
-        out = tmp_path / f"out{m}"
-        assert cli.main(["solve", *map(str, files), "--out", str(out), "--config", str(cfg), "--quiet",
-                         "--frames-per-solve", str(m)]) == 0
-        tables.append(read_run(out))
+        assert _solve(files, d / f"out{m}", cfg, m) == 0
+    return files, cfg, d / "out1", d / "out2"
+
+
+def _assert_same_tables(out_a, out_b):
+    """The run tables of two runs agree (timings and run ids aside)."""
+    ta, tb = read_run(out_a), read_run(out_b)
     for name in ("frames", "disks", "contacts"):
-        a, b = getattr(tables[0], name), getattr(tables[1], name)
+        a, b = getattr(ta, name), getattr(tb, name)
         cols = [c for c in a.columns if not c.startswith("t_") and c != "run"]  # timings, run ids
         assert cols == [c for c in b.columns if not c.startswith("t_") and c != "run"] and len(a) == len(b) > 0
-        assert name != "frames" or "t_batched_fit" in b.columns
         for c in cols:
             x, y = a[c].to_numpy(), b[c].to_numpy()
             if np.issubdtype(np.asarray(x).dtype, np.number) and np.asarray(x).dtype != bool:
@@ -158,12 +171,34 @@ def test_series_frames_per_solve(tmp_path, rgb_packing):
                 np.testing.assert_allclose(y, x, rtol=0, atol=RTOL * max(np.nanmax(np.abs(x)), 1.0), err_msg=c)
             else:
                 assert list(map(str, x)) == list(map(str, y)), (name, c)
-    import json
 
-    s = json.loads((tmp_path / "out2" / "f_0001" / "summary.json").read_text())
-    assert s["solved_with"] == ["f_0001", "f_0002"] and "batched_fit" in s["timings_s"]
-    s = json.loads((tmp_path / "out2" / "f_0003" / "summary.json").read_text())
-    assert s["solved_with"] == ["f_0003"]
+
+def test_series_frames_per_solve(runs):
+    """A run with series.frames_per_solve = 2 gives the run tables of frames_per_solve = 1."""
+    _, _, out1, out2 = runs
+    _assert_same_tables(out1, out2)
+    assert "t_batched_fit" in read_run(out2).frames.columns
+    s = json.loads((out2 / "f_0001" / "summary.json").read_text())
+    assert s["solved_with"] == ["f_0001", "f_0002"] and "batched_fit" in s["timings_s"] and "not_batched" not in s
+    assert json.loads((out2 / "f_0003" / "summary.json").read_text())["solved_with"] == ["f_0003"]
+
+
+def test_series_groups_keep_claims(runs, tmp_path):
+    """Resume with frames_per_solve = 2: a frame another process holds is left alone (busy), a
+    complete one skipped, the missing one solved; once each, the tables as before."""
+    from photojax.pipeline.run import frame_lock
+
+    files, cfg, _, out2 = runs
+    out = tmp_path / "out"
+    shutil.copytree(out2, out)
+    shutil.rmtree(out / "f_0002")
+    with frame_lock(out, "f_0001") as mine:  # another open file: a claim of "another run"
+        assert mine
+        assert _solve(files, out, cfg, 2) == 0
+    frames = json.loads((out / "run.json").read_text())["runs"][-1]["frames"]
+    assert {v["folder"]: v["status"] for v in frames.values()} == {"f_0001": "busy", "f_0002": "solved",
+                                                                  "f_0003": "skipped"}
+    _assert_same_tables(out2, out)
 
 
 def test_frames_per_solve_bad(tmp_path, capsys):
