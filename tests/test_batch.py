@@ -2,10 +2,13 @@
 series.frames_per_solve.
 
 Every disk is its own problem in the vmapped solver, so a frame's fit must not depend on the
-frames it shares a solve with: only the chunk composition, chunk size and contact class of
-its disks change, which moves an answer by round-off (measured: at most 4e-13 N on forces of
-0.1 N, 1e-16 on standard errors of 5e-5; the tolerances below leave three decades for other
-BLAS builds and platforms while staying far below any solver tolerance, 1e-8 relative).
+frames it shares a solve with: only the chunk composition, chunk size, contact class and
+padding of its disks change, which moves an answer by round-off. Measured on this file's
+frames (chunks of 8 disks both ways): forces bitwise equal, standard errors and backgrounds
+within 2e-15 relative where the stack pads a frame's pixel lists; with the default chunk
+size (chunks of 8 alone, 32 batched) at most 3e-12 relative (3.4e-13 N on forces of 0.11 N). The tolerance,
+1e-9 of the largest value, leaves two to three decades for other BLAS builds and platforms
+and stays below the solver's own tolerance (1e-8 relative in float64).
 """
 import json
 import shutil
@@ -34,10 +37,10 @@ RTOL = 1e-9  # relative to the frame's largest value (round-off: 4e-13 N of 0.1 
 FIELDS = ("fn", "ft", "stderr_fn", "stderr_ft", "rms", "noise", "I0", "background", "cost")
 
 
-def _frame(seed, n, K):
+def _frame(seed, n, K, radii=(35.0, 35.5)):
     """``n`` disks with 2-4 contacts padded to K slots."""
     rng = np.random.default_rng(seed)
-    shape, disks, contacts, forces = synthetic.random_frame(rng, n, radii=(35.0, 35.5), k=(2, 4), fringes=LOAD, K=K)
+    shape, disks, contacts, forces = synthetic.random_frame(rng, n, radii=radii, k=(2, 4), fringes=LOAD, K=K)
     img = np.asarray(render(shape, disks, contacts, forces, OPT)) + rng.normal(0.0, 0.02, shape)
     return FrameProblem(img, disks, contacts), forces
 
@@ -52,9 +55,9 @@ def _packing_frame():
 
 @pytest.fixture(scope="module")
 def frames():
-    """Three small frames (5 or 6 disks, padded to K 4 or 6, one with shared contacts), their
-    truth and each one's fit alone."""
-    made = [_frame(1, 6, 6), _frame(2, 5, 4), _packing_frame()]
+    """Three small frames (5 or 6 disks; padded to K 4 or 6; pixel lists of two lengths, so
+    the stack pads both; one with shared contacts), their truth and each one's fit alone."""
+    made = [_frame(1, 6, 6), _frame(2, 5, 4, (30.0, 31.0)), _packing_frame()]
     probs = [p for p, _ in made]
     alone = [fit_forces(p.image, p.disks, p.contacts, OPT, S) for p in probs]
     return probs, [f for _, f in made], alone
