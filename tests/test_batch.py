@@ -171,7 +171,8 @@ def _assert_same_tables(out_a, out_b):
             x, y = a[c].to_numpy(), b[c].to_numpy()
             if np.issubdtype(np.asarray(x).dtype, np.number) and np.asarray(x).dtype != bool:
                 x, y = x.astype(float), y.astype(float)
-                np.testing.assert_allclose(y, x, rtol=0, atol=RTOL * max(np.nanmax(np.abs(x)), 1.0), err_msg=c)
+                scale = max(np.abs(x[np.isfinite(x)]).max(initial=0.0), 1.0)  # a column may be all NaN
+                np.testing.assert_allclose(y, x, rtol=0, atol=RTOL * scale, err_msg=c)
             else:
                 assert list(map(str, x)) == list(map(str, y)), (name, c)
 

@@ -15,7 +15,8 @@ them, replacing the folder without a moment where it is missing); frames another
 concurrent runs, ``--force`` or not, solve each frame once); a frame that fails is reported
 and the others are solved (exit code 2 at the end). Frames are solved in blocks
 (``--block-size``), warm-started inside a block, in this process or on Dask workers
-(``--workers``, ``--scheduler``); see :mod:`photojax.series.runner`. At the end the run
+(``--workers``, ``--scheduler``), optionally several frames per batched force solve
+(``--frames-per-solve``); see :mod:`photojax.series.runner`. At the end the run
 tables ``OUT/tables/`` (:mod:`photojax.series.tables`) and ``OUT/time_series.png`` are
 rewritten from every complete frame folder.
 """
