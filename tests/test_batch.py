@@ -212,3 +212,19 @@ def test_frames_per_solve_bad(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc != 0 and "frames_per_solve" in err and "--frames-per-solve" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_series_group_not_batched(runs, tmp_path, monkeypatch):
+    """Frames that cannot share a solve are fitted one by one, with the same results, and
+    ``summary.json`` says why."""
+    from photojax.inverse import batch
+
+    def refuse(*a, **k):
+        raise NotBatchable("the frames' saturated pixels differ")
+
+    monkeypatch.setattr(batch, "fit_frames", refuse)
+    files, cfg, out1, _ = runs
+    assert _solve(files, tmp_path / "out", cfg, 2) == 0
+    s = json.loads((tmp_path / "out" / "f_0001" / "summary.json").read_text())
+    assert s["solved_with"] == ["f_0001"] and "saturated" in s["not_batched"] and "batched_fit" not in s["timings_s"]
+    _assert_same_tables(out1, tmp_path / "out")

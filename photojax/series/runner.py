@@ -237,8 +237,8 @@ def solve_frame(plan, job: Job, previous: str | None = None, bar=None) -> Outcom
 def _first_fits(preps: list) -> tuple[list, float, str | None]:
     """The first (independent) fits of the prepared frames in one batched solve
     (:func:`photojax.inverse.batch.fit_frames`), its time (s) and None; Nones (each frame then
-    fits on its own in its solve stage) when fewer than two frames, or they cannot be batched
-    (then the reason)."""
+    fits on its own in its solve stage) when fewer than two frames, or the batched solve
+    failed (then the reason: frames that cannot share a solve, one frame's bad input, memory)."""
     from photojax.inverse.batch import fit_frames
     from photojax.pipeline.frame import fit_problem
 
@@ -248,8 +248,8 @@ def _first_fits(preps: list) -> tuple[list, float, str | None]:
     try:
         fits = fit_frames([fit_problem(p) for p in preps], preps[0].cfg.optics.optics(),
                           preps[0].cfg_fit.solver.replace(newton3=False))
-    except ValueError as e:  # not batchable, or one frame's bad input (it then fails on its own)
-        return [None] * len(preps), 0.0, str(e)
+    except Exception as e:  # not batchable, one frame's bad input (it then fails on its own), out of memory
+        return [None] * len(preps), 0.0, str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
     return fits, time.perf_counter() - t, None
 
 
