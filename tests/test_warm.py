@@ -234,20 +234,49 @@ def test_lm_rounds_of_any_length_share_one_compiled_solver():
     np.testing.assert_allclose(np.asarray(full.params), [[2.0, 0.7], [0.5, 1.3]], rtol=1e-6)
 
 
-@pytest.mark.parametrize("m", [0, 1, 7, 8, 9, 71, 128, 199, 300])
-def test_warm_chunk_sizes_cover_the_disks_with_little_padding(m):
-    """Warm frames: full chunks, then the remainder in powers of two >= 8 (71: 64 + 8);
-    cold frames: every chunk full-size (the shapes compiled ahead)."""
+@pytest.mark.parametrize("m", [0, 1, 7, 8, 9, 12, 34, 61, 71, 85, 128, 199, 300])
+def test_pass_chunk_sizes_cover_the_disks_in_few_shapes(m):
+    """Passes sized to their disks: full chunks, then the remainder in sizes 8, 32, 128
+    (61: 32 + 32), at most half padding beyond the smallest chunk; a cold frame's first pass:
+    every chunk full-size (the shapes compiled ahead)."""
     from types import SimpleNamespace
 
-    from photojax.inverse.chunks import ChunkScheduler
+    from photojax.inverse.chunks import ChunkScheduler, chunk_buckets
 
-    def sizes(warm):
-        fake = SimpleNamespace(warm=np.ones(1, bool) if warm else None, plan=SimpleNamespace(bs=128))
-        fake._pass_size = lambda k: ChunkScheduler._pass_size(fake, k)
-        return ChunkScheduler._chunk_sizes(fake, m, 128)
-
-    w, c = sizes(True), sizes(False)
-    assert sum(w) >= m and (sum(w) - m < 8 or m == 0) and all(s >= 8 and s & (s - 1) == 0 for s in w)
+    fake = SimpleNamespace(plan=SimpleNamespace(bs=128))
+    fake._pass_size = lambda k: ChunkScheduler._pass_size(fake, k)
+    w, c = (ChunkScheduler._chunk_sizes(fake, m, 128, split) for split in (True, False))
+    assert chunk_buckets(128) == [8, 32, 128] and set(w) <= {8, 32, 128}
+    assert sum(w) >= m and (sum(w) - m <= max(7, (m % 128) // 2) or m == 0)
     assert sum(w[:-1]) < m or m == 0  # no chunk is empty
     assert all(s == 128 for s in c) and (sum(c) - m < 128 or m == 0) and (sum(c[:-1]) < m or m == 0)
+    if m == 61:
+        assert w == [32, 32]
+    assert chunk_buckets(64) == [8, 32, 64] and chunk_buckets(8) == [8] and chunk_buckets(4) == [4]
+
+
+def test_warm_frame_kernels_compile_ahead_for_the_shapes_it_runs(frame, monkeypatch):
+    """A warm frame compiles its first passes' kernels ahead (the warm pass's, then the cold
+    pass's guess stage), each for the shapes it is later called with, none unused; the
+    answers are those of a fit compiling on first use."""
+    from photojax.inverse import chunks
+
+    img, disks, contacts, forces, cold = frame
+    warm = np.arange(len(np.asarray(disks.radii))) % 3 != 0
+    submitted, called = {}, {}
+    ahead, wait = chunks.ChunkScheduler._ahead, chunks.ChunkScheduler._wait
+    monkeypatch.setattr(chunks.ChunkScheduler, "_ahead", lambda self, key, av, static, comp: (
+        submitted.setdefault(key, chunks._shapes(av)), ahead(self, key, av, static, comp)))
+    monkeypatch.setattr(chunks.ChunkScheduler, "_wait", lambda self, key, actual: (
+        called.setdefault(key, chunks._shapes(actual)), wait(self, key, actual)))
+    monkeypatch.setattr(chunks, "_AHEAD", {})  # every kernel submitted again
+    monkeypatch.setattr(chunks.runtime, "PRECOMPILE", True)
+    res = fit_forces(img, disks, contacts, OPT, init=forces, warm=warm)
+    assert {(k[0],) + k[3:] for k in submitted} == {("starts", True), ("starts", False), ("inputs",), ("lm",)}
+    for key, shapes in submitted.items():
+        assert called[key] == shapes
+    monkeypatch.setattr(chunks.runtime, "PRECOMPILE", False)
+    again = fit_forces(img, disks, contacts, OPT, init=forces, warm=warm)
+    np.testing.assert_array_equal(res.forces.f, again.forces.f)
+    np.testing.assert_array_equal(res.status, again.status)
+

@@ -14,19 +14,21 @@ stage's before the pixel lists are built, from the few largest disks
 (:func:`photojax.inverse.pixels.early_bucket`). A chunk whose LM is still compiling waits
 while the next chunks' guess stages run. Results do not depend on any of this.
 
-Warm starts (``warm`` disks, whose start is given): the cold disks are fitted first as usual,
-then the warm ones from their start alone (the guess stage only builds the phase basis:
-:class:`~photojax.inverse.guess.GuessSpec` ``warm``); a warm disk whose LM does not converge,
-or whose residual fails the misfit test (:func:`~photojax.inverse.result.misfit`), is refitted
-cold (full guess stage, without the start) and the lower cost kept. Each of these passes
-runs in chunks sized to its disks (the chunk size a frame of that many disks would use; the
-remainder after full chunks in powers of two), so a few new disks do not pay for a full
-chunk (rescue rounds too); their kernels compile on first use, once per process and shape.
-A vmapped LM runs until its slowest problem stops, and a fit started at the previous
-frame's optimum mostly stops after 3 steps: the warm pass's first round is
-:data:`WARM_ROUND` steps, and in warm frames the problems still iterating regroup into
-batches sized to them, not full chunks. The LM's step budget is traced, so rounds of any
-length share one compiled solver.
+Warm starts (``warm`` disks, whose start is given): the warm disks are fitted from their
+start alone (the guess stage only builds the phase basis:
+:class:`~photojax.inverse.guess.GuessSpec` ``warm``), then the cold disks as usual; a warm
+disk whose LM does not converge, or whose residual fails the misfit test
+(:func:`~photojax.inverse.result.misfit`), is refitted cold (full guess stage, without the
+start) and the lower cost kept. Each of these passes, and every rescue and neighbour round,
+runs in chunks sized to its disks (full chunks, the remainder in sizes 8, 32, 128:
+:func:`chunk_buckets`), so a few new disks do not pay for a full chunk, and few shapes are
+ever compiled. The kernels of a warm frame's first passes compile ahead like a cold frame's
+(the warm pass's, then the cold pass's: the cold disks' guess stage compiles while the warm
+pass runs); those of later rounds compile on first use, once per process and shape. A
+vmapped LM runs until its slowest problem stops, and a fit started at the previous frame's
+optimum mostly stops after 3 steps: the warm pass's first round is :data:`WARM_ROUND`
+steps, and the problems still iterating regroup into batches sized to them, not full
+chunks. The LM's step budget is traced, so rounds of any length share one compiled solver.
 
 Neighbour rescue (``neighbour_rescue`` rounds): after the rescue rounds, each disk that still
 did not converge or fails the misfit test is refitted warm from its converged neighbours'
@@ -34,7 +36,6 @@ forces on the contacts they share (:mod:`photojax.inverse.neighbours`), the lowe
 """
 from __future__ import annotations
 
-import math
 import warnings
 from functools import partial
 from typing import NamedTuple
@@ -58,6 +59,14 @@ from photojax.status import Status
 __all__ = ["Best", "ChunkScheduler", "contact_classes", "force_basis"]
 
 _REC = ("params", "cost", "status", "iterations", "covariance")
+#: the kernels compiled ahead in this process (their futures), by name, static arguments and
+#: shapes
+_AHEAD: dict = {}
+
+
+def _shapes(tree) -> list:
+    """``(shape, dtype)`` of every leaf of a pytree of arrays or ShapeDtypeStructs."""
+    return [(tuple(a.shape), jnp.dtype(a.dtype)) for a in jax.tree.leaves(tree)]
 
 
 def contact_classes(kmask, bs: int, mdim, tolerance: float = 0.1):
@@ -137,6 +146,19 @@ class _Chunk(NamedTuple):
     gi: object
 
 
+#: the smallest chunk of a pass sized to its disks (:func:`chunk_buckets`)
+CHUNK_MIN = 8
+
+
+def chunk_buckets(bs: int) -> list:
+    """Chunk sizes of the passes sized to their disks, ``8 * 4**j`` below the frame's chunk
+    size ``bs``, then ``bs`` (8, 32, 128): each size is one more set of compiled kernels (the
+    LM's alone ~3-10 s on a 2-core CPU), so steps of 4, not 2, halve their number for at most
+    ~1.5x padding of a remainder (:meth:`ChunkScheduler._chunk_sizes`)."""
+    out = [CHUNK_MIN * 4 ** j for j in range(16) if CHUNK_MIN * 4 ** j < bs]
+    return out + [bs]
+
+
 #: LM steps of a warm pass's first round: a fit started at the previous frame's optimum
 #: mostly stops after 3 steps (of the drift benchmark's warm disks, 85 % within 4), so a
 #: longer round only makes a chunk wait for its slowest disk; the rest continue in rounds
@@ -152,24 +174,21 @@ class ChunkScheduler:
         self.plan, self.s = plan, plan.settings
         s = self.s
         self.warm = None if warm is None or not np.any(warm) else np.asarray(warm, bool)
-        self.bs = plan.bs  # the current pass's chunk size
+        self.bs, self.split = plan.bs, False  # the current pass's chunk size, remainder split
         self.pairs = None  # the shared contacts (Q, 4), for the neighbour rounds
         self.gspec = GuessSpec(plan.dark, plan.blur, plan.side, int(s.n_scales), float(s.span), int(s.n_starts),
                                not s.fit_I0, not s.fit_background, bool(s.newton3), 1 if plan.lattice else 2,
                                grid=(int(s.grid_magnitudes), int(s.grid_directions)))
-        self.ahead, self.pool, self.classes = {}, None, ()
+        self.ahead, self.pool, self.jobs = {}, None, ()
         self.spec = self.fn = self.pix = self.best = None
         self.done, self.pending, self.deferred, self.pads = [], [], [], []
-        # warm fits run several passes of other chunk sizes: kernels compile on first use
-        if runtime.PRECOMPILE and s.stage1_steps == 0 and plan.n and self.warm is None:
-            order0 = np.argsort(plan.kcls, kind="stable") if plan.grouped else np.arange(plan.n)
-            self.classes = tuple(dict.fromkeys(plan.chunk_class(order0[c:c + plan.bs])
-                                               for c in range(0, plan.n, plan.bs)))
+        if runtime.PRECOMPILE and s.stage1_steps == 0 and plan.n:
+            self.jobs = self._first_passes()
             # a compile in flight also holds up any new small kernel of the main thread
             self.pool = runtime.compile_pool()
 
     def close(self):
-        if self.pool is not None:
+        if self.pool is not None:  # a compile nobody waits for is cancelled (if not started)
             self.pool.shutdown(wait=True, cancel_futures=True)
 
     # ---- compile ahead
@@ -177,9 +196,9 @@ class ChunkScheduler:
         dt = {"f": self.plan.dtype, "b": jnp.bool_, "i": jax.dtypes.canonicalize_dtype(np.int64)}[kind]
         return jax.ShapeDtypeStruct(sh, dt)
 
-    def _starts_avals(self, Kc, P):
-        """Shapes of :func:`starts`'s arguments for a chunk of contact class Kc."""
-        bs, Mc, f, b = self.plan.bs, self.plan.mdim(Kc), self._av, partial(self._av, kind="b")
+    def _starts_avals(self, Kc, P, bs):
+        """Shapes of :func:`starts`'s arguments for a chunk of bs disks of contact class Kc."""
+        Mc, f, b = self.plan.mdim(Kc), self._av, partial(self._av, kind="b")
         nn = N_NEAR
         return GuessData(f(bs, P, 2), f(bs), f(bs, Kc), b(bs, Kc), f(bs, 2 * Kc, Mc), b(bs, Mc), f(bs, P), b(bs, P),
                          b(bs, P), b(bs, P), f(bs, P), f(bs), f(bs), f(bs), f(bs), f(bs, Mc), b(bs),
@@ -194,12 +213,34 @@ class ChunkScheduler:
             args |= {"Sx": f(nb, Pl, 2, Mc), "Sy": f(nb, Pl, 2, Mc)}
         return args
 
-    def _submit_starts(self, Kc, P):
-        """Compile the guess stage of class Kc for pixel bucket P ahead (once per shape)."""
-        av = self._starts_avals(Kc, P)
-        if ("starts", Kc) not in self.ahead or self.ahead[("starts", Kc)][1] != av:
-            job = lambda a=av: starts.lower(*a, spec=self.gspec).compile()
-            self.ahead[("starts", Kc)] = (self.pool.submit(job), av)
+    def _first_passes(self) -> tuple:
+        """The chunk kernels of the frame's first passes, in order of use, ``(Kc, bs, warm)``
+        each: the chunks of every disk (cold frames), or of the warm pass and then of the cold
+        pass (warm frames, :meth:`_warm_passes`)."""
+        p = self.plan
+        if self.warm is None:
+            passes = [(np.arange(p.n), p.bs, False)]
+        else:
+            cold, hot = np.nonzero(~self.warm)[0], np.nonzero(self.warm)[0]
+            passes = [(sel, self._pass_size(len(sel)), w) for sel, w in ((hot, True), (cold, False)) if len(sel)]
+        return tuple(dict.fromkeys((p.chunk_class(pad), len(pad), w) for sel, bs, w in passes
+                                   for _, pad in self._layout(sel, bs, self.warm is not None)))
+
+    def _ahead(self, key, av, static, compile_):
+        """Compile a kernel ahead in the worker thread: ``compile_()``, once per process for
+        each kernel ``key[0]``, static arguments and argument shapes ``av`` (a later frame's
+        lowering would only find the executable in JAX's caches, holding the GIL meanwhile)."""
+        sig = (key[0], static, jax.tree.structure(av), tuple(_shapes(av)))
+        fut = _AHEAD.get(sig)
+        if fut is None or fut.cancelled():
+            fut = _AHEAD[sig] = self.pool.submit(compile_)
+        if not fut.done():  # (a previous frame's compile may still run)
+            self.ahead[key] = (fut, av)
+
+    def _submit_starts(self, job, P):
+        """Compile the guess stage of ``job = (Kc, bs, warm)`` for pixel bucket P ahead."""
+        av, spec = self._starts_avals(job[0], P, job[1]), self.gspec._replace(warm=job[2])
+        self._ahead(("starts",) + job, av, spec, lambda: starts.lower(*av, spec=spec).compile())
 
     def compile_early(self):
         """Where the guess stage's shapes follow from the geometry alone (pixel lists, kept
@@ -209,8 +250,8 @@ class ChunkScheduler:
             return
         P_early = early_bucket(p, int(self.s.subsample))
         if P_early is not None:
-            for Kc in self.classes:
-                self._submit_starts(Kc, P_early)
+            for job in self.jobs:
+                self._submit_starts(job, P_early)
 
     def compile_rest(self, P, Pl, censor):
         """Once the pixel buckets are known: the model, and every chunk kernel compiled ahead."""
@@ -220,16 +261,16 @@ class ChunkScheduler:
         if self.pool is None:
             return
         Pl = Pl if p.side == 0 else P
-        bs, ns = p.bs, int(s.n_starts)
-        gi_av = self._av(bs, Pl, kind="i") if p.side == 0 else None
-        for Kc in self.classes:
-            self._submit_starts(Kc, P)  # nothing new when the early bucket was right
-            Mc = p.mdim(Kc)
+        ns = int(s.n_starts)
+        for job in self.jobs:
+            Kc, bs, _ = job
+            self._submit_starts(job, P)  # nothing new when the early bucket was right
+            Mc, gi_av = p.mdim(Kc), self._av(bs, Pl, kind="i") if p.side == 0 else None
             av = (self._lm_avals(Kc, bs, P, Pl), self._av(bs, ns, Mc + 2), self._av(bs, Mc + 2, kind="b"), gi_av)
-            self.ahead[("inputs", Kc)] = (self.pool.submit(lambda a=av: lm_inputs.lower(*a, ns=ns).compile()), av)
+            self._ahead(("inputs", Kc, bs), av, ns, lambda a=av: lm_inputs.lower(*a, ns=ns).compile())
             av = (self._av(bs * ns, Mc + 2), self._lm_avals(Kc, bs * ns, Pl, Pl), self._av(bs * ns, Mc + 2, kind="b"))
-            self.ahead[("lm", Kc)] = (self.pool.submit(lsq.precompile, self.fn, av[0], av[1], param_mask=av[2],
-                                                       engine=s.engine, max_steps=p.s1, tol=p.tol), av)
+            self._ahead(("lm", Kc, bs), av, (self.fn, s.engine, p.tol), partial(
+                lsq.precompile, self.fn, av[0], av[1], param_mask=av[2], engine=s.engine, max_steps=p.s1, tol=p.tol))
 
     def _wait(self, key, actual):
         """Before a kernel's first call: wait for its compilation ahead and check the shapes."""
@@ -240,8 +281,7 @@ class ChunkScheduler:
             fut.result()
         except Exception as e:  # the call itself compiles then (and raises if it must)
             warnings.warn(f"photojax: compiling {key} ahead failed ({e!r}); compiling on first use")
-        shapes = lambda t: [(tuple(a.shape), jnp.dtype(a.dtype)) for a in jax.tree.leaves(t)]
-        if shapes(av) != shapes(actual):
+        if _shapes(av) != _shapes(actual):
             warnings.warn(f"photojax: kernel {key} was compiled ahead for other shapes (a photojax bug; "
                           "it costs one more compilation, the results are unaffected)")
 
@@ -313,20 +353,24 @@ class ChunkScheduler:
         return bool(np.any(best.cost[sel] < before * (1.0 - 1e-9)))
 
     def _pass_size(self, m: int) -> int:
-        """The chunk size of a pass over m disks: the one a frame of m disks would use."""
-        return min(self.plan.bs, max(8, 2 ** int(math.ceil(math.log2(max(m, 1))))))
+        """The chunk size of a pass over m disks: the smallest of :func:`chunk_buckets` that
+        holds them (the frame's chunk size at most)."""
+        return next((b for b in chunk_buckets(self.plan.bs) if b >= m), self.plan.bs)
 
-    def _chunk_sizes(self, m: int, bs: int) -> list:
-        """Chunk sizes of a pass over m disks in chunks of ``bs``. In warm frames the chunk
-        of the remainder splits into powers of two (>= 8; 71 disks: 64 + 8, not 128), a
-        bounded set of compiled shapes; in cold frames every chunk is ``bs`` (the shapes
-        compiled ahead)."""
+    def _chunk_sizes(self, m: int, bs: int, split: bool = True) -> list:
+        """Chunk sizes of a pass over m disks in chunks of ``bs``: full chunks, then (``split``)
+        the remainder in :func:`chunk_buckets` sizes, the next smaller one while the one that
+        holds it would be more than half padding (61 disks: 32 + 32, not 128); without
+        ``split`` (a cold frame's first passes: the shapes compiled ahead) every chunk is
+        ``bs``."""
         full, rest = divmod(m, bs)
         sizes = [bs] * full
-        while self.warm is not None and rest > 8 and self._pass_size(rest) > rest:
-            sizes.append(self._pass_size(rest) // 2)
+        if not split:
+            return sizes + [bs] * (rest > 0 or m == 0)
+        while rest > CHUNK_MIN and self._pass_size(rest) > 1.5 * rest:
+            sizes.append(max(b for b in chunk_buckets(self.plan.bs) if b < self._pass_size(rest)))
             rest -= sizes[-1]
-        return sizes + [self._pass_size(rest) if self.warm is not None else bs] * (rest > 0 or m == 0)
+        return sizes + [self._pass_size(rest)] * (rest > 0 or m == 0)
 
     def _misfits(self):
         """Disks whose best fit so far leaves more residual than noise and model error
@@ -339,34 +383,29 @@ class ChunkScheduler:
     def _warm_passes(self, x_init, use_init):
         """The cold disks as usual, the warm ones from ``x_init`` alone, and a cold refit of
         the warm fits that did not converge or fail the misfit test (the lower cost kept)."""
-        best, size = self.best, self._pass_size
+        best = self.best
         cold, hot = np.nonzero(~self.warm)[0], np.nonzero(self.warm)[0]
-        if len(cold):
-            self._run_pass(cold, x_init, use_init, size(len(cold)))
+        # the warm pass first: the cold pass's kernels compile ahead meanwhile (disjoint disks)
         best.start[hot] = StartKind.WARM
-        self._run_pass(hot, x_init, True, size(len(hot)), warm=True)
+        self._run_pass(hot, x_init, True, self._pass_size(len(hot)), warm=True)
+        if len(cold):
+            self._run_pass(cold, x_init, use_init, self._pass_size(len(cold)))
         bad = hot[(best.status[hot] != Status.CONVERGED) | self._misfits()[hot]]
         if len(bad):
             best.start[bad] = StartKind.REFIT
-            self._run_pass(bad, x_init, False, size(len(bad)))
+            self._run_pass(bad, x_init, False, self._pass_size(len(bad)))
         self.bs = self.plan.bs
 
     def _run_pass(self, sel, x0n, use_init, bs=None, warm=False):
         """Fit the disks ``sel`` in chunks of ``bs`` (default the frame's), from the guess
         stage (``warm``: from ``x0n`` alone); each disk keeps its lower cost."""
         p = self.plan
+        self.split = bs is not None  # a pass sized to its disks (:meth:`_chunk_sizes`)
         self.bs = bs = p.bs if bs is None else bs
         self.round1 = min(WARM_ROUND, p.s1) if warm else p.s1
-        if p.grouped:
-            sel = sel[np.argsort(p.kcls[sel], kind="stable")]
         for lst in (self.done, self.pending, self.deferred, self.pads):
             lst.clear()
-        c0 = 0
-        for size in self._chunk_sizes(len(sel), bs):
-            idx = sel[c0:c0 + size]
-            c0 += size
-            if len(idx):
-                self.pads.append((idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])))
+        self.pads += self._layout(sel, bs, self.split)
         for idx, pad in self.pads:
             self.deferred.append(self._guess_chunk(idx, pad, x0n, use_init, warm))
             # while this class's LM is still compiling, go on with the next chunks' guess stage
@@ -374,13 +413,28 @@ class ChunkScheduler:
             k = len(self.done) + len(self.deferred)
             nxt = self.pads[k][1] if k < len(self.pads) else None
             can_defer = lambda: (nxt is not None and len(self.deferred) < 4 and not self._ready(
-                ("lm", self.deferred[0].Kc)) and self._ready(("starts", p.chunk_class(nxt))))
+                ("lm", self.deferred[0].Kc, len(self.deferred[0].pad))) and self._ready(
+                ("starts", p.chunk_class(nxt), len(nxt), bool(warm))))
             while self.deferred and not can_defer():
                 self._run_lm(self.deferred.pop(0))
         while self.deferred:
             self._run_lm(self.deferred.pop(0))
         self._stragglers()
         self._collect()
+
+    def _layout(self, sel, bs, split) -> list:
+        """The chunks ``(idx, pad)`` of a pass over the disks ``sel`` in chunks of ``bs``
+        (:meth:`_chunk_sizes`; grouped by contact class; ``pad`` (size,) repeats the last
+        disk)."""
+        p, out, c0 = self.plan, [], 0
+        if p.grouped:
+            sel = sel[np.argsort(p.kcls[sel], kind="stable")]
+        for size in self._chunk_sizes(len(sel), bs, split):
+            idx = sel[c0:c0 + size]
+            c0 += size
+            if len(idx):
+                out.append((idx, np.concatenate([idx, np.full(size - len(idx), idx[-1])])))
+        return out
 
     def _prep_chunk(self, pad, x0n, use_init):
         """Host inputs of one chunk: its contact slots, basis and the guess stage's data."""
@@ -414,7 +468,7 @@ class ChunkScheduler:
         p, s, pix = self.plan, self.s, self.pix
         Kc, perm2, (beta_c, km_c, B_c, free_c, A_c), sargs = self._prep_chunk(pad, x0n, use_init)
         Mc = B_c.shape[-1]
-        self._wait(("starts", Kc), sargs)
+        self._wait(("starts", Kc, len(pad), bool(warm)), sargs)
         outs = starts(*sargs, spec=self.gspec._replace(warm=bool(warm)))
         S, p0 = outs[:2]
         wv = _adaptive_exclusion(p, pad, (beta_c, km_c, B_c), np.asarray(p0)[:, 0, :Mc], pix.w_fit[pad],
@@ -441,7 +495,7 @@ class ChunkScheduler:
 
     def _run_lm(self, c: _Chunk):
         p, s, ns = self.plan, self.s, int(self.s.n_starts)
-        self._wait(("inputs", c.Kc), (c.args, c.p0, c.pm, c.gi))
+        self._wait(("inputs", c.Kc, len(c.pad)), (c.args, c.p0, c.pm, c.gi))
         args, p0f, pmf = lm_inputs(c.args, c.p0, lsq.to_device(c.pm), c.gi, ns=ns)
         if s.fit_I0 and s.stage1_steps > 0:
             # stage 1: brightness held at the image's estimate so that a poor start cannot
@@ -452,7 +506,7 @@ class ChunkScheduler:
             o1 = lsq.least_squares(self.fn, p0f, args, param_mask=lsq.to_device(np.repeat(pm1, ns, axis=0)),
                                    engine=s.engine, max_steps=int(s.stage1_steps), tol=p.tol, covariance=False)
             p0f = o1.params
-        self._wait(("lm", c.Kc), (p0f, args, pmf))
+        self._wait(("lm", c.Kc, len(c.pad)), (p0f, args, pmf))
         out = lsq.least_squares(self.fn, p0f, args, param_mask=pmf, engine=s.engine, max_steps=self.round1,
                                 tol=p.tol)
         rec = {k: np.array(getattr(out, k)) for k in _REC}
@@ -464,8 +518,9 @@ class ChunkScheduler:
 
     def _stragglers(self):
         """The rows still iterating after s1 steps continue, regrouped into full batches of the
-        same shape (same compiled solver), s1 steps a round; in warm frames, batches sized to
-        the rows left (:meth:`_pass_size`): a few slow disks do not pay for a full chunk."""
+        same shape (same compiled solver), s1 steps a round; in passes sized to their disks,
+        batches sized to the rows left (:meth:`_chunk_sizes`): a few slow disks do not pay
+        for a full chunk."""
         left = self.s.max_steps - self.round1
         while self.pending and left > 0:
             again = []
@@ -481,10 +536,10 @@ class ChunkScheduler:
         data = jax.tree.map(lambda *a: np.concatenate(a), *[q[2] for q in grp])
         p0s = np.concatenate([self.done[c][1]["params"][r] for c, r in ((q[0], q[1]) for q in grp)])
         ns = int(s.n_starts)
-        B_rows = ns * (self.bs if self.warm is None else self._pass_size(-(-len(src) // ns)))
-        again = []
-        for b0 in range(0, len(src), B_rows):
-            sl = np.arange(b0, min(b0 + B_rows, len(src)))
+        again, b0 = [], 0
+        for size in self._chunk_sizes(-(-len(src) // ns), self.bs, self.split):
+            B_rows, b0 = ns * size, b0 + ns * size
+            sl = np.arange(b0 - B_rows, min(b0, len(src)))
             padr = np.concatenate([sl, np.full(B_rows - len(sl), sl[-1])])
             a_b, pm_b = jax.tree.map(lambda a: lsq.to_device(a[padr]), data)
             o = lsq.least_squares(self.fn, lsq.to_device(p0s[padr]), a_b, param_mask=pm_b, engine=s.engine,
