@@ -80,7 +80,8 @@ def pairs(frames, solve, error) -> dict:
     started from the previous warm result. ``solve(t, previous)`` -> FrameResult,
     ``error(t, result)`` -> median |F| error."""
     solve = _timed(solve)
-    prev, c0 = solve(frames[0], None)
+    first, c0 = solve(frames[0], None)
+    prev = first
     rows = []
     for t, f in enumerate(frames[1:], 1):
         out = {}
@@ -103,7 +104,7 @@ def pairs(frames, solve, error) -> dict:
     med = lambda key, rs: float(np.median([r[key] for r in rs]))
     err = lambda mode, rs: float(np.median([r[mode]["force_err_median"] for r in rs]))
     total = lambda mode, key: float(sum(r[mode][key] for r in rows))
-    return {"frames": rows, "frame0_solve_s": prev.summary["timings_s"]["solve"], "frame0_compile_s": c0,
+    return {"frames": rows, "frame0_solve_s": first.summary["timings_s"]["solve"], "frame0_compile_s": c0,
             "summary": {"solve_ratio_median_after_first": med("solve_ratio", later),
                         "solve_ratio_min_after_first": float(min(r["solve_ratio"] for r in later)),
                         "solve_ratio_max_after_first": float(max(r["solve_ratio"] for r in later)),
