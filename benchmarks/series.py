@@ -145,7 +145,7 @@ def z_by_threshold(mf, res, significance: float, thresholds=THRESHOLDS) -> dict:
     return out
 
 
-def solve_frames(mv, frames, args, warm: bool = False):
+def solve_frames(mv, frames, args, warm: bool = False, record: bool = True):
     """Solve the frames in order, each from scratch or (``warm``) started from the frame solved
     before it, as a series run does; returns (rows, per-frame detections with truth ids, seconds)."""
     from photojax.jamming.movie import movie_frame
@@ -166,7 +166,7 @@ def solve_frames(mv, frames, args, warm: bool = False):
         r2t = row.pop("_rec2true")
         dets.append(res.disks[["id", "x", "y", "r"]].assign(frame=k, true_id=r2t))
         rows.append(row)
-        if args.rows:  # one JSON line per frame as it is solved (a long run's partial table)
+        if args.rows and record:  # one JSON line per frame of the measured chain as it is solved
             with open(args.rows, "a") as fh:
                 fh.write(json.dumps(row, default=float) + "\n")
         print(f"frame {k:3d} phi {mf.phi:.5f} Znr {row['Z_nr_true']:.2f}/{row['Z_nr_rec']:.2f} P "
@@ -580,7 +580,7 @@ def speed(mv, result, args, out):
     chain = result.get("chain", "cold")
     result[f"{chain}_on_speed_frames"] = {"seconds": t_sub, "frames_per_s": len(sub) / t_sub}
     if chain == "warm" and not args.skip_warm:  # the same frames cold, in this (warm) process
-        t_cold = solve_frames(mv, sub, args)[2]
+        t_cold = solve_frames(mv, sub, args, record=False)[2]
         result["cold_on_speed_frames"] = {"seconds": t_cold, "frames_per_s": len(sub) / t_cold}
     with tempfile.TemporaryDirectory() as wd:
         if chain == "cold":
