@@ -148,7 +148,7 @@ def test_unwritable_out_is_found_before_any_frame_is_solved(tiny, tmp_path, caps
     blocker = tmp_path / "afile"
     blocker.write_text("not a folder")
     calls = []
-    monkeypatch.setattr(frame_module, "solve_image", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(frame_module, "prepare_image", lambda *a, **k: calls.append(a))  # a frame's first stage
     for out in (blocker / "sub", blocker):
         assert cli.main(["solve", str(img), "--out", str(out), "--config", str(cfg), "--quiet"]) == 2
         err = capsys.readouterr().err
@@ -279,14 +279,14 @@ def test_one_bad_frame_is_reported_and_the_others_are_solved(tiny, tmp_path, cap
     corrupt = tmp_path / "f_0002.tif"
     corrupt.write_bytes(b"II*\x00" + b"\x00garbage" * 40)
     crash = _write(tmp_path / "f_0003.tif", rgb)
-    real = frame_module.solve_image
+    real = frame_module.prepare_image  # the first stage of every frame a run solves
 
-    def solve(path, *a, **k):  # an unexpected (non-ValueError) bug on one frame
-        if Path(path).name == crash.name:
+    def solve(image, *a, frame=None, **k):  # an unexpected (non-ValueError) bug on one frame
+        if frame == 3:
             raise RuntimeError("boom in frame 3")
-        return real(path, *a, **k)
+        return real(image, *a, frame=frame, **k)
 
-    monkeypatch.setattr(frame_module, "solve_image", solve)
+    monkeypatch.setattr(frame_module, "prepare_image", solve)
     out = tmp_path / "out"
     imgs = [good[0], corrupt, crash, good[1]]
     assert cli.main(["solve", *map(str, imgs), "--out", str(out), "--config", str(cfg), "--quiet"]) == 2
@@ -301,10 +301,10 @@ def test_one_bad_frame_is_reported_and_the_others_are_solved(tiny, tmp_path, cap
     assert "boom in frame 3" in log["frames"]["f_0003"]["error"] and log["frames"]["f_0002"]["error"]
     assert log["exit_code"] == 2
 
-    def interrupt(path, *a, **k):
+    def interrupt(image, *a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(frame_module, "solve_image", interrupt)
+    monkeypatch.setattr(frame_module, "prepare_image", interrupt)
     with pytest.raises(KeyboardInterrupt):  # a user's interrupt stops the batch
         cli.main(["solve", str(crash), "--out", str(out), "--config", str(cfg), "--quiet"])
     assert json.loads((out / "run.json").read_text())["runs"][-1]["exit_code"] == 130
