@@ -46,9 +46,9 @@ import numpy as np
 from photojax.inverse.chunks import ChunkScheduler, force_basis
 from photojax.inverse.pixels import FramePixels, build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
-from photojax.inverse.result import FitResult, FrameFit, finalize
+from photojax.inverse.result import FitResult, finalize
 from photojax.inverse.settings import SolveSettings
-from photojax.inverse.solve import _start, _warm_mask
+from photojax.inverse.solve import independent_fit, start_vector, warm_mask
 from photojax.scene import NONE, Contacts, Disks, Forces, Optics, balance_matrix
 
 __all__ = ["FrameProblem", "NotBatchable", "fit_frames"]
@@ -136,12 +136,12 @@ def _prepare(p: FrameProblem, optics: Optics, s: SolveSettings, k: int) -> _Fram
     s = s if p.rim_px is None else s.replace(rim_px=float(p.rim_px))
     try:
         img = validate_inputs(p.image, p.disks, p.contacts, optics, s, p.init)
-        warm = _warm_mask(p.warm, p.init, np.asarray(p.disks.radii).shape[0])
+        warm = warm_mask(p.warm, p.init, np.asarray(p.disks.radii).shape[0])
     except ValueError as e:
         raise ValueError(f"frame {k}: {e}") from None
     plan = plan_frame(img, p.disks, p.contacts, optics, s, p.I0, p.background)
     pix = build_pixels(plan, img.astype(np.float64), p.noise, N_NEAR)
-    return _Frame(plan, pix, _start(plan, p.init), warm, p.init is not None)
+    return _Frame(plan, pix, start_vector(plan, p.init), warm, p.init is not None)
 
 
 def _check_shared(frames: list[_Frame]) -> None:
@@ -222,11 +222,7 @@ def _solve(frames: list[_Frame], optics: Optics, s: SolveSettings) -> list[FitRe
         n, K = f.plan.n, f.plan.K
         rows, cols = slice(o, o + n), np.concatenate([np.arange(K), plan.K + np.arange(K)])
         o += n
-        F1 = f.plan.F1
-        x = best.x[rows][:, cols] * F1[:, None]
-        covx = best.covx[rows][:, cols][:, :, cols] * (F1 ** 2)[:, None, None]
-        fit = FrameFit(x[:, :K], x[:, K:], best.I0[rows], best.bg[rows], best.cost[rows], best.status[rows],
-                       best.it[rows], covx, np.zeros((0, 4), np.int64), "independent", best.npix[rows])
+        fit = independent_fit(best, f.plan.F1, K, rows, cols)
         A = balance_matrix(f.plan.beta, f.plan.kmask)
         out.append(finalize(f.plan, f.pix, fit, A)._replace(start=best.start[rows]))
     return out

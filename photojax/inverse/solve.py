@@ -34,7 +34,8 @@ from photojax.inverse.result import FitResult, FrameFit, StartKind, condition_on
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import Contacts, Disks, Forces, Optics, balance_matrix
 
-__all__ = ["FitResult", "StartKind", "condition_on_zero", "contact_table", "fit_forces"]
+__all__ = ["FitResult", "StartKind", "condition_on_zero", "contact_table", "fit_forces", "independent_fit",
+           "start_vector", "warm_mask"]
 
 
 def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings: SolveSettings | None = None, *,
@@ -80,7 +81,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
     if not isinstance(s, SolveSettings):
         raise TypeError(f"settings must be a SolveSettings, got {type(s).__name__}")
     img = validate_inputs(image, disks, contacts, optics, s, init)
-    warm = _warm_mask(warm, init, np.asarray(disks.radii).shape[0])
+    warm = warm_mask(warm, init, np.asarray(disks.radii).shape[0])
     # the sparse joint fit starts from the plain independent fit (its chunks, pixels, blur model)
     sparse_n3 = s.newton3 and s.newton3_solver == "sparse"
     plan = plan_frame(img, disks, contacts, optics, s.replace(newton3=False) if sparse_n3 else s, I0, background)
@@ -89,13 +90,10 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
     try:
         sched.compile_early()
         pix = build_pixels(plan, img.astype(np.float64), noise, N_NEAR, on_sizes=sched.compile_rest)
-        best = sched.fit(pix, frame_basis, _start(plan, init), init is not None)
+        best = sched.fit(pix, frame_basis, start_vector(plan, init), init is not None)
     finally:
         sched.close()
-    F1, K = plan.F1, plan.K
-    x = best.x * F1[:, None]
-    fit = FrameFit(x[:, :K], x[:, K:], best.I0, best.bg, best.cost, best.status, best.it,
-                   best.covx * (F1 ** 2)[:, None, None], np.zeros((0, 4), np.int64), "independent", best.npix)
+    fit = independent_fit(best, plan.F1, plan.K)
     if sparse_n3:
         fit = fit_newton3_sparse(plan, pix, sched.spec, fit)
     elif s.newton3:
@@ -103,7 +101,18 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
     return finalize(plan, pix, fit, frame_basis[2])._replace(start=best.start)
 
 
-def _warm_mask(warm, init, n):
+def independent_fit(best, F1, K: int, rows=slice(None), cols=None) -> FrameFit:
+    """The independent :class:`FrameFit` of the scheduled solve's ``best`` (fringe units) in N:
+    ``x = F1 x_fringe``, ``covx = F1^2 covx_fringe``. ``rows`` (disks) and ``cols`` (the 2K
+    parameter columns, default all) select one frame of a stacked solve."""
+    cols = slice(None) if cols is None else cols
+    x = best.x[rows][:, cols] * F1[:, None]
+    covx = best.covx[rows][:, cols][:, :, cols] * (F1 ** 2)[:, None, None]
+    return FrameFit(x[:, :K], x[:, K:], best.I0[rows], best.bg[rows], best.cost[rows], best.status[rows],
+                    best.it[rows], covx, np.zeros((0, 4), np.int64), "independent", best.npix[rows])
+
+
+def warm_mask(warm, init, n):
     """The warm-start mask (N,) bool, or None (``ValueError`` naming the bad input)."""
     if warm is None:
         return None
@@ -115,7 +124,7 @@ def _warm_mask(warm, init, n):
     return w
 
 
-def _start(plan, init):
+def start_vector(plan, init):
     """The start ``x`` (N, 2K) in fringe units (zeros without ``init``), projected per chunk."""
     x_init = np.zeros((plan.n, 2 * plan.K))
     if init is not None:
