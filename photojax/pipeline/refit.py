@@ -64,9 +64,8 @@ def _checked_independent(fit, n, cand, z, dtype, start, protect, first=None):
     already done (None: fitted here)."""
     ci, cj, cb = cand
     contacts, slots = _build(n, ci, cj, cb, dtype)
-    if first is None:
-        first = fit(contacts, False, *(start(contacts) if start is not None else (None, None)))
-    res = first
+    res = first if first is not None else fit(contacts, False,
+                                              *(start(contacts) if start is not None else (None, None)))
     everything = np.ones(len(ci), bool)
     if z is None or not len(ci):
         return contacts, slots, res, cand, 0, everything
@@ -92,12 +91,19 @@ def independent_problem(img, disks, cand, cfg, previous=None):
     from photojax.inverse.batch import FrameProblem
 
     contacts, _ = _build(len(np.asarray(disks.radii)), *cand, img.dtype)
-    init, warm = (None, None)
-    if previous is not None:
-        from photojax.series.warm import warm_start
-
-        init, warm = warm_start(previous, disks, contacts)
+    start = _starter(previous, disks)
+    init, warm = start(contacts) if start is not None else (None, None)
     return FrameProblem(img, disks, contacts, init, warm, rim_px=cfg.solver.rim_px)
+
+
+def _starter(previous, disks):
+    """``start(contacts)``: the warm start ``(init, warm)`` from ``previous`` of a contact
+    layout (:func:`photojax.series.warm.warm_start`), or None without ``previous``."""
+    if previous is None:
+        return None
+    from photojax.series.warm import warm_start
+
+    return lambda contacts: warm_start(previous, disks, contacts)
 
 
 def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None, first=None) -> Solved:
@@ -117,11 +123,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     def fit(contacts, n3, init=None, warm=None):
         return fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3), init=init, warm=warm)
 
-    start = None
-    if previous is not None:
-        from photojax.series.warm import warm_start
-
-        start = lambda contacts: warm_start(previous, disks, contacts)
+    start = _starter(previous, disks)
     C = len(cand[0])
     protect = np.zeros(C, bool) if keep is None else np.asarray(keep, bool)
     vis = np.ones(C, bool) if visible is None else np.asarray(visible, bool)
