@@ -130,7 +130,8 @@ def test_warm_starts_stay_inside_a_block_and_a_sequence(serial, monkeypatch):
     plans = [FramePlan(Path("/a/x1.png"), 1, "x1"), FramePlan(Path("/a/x2.png"), 2, "x2"),
              FramePlan(Path("/b/y3.png"), 3, "y3"), FramePlan(Path("/m.tif"), 1, "m-000001", 0),
              FramePlan(Path("/m.tif"), 2, "m-000002", 1)]
-    runner.solve_block(plans, job=None)
+    job = runner.Job(Path("/out"), None, None, False, 0.0, "run", True, False)  # one frame per solve
+    runner.solve_block(plans, job=job)
     # another folder or file is another sequence: a cold start
     assert seen == [("x1", None), ("x2", "x1"), ("y3", None), ("m-000001", None), ("m-000002", "m-000001")]
     assert [len(b) for b in runner.blocks(plans, 2)] == [2, 2, 1]

@@ -273,12 +273,13 @@ def solve_group(plans: list, job: Job, previous: list, bar=None) -> list[Outcome
             except Exception as e:  # this frame fails; the group goes on
                 outcomes[plan.folder] = _failed(plan, e)
         fits, t_fit, why = _first_fits([p[0] for p in preps.values()])
-        together = [f for f, fit in zip(preps, fits) if fit is not None]
+        firsts = dict(zip(preps, fits))
+        together = [f for f, fit in firsts.items() if fit is not None]
         for plan in plans:
             if plan.folder not in preps:
                 continue
             prep, warm, prev = preps[plan.folder]
-            first = fits[list(preps).index(plan.folder)]
+            first = firsts[plan.folder]
             try:
                 prep.stage.t = time.perf_counter()  # the solve stage's time: this frame's own
                 res = finish_image(prep, first)
@@ -325,7 +326,7 @@ def solve_block(plans: list, job: Job, report=None, bar=None) -> list[Outcome]:
     Returns:
       The outcomes, in the block's order.
     """
-    m = 1 if job is None else job.frames_per_solve  # no job: only the order (solve_frame replaced)
+    m = job.frames_per_solve
     prev = warm_sources(plans, m)
     outcomes = []
     for g in range(0, len(plans), m):
