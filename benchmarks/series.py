@@ -36,7 +36,6 @@ be photographed with another camera (``--radius``, ``--fringes``) without simula
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import os
 import platform
@@ -55,14 +54,11 @@ RESULTS = ROOT / "benchmarks" / "results"
 def movie(spec, cache):
     """The movie of ``spec``, from ``cache`` when it holds its simulated path (photographed
     with ``spec``'s camera), else simulated and saved."""
-    from photojax.jamming.movie import load_movie, make_movie, save_movie
-
     import hashlib
 
-    from photojax.jamming.movie import CAMERA_FIELDS
+    from photojax.jamming.movie import load_movie, make_movie, save_movie, simulated_path
 
-    path = {k: v for k, v in spec.to_mapping().items() if k not in CAMERA_FIELDS}  # the camera is not cached
-    key = hashlib.sha1(json.dumps(path, sort_keys=True).encode()).hexdigest()[:10]
+    key = hashlib.sha1(json.dumps(simulated_path(spec), sort_keys=True).encode()).hexdigest()[:10]  # not the camera
     folder = Path(cache) / f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_{key}"
     mv = load_movie(folder, spec)
     for other in sorted(Path(cache).glob(f"movie_n{spec.n}_a{spec.n_above}_s{spec.seed}_*")):
@@ -175,22 +171,10 @@ def solve_frames(mv, frames, args, warm: bool = False, record: bool = True):
 
 
 def solve_warm(mv, frames, args):
-    """Each frame started from the previous one's result (``solve_image(previous=...)``);
-    None when this checkout's solve_image has no warm start."""
-    from photojax.jamming.movie import movie_frame
-    from photojax.pipeline.frame import solve_image
-
-    if "previous" not in inspect.signature(solve_image).parameters:
-        return None
-    prev, total, errs = None, 0.0, []
-    for k in frames:
-        mf = movie_frame(mv, k, threshold=args.threshold, min_contacts=3)
-        t0 = time.perf_counter()
-        res = solve_image(mf.fringe, frame_config(mf, args), frame=k, disk_image=mf.disk_image, previous=prev)
-        total += time.perf_counter() - t0
-        errs.append(compare(mf, res)["median_force_err"])
-        prev = res
-    return {"seconds": total, "frames_per_s": len(frames) / total, "median_force_err": float(np.nanmedian(errs))}
+    """The frames as one warm chain (:func:`solve_frames`): seconds, frames/s, median force error."""
+    rows, _, total = solve_frames(mv, frames, args, warm=True, record=False)
+    return {"seconds": total, "frames_per_s": len(frames) / total,
+            "median_force_err": float(np.nanmedian([r["median_force_err"] for r in rows]))}
 
 
 def solve_dask(mv, frames, args, workdir):
@@ -393,8 +377,9 @@ def fits(df) -> dict:
     at the simulation's (the paper's Table S-I way), over the frames above phi_c whose
     photographs resolve the force threshold (:func:`resolved`; the same frames for both); the
     same fits over every frame above phi_c under ``"all_frames"``."""
-    out = _fits(df, resolved(df))
-    every = _fits(df, (df.dphi > 0).to_numpy())
+    use, jam = resolved(df), (df.dphi > 0).to_numpy()
+    out = _fits(df, use)
+    every = out if np.array_equal(use, jam) else _fits(df, jam)
     out["all_frames"] = {k: every[k] for k in ("differences", "acceptance", "frames")}
     return out
 

@@ -407,11 +407,10 @@ def wall_line(rim, r, outer: float, tol: float = 0.1) -> float:
     rim, r = np.asarray(rim, float), np.asarray(r, float)
     ext = float(outer * np.max(outer * rim))
     reach = tol * float(r[np.abs(rim - ext) <= tol * r].min())  # kept within every outermost disk's reach
+    lo, hi = sorted((ext, ext - outer * reach))
     w = ext
     for _ in range(3):
-        near = np.abs(rim - w) <= tol * r
-        w = float(np.clip(np.median(rim[near]), ext - reach, ext) if outer > 0 else
-                  np.clip(np.median(rim[near]), ext, ext + reach))
+        w = float(np.clip(np.median(rim[np.abs(rim - w) <= tol * r]), lo, hi))
     return w
 
 

@@ -33,7 +33,7 @@ import pandas as pd
 from photojax.settings import Settings, setting
 
 __all__ = ["CAMERA_FIELDS", "Movie", "MovieFrame", "MovieSpec", "load_movie", "make_movie", "movie_frame",
-           "rephotograph", "save_movie", "truth_observables"]
+           "rephotograph", "save_movie", "simulated_path", "truth_observables"]
 
 #: the MovieSpec fields that only change the photographs, not the simulated path
 CAMERA_FIELDS = ("radius_px", "fringes", "noise", "blur_px", "vignetting", "gradient")
@@ -139,6 +139,11 @@ def make_movie(spec: MovieSpec = MovieSpec(), *, progress=None) -> Movie:
     return _with_camera(Movie(states, tags, sw.phi_c, 0.0, spec, time.perf_counter() - t0), spec)
 
 
+def simulated_path(spec: MovieSpec) -> dict:
+    """The fields of ``spec`` that fix the simulated path (every field but :data:`CAMERA_FIELDS`)."""
+    return {k: v for k, v in spec.to_mapping().items() if k not in CAMERA_FIELDS}
+
+
 def _with_camera(movie: Movie, spec: MovieSpec) -> Movie:
     """``movie`` photographed with the camera of ``spec``: its force scale set so the most
     loaded disk of the densest frame shows ``spec.fringes`` fringes at ``spec.radius_px``."""
@@ -187,8 +192,7 @@ def load_movie(folder, spec: MovieSpec | None = None) -> Movie | None:
         return None
     d = json.loads(meta.read_text())
     saved = MovieSpec.from_mapping(d["spec"])
-    path = lambda sp: {k: v for k, v in sp.to_mapping().items() if k not in CAMERA_FIELDS}
-    if spec is not None and path(saved) != path(spec):
+    if spec is not None and simulated_path(saved) != simulated_path(spec):
         return None
     states = [load_state(folder / f"state_{k:04d}.npz") for k in range(len(d["tags"]))]
     movie = Movie(states, list(d["tags"]), float(d["phi_c"]), float(d["newton_per_unit"]), saved,
