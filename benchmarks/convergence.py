@@ -17,10 +17,11 @@ within 2 %, the fraction ``converged``, the number ``converged`` while off by mo
 (must be 0), the number within 2 % yet ``failed``, the median contact force error (contacts
 above 10 % of the mean force) and the wall time of a second (compiled) fit.
 
-Settings compared: ``before`` (one rescue round, on the first pass's 36 x 9 refinement grid: the
-behaviour before the dense rescue round) and ``after`` (the defaults: a second round on 141 x 17).
+Settings compared: ``before`` (no retry rounds, ``retry_exclusion = []``: the rescue rounds, the
+second on the dense 141 x 17 grid, and the neighbour rounds) and ``after`` (the defaults: then
+the retry rounds of :mod:`photojax.inverse.retry` for the disks still unresolved).
 
-    python benchmarks/convergence.py [--quick] [--cases high_8_12,movie_100] [--out FILE]
+    python benchmarks/convergence.py [--quick] [--disks 64] [--cases high_8_12,movie_100] [--out FILE]
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ from photojax.status import Status  # noqa: E402
 
 RES = Path(__file__).resolve().parent / "results"
 OPT = scene.Optics()
-SETTINGS = {"before": SolveSettings(rescue=1), "after": SolveSettings()}
+SETTINGS = {"before": SolveSettings(retry_exclusion=()), "after": SolveSettings()}
 SYNTH = {"high_8_12": (8.0, 12.0), "high_12_20": (12.0, 20.0), "moderate": (1.5, 4.0)}
 MOVIE_FRAMES = (96, 100, 106)
 
@@ -109,17 +110,18 @@ def measure(case, settings):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 disks per synthetic case, one movie frame")
+    ap.add_argument("--disks", type=int, default=0, help="disks per synthetic case (default 24, 8 with --quick)")
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    n = 8 if a.quick else 24
+    n = a.disks or (8 if a.quick else 24)
     names = list(SYNTH) + [f"movie_{k}" for k in (MOVIE_FRAMES[1:2] if a.quick else MOVIE_FRAMES)]
     if a.cases:
         names = [c for c in names if c in a.cases.split(",")]
     path = Path(a.out) if a.out else RES / ("convergence_quick.json" if a.quick else "convergence.json")
     out = {"settings": {k: {f: getattr(v, f) for f in ("grid_magnitudes", "grid_directions", "rescue",
-                                                        "rescue_grid_magnitudes", "rescue_grid_directions")}
+                                                        "rescue_grid_magnitudes", "rescue_grid_directions", "retry_exclusion")}
                         for k, v in SETTINGS.items()}, "cases": {}}
     for i, name in enumerate(names):
         case = movie_case(int(name.split("_")[1]), a.cache) if name.startswith("movie") else \

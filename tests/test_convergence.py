@@ -1,4 +1,5 @@
-"""Convergence from the automatic guess at high loads (issue 21): the dense rescue round.
+"""Convergence from the automatic guess at high loads (issue 21): the dense rescue round and the
+retry rounds.
 
 Two R = 40 px disks at 14 rim fringes (``synthetic.rim_fringes_to_scale``), 3-5 contacts,
 rendered with ``supersample=2`` plus noise 0.015 I0. The seeded frame's first disk lands in a
@@ -14,6 +15,8 @@ from photojax import scene, synthetic
 from photojax.forward.render import render
 from photojax.forward.stress import fringe_force
 from photojax.inverse.guess import GuessSpec
+from photojax.inverse.result import StartKind
+from photojax.inverse.retry import subset
 from photojax.inverse.settings import SolveSettings
 from photojax.inverse.solve import fit_forces
 from photojax.status import Status
@@ -39,10 +42,10 @@ def _worst(res, forces, contacts):
 
 
 def test_dense_rescue_converges(frame):
-    """One rescue round leaves disk 0 in a wrong basin, flagged ``failed``; the default second
+    """One rescue round (no retry round) leaves disk 0 in a wrong basin, flagged ``failed``; the second
     round (dense grid) converges it within 2 %; both disks honest either way."""
     img, disks, contacts, forces = frame
-    one = fit_forces(img, disks, contacts, OPT, SolveSettings(rescue=1))
+    one = fit_forces(img, disks, contacts, OPT, SolveSettings(rescue=1, retry_exclusion=()))
     e1 = _worst(one, forces, contacts)
     assert e1[0] > 0.10 and one.status[0] == Status.FAILED
     res = fit_forces(img, disks, contacts, OPT)
@@ -61,3 +64,37 @@ def test_grid_setting_reaches_guess():
     assert GuessSpec(True, 0.0, 0, 12, 3.0, 1, False, False, False).grid == (36, 9)
     with pytest.raises(ValueError):
         SolveSettings(rescue_grid_directions=1)
+
+
+def test_retry_round_converges():
+    """Three R = 40 px disks at 16 rim fringes, 5-6 contacts: without the retry rounds disk 2
+    stays in a wrong basin (flagged ``failed``) after every rescue round; the default retry
+    rounds (pixels nearer than d R to a contact left out, then warm on the ordinary pixels)
+    converge it within 2 %, and the disks that were right are untouched."""
+    rng = np.random.default_rng(2001)
+    shape, disks, contacts, forces = synthetic.random_frame(rng, 3, radii=40.0, k=(5, 6),
+                                                            fringes=synthetic.rim_fringes_to_scale(16.0), K=6)
+    img = np.asarray(render(shape, disks, contacts, forces, OPT, supersample=2)) + rng.normal(0, 0.015, shape)
+    off = fit_forces(img, disks, contacts, OPT, SolveSettings(retry_exclusion=()))
+    e0 = _worst(off, forces, contacts)
+    assert e0[2] > 0.10 and off.status[2] == Status.FAILED
+    res = fit_forces(img, disks, contacts, OPT)
+    e = _worst(res, forces, contacts)
+    assert np.all(e <= 0.02) and np.all(res.status == Status.CONVERGED)
+    assert res.start[2] == StartKind.RETRY and np.all(res.start[:2] == StartKind.COLD)
+    np.testing.assert_allclose(res.fn[:2], off.fn[:2])
+    for r, err in ((off, e0), (res, e)):
+        assert not np.any((r.status == Status.CONVERGED) & (err > 0.10))
+        assert not np.any((r.status == Status.FAILED) & (err <= 0.01))
+
+
+def test_retry_subset_partners():
+    """A subset frame keeps partners inside it (renumbered) and turns the others into walls."""
+    d = scene.Disks(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]), np.array([5.0, 5.0, 5.0]))
+    c = scene.Contacts(np.zeros((3, 2)), np.array([[True, False], [True, True], [True, False]]),
+                       np.array([[1, scene.NONE], [0, 2], [1, scene.NONE]]))
+    sd, sc = subset(d, c, [1, 2])
+    np.testing.assert_array_equal(sd.radii, [5.0, 5.0])
+    np.testing.assert_array_equal(sc.partner, [[scene.WALL, 1], [0, scene.NONE]])
+    with pytest.raises(ValueError, match="retry_exclusion"):
+        SolveSettings(retry_exclusion=[0.3, 1.5])

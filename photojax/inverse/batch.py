@@ -43,10 +43,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from photojax.inverse.chunks import ChunkScheduler, force_basis
+from photojax.inverse.chunks import ChunkScheduler, force_basis, unresolved_disks
 from photojax.inverse.pixels import FramePixels, build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
 from photojax.inverse.result import FitResult, finalize
+from photojax.inverse.retry import retry_rounds
 from photojax.inverse.settings import SolveSettings
 from photojax.inverse.solve import independent_fit, start_vector, warm_mask
 from photojax.scene import NONE, Contacts, Disks, Forces, Optics, balance_matrix
@@ -94,6 +95,7 @@ class _Frame(NamedTuple):
     x0: np.ndarray
     warm: np.ndarray | None
     use_init: bool
+    problem: FrameProblem  # for the retry rounds (photojax.inverse.retry)
 
 
 def fit_frames(problems, optics: Optics, settings: SolveSettings | None = None) -> list[FitResult]:
@@ -141,7 +143,7 @@ def _prepare(p: FrameProblem, optics: Optics, s: SolveSettings, k: int) -> _Fram
         raise ValueError(f"frame {k}: {e}") from None
     plan = plan_frame(img, p.disks, p.contacts, optics, s, p.I0, p.background)
     pix = build_pixels(plan, img.astype(np.float64), p.noise, N_NEAR)
-    return _Frame(plan, pix, start_vector(plan, p.init), warm, p.init is not None)
+    return _Frame(plan, pix, start_vector(plan, p.init), warm, p.init is not None, p._replace(image=img))
 
 
 def _check_shared(frames: list[_Frame]) -> None:
@@ -222,7 +224,11 @@ def _solve(frames: list[_Frame], optics: Optics, s: SolveSettings) -> list[FitRe
         n, K = f.plan.n, f.plan.K
         rows, cols = slice(o, o + n), np.concatenate([np.arange(K), plan.K + np.arange(K)])
         o += n
-        fit = independent_fit(best, f.plan.F1, K, rows, cols)
+        fb = best.take(rows, cols)  # the frame's own retry rounds, as fit_forces runs them
+        q = f.problem
+        retry_rounds(q.image, q.disks, q.contacts, optics, f.plan, fb, lambda: unresolved_disks(f.plan, f.pix, fb),
+                     q.noise)
+        fit = independent_fit(fb, f.plan.F1, K)
         A = balance_matrix(f.plan.beta, f.plan.kmask)
-        out.append(finalize(f.plan, f.pix, fit, A)._replace(start=best.start[rows]))
+        out.append(finalize(f.plan, f.pix, fit, A)._replace(start=fb.start))
     return out

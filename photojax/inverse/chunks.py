@@ -56,7 +56,7 @@ from photojax.inverse.result import StartKind, free_forces, misfit
 from photojax.scene import balance_matrix, nullspace_basis
 from photojax.status import Status
 
-__all__ = ["Best", "ChunkScheduler", "contact_classes", "force_basis"]
+__all__ = ["Best", "ChunkScheduler", "contact_classes", "force_basis", "unresolved_disks"]
 
 _REC = ("params", "cost", "status", "iterations", "covariance")
 #: the kernels compiled ahead in this process (their futures), by name, static arguments and
@@ -128,6 +128,25 @@ class Best:
         self.npix = npix
         self.start = np.full(n, StartKind.COLD, np.int64)
         self.G = np.zeros(G_shape) if G_shape is not None else None
+
+    def take(self, rows, cols) -> "Best":
+        """A copy of the disks ``rows`` and the x columns ``cols`` (one frame of a stacked
+        solve; ``G`` not carried)."""
+        out = Best(0, 0, self.npix[rows].copy())
+        out.x, out.covx = self.x[rows][:, cols], self.covx[rows][:, cols][:, :, cols]
+        for k in ("I0", "bg", "cost", "status", "it", "start"):
+            setattr(out, k, getattr(self, k)[rows].copy())
+        return out
+
+
+def unresolved_disks(plan, pix, best) -> np.ndarray:
+    """(M,) the disks with free forces whose best fit diverged or leaves more residual than
+    noise and model error explain (:func:`~photojax.inverse.result.misfit`)."""
+    s = plan.settings
+    nfree = free_forces(plan.kmask, s.balance)
+    I0m = np.minimum(np.abs(np.nan_to_num(best.I0)), pix.I0est)
+    bad = (best.status == Status.DIVERGED) | misfit(s, best.cost, best.npix, nfree, pix.sig, I0m)
+    return np.nonzero(bad & (nfree > 0))[0]
 
 
 class _Chunk(NamedTuple):

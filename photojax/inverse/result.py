@@ -17,7 +17,8 @@ class StartKind:
     COLD = 0  #: the guess stage and multi-start search
     WARM = 1  #: Levenberg-Marquardt from the given start alone
     REFIT = 2  #: warm start that did not converge or failed the misfit test, refitted cold (the better kept)
-    NAMES = {0: "cold", 1: "warm", 2: "refit_cold"}
+    RETRY = 3  #: unresolved after the rescue rounds, refitted on a wider exclusion patch (:mod:`~photojax.inverse.retry`)
+    NAMES = {0: "cold", 1: "warm", 2: "refit_cold", 3: "retry"}
 
 
 class FitResult(NamedTuple):
@@ -42,7 +43,7 @@ class FitResult(NamedTuple):
       mode: ``"independent"`` or ``"newton3-exact"`` / ``"newton3-penalty"``.
       cov_x: (N, 2K, 2K) covariance of each disk's ``x = [fn, ft]`` (N^2); in Newton's-third-
         law mode the per-disk block of the frame covariance.
-      start: (N,) int :class:`StartKind` codes (cold, warm, warm refitted cold).
+      start: (N,) int :class:`StartKind` codes (cold, warm, warm refitted cold, retried).
     """
 
     forces: Forces

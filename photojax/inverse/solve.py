@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from photojax.inverse.chunks import ChunkScheduler, force_basis
+from photojax.inverse.chunks import ChunkScheduler, force_basis, unresolved_disks
 from photojax.inverse.newton3 import fit_newton3
 from photojax.inverse.newton3_sparse import fit_newton3_sparse
 from photojax.inverse.pixels import build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
+from photojax.inverse.retry import retry_rounds
 from photojax.inverse.result import FitResult, FrameFit, StartKind, condition_on_zero, contact_table, finalize
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import Contacts, Disks, Forces, Optics, balance_matrix
@@ -93,6 +94,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         best = sched.fit(pix, frame_basis, start_vector(plan, init), init is not None)
     finally:
         sched.close()
+    retry_rounds(img, disks, contacts, optics, plan, best, lambda: unresolved_disks(plan, pix, best), noise)
     fit = independent_fit(best, plan.F1, plan.K)
     if sparse_n3:
         fit = fit_newton3_sparse(plan, pix, sched.spec, fit)
