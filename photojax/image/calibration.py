@@ -30,7 +30,7 @@ from photojax.forward.optics import photoelastic_intensity
 from photojax.forward.stress import ArcLoad, residual_halo, stress, stress_arc
 from photojax.image.settings import CALIBRATION_PARAMS, CalibrationSettings
 from photojax.inverse.lsq import confidence_interval, fit_curve, least_squares
-from photojax.inverse.pixels import noise_map
+from photojax.inverse.noise import noise_map
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
 
 PARAMS = CALIBRATION_PARAMS
@@ -81,7 +81,7 @@ class Calibration(NamedTuple):
         value (standard errors widened by ``settings.consistency`` of f_sigma), ``spread``
         (max / min - 1) and ``consistent`` (bool; True for one photograph).
       noise: the photographs' noise (rms over them), from a 3x3 quadratic-residual filter
-        (:func:`photojax.inverse.pixels.noise_map`) on the disks' fitted pixels; a converged
+        (:func:`photojax.inverse.noise.noise_map`) on the disks' fitted pixels; a converged
         fit whose ``rms`` exceeds ``fail_factor sqrt(noise^2 + (model_error I0)^2)`` is
         ``failed``.
       binning: the factor the photographs were binned by before the fit (``settings.bin``);

@@ -301,6 +301,9 @@ class Frame(NamedTuple):
       raw: the image as read (RGB order), for overlays.
       path: source path or None.
       lighting: (H, W) lighting field used for the correction, or None.
+      noise_step: std of the fringe image's quantisation error (:func:`quantisation_noise`),
+        0 for a float image.
+      jpeg: the file is a JPEG (:func:`is_jpeg`).
     """
 
     disk_image: np.ndarray
@@ -308,6 +311,40 @@ class Frame(NamedTuple):
     raw: np.ndarray
     path: str | None = None
     lighting: np.ndarray | None = None
+    noise_step: float = 0.0
+    jpeg: bool = False
+
+
+def is_jpeg(path) -> bool:
+    """Whether the file holds a JPEG stream (its first bytes, whatever its suffix)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(3) == b"\xff\xd8\xff"
+    except OSError:
+        return False
+
+
+def intensity_step(raw, mode: str = "dtype") -> float:
+    """One grey level of the stored values in the units :func:`normalise` gives them: 1 / the
+    dtype's maximum (``'dtype'``), 1 / the stretched range (``'percentile'``); 0 for float data."""
+    a = np.asarray(raw)
+    if a.dtype.kind not in "iu":
+        return 0.0
+    if mode == "percentile":
+        lo, hi = np.percentile(a, [0.1, 99.9])
+        return 1.0 / max(float(hi - lo), 1e-12)
+    return 1.0 / float(np.iinfo(a.dtype).max)
+
+
+def quantisation_noise(raw, spec, mode: str = "dtype") -> float:
+    """Std of the quantisation error of the channel ``spec`` of the image ``raw`` (as stored):
+    one grey level :func:`intensity_step` over sqrt(12), times the norm of the channel weights
+    (each stored channel rounds on its own; a grayscale image and ``'auto'``: one channel)."""
+    step = intensity_step(raw, mode) / np.sqrt(12.0)
+    if np.ndim(raw) == 2 or isinstance(spec, str) and spec.strip().lower() == "auto":
+        return float(step)
+    w = channel_weights(spec)
+    return float(step * (np.sqrt(1.0 / 3.0) if w is None else np.linalg.norm(w)))
 
 
 def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", centers_image=None,
@@ -364,7 +401,8 @@ def load_frame(image, *, disk_channel="red", fringe_channel="green - 0.5*red", c
             L = ff.mean(-1) if ff.ndim == 3 else ff
         disk = flat_field_correct(disk, L)
         fringe = flat_field_correct(fringe, L)
-    return Frame(np.ascontiguousarray(disk, np.float32), np.ascontiguousarray(fringe, np.float32), raw, path, L)
+    return Frame(np.ascontiguousarray(disk, np.float32), np.ascontiguousarray(fringe, np.float32), raw, path, L,
+                 quantisation_noise(raw, fringe_channel, normalise_mode), path is not None and is_jpeg(path))
 
 
 def find_images(paths) -> list[Path]:

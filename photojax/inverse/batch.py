@@ -69,7 +69,8 @@ class FrameProblem(NamedTuple):
       image: (H, W) photoelastic intensity.
       disks, contacts: geometry (px) and contacts padded to the frame's K.
       init, warm: optional start Forces (N, K) and (N,) bool warm disks.
-      noise: optional image noise sigma; I0, background: optional (N,) starting values.
+      noise: optional image noise sigma or :class:`~photojax.inverse.noise.NoiseModel`; I0,
+        background: optional (N,) starting values.
       rim_px: optional rim band of this frame (px; default ``settings.rim_px``): it selects
         the frame's pixels only, so frames of different rim bands share a solve (the frame
         pipeline grows it by each frame's contact-gap correction).
@@ -80,7 +81,7 @@ class FrameProblem(NamedTuple):
     contacts: Contacts
     init: Forces | None = None
     warm: object = None
-    noise: float | None = None
+    noise: object = None
     I0: object = None
     background: object = None
     rim_px: float | None = None

@@ -15,28 +15,18 @@ import math
 from typing import Callable, NamedTuple
 
 import numpy as np
-from scipy.special import erfinv
 
 from photojax import runtime
 from photojax.forward.render import disk_pixels
+from photojax.inverse.noise import (HALF_NORMAL_Q, NOISE_QUANTILE, NoiseModel, background_noise, block_counts,
+                                    block_maps, disk_noise, dithered, noise_map)
 from photojax.scene import Disks
 
-__all__ = ["FramePixels", "PixelGeometry", "background_noise", "bucket", "build_pixels", "early_bucket", "g2_map", "masked_quantiles", "near_contacts",
-           "noise_map", "pixel_geometry", "quad_residual_kernel", "sq", "subsample_mask"]
+__all__ = ["FramePixels", "PixelGeometry", "bucket", "build_pixels", "early_bucket", "g2_map", "masked_quantiles",
+           "near_contacts", "pixel_geometry", "sq", "subsample_mask"]
 
 #: disks per block of the host-side pixel work (cache-sized (n_b, P) temporaries)
 HOST_BLOCK = 128
-
-#: quantile of |noise filter response| over a disk's interior pixels that estimates its noise
-#: (divided by the same quantile of |N(0, 1)|, 0.1257). Fringes add to the response, and for
-#: any symmetric unimodal noise they can only raise its low quantiles (Anderson's inequality),
-#: so a low quantile is a conservative estimate robust to 90 % contaminated pixels. At 8-20
-#: fringe forces (R = 40 px, sigma = 0.01) the median read the fine fringes as noise (0.08-0.12);
-#: the 10 % quantile stays within ~1.5x of the true sigma there and unbiased on plain noise.
-NOISE_QUANTILE = 0.1
-#: fewest background pixels (outside every disk) for a frame-level noise estimate
-MIN_BACKGROUND_PIXELS = 500
-
 
 class FramePixels(NamedTuple):
     """The fit's per-pixel data of every disk (N disks, P pixels, K slots, Pn near-field
@@ -70,24 +60,6 @@ class FramePixels(NamedTuple):
     Pl: int
     sat: float | None
     censor: bool
-
-
-def quad_residual_kernel():
-    o = np.array([-1.0, 0.0, 1.0])
-    yy, xx = np.meshgrid(o, o, indexing="ij")
-    x, y = xx.ravel(), yy.ravel()
-    X = np.stack([np.ones(9), x, y, x * x, y * y, x * y], -1)
-    Hm = X @ np.linalg.pinv(X)
-    k = (np.eye(9) - Hm)[4]
-    return (k / np.sqrt(np.sum(k * k))).reshape(3, 3)
-
-
-def noise_map(img):
-    """Per-pixel residual of a local 3x3 quadratic fit, normalised so its std is sigma for
-    white noise (smooth fringes up to second order do not leak in)."""
-    from scipy.ndimage import correlate
-
-    return correlate(img, quad_residual_kernel(), mode="nearest")
 
 
 def g2_map(img):
@@ -329,36 +301,10 @@ def _saturation(saturation, stats):
     return sat, sat is not None and bool(np.any(tops >= sat))
 
 
-_HALF_NORMAL_Q = math.sqrt(2.0) * float(erfinv(NOISE_QUANTILE))  # the quantile of |N(0, 1)|
-
-
-def background_noise(nz, C, R, margin: float):
-    """The frame's noise sigma from its background: ``1.4826 median |nz|`` over the pixels
-    farther than ``margin`` px outside every disk (None with fewer than
-    :data:`MIN_BACKGROUND_PIXELS` of them).
-
-    Inside a disk every pixel can carry fringes: at 8-20 fringe forces (R = 40 px, sigma 0.01 or
-    0.02) even the 2 % quantile of the filter response reads 3-8 sigma. The background between
-    the disks is fringe-free and gives sigma within 5 % on the same frames. ``nz``: the
-    :func:`noise_map` of the image; ``C`` (N, 2), ``R`` (N,) px."""
-    H, W = nz.shape
-    out = np.ones((H, W), bool)
-    for (cx, cy), r in zip(np.asarray(C, float), np.asarray(R, float) + margin):
-        y0, y1 = max(int(math.floor(cy - r)), 0), min(int(math.ceil(cy + r)) + 1, H)
-        x0, x1 = max(int(math.floor(cx - r)), 0), min(int(math.ceil(cx + r)) + 1, W)
-        if y0 >= y1 or x0 >= x1:
-            continue
-        yy, xx = np.ogrid[y0:y1, x0:x1]
-        out[y0:y1, x0:x1] &= (xx - cx) ** 2 + (yy - cy) ** 2 > r * r
-    out[:1], out[-1:], out[:, :1], out[:, -1:] = False, False, False, False  # the filter's edge rows
-    if int(out.sum()) < MIN_BACKGROUND_PIXELS:
-        return None
-    return 1.4826 * float(np.median(np.abs(nz[out])))
-
-
 def _block_masks(plan, b, sl, maps, noise, sat):
-    """Phase 2 of a block: fitted / G^2 pixel masks, noise, brightness and G^2 per disk.
-    Returns the block's largest kept and fitted pixel counts."""
+    """Phase 2 of a block: fitted / G^2 pixel masks, the disks' noise statistics
+    (:func:`_block_noise`), brightness and G^2 per disk. Returns the block's largest kept and
+    fitted pixel counts."""
     R, rim = plan.R, plan.rim
     sub = subsample_mask(b["rows"], b["cols"], int(plan.settings.subsample))
     use = b["use"]
@@ -370,18 +316,34 @@ def _block_masks(plan, b, sl, maps, noise, sat):
         gmask &= b["yv"] < sat
     b["gmask"] = gm_lat = gmask & sub if plan.lattice else gmask
     b["keep"] = b["w_fit"] | gm_lat
-    rc, cc = b["rc"], b["cc"]
-    g2 = maps["g2"].result()[rc, cc]
-    if noise is None:
-        sg = masked_quantiles(np.abs(maps["nz"].result()[rc, cc]), gmask, [NOISE_QUANTILE])[0] / _HALF_NORMAL_Q
-        if maps["bg"].result() is not None:
-            sg = np.minimum(sg, maps["bg"].result())
+    g2 = maps["g2"].result()[b["rc"], b["cc"]]
+    b["lo"], level, b["hi"] = masked_quantiles(b["yv"], gmask, [0.01, 0.5, 0.99])
+    if isinstance(noise, NoiseModel):
+        sg = _block_noise(plan, b, gmask, g2, maps, noise, level)
     else:
-        sg = np.full(len(rc), float(noise))
+        sg = np.full(len(b["rc"]), float(noise))
     b["g2c"] = g2 - sg[:, None] ** 2  # remove the noise floor of central differences
     b["sig"] = sg
-    b["lo"], b["hi"] = masked_quantiles(b["yv"], gmask, [0.01, 0.99])
     return int(b["keep"].sum(1).max()), int(b["w_fit"].sum(1).max())
+
+
+def _block_noise(plan, b, gmask, g2, maps, model, level):
+    """A block's noise statistics for :func:`~photojax.inverse.noise.disk_noise` (``white``,
+    ``level``, ``g2med``, ``jex`` in ``b``); returns the white sigma of the G^2 floor: the
+    disk's estimate at most the background's, at least the quantisation step."""
+    rc, cc = b["rc"], b["cc"]
+    q = masked_quantiles(np.abs(maps["nz"].result()[rc, cc]), gmask, [NOISE_QUANTILE])[0] / HALF_NORMAL_Q
+    b["white"] = white = np.sqrt(np.maximum(q * q - model.step ** 2, 0.0))  # the dither removed
+    b["level"] = level
+    b["g2med"] = masked_quantiles(g2, gmask, [0.5])[0]
+    if model.jpeg:
+        edge, mid = maps["blk"].result()
+        n_e = np.maximum((block_counts(b["rows"], b["cols"], plan.shape, 7) * gmask).sum(1), 1)
+        n_m = np.maximum((block_counts(b["rows"], b["cols"], plan.shape, 3) * gmask).sum(1), 1)
+        b["jex"] = (np.where(gmask, edge[rc, cc], 0).sum(1) / n_e - np.where(gmask, mid[rc, cc], 0).sum(1) / n_m)
+    bg = maps["bg"].result()
+    sg = np.minimum(white, bg[1]) if bg is not None else white
+    return np.maximum(sg, model.step)
 
 
 _FIELDS = ("px", "py", "yv", "g2c", "w_fit", "gmask", "inside")
@@ -428,25 +390,35 @@ def _block_near_field(plan, fields, sl, near_idx, near_ok):
 
 def build_pixels(plan, imgf, noise=None, n_near: int = 96, on_sizes: Callable | None = None) -> FramePixels:
     """The frame's :class:`FramePixels` (``imgf``: the image, float64). ``noise``: a known
-    sigma (else estimated per disk from the image: the low quantile :data:`NOISE_QUANTILE` of
-    the disk's interior filter response, at most the frame's :func:`background_noise`). ``on_sizes(P, Pl, censor)`` is called as
-    soon as the pixel buckets are known, before the compaction (to start compiling)."""
+    sigma, or the file's :class:`~photojax.inverse.noise.NoiseModel` (None: a float image's),
+    from which each disk's sigma is estimated (:func:`~photojax.inverse.noise.disk_noise`).
+    ``on_sizes(P, Pl, censor)`` is called as soon as the pixel buckets are known, before the
+    compaction (to start compiling)."""
     n, K = plan.n, plan.K
+    model = NoiseModel() if noise is None else noise
+    estimate = isinstance(model, NoiseModel)
     blocks, run_blocks = runtime.disk_blocks(n, HOST_BLOCK, name="photojax-pixels")
-    bl, counts, sat, censor = [], np.ones((1, 2), int), None, False
+    bl, counts, sat, censor, bg = [], np.ones((1, 2), int), None, False, None
     if blocks:
         with runtime.worker("maps") as ex:  # the frame's G^2 and noise maps, while phase 1 runs
-            maps = {"g2": ex.submit(g2_map, imgf), "nz": ex.submit(noise_map, imgf) if noise is None else None}
-            if noise is None:
+            maps = {"g2": ex.submit(g2_map, imgf)}
+            if estimate:
                 margin = 3.0 + 2.0 * plan.blur
-                maps["bg"] = ex.submit(lambda: background_noise(maps["nz"].result(), plan.C, plan.R, margin))
+                maps["nz"] = ex.submit(lambda: noise_map(dithered(imgf, model.step)))
+                maps["bg"] = ex.submit(lambda: background_noise(imgf, maps["nz"].result(), plan.C, plan.R, margin))
+                if model.jpeg:
+                    maps["blk"] = ex.submit(block_maps, imgf)
             bl, stats = zip(*run_blocks(lambda sl: _block_pixels(plan, imgf, sl), blocks))
             bl = list(bl)
             sat, censor = _saturation(plan.settings.saturation, stats)
             clip = sat if censor else None
-            counts = np.array(run_blocks(lambda i: _block_masks(plan, bl[i], blocks[i], maps, noise, clip),
+            counts = np.array(run_blocks(lambda i: _block_masks(plan, bl[i], blocks[i], maps, model, clip),
                                          range(len(blocks))))
-    sig, lo, hi = (np.concatenate([b[k] for b in bl]) if n else np.zeros(0) for k in ("sig", "lo", "hi"))
+            bg = maps["bg"].result() if estimate else None
+    cat = lambda k: np.concatenate([b[k] for b in bl]) if n else np.zeros(0)
+    lo, hi = cat("lo"), cat("hi")
+    sig = disk_noise(cat("white"), cat("level"), cat("g2med"), cat("jex") if model.jpeg else None, model,
+                     bg)[0] if estimate and n else cat("sig")
     P = bucket(max(int(counts[:, 0].max()), 1)) if plan.side == 0 else (bl[0]["px"].shape[1] if n else 1)
     # one LM pixel length per frame (the fitted pixels before the adaptive exclusion bound it)
     Pl = min(bucket(int(counts[:, 1].max())), P)

@@ -46,7 +46,8 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
       settings: :class:`~photojax.inverse.settings.SolveSettings` (``contact_width`` and the
         ``contact_*`` / ``width_*`` fields).
       point: the point-load (independent) :class:`FitResult`.
-      noise: image noise sigma (default: estimated, as in the point-load fit).
+      noise: image noise sigma or :class:`~photojax.inverse.noise.NoiseModel` (default: estimated,
+        as in the point-load fit).
 
     Returns:
       ``(result, evidence, arcs)``: ``point`` itself unless the term is used;

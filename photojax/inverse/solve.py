@@ -39,7 +39,7 @@ __all__ = ["FitResult", "StartKind", "condition_on_zero", "contact_table", "fit_
 
 
 def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings: SolveSettings | None = None, *,
-               init: Forces | None = None, warm=None, noise: float | None = None, I0=None,
+               init: Forces | None = None, warm=None, noise=None, I0=None,
                background=None) -> FitResult:
     """Fit the contact forces of every disk in ``image``.
 
@@ -64,7 +64,9 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         residual exceeds what noise and model error explain is refitted cold (full guess stage,
         ``init`` ignored) and the lower cost kept. ``FitResult.start`` says which happened.
         Requires ``init``.
-      noise: image noise sigma (default: estimated per disk from the image).
+      noise: image noise sigma, or the image file's :class:`~photojax.inverse.noise.NoiseModel`
+        (its quantisation step, JPEG) from which each disk's sigma is estimated (default: a
+        float image's, :func:`~photojax.inverse.noise.disk_noise`).
       I0, background: optional per-disk (N,) starting (or fixed) brightness and background
         (default: the optics' values).
 

@@ -334,6 +334,8 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
         "contact_width": solved.width,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
+        "noise_model": {"quantisation_sigma": float(fr.noise_step), "jpeg": bool(fr.jpeg),
+                        "median_noise": float(np.median(res.noise)) if n else float("nan")},
         **_bounds_summary(res, contacts, cfg.solver),
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
         "contact_gap_correction_px": float(dr),
@@ -407,6 +409,14 @@ def _fit_args(prep: Prepared):
     return prep.fr.fringe_image.astype(prep.disks.radii.dtype), prep.disks, prep.cand, prep.cfg_fit
 
 
+def noise_model(fr):
+    """The :class:`~photojax.inverse.noise.NoiseModel` of a loaded frame: its quantisation
+    step and whether the file is a JPEG."""
+    from photojax.inverse.noise import NoiseModel
+
+    return NoiseModel(float(getattr(fr, "noise_step", 0.0)), bool(getattr(fr, "jpeg", False)))
+
+
 def fit_problem(prep: Prepared):
     """The solve stage's first (independent) fit of a prepared frame as a
     :class:`~photojax.inverse.batch.FrameProblem` (:func:`photojax.pipeline.refit.independent_problem`),
@@ -415,7 +425,7 @@ def fit_problem(prep: Prepared):
     from photojax.pipeline.refit import independent_problem
 
     img, disks, cand, cfg_fit = _fit_args(prep)
-    return independent_problem(img, disks, cand, cfg_fit, prep.warm)
+    return independent_problem(img, disks, cand, cfg_fit, prep.warm, noise_model(prep.fr))
 
 
 def finish_image(prep: Prepared, first=None) -> FrameResult:
@@ -427,7 +437,7 @@ def finish_image(prep: Prepared, first=None) -> FrameResult:
     img, disks, cand, cfg_fit = _fit_args(prep)
     touch = prep.touch
     solved = solve_contacts(img, disks, cand, cfg.optics.optics(), cfg_fit, prep.warm, keep=touch[0],
-                            visible=touch[1], first=first)
+                            visible=touch[1], first=first, noise=noise_model(fr))
     stage("solve")
     analysis = _analysis(disks, solved, prep.found.walls, fr.fringe_image.shape, cfg)
     ddf = prep.found.ddf

@@ -82,18 +82,18 @@ def _checked_independent(fit, n, cand, z, dtype, start, protect, first=None):
     return contacts, slots, res, (ci, cj, cb), int((~keep).sum()), keep
 
 
-def independent_problem(img, disks, cand, cfg, previous=None):
+def independent_problem(img, disks, cand, cfg, previous=None, noise=None):
     """The first fit of :func:`solve_contacts` (independent, on the contact list ``cand``
     laid out as it lays it out, warm-started from ``previous`` the same way) as a
     :class:`~photojax.inverse.batch.FrameProblem`, to fit it with other frames' in one solve
     (:func:`~photojax.inverse.batch.fit_frames`, settings ``cfg.solver`` with ``newton3``
-    off); its result is ``solve_contacts``'s ``first=``."""
+    off); its result is ``solve_contacts``'s ``first=``. ``noise``: as :func:`solve_contacts`'s."""
     from photojax.inverse.batch import FrameProblem
 
     contacts, _ = _build(len(np.asarray(disks.radii)), *cand, img.dtype)
     start = _starter(previous, disks)
     init, warm = start(contacts) if start is not None else (None, None)
-    return FrameProblem(img, disks, contacts, init, warm, rim_px=cfg.solver.rim_px)
+    return FrameProblem(img, disks, contacts, init, warm, noise=noise, rim_px=cfg.solver.rim_px)
 
 
 def _starter(previous, disks):
@@ -106,7 +106,8 @@ def _starter(previous, disks):
     return lambda contacts: warm_start(previous, disks, contacts)
 
 
-def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None, first=None) -> Solved:
+def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, visible=None, first=None,
+                   noise=None) -> Solved:
     """Fit the frame's forces on the contact list ``cand = (ci, cj, cb)`` (disk, partner or
     WALL, beta of the first side) with the config's solver and contact checks.
 
@@ -116,12 +117,14 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     check says, with the force fitted there. The two-sided disagreement is measured on the
     contacts where ``visible`` (C,) bool is True (those the photoelastic G^2 test validated;
     default all). ``first``: the result of the first, independent fit when it was done
-    elsewhere (on :func:`independent_problem`, e.g. batched with other frames)."""
+    elsewhere (on :func:`independent_problem`, e.g. batched with other frames). ``noise``: the
+    image's :class:`~photojax.inverse.noise.NoiseModel` (or a known sigma; None: estimated as
+    for a float image)."""
     n = len(np.asarray(disks.radii))
     solver, z = cfg.solver, cfg.contacts.significance if cfg.contacts.recheck else None
 
     def fit(contacts, n3, init=None, warm=None):
-        return fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3), init=init, warm=warm)
+        return fit_forces(img, disks, contacts, optics, solver.replace(newton3=n3), init=init, warm=warm, noise=noise)
 
     start = _starter(previous, disks)
     C = len(cand[0])
@@ -133,7 +136,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     started = res.start  # how the point-load fit started (the width refit starts from it)
     width, hw = {"mode": solver.contact_width, "used": False}, None
     if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
-        res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res)
+        res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res, noise)
     ci, cj, cb = cand
     two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
