@@ -105,7 +105,7 @@ def test_stored_frames_noise_and_chi2(packing, tmp_path, storage, sigma, ratio, 
 
 @pytest.mark.real
 def test_real_jpeg_noise_and_chi2_finite(real_data, tmp_path):
-    # Step06 (8-bit JPEG) as a user solves it:
+    # Step06 (8-bit JPEG) as a user solves it, the polariscope chosen by the fit comparison:
     # every disk's noise at least the quantisation floor of 'green - 0.5*red' (the estimate
     # read 1e-15 on smooth JPEGs before the floor), every chi2_red finite
     import json
@@ -115,14 +115,17 @@ def test_real_jpeg_noise_and_chi2_finite(real_data, tmp_path):
     from photojax import cli
 
     cfg = tmp_path / "c.toml"
-    cfg.write_text('[solver]\nsubsample = 8\nn_scales = 6\nmax_steps = 25\n'
+    cfg.write_text('[optics]\npolariscope = "auto"\n[solver]\nsubsample = 8\nn_scales = 6\nmax_steps = 25\n'
                    'newton3 = false\n[output]\noverlay = false\n')
     img = real_data / "step06" / "Step06-0011.jpg"
     assert cli.main(["solve", str(img), "--out", str(tmp_path / "o"), "--config", str(cfg), "--quiet"]) == 0
     d = pd.read_csv(tmp_path / "o" / img.stem / "disks.csv")
     s = json.loads((tmp_path / "o" / img.stem / "summary.json").read_text())
     print(f"\nStep06-0011: noise median {d.noise.median():.5f} (floor {Q8 * math.sqrt(1.25):.5f}), chi2_red median "
-          f"{d.chi2_red.median():.3g} max {d.chi2_red.max():.3g}; {s['noise_model']}")
+          f"{d.chi2_red.median():.3g} max {d.chi2_red.max():.3g}; {s['noise_model']}; {s['polariscope']}")
     assert s["noise_model"]["jpeg"] and s["noise_model"]["quantisation_sigma"] == pytest.approx(Q8 * math.sqrt(1.25))
     assert d.noise.min() >= Q8 * math.sqrt(1.25) * (1 - 1e-6) and np.all(np.isfinite(d.chi2_red))
     assert d.chi2_red.max() < 1e5
+    p = s["polariscope"]
+    assert p["setting"] == "auto" and p["chosen"] == "dark" and p["clear"] and p["cost_bright"] > 2 * p["cost_dark"]
+    assert s["settings"]["optics"]["polariscope"] == "auto"

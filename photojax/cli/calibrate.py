@@ -90,6 +90,9 @@ def run(args) -> int:
     for F in loads:
         if not math.isfinite(F) or F <= 0:
             raise ValueError(f"--load must be positive forces in N, got {F}")
+    if cfg.optics.polariscope == "auto":
+        raise ValueError("optics.polariscope = 'auto' chooses per frame in photojax solve; calibrate needs it set: "
+                         "'dark' or 'bright'")
     settings, fix = _settings(args, cfg)
     ic, views = cfg.image, []
     for path, F in zip(args.image, loads):

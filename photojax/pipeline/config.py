@@ -36,14 +36,21 @@ class OpticsSettings(Settings):
     f_sigma: float = setting(PEGS2_F_SIGMA, "material fringe value (thickness-integrated stress per fringe)",
                              units="N/m", lo=0.0, hi=1e7, open_lo=True)
     m_per_px: float = setting(PEGS2_M_PER_PX, "image scale", units="m/px", lo=0.0, hi=1.0, open_lo=True)
-    polariscope: str = setting("dark", "'dark' (unloaded disks dark) or 'bright' field", choices=("dark", "bright"))
+    polariscope: str = setting("dark", "'dark' (unloaded disks dark) or 'bright' field; 'auto': the one whose "
+                               "force fit of the disks with the most fringe signal costs less by "
+                               "polariscope_margin (else polariscope_fallback)", choices=("dark", "bright", "auto"))
+    polariscope_fallback: str = setting("dark", "polariscope 'auto' uses when the fit comparison is not clear",
+                                        choices=("dark", "bright"))
+    polariscope_margin: float = setting(2.0, "'auto': the higher fit cost over the lower one that decides",
+                                        lo=1.0, hi=1e6)
     blur_sigma_px: float = setting(0.0, "camera point-spread function (Gaussian sigma)", units="px", lo=0.0,
                                    hi=50.0)
 
     def optics(self) -> Optics:
-        """The :class:`~photojax.scene.Optics` of these settings."""
-        return Optics(f_sigma=self.f_sigma, m_per_px=self.m_per_px, polariscope=self.polariscope,
-                      blur_sigma_px=self.blur_sigma_px)
+        """The :class:`~photojax.scene.Optics` of these settings ('auto': the fallback polariscope,
+        until :func:`photojax.pipeline.polariscope.choose_polariscope` has chosen)."""
+        pol = self.polariscope_fallback if self.polariscope == "auto" else self.polariscope
+        return Optics(f_sigma=self.f_sigma, m_per_px=self.m_per_px, polariscope=pol, blur_sigma_px=self.blur_sigma_px)
 
 
 @dataclass(frozen=True)

@@ -296,6 +296,7 @@ class _Found(NamedTuple):
     frame: int
     touch: np.ndarray  #: (C,) bool, kept contacts that touch (geometry)
     seeded: bool = False
+    polariscope: dict | None = None  #: the choice of ``optics.polariscope = "auto"``
 
 
 def _bounds_summary(res, contacts, solver) -> dict:
@@ -313,7 +314,7 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
     from photojax import __version__
     from photojax import analysis as A
 
-    ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch, seeded = parts
+    ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch, seeded, pol = parts
     ci, cj, _ = solved.cand
     res, contacts, rat, P = solved.fit, solved.contacts, analysis.rat, analysis.P
     n = len(ddf)
@@ -334,6 +335,7 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
         "contact_width": solved.width,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
+        "polariscope": pol or {"setting": cfg.optics.polariscope, "chosen": cfg.optics.polariscope},
         "noise_model": {"quantisation_sigma": float(fr.noise_step), "jpeg": bool(fr.jpeg),
                         "median_noise": float(np.median(res.noise)) if n else float("nan")},
         **_bounds_summary(res, contacts, cfg.solver),
@@ -400,7 +402,14 @@ def prepare_image(image, config: Config | dict | None = None, *, frame: int = 1,
     disks = Disks(disks_det.centers, (ddf["r"].to_numpy(float) + dr).astype(dtype))
     cfg_fit = cfg.replace(solver=cfg.solver.replace(rim_px=cfg.solver.rim_px + dr))
     seeded = warm is not None and len(warm.disks) > 0 and centers is None and not cfg.detect.centers
-    found = _Found(ddf, ranges, walls, sig, cand, dr, None, None, frame, None, seeded)
+    pol = None
+    if cfg.optics.polariscope == "auto":
+        from photojax.pipeline.polariscope import choose_polariscope
+
+        pol = choose_polariscope(fr.fringe_image.astype(dtype), disks, cand_kept, cfg_fit, noise_model(fr))
+        cfg_fit = cfg_fit.replace(optics={"polariscope": pol["chosen"]})
+        stage("polariscope")
+    found = _Found(ddf, ranges, walls, sig, cand, dr, None, None, frame, None, seeded, pol)
     return Prepared(cfg, fr, found, cand_kept, touch, disks_det, disks, cfg_fit, warm, stage)
 
 
@@ -436,13 +445,13 @@ def finish_image(prep: Prepared, first=None) -> FrameResult:
     cfg, fr, stage = prep.cfg, prep.fr, prep.stage
     img, disks, cand, cfg_fit = _fit_args(prep)
     touch = prep.touch
-    solved = solve_contacts(img, disks, cand, cfg.optics.optics(), cfg_fit, prep.warm, keep=touch[0],
+    solved = solve_contacts(img, disks, cand, cfg_fit.optics.optics(), cfg_fit, prep.warm, keep=touch[0],
                             visible=touch[1], first=first, noise=noise_model(fr))
     stage("solve")
     analysis = _analysis(disks, solved, prep.found.walls, fr.fringe_image.shape, cfg)
     ddf = prep.found.ddf
     ddf_out, cdf = _tables(ddf, solved, analysis, prep.found.frame, cfg.solver)
-    fitted, corr = _fitted(fr, disks, prep.disks_det, solved, cfg.optics.optics())
+    fitted, corr = _fitted(fr, disks, prep.disks_det, solved, cfg_fit.optics.optics())
     stage("analysis")
     found = prep.found._replace(solved=solved, corr=corr, touch=touch[0])
     summary = _summary(fr, cfg, found, analysis, stage.timings)

@@ -244,9 +244,11 @@ def _first_fits(preps: list) -> tuple[list, float, str | None]:
 
     if len(preps) < 2:
         return [None] * len(preps), 0.0, None
+    if len({p.cfg_fit.optics.polariscope for p in preps}) > 1:  # optics.polariscope = "auto" chose differently
+        return [None] * len(preps), 0.0, "the frames' polariscopes differ"
     t = time.perf_counter()
     try:
-        fits = fit_frames([fit_problem(p) for p in preps], preps[0].cfg.optics.optics(),
+        fits = fit_frames([fit_problem(p) for p in preps], preps[0].cfg_fit.optics.optics(),
                           preps[0].cfg_fit.solver.replace(newton3=False))
     except Exception as e:  # not batchable, one frame's bad input (it then fails on its own), out of memory
         return [None] * len(preps), 0.0, str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
