@@ -100,7 +100,7 @@ def dithered(img, step: float):
     return img + rng.uniform(-half, half, np.shape(img))
 
 
-def background_noise(img, nz, C, R, margin: float):
+def background_noise(img, nz, C, R, margin: float, step: float = 0.0):
     """The frame's background: ``(level, sigma)``, its median intensity and its noise sigma
     ``1.4826 median |nz|`` over the pixels farther than ``margin`` px outside every disk
     (None with fewer than :data:`MIN_BACKGROUND_PIXELS` of them, or when more than
@@ -110,14 +110,16 @@ def background_noise(img, nz, C, R, margin: float):
     Inside a disk every pixel can carry fringes: at 8-20 fringe forces (R = 40 px, sigma 0.01 or
     0.02) even the 2 % quantile of the filter response reads 3-8 sigma. The background between
     the disks is fringe-free and gives sigma within 5 % on the same frames. ``img``: the image,
-    ``nz``: its :func:`noise_map`; ``C`` (N, 2), ``R`` (N,) px."""
+    ``nz``: the :func:`noise_map` of it :func:`dithered` by ``step`` (removed in quadrature);
+    ``C`` (N, 2), ``R`` (N,) px."""
     out = background_mask(nz.shape, C, R, margin)
     if out is None:
         return None
     v = img[out]
     if np.mean((v <= img.min()) | (v >= img.max())) > CLIPPED:  # clipped to black or white: noise hidden
         return None
-    return float(np.median(v)), 1.4826 * float(np.median(np.abs(nz[out])))
+    sigma = 1.4826 * float(np.median(np.abs(nz[out])))
+    return float(np.median(v)), math.sqrt(max(sigma * sigma - step * step, 0.0))
 
 
 def background_mask(shape, C, R, margin: float):

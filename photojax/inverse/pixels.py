@@ -405,7 +405,8 @@ def build_pixels(plan, imgf, noise=None, n_near: int = 96, on_sizes: Callable | 
             if estimate:
                 margin = 3.0 + 2.0 * plan.blur
                 maps["nz"] = ex.submit(lambda: noise_map(dithered(imgf, model.step)))
-                maps["bg"] = ex.submit(lambda: background_noise(imgf, maps["nz"].result(), plan.C, plan.R, margin))
+                maps["bg"] = ex.submit(lambda: background_noise(imgf, maps["nz"].result(), plan.C, plan.R, margin,
+                                                                 model.step))
                 if model.jpeg:
                     maps["blk"] = ex.submit(block_maps, imgf)
             bl, stats = zip(*run_blocks(lambda sl: _block_pixels(plan, imgf, sl), blocks))
