@@ -34,15 +34,19 @@ def _lattice(seed=0, fringes=3.0):
 
 def test_neighbour_rescue_recovers_failed_disks_and_never_hurts():
     """A 4x4 lattice at 3 fringes: six disks fail from the automatic guess; restarted from
-    their neighbours they converge to within 2 %, no disk's cost goes up and no disk is
-    reported converged while wrong."""
+    their neighbours, those with converged neighbours on their shared contacts converge to
+    within 2 % (at least two: the corner and edge disks 0, 1, 12 and 15 carry wall contacts the
+    neighbours do not measure, and stay failed), no disk's cost goes up and no disk is reported
+    converged while wrong."""
     img, d, c, F, optics = _lattice()
-    # one rescue round (no dense-grid round, which fixes these disks too): the neighbours alone
-    fits = [pj.fit_forces(img, d, c, optics, pj.SolveSettings(neighbour_rescue=n, rescue=1)) for n in (0, 3)]
+    # one rescue round (no dense-grid round and no retry round, which fix these disks too): the
+    # neighbours alone
+    fits = [pj.fit_forces(img, d, c, optics, pj.SolveSettings(neighbour_rescue=n, rescue=1, retry_exclusion=()))
+            for n in (0, 3)]
     f, m = np.asarray(F.f), np.asarray(c.mask)
     err = [np.where(m, np.abs(r.forces.f - f) / f[m].mean(), 0).max(1) for r in fits]
     failed = [int((r.status == pj.Status.FAILED).sum()) for r in fits]
-    assert failed[0] >= 3 and failed[1] <= failed[0] - 3
+    assert failed[0] >= 3 and failed[1] <= failed[0] - 2
     assert np.all(fits[1].cost <= fits[0].cost * (1 + 1e-9))
     ok = fits[1].status == pj.Status.CONVERGED
     assert np.all(err[1][ok] < 0.02)

@@ -195,12 +195,14 @@ def test_solve_image_previous_two_frames():
     cfg = {"detect": {"radius_ranges": [[17, 23], [23, 31]]},
            "optics": {"f_sigma": base.optics.f_sigma, "m_per_px": base.optics.m_per_px}}
     r0 = solve_image(f0.image, cfg, disk_image=f0.disk_image)
-    assert r0.summary["warm"] == {"detection_seeded": False, "disks_warm": 0, "disks_cold": len(r0.disks),
-                                  "disks_refitted_cold": 0}
+    w0 = r0.summary["warm"]
+    assert (w0["detection_seeded"], w0["disks_warm"], w0["disks_refitted_cold"]) == (False, 0, 0)
+    assert w0["disks_cold"] + w0["disks_retried"] == len(r0.disks)  # retried: cold, then a retry round
     cold = solve_image(f1.image, cfg, disk_image=f1.disk_image)
     warm = solve_image(f1.image, cfg, disk_image=f1.disk_image, previous=r0)
     w = warm.summary["warm"]
-    assert w["detection_seeded"] and w["disks_warm"] + w["disks_cold"] + w["disks_refitted_cold"] == len(warm.disks)
+    assert w["detection_seeded"] and w["disks_warm"] + w["disks_cold"] + w["disks_refitted_cold"] + \
+        w["disks_retried"] == len(warm.disks)
     assert w["disks_warm"] >= 0.7 * len(warm.disks)
     assert len(warm.disks) == len(cold.disks)
     mc, mw = (synthetic.match_frame(f1, r.disks, r.contacts) for r in (cold, warm))

@@ -353,7 +353,8 @@ def _warm_counts(solved, seeded: bool) -> dict:
     st = np.asarray(solved.start) if solved.start is not None else np.zeros(0, int)
     count = lambda k: int((st == k).sum())
     return {"detection_seeded": bool(seeded), "disks_warm": count(StartKind.WARM),
-            "disks_cold": count(StartKind.COLD), "disks_refitted_cold": count(StartKind.REFIT)}
+            "disks_cold": count(StartKind.COLD), "disks_refitted_cold": count(StartKind.REFIT),
+            "disks_retried": count(StartKind.RETRY)}
 
 
 class Prepared(NamedTuple):
