@@ -250,7 +250,8 @@ def main(argv=None):
                     p95_err=v["pepe"]["p95_err"]) for k, v in pepe.items()]
         pts += [dict(label=f"photojax on pepe img {k}", s_per_disk=v["photojax"]["s_per_disk"],
                      median_err=v["photojax"]["median_err"], p95_err=v["photojax"]["p95_err"]) for k, v in pepe.items()]
-    speed_vs_error_plot(rows, a.out + ".png", pepe=pts, title=out["suite"])
+    if rows or pts:  # (--only with no setting: the pepe / big-frame blocks alone)
+        speed_vs_error_plot(rows, a.out + ".png", pepe=pts, title=out["suite"])
     print("wrote", a.out + ".json")
 
 
