@@ -31,7 +31,7 @@ def _distances(v) -> tuple:
     """A list of distances in (0, 0.9] (units of R)."""
     v = tuple(float(a) for a in (v if isinstance(v, (list, tuple)) else [v]))
     if any(not 0.0 < a <= 0.9 for a in v):
-        raise ValueError(f"must be a list of distances in (0, 0.9] (units of R), e.g. [0.2, 0.3, 0.4, 0.5], or [] (off), "
+        raise ValueError(f"must be a list of distances in (0, 0.9] (units of R), e.g. [0.2, 0.3, 0.4], or [] (off), "
                          f"got {list(v)}")
     return v
 
@@ -113,12 +113,11 @@ class SolveSettings(Settings):
     neighbour_rescue: int = setting(4, "rounds restarting the disks that still fail from their converged "
                                     "neighbours' forces on shared contacts (warm, lower cost kept; 0: off)",
                                     lo=0, hi=10, integer=True)
-    retry_exclusion: tuple = setting((0.2, 0.3, 0.4, 0.5), "retry rounds for the disks still unresolved after the rescue "
-                                     "and neighbour rounds, one per distance: refitted from the guess stage with "
-                                     "every pixel nearer than it to a contact left out (fewer, wider fringes: a "
-                                     "wider basin), then warm on the ordinary pixels, kept where the cost per pixel "
-                                     "is lower; [] turns them off", units="R", check=lambda v: _distances(v),
-                                     kind="list")
+    retry_exclusion: tuple = setting(
+        (0.2, 0.3, 0.4, 0.5, 0.25, 0.35, 0.45), "retry rounds for the disks still unresolved after the rescue and "
+        "neighbour rounds, one per distance in turn: refitted from the guess stage with every pixel nearer than it "
+        "to a contact left out (fewer, wider fringes: a wider basin), then warm on the ordinary pixels, kept where "
+        "the cost per pixel is lower; [] turns them off", units="R", check=lambda v: _distances(v), kind="list")
     retry_max_fraction: float = setting(0.5, "no retry round when more than this fraction of the frame's disks "
                                         "is unresolved (then the model, not the search, misses the photograph)",
                                         lo=0.0, hi=1.0)

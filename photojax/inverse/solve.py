@@ -9,7 +9,8 @@ The method (each step its own module):
    (:mod:`~photojax.inverse.guess`) and a batched Levenberg-Marquardt fit of the per-pixel
    residuals of the image model (:mod:`~photojax.inverse.model`,
    :func:`photojax.inverse.lsq.least_squares`), scheduled by
-   :mod:`~photojax.inverse.chunks`; a rescue round for disks whose residual stays high;
+   :mod:`~photojax.inverse.chunks`; rescue and neighbour rounds for disks whose residual stays
+   high, then retry rounds on a wider exclusion patch (:mod:`~photojax.inverse.retry`);
 4. optionally Newton's third law: one force per shared contact, the frame fitted jointly
    (:mod:`~photojax.inverse.newton3_sparse`, or the dense :mod:`~photojax.inverse.newton3`);
 5. per-disk status and uncertainty (:mod:`~photojax.inverse.result`).
