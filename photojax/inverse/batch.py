@@ -43,7 +43,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from photojax.inverse.chunks import ChunkScheduler, force_basis, unresolved_disks
+from photojax.inverse.chunks import ChunkScheduler, force_basis
 from photojax.inverse.pixels import FramePixels, build_pixels
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
 from photojax.inverse.result import FitResult, finalize
@@ -227,8 +227,7 @@ def _solve(frames: list[_Frame], optics: Optics, s: SolveSettings) -> list[FitRe
         o += n
         fb = best.take(rows, cols)  # the frame's own retry rounds, as fit_forces runs them
         q = f.problem
-        retry_rounds(q.image, q.disks, q.contacts, optics, f.plan, fb, lambda: unresolved_disks(f.plan, f.pix, fb),
-                     q.noise)
+        retry_rounds(q.image, q.disks, q.contacts, optics, f.plan, f.pix, fb, q.noise)
         fit = independent_fit(fb, f.plan.F1, K)
         A = balance_matrix(f.plan.beta, f.plan.kmask)
         out.append(finalize(f.plan, f.pix, fit, A)._replace(start=fb.start))

@@ -139,14 +139,19 @@ class Best:
         return out
 
 
-def unresolved_disks(plan, pix, best) -> np.ndarray:
-    """(M,) the disks with free forces whose best fit diverged or leaves more residual than
+def misfitted(plan, pix, best) -> np.ndarray:
+    """(N,) bool: the disks with free forces whose best fit so far leaves more residual than
     noise and model error explain (:func:`~photojax.inverse.result.misfit`)."""
     s = plan.settings
     nfree = free_forces(plan.kmask, s.balance)
     I0m = np.minimum(np.abs(np.nan_to_num(best.I0)), pix.I0est)
-    bad = (best.status == Status.DIVERGED) | misfit(s, best.cost, best.npix, nfree, pix.sig, I0m)
-    return np.nonzero(bad & (nfree > 0))[0]
+    return misfit(s, best.cost, best.npix, nfree, pix.sig, I0m) & (nfree > 0)
+
+
+def unresolved_disks(plan, pix, best) -> np.ndarray:
+    """(M,) the disks with free forces whose best fit diverged or is :func:`misfitted`."""
+    nfree = free_forces(plan.kmask, plan.settings.balance)
+    return np.nonzero(((best.status == Status.DIVERGED) & (nfree > 0)) | misfitted(plan, pix, best))[0]
 
 
 class _Chunk(NamedTuple):
@@ -392,12 +397,8 @@ class ChunkScheduler:
         return sizes + [self._pass_size(rest)] * (rest > 0 or m == 0)
 
     def _misfits(self):
-        """Disks whose best fit so far leaves more residual than noise and model error
-        explain (N,) bool (disks with free forces only)."""
-        p, s, best = self.plan, self.s, self.best
-        nfree = free_forces(p.kmask, s.balance)
-        I0m = np.minimum(np.abs(np.nan_to_num(best.I0)), self.pix.I0est)
-        return misfit(s, best.cost, best.npix, nfree, self.pix.sig, I0m) & (nfree > 0)
+        """:func:`misfitted` for the best fits so far (N,) bool."""
+        return misfitted(self.plan, self.pix, self.best)
 
     def _warm_passes(self, x_init, use_init):
         """The cold disks as usual, the warm ones from ``x_init`` alone, and a cold refit of

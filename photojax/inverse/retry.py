@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from photojax.inverse.chunks import unresolved_disks
 from photojax.inverse.result import StartKind
 from photojax.scene import NONE, WALL, Contacts, Disks, Forces
 from photojax.status import Status
@@ -39,13 +40,14 @@ def subset(disks: Disks, contacts: Contacts, sel):
     return Disks(np.asarray(disks.centers, float)[sel], np.asarray(disks.radii, float)[sel]), sub_c
 
 
-def retry_rounds(img, disks: Disks, contacts: Contacts, optics, plan, best, unresolved, noise=None) -> list:
+def retry_rounds(img, disks: Disks, contacts: Contacts, optics, plan, pix, best, noise=None) -> list:
     """One retry round per distance of ``plan.settings.retry_exclusion`` (units of R), each on
-    the disks ``unresolved()`` returns then (M,), while they are at most ``retry_max_fraction``
-    of the frame; ``best`` is updated in place. Returns ``(retried, improved)`` per round."""
+    the disks then unresolved (:func:`~photojax.inverse.chunks.unresolved_disks` of the frame's
+    ``plan``, ``pix`` and ``best``), while they are at most ``retry_max_fraction`` of the
+    frame; ``best`` is updated in place. Returns ``(retried, improved)`` per round."""
     out, s = [], plan.settings
     for d in s.retry_exclusion:
-        sel = unresolved()
+        sel = unresolved_disks(plan, pix, best)
         # most of a frame unresolved is a model problem (real disks the model does not
         # describe), not a search problem: retrying the search would only cost time
         if not len(sel) or len(sel) > s.retry_max_fraction * plan.n:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from photojax.inverse.chunks import ChunkScheduler, force_basis, unresolved_disks
+from photojax.inverse.chunks import ChunkScheduler, force_basis
 from photojax.inverse.newton3 import fit_newton3
 from photojax.inverse.newton3_sparse import fit_newton3_sparse
 from photojax.inverse.pixels import build_pixels
@@ -97,7 +97,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         best = sched.fit(pix, frame_basis, start_vector(plan, init), init is not None)
     finally:
         sched.close()
-    retry_rounds(img, disks, contacts, optics, plan, best, lambda: unresolved_disks(plan, pix, best), noise)
+    retry_rounds(img, disks, contacts, optics, plan, pix, best, noise)
     fit = independent_fit(best, plan.F1, plan.K)
     if sparse_n3:
         fit = fit_newton3_sparse(plan, pix, sched.spec, fit)
@@ -106,15 +106,14 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
     return finalize(plan, pix, fit, frame_basis[2])._replace(start=best.start)
 
 
-def independent_fit(best, F1, K: int, rows=slice(None), cols=None) -> FrameFit:
+def independent_fit(best, F1, K: int) -> FrameFit:
     """The independent :class:`FrameFit` of the scheduled solve's ``best`` (fringe units) in N:
-    ``x = F1 x_fringe``, ``covx = F1^2 covx_fringe``. ``rows`` (disks) and ``cols`` (the 2K
-    parameter columns, default all) select one frame of a stacked solve."""
-    cols = slice(None) if cols is None else cols
-    x = best.x[rows][:, cols] * F1[:, None]
-    covx = best.covx[rows][:, cols][:, :, cols] * (F1 ** 2)[:, None, None]
-    return FrameFit(x[:, :K], x[:, K:], best.I0[rows], best.bg[rows], best.cost[rows], best.status[rows],
-                    best.it[rows], covx, np.zeros((0, 4), np.int64), "independent", best.npix[rows])
+    ``x = F1 x_fringe``, ``covx = F1^2 covx_fringe`` (one frame of a stacked solve:
+    :meth:`~photojax.inverse.chunks.Best.take`)."""
+    x = best.x * F1[:, None]
+    covx = best.covx * (F1 ** 2)[:, None, None]
+    return FrameFit(x[:, :K], x[:, K:], best.I0, best.bg, best.cost, best.status, best.it, covx,
+                    np.zeros((0, 4), np.int64), "independent", best.npix)
 
 
 def warm_mask(warm, init, n):
