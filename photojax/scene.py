@@ -200,6 +200,23 @@ def pad_contacts(betas: Sequence[Sequence[float]], partners: Sequence[Sequence[i
 # --------------------------------------------------------------------------- conversions
 
 
+def subset_frame(disks: Disks, contacts: Contacts, sel) -> tuple[Disks, Contacts]:
+    """The disks ``sel`` (M,) and their contacts as a frame of their own: partners inside the
+    subset renumbered, partners outside it become walls at the same place (an independent fit
+    of each disk sees the same point loads)."""
+    sel = np.asarray(sel, np.int64)
+    n = np.asarray(disks.radii).shape[0]
+    new = np.full(n, -1, np.int64)
+    new[sel] = np.arange(len(sel))
+    part = np.asarray(contacts.partner)[sel]
+    inside = part >= 0
+    mapped = np.where(inside, new[np.where(inside, part, 0)], part)
+    mapped = np.where(inside & (mapped < 0), WALL, mapped)
+    mask = np.asarray(contacts.mask, bool)[sel]
+    sub_c = Contacts(np.asarray(contacts.beta)[sel], mask, np.where(mask, mapped, NONE))
+    return Disks(np.asarray(disks.centers)[sel], np.asarray(disks.radii)[sel]), sub_c
+
+
 def _xp(*arrays):
     """NumPy for host inputs, jax.numpy for device arrays and tracers: host tables stay on the
     host (an eager jnp op compiles a small kernel per shape on first use)."""

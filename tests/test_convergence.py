@@ -16,7 +16,6 @@ from photojax.forward.render import render
 from photojax.forward.stress import fringe_force
 from photojax.inverse.guess import GuessSpec
 from photojax.inverse.result import StartKind
-from photojax.inverse.retry import subset
 from photojax.inverse.settings import SolveSettings
 from photojax.inverse.solve import fit_forces
 from photojax.status import Status
@@ -93,7 +92,7 @@ def test_retry_subset_partners():
     d = scene.Disks(np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0]]), np.array([5.0, 5.0, 5.0]))
     c = scene.Contacts(np.zeros((3, 2)), np.array([[True, False], [True, True], [True, False]]),
                        np.array([[1, scene.NONE], [0, 2], [1, scene.NONE]]))
-    sd, sc = subset(d, c, [1, 2])
+    sd, sc = scene.subset_frame(d, c, [1, 2])
     np.testing.assert_array_equal(sd.radii, [5.0, 5.0])
     np.testing.assert_array_equal(sc.partner, [[scene.WALL, 1], [0, scene.NONE]])
     with pytest.raises(ValueError, match="retry_exclusion"):

@@ -6,7 +6,8 @@ import pytest
 
 from photojax.pipeline.config import validate_config
 from photojax.pipeline.frame import prepare_image
-from photojax.pipeline.polariscope import _sub_contacts
+from photojax.image.contacts import build_contacts
+from photojax.scene import Disks, subset_frame
 from photojax.synthetic import Camera, PackingSpec, packing_frame
 
 FAST = {"subsample": 8, "n_scales": 6, "max_steps": 25, "newton3": False}
@@ -23,11 +24,16 @@ def test_auto_is_a_setting_with_a_fallback():
 
 
 def test_sub_contacts_turn_outside_partners_into_walls():
+    """The trial disks' frame (photojax.scene.subset_frame of the whole frame's contacts, as
+    choose_polariscope builds it): contacts with disks outside it are walls at the same place."""
     ci, cj, cb = np.array([0, 1, 2, 3]), np.array([1, 2, -1, 0]), np.array([0.1, 0.2, 0.3, 0.4])
-    i, j, b = _sub_contacts(np.array([0, 2]), (ci, cj, cb))
-    got = sorted(zip(i.tolist(), j.tolist(), np.round(b, 6).tolist()))
+    frame, _ = build_contacts(4, ci, cj, cb)
+    _, sub = subset_frame(Disks(np.zeros((4, 2)), np.ones(4)), frame, np.array([0, 2]))
+    r, k = np.nonzero(sub.mask)
+    wrap = lambda a: round(float(np.mod(a, 2 * np.pi)), 6)
+    got = sorted((int(a), int(sub.partner[a, b]), wrap(sub.beta[a, b])) for a, b in zip(r, k))
     # 0-1: disk 0 sees a wall at 0.1; 1-2: disk 2 (new 1) a wall at 0.2 + pi; 2-wall kept; 3-0: 0 a wall at 0.4 + pi
-    assert got == sorted([(0, -1, 0.1), (1, -1, round(0.2 + np.pi, 6)), (1, -1, 0.3), (0, -1, round(0.4 + np.pi, 6))])
+    assert got == sorted([(0, -1, 0.1), (1, -1, wrap(0.2 + np.pi)), (1, -1, 0.3), (0, -1, wrap(0.4 + np.pi))])
 
 
 @pytest.mark.parametrize("mode", ["dark", "bright"])

@@ -18,26 +18,10 @@ import numpy as np
 
 from photojax.inverse.chunks import unresolved_disks
 from photojax.inverse.result import StartKind
-from photojax.scene import NONE, WALL, Contacts, Disks, Forces
+from photojax.scene import Contacts, Disks, Forces, subset_frame
 from photojax.status import Status
 
-__all__ = ["retry_rounds", "retry_unresolved", "subset"]
-
-
-def subset(disks: Disks, contacts: Contacts, sel):
-    """The disks ``sel`` (M,) and their contacts as a frame of their own: partners inside the
-    subset renumbered, partners outside it treated as walls (each disk is fitted on its own)."""
-    sel = np.asarray(sel, np.int64)
-    n = np.asarray(disks.radii).shape[0]
-    new = np.full(n, -1, np.int64)
-    new[sel] = np.arange(len(sel))
-    part = np.asarray(contacts.partner)[sel]
-    inside = part >= 0
-    mapped = np.where(inside, new[np.where(inside, part, 0)], part)
-    mapped = np.where(inside & (mapped < 0), WALL, mapped)
-    mask = np.asarray(contacts.mask, bool)[sel]
-    sub_c = Contacts(np.asarray(contacts.beta, float)[sel], mask, np.where(mask, mapped, NONE))
-    return Disks(np.asarray(disks.centers, float)[sel], np.asarray(disks.radii, float)[sel]), sub_c
+__all__ = ["retry_rounds", "retry_unresolved"]
 
 
 def retry_rounds(img, disks: Disks, contacts: Contacts, optics, plan, pix, best, noise=None) -> list:
@@ -65,7 +49,7 @@ def retry_unresolved(img, disks: Disks, contacts: Contacts, optics, plan, best, 
     from photojax.inverse.solve import fit_forces  # the driver calls this module
 
     s = plan.settings
-    sub_d, sub_c = subset(disks, contacts, sel)
+    sub_d, sub_c = subset_frame(disks, contacts, sel)
     base = s.replace(retry_exclusion=(), newton3=False, neighbour_rescue=0)
     wide = base.replace(exclusion_px=float(d * np.median(plan.R[sel])))
     per = dict(I0=plan.I0_opt[sel], background=plan.bg_opt[sel], noise=noise)

@@ -17,7 +17,7 @@ import warnings
 
 import numpy as np
 
-from photojax.scene import Disks, WALL
+from photojax.scene import Disks, subset_frame
 
 __all__ = ["N_TRIAL", "choose_polariscope", "trial_disks"]
 
@@ -50,24 +50,6 @@ def trial_disks(img, disks: Disks, cand, n: int = N_TRIAL) -> np.ndarray:
     return np.sort(order[np.isfinite(score[order])][:n])
 
 
-def _sub_contacts(sel, cand):
-    """The contact list of the disks ``sel`` alone (indices into ``sel``): a contact with a disk
-    outside them becomes a wall contact at the same point (an independent fit sees a point
-    load either way)."""
-    ci, cj, cb = (np.asarray(a) for a in cand)
-    new = np.full(max(int(ci.max(initial=0)), int(cj.max(initial=0))) + 1, -1)
-    new[sel] = np.arange(len(sel))
-    a, b = new[ci], np.where(cj >= 0, new[np.maximum(cj, 0)], -1)
-    out_i, out_j, out_b = [], [], []
-    both = (a >= 0) & (b >= 0)
-    out_i.append(a[both]), out_j.append(b[both]), out_b.append(cb[both])
-    only_a = (a >= 0) & ~both
-    out_i.append(a[only_a]), out_j.append(np.full(only_a.sum(), WALL)), out_b.append(cb[only_a])
-    only_b = (b >= 0) & (a < 0)  # seen from the other disk: the opposite direction
-    out_i.append(b[only_b]), out_j.append(np.full(only_b.sum(), WALL)), out_b.append(cb[only_b] + np.pi)
-    return tuple(np.concatenate(v) for v in (out_i, out_j, out_b))
-
-
 def choose_polariscope(img, disks: Disks, cand, cfg, noise=None) -> dict:
     """Fit :func:`trial_disks` in both polariscopes (independent fits, ``cfg.solver``) and
     choose (see the module docstring). Returns summary.json's ``polariscope`` entry:
@@ -83,9 +65,9 @@ def choose_polariscope(img, disks: Disks, cand, cfg, noise=None) -> dict:
              "disks": [int(i) for i in sel]}
     costs = {}
     if len(sel):
-        sub = Disks(np.asarray(disks.centers)[sel], np.asarray(disks.radii)[sel])
-        ci, cj, cb = _sub_contacts(sel, cand)
-        contacts, _ = build_contacts(len(sel), ci, cj, cb, dtype=np.asarray(disks.radii).dtype)
+        # contacts with disks outside the trial become walls at the same place
+        frame, _ = build_contacts(len(np.asarray(disks.radii)), *cand, dtype=np.asarray(disks.radii).dtype)
+        sub, contacts = subset_frame(disks, frame, sel)
         solver = cfg.solver.replace(newton3=False)
         for mode in ("dark", "bright"):
             res = fit_forces(img, sub, contacts, oc.optics()._replace(polariscope=mode), solver, noise=noise)
