@@ -20,7 +20,8 @@ import numpy as np
 from photojax.forward.blur import gaussian_blur
 from photojax.forward.optics import photoelastic_intensity
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_scene
-from photojax.forward.stress import ArcLoad, arc_geometry, arc_nodes, contact_geometry, stress_at, stress_elements
+from photojax.forward.stress import (ArcLoad, arc_geometry, arc_nodes, contact_geometry, residual_halo, stress_at,
+                                      stress_elements)
 
 
 class PixelSet(NamedTuple):
@@ -140,11 +141,13 @@ class _Light(NamedTuple):
     elements: bool = False
 
 
-def _intensity_xy(x, y, disk, light: _Light, clip_rim=True):
+def _intensity_xy(x, y, disk, light: _Light, clip_rim=True, halo=None):
     """Intensity at points ``(x, y)`` (px from the centre; any broadcastable arrays) of one
     disk ``disk = (radius_px, geo, mask, I0, bg)`` with contact geometry ``geo`` (K, 5)
     (:func:`photojax.forward.stress.contact_geometry`); samples with ``|x| >= R`` get ``bg``
-    (``clip_rim=False``: the caller masks them)."""
+    (``clip_rim=False``: the caller masks them). ``halo``: optional ``(K, p)`` of the disk's
+    residual-stress halo (:func:`photojax.forward.stress.residual_halo`), added to the load
+    stress."""
     radius_px, geo, mask, I0, bg = disk
     f_sigma, polariscope, supersample, exclusion_px = light[:4]
     stress_fn = stress_elements if light.elements else stress_at
@@ -155,6 +158,9 @@ def _intensity_xy(x, y, disk, light: _Light, clip_rim=True):
         xs, ys = (x + jnp.asarray(ox, jnp.result_type(x)), y + jnp.asarray(oy, jnp.result_type(y))) \
             if supersample > 1 else (x, y)
         sxx, syy, sxy = stress_fn(xs, ys, geo, radius_px)
+        if halo is not None:
+            hxx, hyy, hxy = residual_halo(jnp.stack(jnp.broadcast_arrays(xs, ys), -1), radius_px, *halo)
+            sxx, syy, sxy = sxx + hxx, syy + hyy, sxy + hxy
         I = photoelastic_intensity(sxx, syy, sxy, f_sigma, I0, bg, polariscope)
         acc = acc + (jnp.where(xs * xs + ys * ys < radius_px ** 2, I, bg) if clip_rim else I)
     I = acc / len(offs) if supersample > 1 else acc
@@ -184,8 +190,9 @@ def disk_intensity(points, radius_px, f, alpha, beta, mask, optics: Optics, supe
 class _RenderData(NamedTuple):
     """The traced inputs of :func:`_render_jit`, disks grouped by contact count: centres
     (N, 2), radii (N,), f, alpha, beta, mask (N, K), f_sigma, m_per_px, per-disk I0 and
-    background (N,), the background outside disks, the group boundaries and the contacts'
-    arc half-lengths (N, K) px (unused for point loads)."""
+    background (N,), the background outside disks, the group boundaries, the contacts'
+    arc half-lengths (N, K) px (unused for point loads) and the halo's ``K`` (N/m) and ``p``
+    (N,) (unused without a halo)."""
 
     centers: object
     radii: object
@@ -200,6 +207,8 @@ class _RenderData(NamedTuple):
     bg_out: object
     bounds: object
     half_width: object = None
+    halo_K: object = None
+    halo_p: object = None
 
 
 class _RenderSpec(NamedTuple):
@@ -213,6 +222,7 @@ class _RenderSpec(NamedTuple):
     pad: float
     groups: tuple
     arc: tuple | None = None  # (profile, nodes) of finite-width contacts; None: point loads
+    halo: bool = False  # residual-stress halos (halo_K, halo_p)
 
 
 @partial(jax.jit, static_argnames=("spec",))
@@ -229,8 +239,8 @@ def _render_jit(data: _RenderData, *, spec: _RenderSpec):
     column x row broadcast run 2.2x faster than per-disk point lists; a loop is 3x faster
     than one big vmap followed by pasting (the per-disk working set stays in cache) and
     ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
-    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, half_width = data
-    shape, half, polariscope, supersample, exclusion_px, pad, groups, arc = spec
+    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, half_width = data[:13]
+    shape, half, polariscope, supersample, exclusion_px, pad, groups, arc = spec[:8]
     H, W = shape
     S = 2 * half + 1
     light = _Light(f_sigma, polariscope, supersample, exclusion_px, arc is not None)
@@ -257,7 +267,7 @@ def _render_jit(data: _RenderData, *, spec: _RenderSpec):
         x, y = dx[i][None, :], dy[i][:, None]
         # one sample per pixel: pixels with |x| >= R keep the background (one test, here)
         vals = _intensity_xy(x, y, (radii[i], geo[i, :k * nq], emask[i, :k * nq], I0[i], bg[i]), light,
-                             clip_rim=not single)
+                             clip_rim=not single, halo=(data.halo_K[i], data.halo_p[i]) if spec.halo else None)
         d2 = x * x + y * y
         inside = d2 < radii[i] ** 2 if single else d2 <= (radii[i] + pad) ** 2
         old = jax.lax.dynamic_slice(im, (r0[i], c0[i]), (S, S))
@@ -296,6 +306,7 @@ class _Options(NamedTuple):
     exclusion_px: float = 0.0
     dtype: object = None
     width: ArcLoad | None = None
+    halo: tuple | None = None
 
 
 def _render_inputs(shape, scene, o: _Options, dtype):
@@ -319,15 +330,16 @@ def _render_inputs(shape, scene, o: _Options, dtype):
                        np.take_along_axis(np.asarray(contacts.mask, bool)[order], slots, 1),
                        np.asarray(optics.f_sigma, dt), np.asarray(optics.m_per_px, dt),
                        per_disk(optics.I0 if I0 is None else I0), per_disk(optics.background if background is None else background),
-                       np.asarray(optics.background, dt), bounds, hw)
+                       np.asarray(optics.background, dt), bounds, hw,
+                       *((per_disk(o.halo[0]), per_disk(o.halo[1])) if o.halo is not None else (None, None)))
     spec = _RenderSpec(tuple(shape), half, optics.polariscope, int(supersample), float(o.exclusion_px), pad, groups,
-                       arc)
+                       arc, o.halo is not None)
     return data, spec
 
 
 def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics, *, I0=None,
            background=None, supersample: int = 1, exclusion_px: float = 0.0,
-           dtype=None):
+           dtype=None, halo=None):
     """Render a full photoelastic image.
 
     Args:
@@ -339,12 +351,28 @@ def render(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Opti
       supersample: s x s sub-pixel samples per pixel (anti-aliasing of fine fringes).
       exclusion_px: pixels within this distance of a contact are set to the background.
       dtype: computation dtype (default: JAX's default float).
+      halo: optional ``(K, p)``, each a scalar or (N,): every disk's residual-stress halo
+        (:func:`photojax.forward.stress.residual_halo`; ``K`` N/m, ``p`` > 0), added to the
+        load stress as a tensor.
 
     Returns:
       (H, W) image; optionally blurred by ``optics.blur_sigma_px`` (applied to the whole
       image, background included, as a camera's point-spread function does).
     """
-    return _render(shape, (disks, contacts, forces, optics), _Options(I0, background, supersample, exclusion_px, dtype))
+    return _render(shape, (disks, contacts, forces, optics),
+                   _Options(I0, background, supersample, exclusion_px, dtype, halo=_check_halo(halo)))
+
+
+def _check_halo(halo):
+    """``halo`` as ``(K, p)`` float arrays, or None (``ValueError`` naming the bad value)."""
+    if halo is None:
+        return None
+    if len(halo) != 2:
+        raise ValueError("halo must be (K, p): the halo's stress scale (N/m) and exponent, scalars or (N,)")
+    K, p = (np.asarray(v, float) for v in halo)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(p)) and np.all(p > 0)):
+        raise ValueError("halo (K, p) must be finite with p > 0")
+    return K, p
 
 
 def render_width(shape, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics, width: ArcLoad,
@@ -358,7 +386,7 @@ def render_width(shape, disks: Disks, contacts: Contacts, forces: Forces, optics
         (N, K)), pressure profile and quadrature nodes. ``half_width = 0`` renders the point
         loads (to rounding).
       options: :func:`render`'s keywords (``I0``, ``background``, ``supersample``,
-        ``exclusion_px``, ``dtype``).
+        ``exclusion_px``, ``dtype``, ``halo``).
 
     Returns:
       (H, W) image, as :func:`render`. Each contact costs ``width.nodes`` point loads.
@@ -368,6 +396,7 @@ def render_width(shape, disks: Disks, contacts: Contacts, forces: Forces, optics
     hw = np.asarray(width.half_width, float)
     if not np.all(np.isfinite(hw)) or np.any(hw < 0):
         raise ValueError("ArcLoad.half_width must be finite and >= 0 px")
+    options["halo"] = _check_halo(options.get("halo"))
     return _render(shape, (disks, contacts, forces, optics), _Options(**options, width=width))
 
 

@@ -9,8 +9,11 @@ model with residual sum of squares ``RSS`` over ``n`` pixels and ``k`` parameter
     delta_BIC = n ln(RSS_width / RSS_point) + ln n
 
 (``k`` grows by one: the forces, brightness and background are fitted in both). The term is
-kept (``contact_width = "auto"``) when ``delta_BIC < -width_evidence``; ``"on"`` keeps it
-always and ``"off"`` never fits it. The unknown-variance form is used because on photographs
+kept (``contact_width = "auto"``) when ``delta_BIC < -width_evidence`` and more than half the
+disks' own residuals favour it (:func:`disk_vote`; the frame's half-width is not a parameter
+of any one disk, so each disk's evidence is ``n_i ln(RSS_i / RSS0_i) < -width_evidence``):
+a fit stuck in a wrong minimum gains from any extra freedom, and a few such disks must not
+switch a term on for the frame. ``"on"`` keeps it always and ``"off"`` never fits it. The unknown-variance form is used because on photographs
 the residual is dominated by model error, not by the image noise.
 """
 from __future__ import annotations
@@ -23,7 +26,10 @@ import numpy as np
 from photojax.forward.stress import ArcLoad
 from photojax.inverse.result import FitResult
 
-__all__ = ["delta_bic", "select_contact_width"]
+__all__ = ["MAJORITY", "delta_bic", "disk_vote", "select_contact_width"]
+
+#: fraction of the disks whose own evidence must favour a term (:func:`disk_vote`)
+MAJORITY = 0.5
 
 
 def delta_bic(cost, cost0, npix, extra: int = 1) -> float:
@@ -35,6 +41,19 @@ def delta_bic(cost, cost0, npix, extra: int = 1) -> float:
     if n <= 0 or rss0 <= 0 or rss <= 0:
         return 0.0
     return n * math.log(rss / rss0) + extra * math.log(n)
+
+
+def disk_vote(cost, cost0, npix, evidence: float, extra: int = 1) -> float:
+    """The fraction of the disks with data whose own ``delta_BIC`` (:func:`delta_bic` over the
+    disk alone, ``extra`` parameters) is below ``-evidence``: a term a frame needs lowers
+    most disks' residual, not only that of the few fits stuck in a wrong minimum, which any
+    extra freedom relieves."""
+    c, c0, n = (np.asarray(v, float) for v in (cost, cost0, npix))
+    ok = (n > 0) & (c > 0) & (c0 > 0) & np.isfinite(c) & np.isfinite(c0)
+    if not ok.any():
+        return 0.0
+    d = n[ok] * np.log(c[ok] / c0[ok]) + extra * np.log(n[ok])
+    return float(np.mean(d < -float(evidence)))
 
 
 def select_contact_width(image, scene, settings, point: FitResult, noise=None):
@@ -52,7 +71,8 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
     Returns:
       ``(result, evidence, arcs)``: ``point`` itself unless the term is used;
       ``evidence`` (for ``summary.json``): ``mode``, ``used``, ``half_width_R`` (the fitted
-      ``h``), ``law``, ``profile``, ``delta_bic``, ``rss_ratio``, ``n_pixels``, ``time_s``;
+      ``h``), ``law``, ``profile``, ``delta_bic``, ``disks_favouring`` (:func:`disk_vote`),
+      ``rss_ratio``, ``n_pixels``, ``time_s``;
       ``arcs``: where used, the contacts' :class:`~photojax.forward.stress.ArcLoad` (arc
       half-lengths (N, K) px and the profile, to render the fit), else None.
     """
@@ -66,10 +86,11 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
     prob = width_problem(image, scene, settings, point, noise)
     wf = fit_width(prob, settings)
     dbic = delta_bic(wf.cost, wf.cost0, wf.npix)
-    used = mode == "on" or dbic < -float(settings.width_evidence)
+    vote = disk_vote(wf.cost, wf.cost0, wf.npix, settings.width_evidence, extra=0)
+    used = mode == "on" or (dbic < -float(settings.width_evidence) and vote > MAJORITY)
     ok = wf.npix > 0
     ev |= {"used": bool(used), "half_width_R": wf.h, "law": settings.contact_width_law,
-           "profile": settings.contact_profile, "delta_bic": dbic,
+           "profile": settings.contact_profile, "delta_bic": dbic, "disks_favouring": vote,
            "rss_ratio": float(wf.cost[ok].sum() / max(wf.cost0[ok].sum(), 1e-300)) if ok.any() else 1.0,
            "n_pixels": int(wf.npix.sum()), "time_s": time.perf_counter() - t0}
     if not used:

@@ -80,6 +80,15 @@ class SolveSettings(Settings):
                                    "'uniform'", choices=("hertz", "uniform"))
     width_evidence: float = setting(10.0, "'auto' keeps the width term when the frame's BIC drops by more than "
                                     "this", lo=0.0, hi=1e6)
+    # ---- residual-stress halo (photojax.inverse.halo)
+    halo: str = setting("off", "a residual-stress rim halo in every disk (amplitude per disk, exponent per frame; "
+                        "photojax.forward.stress.residual_halo): 'off', 'on' (always) or 'auto' (kept where it "
+                        "lowers the frame's BIC by halo_evidence); a refit of the independent fit",
+                        choices=("off", "auto", "on"))
+    halo_p: object = setting("fit", "exponent p of the halo's profile sigma_r - sigma_theta = K p (r/R)^p ('fit': "
+                             "the best of 2, 3, 5, 8, 12 per frame)", lo=0.5, hi=50.0, choices=("fit",))
+    halo_evidence: float = setting(10.0, "'auto' keeps the halo when the frame's BIC drops by more than this",
+                                   lo=0.0, hi=1e6)
     # ---- balance and bounds
     balance: str = setting("exact", "'exact' (forces in the null space of each disk's balance matrix) or "
                            "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))

@@ -32,8 +32,8 @@ from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
 from photojax.inverse.result import FitResult, FrameFit, finalize
 from photojax.scene import balance_matrix
 
-__all__ = ["WidthFit", "WidthProblem", "chunk_bases", "fit_width", "half_widths", "solve_at", "solve_chunk",
-           "width_problem"]
+__all__ = ["WidthFit", "WidthProblem", "chunk_bases", "fit_width", "frame_fit", "half_widths", "solve_at",
+           "solve_chunk", "width_problem"]
 
 #: most disks per compiled chunk of the refit
 CHUNK = 32
@@ -158,16 +158,18 @@ def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings):
                              engine=s.engine, max_steps=int(steps), tol=p.tol)
 
 
-def solve_at(prob: WidthProblem, a, idx, steps: int, settings):
+def solve_at(prob: WidthProblem, a, idx, steps: int, settings, bases=None):
     """LM refit of the disks ``idx`` with arc half-lengths ``a`` (N, K) px from the point-load
-    start, in chunks. Returns a dict of host arrays over ``idx``: ``params`` (n, M + 2),
-    ``cost``, ``status``, ``iterations`` (n,), ``covariance`` (n, M + 2, M + 2)."""
+    start, in chunks. ``bases(pad)``: the phase bases ``(S, Sx, Sy)`` of a chunk (default
+    :func:`chunk_bases` at ``a``). Returns a dict of host arrays over ``idx``: ``params``
+    (n, M + 2), ``cost``, ``status``, ``iterations`` (n,), ``covariance`` (n, M + 2, M + 2)."""
     out = {k: [] for k in ("params", "cost", "status", "iterations", "covariance")}
     bs = _chunks(len(idx))
+    bases = bases or (lambda pad: chunk_bases(prob, a, pad, settings))
     for c0 in range(0, len(idx), bs):
         sel = idx[c0:c0 + bs]
         pad = np.concatenate([sel, np.full(bs - len(sel), sel[-1])])
-        o = solve_chunk(prob, chunk_bases(prob, a, pad, settings), pad, steps, settings)
+        o = solve_chunk(prob, bases(pad), pad, steps, settings)
         for k in out:
             out[k].append(np.asarray(getattr(o, k))[:len(sel)])
     return {k: np.concatenate(v) for k, v in out.items()}
@@ -219,7 +221,7 @@ def _search(prob: WidthProblem, settings) -> float:
     return float(r.x) if r.fun <= cost(0.0) else 0.0
 
 
-def _frame_fit(prob: WidthProblem, rec) -> FrameFit:
+def frame_fit(prob: WidthProblem, rec) -> FrameFit:
     """The refit's :class:`FrameFit` (forces in N) from :func:`solve_at`'s record of all disks."""
     p = prob.plan
     M = prob.B.shape[-1]
@@ -240,6 +242,6 @@ def fit_width(prob: WidthProblem, settings) -> WidthFit:
     rec = solve_at(prob, half_widths(prob, h, settings.contact_width_law), idx, settings.max_steps, settings)
     # the same LM budget: extra steps alone must not count as evidence for the width
     rec0 = solve_at(prob, np.zeros_like(prob.fk), idx, settings.max_steps, settings)
-    fit = _frame_fit(prob, rec)
+    fit = frame_fit(prob, rec)
     res = finalize(prob.plan, prob.pix, fit, prob.A)
     return WidthFit(res, h, rec["cost"].astype(float), rec0["cost"].astype(float), fit.npix)

@@ -276,7 +276,8 @@ def _fitted(fr, disks, disks_det, solved, optics):
         # disks with no data (NaN forces) render without fringes
         forces = Forces(np.nan_to_num(res.forces.f), np.nan_to_num(res.forces.alpha))
         scene = (disks, solved.contacts, forces, optics._replace(background=bg_out))
-        kw = dict(I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype)
+        kw = dict(I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype,
+                  halo=solved.halo_stress)
         fitted = np.asarray(render(shape, *scene, **kw) if solved.arcs is None else
                             render_width(shape, *scene, solved.arcs, **kw))
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
@@ -331,8 +332,10 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
                               "force_N": float(analysis.threshold), "significance": ac.z_significance},
         "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
         "fit_correlation": corr, "two_sided_disagreement": solved.two_sided, "mode": solved.mode,
-        "model_terms": ["point_loads"] + (["contact_width"] if (solved.width or {}).get("used") else []),
+        "model_terms": ["point_loads"] + (["contact_width"] if (solved.width or {}).get("used") else [])
+        + (["halo"] if (solved.halo or {}).get("used") else []),
         "contact_width": solved.width,
+        "halo": solved.halo,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
         "polariscope": pol or {"setting": cfg.optics.polariscope, "chosen": cfg.optics.polariscope},

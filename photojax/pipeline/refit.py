@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from photojax.image.contacts import build_contacts
+from photojax.inverse.halo import select_halo
 from photojax.inverse.selection import select_contact_width
 from photojax.inverse.solve import condition_on_zero, fit_forces
 from photojax.pipeline.compare import per_contact, two_sided
@@ -34,7 +35,8 @@ class Solved(NamedTuple):
     mode, how many contacts the model check dropped, how each disk's independent fit started
     ((N,) :class:`~photojax.inverse.result.StartKind` codes), the contact-width selection's
     evidence and, where the term is used, the contacts' arcs (an ``ArcLoad``)
-    (:func:`photojax.inverse.selection.select_contact_width`)."""
+    (:func:`photojax.inverse.selection.select_contact_width`); the halo selection's evidence and,
+    where used, the halos' ``(K, p)`` (:func:`photojax.inverse.halo.select_halo`)."""
 
     contacts: object
     slots: np.ndarray
@@ -46,6 +48,8 @@ class Solved(NamedTuple):
     start: np.ndarray | None = None
     width: dict | None = None
     arcs: object = None
+    halo: dict | None = None
+    halo_stress: tuple | None = None
 
 
 def _build(n, ci, cj, cb, dtype):
@@ -137,6 +141,10 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     width, hw = {"mode": solver.contact_width, "used": False}, None
     if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
         res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res, noise)
+    halo, hs = {"mode": solver.halo, "used": False}, None
+    if solver.halo != "off" and not solver.newton3:  # the halo refit is independent-mode too
+        res, halo, hs = select_halo(img, (disks, contacts, optics), solver, res, noise,
+                                    None if hw is None else hw.half_width)
     ci, cj, cb = cand
     two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
@@ -151,7 +159,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw, halo, hs)
 
 
 def contact_slots(ci, cj, slots):
