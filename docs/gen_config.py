@@ -50,6 +50,9 @@ solver:
   newton3: true
 ```
 
+The `[solver]` section also takes `preset`, a named set of solver values that the section's
+other keys then change: {presets}.
+
 `photojax solve IMAGES --out DIR --config cfg.toml` runs with such a file, and
 `photojax calibrate` writes one that `solve` reads. From Python:
 
@@ -96,6 +99,18 @@ def _file_defaults(SECTIONS, DEFAULTS) -> str:
             + "\n".join(parts) + "\n\n")
 
 
+def _presets() -> str:
+    """The solver presets and what each changes from the defaults."""
+    from photojax.inverse.settings import PRESETS, SolveSettings
+
+    own = SolveSettings().to_mapping()
+    parts = []
+    for name, p in PRESETS.items():
+        diff = ", ".join(f"`{k} = {v!r}`" for k, v in p.to_mapping().items() if own[k] != v)
+        parts.append(f"`{name!r}` ({diff or 'the defaults'})")
+    return "; ".join(parts)
+
+
 def _escape_cells(table: str, n_cols: int = 6) -> str:
     """Escape ``|`` characters inside the last column (free text such as ``|ft| <= mu fn``)
     so every row keeps ``n_cols`` cells."""
@@ -113,7 +128,7 @@ def render() -> str:
     """The text of ``docs/config.md``."""
     from photojax.pipeline.config import DEFAULTS, SECTIONS, config_reference
 
-    return (INTRO.replace("{sections}", _sections(SECTIONS)) + "## Every key\n\n"
+    return (INTRO.replace("{sections}", _sections(SECTIONS)).replace("{presets}", _presets()) + "## Every key\n\n"
             + _file_defaults(SECTIONS, DEFAULTS) + _escape_cells(config_reference()) + "\n")
 
 

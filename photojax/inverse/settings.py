@@ -16,7 +16,10 @@ chosen on the speed-vs-error suite (``benchmarks/speed_vs_error.py``: 200 disks,
 
 The ``"fast"`` preset (``SolveSettings.preset("fast")``, or ``preset = "fast"`` in a config's
 ``[solver]`` section) is the checkerboard with a coarser multi-start grid, for large series
-where speed matters more than the hard disks.
+where speed matters more than the hard disks. The ``"photograph"`` preset turns on, each on
+``"auto"``, the model terms real photographs may need (finite contact width, residual-stress
+halo, illumination planes): off by default because each costs a refit of the frame, and
+rendered test frames do not need them.
 """
 from __future__ import annotations
 
@@ -157,11 +160,14 @@ class SolveSettings(Settings):
 
     @staticmethod
     def preset(name: str) -> "SolveSettings":
-        """A named preset: ``"default"`` (the defaults) or ``"fast"`` (checkerboard pixels,
-        8 scales: see the module docstring)."""
+        """A named preset: ``"default"`` (the defaults), ``"fast"`` (checkerboard pixels,
+        8 scales: see the module docstring) or ``"photograph"`` (the defaults with every
+        optional model term of real photographs on ``"auto"``: each kept where the frame's
+        evidence asks for it, at the cost of one refit per term)."""
         if name not in PRESETS:
             raise ValueError(f"unknown solver preset {name!r}; choose one of {', '.join(PRESETS)}")
         return PRESETS[name]
 
 
-PRESETS = {"default": SolveSettings(), "fast": SolveSettings(subsample=2, n_scales=8)}
+PRESETS = {"default": SolveSettings(), "fast": SolveSettings(subsample=2, n_scales=8),
+           "photograph": SolveSettings(contact_width="auto", halo="auto")}
