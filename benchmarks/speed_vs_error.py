@@ -9,7 +9,8 @@
   forward model (dark field; conventions beta_pegs = pi/2 - beta_pepe, alpha_pegs =
   -alpha_pepe, (row, col) centres, checked by rendering both), and photojax on the same
   pepe-rendered images.
-* the 1200-disk frame (R = 40 px, 4-5 contacts) fit time.
+* the 1200-disk frame (R = 40 px, 4-5 contacts) fit time: the first call (compilation
+  included) and the fastest of two warm calls; photojax on pepe's images: the fastest of three.
 
 Writes ``benchmarks/results/speed_vs_error.json`` and ``.png``.
 
@@ -91,6 +92,22 @@ def run_setting(frames, label, **kw):
     return row
 
 
+#: warm photojax fits timed per pepe case (the fastest kept: timeit's rule; the machine is shared)
+REPEATS = 3
+
+
+def _best_of(k: int, fn):
+    """``(result, seconds)`` of the fastest of ``k`` calls of ``fn``."""
+    best = None
+    for _ in range(k):
+        t = time.perf_counter()
+        out = fn()
+        dt = time.perf_counter() - t
+        if best is None or dt < best[1]:
+            best = (out, dt)
+    return best
+
+
 def _import_pepe():
     try:
         import cv2
@@ -138,17 +155,15 @@ def pepe_block(n, seed=5):
         img = img + rng.normal(0, 0.02, shape)
         # photojax on pepe's image
         fit_forces(img, disks, contacts, OPT)
-        t = time.perf_counter()
-        res = fit_forces(img, disks, contacts, OPT)
-        t_pj = (time.perf_counter() - t) / nn
+        res, t_pj = _best_of(REPEATS, lambda: fit_forces(img, disks, contacts, OPT))
+        t_pj /= nn
         rel, da = errors(res, forces, contacts)
         # photojax at the frame benchmark's fast setting (float32, checkerboard pixels, one start)
         fast = dict(dtype="float32", subsample=2, n_starts=1)
         img32 = img.astype(np.float32)
         fit_forces(img32, disks, contacts, OPT, SolveSettings(**fast))
-        t = time.perf_counter()
-        res_f = fit_forces(img32, disks, contacts, OPT, SolveSettings(**fast))
-        t_fast = (time.perf_counter() - t) / nn
+        res_f, t_fast = _best_of(REPEATS, lambda: fit_forces(img32, disks, contacts, OPT, SolveSettings(**fast)))
+        t_fast /= nn
         rel_f, da_f = errors(res_f, forces, contacts)
         # pepe, its own defaults; guess: each disk's mean force on every contact, alpha = 0,
         # exact contact positions (a generous start: pepe's own G^2 contact detection needs
@@ -201,9 +216,7 @@ def big_frame(n=1200, **kw):
     st = SolveSettings(dtype="float32", **kw)
     fit_forces(img, disks, contacts, OPT, st)
     t_first = time.perf_counter() - t
-    t = time.perf_counter()
-    res = fit_forces(img, disks, contacts, OPT, st)
-    dt = time.perf_counter() - t
+    res, dt = _best_of(2, lambda: fit_forces(img, disks, contacts, OPT, st))
     rel, da = errors(res, forces, contacts)
     row = dict(n_disks=n, image_shape=list(shape), seconds=dt, seconds_first_call_incl_compile=t_first,
                s_per_disk=dt / n, median_err=float(np.median(rel)), p95_err=float(np.percentile(rel, 95)),

@@ -19,7 +19,8 @@ from photojax.image.pixels import image_levels, image_noise, to_uint8
 from photojax.image.rim import RimSpec, refine_circles
 from photojax.image.settings import DetectSettings
 
-__all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "edge_codes", "estimate_radius_ranges",
+__all__ = ["EDGE_BOTTOM", "EDGE_LEFT", "EDGE_RIGHT", "EDGE_TOP", "Acceptance", "FoundDisks", "centre_inside",
+           "edge_codes", "empty_disks", "estimate_radius_ranges", "hough_candidates", "rim_quality", "second_pass",
            "check_centers", "check_radius_ranges", "class_radii", "find_disks", "hough_circles", "image_levels", "radius_classes",
            "radius_survey", "resolve_overlaps", "rim_inside", "sort_disks", "user_disks", "wall_sides", "walls_from_disks"]
 
@@ -99,7 +100,7 @@ def resolve_overlaps(x, y, r, score, max_overlap: float = 0.15) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-class _Found(NamedTuple):
+class FoundDisks(NamedTuple):
     """Detections: centre, radius (px), rim-fit score, rim rms (px) and rim rays, (M,) each."""
 
     x: np.ndarray
@@ -110,7 +111,7 @@ class _Found(NamedTuple):
     rays: np.ndarray
 
 
-class _Accept(NamedTuple):
+class Acceptance(NamedTuple):
     """What a rim fit must meet to be a disk."""
 
     min_fraction: float  #: rays with a rim / rays inside the image
@@ -149,27 +150,27 @@ def find_disks(disk_image, radius_ranges: Sequence[Sequence[float]], settings: D
     levels = image_levels(a) if levels is None else tuple(map(float, levels))
     noise = image_noise(a)
     s = settings
-    cand = _hough_candidates(a, ranges, s, levels)
+    cand = hough_candidates(a, ranges, s, levels)
     if len(cand) == 0:
-        return _empty_disks()
+        return empty_disks()
     rb = (min(rr[0] for rr in ranges), max(rr[1] for rr in ranges))
-    acc = _Accept(s.min_valid_fraction, max(s.min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12)),
+    acc = Acceptance(s.min_valid_fraction, max(s.min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12)),
                   rb[0] * 0.85, rb[1] * 1.15)
     if s.refine_rims:
         fit = refine_circles(a, cand, levels=levels, radius_bounds=rb, noise=noise)
-        good, score = _rim_quality(fit, acc)
-        det = _Found(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
+        good, score = rim_quality(fit, acc)
+        det = FoundDisks(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
     else:
         x, y, r = cand.T
         good = np.ones(len(x), bool)
-        det = _Found(x, y, r, np.ones(len(x)), np.zeros(len(x)), np.zeros(len(x), int))
+        det = FoundDisks(x, y, r, np.ones(len(x)), np.zeros(len(x)), np.zeros(len(x), int))
     # centre inside the image (disks may be cut by the border)
-    good &= _centre_inside(det.x, det.y, det.r, a.shape)
+    good &= centre_inside(det.x, det.y, det.r, a.shape)
     idx = np.flatnonzero(good)
     keep = idx[resolve_overlaps(det.x[idx], det.y[idx], det.r[idx], det.score[idx], s.max_overlap)]
-    det = _Found(*(v[keep] for v in det))
+    det = FoundDisks(*(v[keep] for v in det))
     if s.refine_rims and s.second_pass:
-        det = _second_pass(a, det, levels, noise, rb, acc, s.max_overlap)
+        det = second_pass(a, det, levels, noise, rb, acc, s.max_overlap)
     if s.refine_rims:
         det = _class_radius_for_cut(a, det, ranges, levels, noise)
     H, W = a.shape
@@ -229,7 +230,7 @@ def check_centers(centers: pd.DataFrame, shape) -> pd.DataFrame:
     return df
 
 
-def _hough_candidates(a, ranges, settings: DetectSettings, levels) -> np.ndarray:
+def hough_candidates(a, ranges, settings: DetectSettings, levels) -> np.ndarray:
     """Hough circles ``(M, 3)`` of every size class, radii clipped to the class's range."""
     cand = []
     for rr in ranges:
@@ -240,7 +241,7 @@ def _hough_candidates(a, ranges, settings: DetectSettings, levels) -> np.ndarray
     return np.concatenate(cand) if cand else np.zeros((0, 3))
 
 
-def _rim_quality(fit, acc: _Accept):
+def rim_quality(fit, acc: Acceptance):
     """``(good, score)`` of rim fits: enough rays, contrast and a radius in range; score
     ``rays fraction * contrast / (1 + rms)``."""
     frac = fit.n_valid / np.maximum(fit.n_inside, 1)
@@ -260,7 +261,7 @@ def class_radii(r, inside, ranges) -> np.ndarray:
     return np.asarray(out)
 
 
-def _class_radius_for_cut(a, det: _Found, ranges, levels, noise) -> _Found:
+def _class_radius_for_cut(a, det: FoundDisks, ranges, levels, noise) -> FoundDisks:
     """Disks cut by the image border keep the radius of their class: a short rim arc (or a
     rim partly lost in the dark) fixes a centre better than a radius. A disk with under 3/4
     of its rim inside the image, or cut and with a radius outside every class, gets the
@@ -301,28 +302,28 @@ def _class_radius_for_cut(a, det: _Found, ranges, levels, noise) -> _Found:
     out = [v.astype(float).copy() for v in det]
     out[0][i], out[1][i], out[2][i] = np.where(ok, fit.x, x0), np.where(ok, fit.y, y0), rc
     out[4][i] = np.where(ok, fit.rms, det.rms[i])
-    return _Found(*out[:5], det.rays)
+    return FoundDisks(*out[:5], det.rays)
 
 
-def _centre_inside(x, y, r, shape):
+def centre_inside(x, y, r, shape):
     """Centres inside the image, or at most half a radius outside (disks cut by the border)."""
     H, W = shape
     return (x >= -0.5 * r) & (x <= W - 1 + 0.5 * r) & (y >= -0.5 * r) & (y <= H - 1 + 0.5 * r)
 
 
-def _second_pass(a, det: _Found, levels, noise, rb, acc: _Accept, max_overlap: float) -> _Found:
+def second_pass(a, det: FoundDisks, levels, noise, rb, acc: Acceptance, max_overlap: float) -> FoundDisks:
     """Disks Hough missed: uncovered foreground blobs, seeded at their distance-transform
     maxima, refined and merged with ``det`` (the first pass's disks win ties: score + 1)."""
     seeds = _uncovered_seeds(a, levels, det.x, det.y, det.r, acc.lo, acc.hi)
     if not len(seeds):
         return det
     f2 = refine_circles(a, seeds, levels=levels, radius_bounds=rb, noise=noise)
-    good2, score2 = _rim_quality(f2, acc)
-    good2 &= _centre_inside(f2.x, f2.y, f2.r, a.shape)
-    new = _Found(f2.x, f2.y, f2.r, score2, f2.rms, f2.n_valid)
-    det = _Found(*(np.concatenate([v, w[good2]]) for v, w in zip(det._replace(score=det.score + 1.0), new)))
+    good2, score2 = rim_quality(f2, acc)
+    good2 &= centre_inside(f2.x, f2.y, f2.r, a.shape)
+    new = FoundDisks(f2.x, f2.y, f2.r, score2, f2.rms, f2.n_valid)
+    det = FoundDisks(*(np.concatenate([v, w[good2]]) for v, w in zip(det._replace(score=det.score + 1.0), new)))
     keep = resolve_overlaps(det.x, det.y, det.r, det.score, max_overlap)
-    return _Found(*(v[keep] for v in det))
+    return FoundDisks(*(v[keep] for v in det))
 
 
 def _uncovered_seeds(a, levels, x, y, r, rmin, rmax):
@@ -358,7 +359,7 @@ def _uncovered_seeds(a, levels, x, y, r, rmin, rmax):
     return np.asarray(out, float).reshape(-1, 3)
 
 
-def _empty_disks():
+def empty_disks():
     return pd.DataFrame({k: pd.Series(dtype=t) for k, t in
                          (("x", float), ("y", float), ("r", float), ("edge", int), ("rim_rms", float),
                           ("rim_rays", int), ("score", float))})

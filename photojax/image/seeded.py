@@ -33,8 +33,8 @@ import numpy as np
 import pandas as pd
 
 # the detector's own acceptance and second pass, so that seeded and full detection agree
-from photojax.image.disks import (_Accept, _centre_inside, _empty_disks, _Found, _hough_candidates, _rim_quality,
-                                  _second_pass, check_centers, edge_codes, resolve_overlaps, sort_disks)
+from photojax.image.disks import (Acceptance, FoundDisks, centre_inside, check_centers, edge_codes, empty_disks,
+                                  hough_candidates, resolve_overlaps, rim_quality, second_pass, sort_disks)
 from photojax.image.pixels import image_levels, image_noise
 from photojax.image.rim import refine_circles
 from photojax.image.settings import DetectSettings
@@ -44,17 +44,17 @@ __all__ = ["seeded_disks", "size_classes"]
 _MAX_RADIUS_CHANGE = 0.15
 
 
-def _refine_previous(a, prev: pd.DataFrame, levels, noise, rb, acc: _Accept, max_shift: float):
-    """The previous disks refined on this image and those kept (a :class:`_Found`, and their
+def _refine_previous(a, prev: pd.DataFrame, levels, noise, rb, acc: Acceptance, max_shift: float):
+    """The previous disks refined on this image and those kept (a :class:`FoundDisks`, and their
     rows in ``prev``)."""
     x0, y0, r0 = (prev[c].to_numpy(float) for c in ("x", "y", "r"))
     fit = refine_circles(a, np.stack([x0, y0, r0], -1), levels=levels, radius_bounds=rb, noise=noise)
-    good, score = _rim_quality(fit, acc)
-    good &= _centre_inside(fit.x, fit.y, fit.r, a.shape)
+    good, score = rim_quality(fit, acc)
+    good &= centre_inside(fit.x, fit.y, fit.r, a.shape)
     good &= np.hypot(fit.x - x0, fit.y - y0) <= max_shift * r0
     good &= np.abs(fit.r - r0) <= _MAX_RADIUS_CHANGE * r0
     idx = np.flatnonzero(good)
-    det = _Found(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
+    det = FoundDisks(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
     return idx, det
 
 
@@ -70,7 +70,7 @@ def size_classes(r) -> list[tuple[float, float]]:
     return [(0.85 * r[0], 1.15 * r[-1])]
 
 
-def _cover(shape, det: _Found, pad: float = 1.5) -> np.ndarray:
+def _cover(shape, det: FoundDisks, pad: float = 1.5) -> np.ndarray:
     """(H, W) uint8 mask of the disks ``det`` grown by ``pad`` px."""
     import cv2
 
@@ -92,7 +92,7 @@ def _uncovered(a, levels, cover, rmin: float) -> bool:
     return bool(n > 1 and stats[1:, cv2.CC_STAT_AREA].max() >= 0.25 * np.pi * rmin ** 2)
 
 
-def _new_disks(a, kept: _Found, levels, noise, ranges, acc: _Accept, settings: DetectSettings) -> _Found:
+def _new_disks(a, kept: FoundDisks, levels, noise, ranges, acc: Acceptance, settings: DetectSettings) -> FoundDisks:
     """``kept`` and the disks found where it leaves bright foreground uncovered (the kept
     disks win ties: score + 1)."""
     rb = (min(lo for lo, _ in ranges), max(hi for _, hi in ranges))
@@ -100,18 +100,18 @@ def _new_disks(a, kept: _Found, levels, noise, ranges, acc: _Accept, settings: D
     if not _uncovered(a, levels, cover, rb[0]):
         return kept
     masked = np.where(cover > 0, np.float32(levels[0]), a)
-    cand = _hough_candidates(masked, ranges, settings, levels)
+    cand = hough_candidates(masked, ranges, settings, levels)
     if len(cand):
         cand = cand[cover[np.clip(np.round(cand[:, 1]).astype(int), 0, a.shape[0] - 1),
                           np.clip(np.round(cand[:, 0]).astype(int), 0, a.shape[1] - 1)] == 0]
     fit = refine_circles(a, cand, levels=levels, radius_bounds=rb, noise=noise)
-    good, score = _rim_quality(fit, acc)
-    good &= _centre_inside(fit.x, fit.y, fit.r, a.shape)
-    new = _Found(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
-    both = _Found(*(np.concatenate([v, w[good]]) for v, w in zip(kept._replace(score=kept.score + 1.0), new)))
+    good, score = rim_quality(fit, acc)
+    good &= centre_inside(fit.x, fit.y, fit.r, a.shape)
+    new = FoundDisks(fit.x, fit.y, fit.r, score, fit.rms, fit.n_valid)
+    both = FoundDisks(*(np.concatenate([v, w[good]]) for v, w in zip(kept._replace(score=kept.score + 1.0), new)))
     keep = resolve_overlaps(both.x, both.y, both.r, both.score, settings.max_overlap)
-    both = _Found(*(v[keep] for v in both))
-    return _second_pass(a, both, levels, noise, rb, acc, settings.max_overlap)
+    both = FoundDisks(*(v[keep] for v in both))
+    return second_pass(a, both, levels, noise, rb, acc, settings.max_overlap)
 
 
 def seeded_disks(disk_image, previous: pd.DataFrame, settings: DetectSettings = DetectSettings(), *,
@@ -148,14 +148,14 @@ def seeded_disks(disk_image, previous: pd.DataFrame, settings: DetectSettings = 
     s = settings
     ranges = size_classes(prev.r)
     rb = (min(lo for lo, _ in ranges), max(hi for _, hi in ranges))
-    acc = _Accept(s.min_valid_fraction, max(s.min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12)),
+    acc = Acceptance(s.min_valid_fraction, max(s.min_contrast, 8.0 * noise / max(levels[1] - levels[0], 1e-12)),
                   rb[0] * 0.85, rb[1] * 1.15)
     idx, det = _refine_previous(a, prev, levels, noise, rb, acc, max_shift)
     keep = idx[resolve_overlaps(det.x[idx], det.y[idx], det.r[idx], det.score[idx], s.max_overlap)]
-    kept = _Found(*(v[keep] for v in det))
+    kept = FoundDisks(*(v[keep] for v in det))
     found = _new_disks(a, kept, levels, noise, ranges, acc, s)
     if len(found.x) == 0:
-        return _empty_disks().assign(previous=pd.Series(dtype=int))
+        return empty_disks().assign(previous=pd.Series(dtype=int))
     # the kept disks come out of the second pass unchanged: their rows by their exact centres
     origin = {(float(x), float(y)): int(k) for x, y, k in zip(kept.x, kept.y, keep)}
     H, W = a.shape

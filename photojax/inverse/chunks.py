@@ -56,7 +56,7 @@ from photojax.inverse.result import StartKind, free_forces, misfit
 from photojax.scene import balance_matrix, nullspace_basis
 from photojax.status import Status
 
-__all__ = ["Best", "ChunkScheduler", "contact_classes", "force_basis", "unresolved_disks"]
+__all__ = ["Best", "ChunkScheduler", "adaptive_exclusion", "contact_classes", "force_basis", "unresolved_disks"]
 
 _REC = ("params", "cost", "status", "iterations", "covariance")
 #: the kernels compiled ahead in this process (their futures), by name, static arguments and
@@ -491,7 +491,7 @@ class ChunkScheduler:
         self._wait(("starts", Kc, len(pad), bool(warm)), sargs)
         outs = starts(*sargs, spec=self.gspec._replace(warm=bool(warm)))
         S, p0 = outs[:2]
-        wv = _adaptive_exclusion(p, pad, (beta_c, km_c, B_c), np.asarray(p0)[:, 0, :Mc], pix.w_fit[pad],
+        wv = adaptive_exclusion(p, pad, (beta_c, km_c, B_c), np.asarray(p0)[:, 0, :Mc], pix.w_fit[pad],
                                  (pix.px[pad], pix.py[pad]))
         if s.newton3:
             self.best.G[idx] = np.asarray(outs[3])[:len(idx)]
@@ -605,7 +605,7 @@ class ChunkScheduler:
             best.npix[ii] = c.npx[:m][better]
 
 
-def _adaptive_exclusion(p, pad, chunk_geom, thb, w_c, pxy):
+def adaptive_exclusion(p, pad, chunk_geom, thb, w_c, pxy):
     """The chunk's fitted pixels ``w_c`` (bs, P) without those where the best start's Flamant
     fringe density exceeds ``max_fringe_density`` (aliased fringes make the landscape rough):
     ``dN/dr = theta R / (2 r^2)`` per px, so ``r_k >= sqrt(theta_k R / (2 rho))``."""

@@ -221,7 +221,7 @@ class SparseJoint:
       spec: the image model (:class:`~photojax.inverse.model.ModelSpec`).
       start: the independent :class:`~photojax.inverse.result.FrameFit`.
       w: optional (N, P) fitted pixels of the lists of ``pix`` (default: the independent
-        fit's, :func:`photojax.inverse.chunks._adaptive_exclusion` at its forces).
+        fit's, :func:`photojax.inverse.chunks.adaptive_exclusion` at its forces).
     """
 
     def __init__(self, plan, pix, spec: ModelSpec, start: FrameFit, w=None):
@@ -369,11 +369,11 @@ def _factor(S):
 def _fitted_pixels(plan, pix, start: FrameFit):
     """The fitted pixels (N, P) of the independent fit: the lists' ``w_fit`` without the
     pixels where the fitted forces' fringes alias."""
-    from photojax.inverse.chunks import _adaptive_exclusion
+    from photojax.inverse.chunks import adaptive_exclusion
 
     x = np.concatenate([start.fn, start.ft], -1) / plan.F1[:, None]
     eye = np.broadcast_to(np.eye(2 * plan.K), (plan.n, 2 * plan.K, 2 * plan.K))
-    return _adaptive_exclusion(plan, np.arange(plan.n), (plan.beta, plan.kmask, eye), np.nan_to_num(x), pix.w_fit,
+    return adaptive_exclusion(plan, np.arange(plan.n), (plan.beta, plan.kmask, eye), np.nan_to_num(x), pix.w_fit,
                                (pix.px, pix.py))
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from photojax.forward.stress import arc_nodes
 from photojax.inverse import lsq
-from photojax.inverse.chunks import _adaptive_exclusion, force_basis
+from photojax.inverse.chunks import adaptive_exclusion, force_basis
 from photojax.inverse.model import ModelSpec, phase_basis_arc, residual_fn
 from photojax.inverse.pixels import build_pixels, bucket
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
@@ -89,7 +89,7 @@ def width_problem(image, scene, settings, point: FitResult, noise=None) -> Width
     th0 = np.einsum("nkm,nk->nm", B, x0)
     p0 = np.concatenate([th0, np.nan_to_num(point.I0)[:, None], np.nan_to_num(point.background)[:, None]], -1)
     # the point-load fit's adaptive exclusion (aliased fringes), from its answer
-    wfit = _adaptive_exclusion(plan, np.arange(plan.n), (plan.beta, plan.kmask, B), th0, pix.w_fit, (pix.px, pix.py))
+    wfit = adaptive_exclusion(plan, np.arange(plan.n), (plan.beta, plan.kmask, B), th0, pix.w_fit, (pix.px, pix.py))
     Pl = bucket(max(int(wfit.sum(1).max()) if plan.n else 1, 1))
     order = np.argsort(~wfit, axis=1, kind="stable")[:, :Pl]
     if order.shape[1] < Pl:  # fewer template pixels than the bucket: repeat the last slot
