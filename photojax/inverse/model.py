@@ -8,6 +8,12 @@ parameters ``theta`` (M,) (:func:`phase_basis`): a residual costs one small matr
 and a cosine. ``theta`` are the coordinates of the contact forces ``x = [fn, ft]`` in an
 orthonormal basis of the disk's balanced forces, in units of the fringe force of the disk.
 
+Optionally (``ModelSpec.illum``) the brightness is a plane over the disk,
+``I = I0 (1 + gx x / R + gy y / R) s2(phi) + bg`` with ``(x, y)`` the pixel's offset from the
+disk centre (px), and with ``illum = 4`` the background too, ``bg + bx x / R + by y / R``: the
+parameters grow to ``[theta (M), I0, bg, gx, gy(, bx, by)]`` (see
+:mod:`photojax.inverse.illumination`).
+
 A camera blur of width ``s`` is modelled either on pixel lists as the contrast loss of
 locally plane fringes, ``cos(phi) exp(-s^2 |grad phi|^2 / 2)`` (exact for a phase linear over
 the PSF), or on square crops blurred by :func:`photojax.forward.render.gaussian_blur`.
@@ -23,7 +29,7 @@ import jax.numpy as jnp
 from photojax.forward.optics import cos_sqrt, fast_cos
 from photojax.forward.render import gaussian_blur
 
-__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "model_intensity", "phase_basis",
+__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "illumination", "model_intensity", "phase_basis",
            "phase_basis_arc", "residual",
            "residual_fn", "vp_cost", "vp_cost_clip"]
 
@@ -39,6 +45,9 @@ class ModelSpec(NamedTuple):
       bounds: penalty residuals for ``fn >= 0`` and ``|ft| <= mu fn``.
       mu: friction coefficient of the bounds.
       penalty: balance by penalty residuals (else exact, through the null-space basis).
+      illum: illumination parameters after ``[theta, I0, bg]``: 0 (scalar brightness), 2
+        (brightness plane ``gx, gy``) or 4 (and background plane ``bx, by``); needs
+        ``args["xy"]`` (P, 2), the pixel offsets over R.
     """
 
     dark: bool
@@ -48,6 +57,7 @@ class ModelSpec(NamedTuple):
     bounds: bool = False
     mu: float = 0.85
     penalty: bool = False
+    illum: int = 0
 
 
 def phase_basis(points, R, beta, mask, B=None):
@@ -134,14 +144,31 @@ def blur_contrast(g2, sigma):
     return jnp.exp(-0.5 * sigma * sigma * g2)
 
 
+def illumination(spec: ModelSpec, params, args, M: int):
+    """Brightness and background of one disk at its pixels: ``(I0, bg)``, scalars without the
+    illumination term, else (P,) planes ``I0 (1 + gx x + gy y)`` and ``bg (+ bx x + by y)``
+    over ``args["xy"]`` (P, 2) (offsets from the centre over R, so ``gx`` is the relative
+    brightness change from the centre to the rim)."""
+    I0, bg = params[M], params[M + 1]
+    if spec.illum == 0:
+        return I0, bg
+    x, y = args["xy"][:, 0], args["xy"][:, 1]
+    I0 = I0 * (1.0 + params[M + 2] * x + params[M + 3] * y)
+    if spec.illum == 4:
+        bg = bg + params[M + 4] * x + params[M + 5] * y
+    return I0, bg
+
+
 def model_intensity(spec: ModelSpec, params, args):
     """Model intensity at the residual pixels of one disk: ``I0 s2(phi) + bg`` with
-    ``phi = |S theta|`` (``params = [theta (M), I0, bg]``, ``args``: the disk's pixel data,
-    see :func:`residual`), the camera blur as ``spec`` says, clipped where censored."""
+    ``phi = |S theta|`` (``params = [theta (M), I0, bg]``, plus the illumination planes'
+    ``spec.illum`` parameters (:func:`illumination`); ``args``: the disk's pixel data, see
+    :func:`residual`), the camera blur as ``spec`` says, clipped where censored."""
     dark, blur, side, censor = spec.dark, spec.blur, spec.side, spec.censor
     S = args["S"]
     M = S.shape[-1]
-    th, I0, bg = params[:M], params[M], params[M + 1]
+    th = params[:M]
+    I0, bg = illumination(spec, params, args, M)
     ph = S @ th
     u = ph[:, 0] ** 2 + ph[:, 1] ** 2
     if blur > 0 and side == 0:  # local plane-wave blur on a pixel list
@@ -166,8 +193,9 @@ def residual(spec: ModelSpec, params, args):
 
     ``args``: ``S`` (P, 2, M) phase basis, ``y`` (P,) image, ``w`` (P,) fitted pixels,
     ``B`` (2K, M) null-space basis, ``kmask`` (K,), ``pw``, ``bw`` weights, ``A`` (3, 2K)
-    balance matrix, ``sat`` clip level, ``inside`` (P,) pixels inside the disk, and ``Sx``,
-    ``Sy`` (spatial derivatives of ``S``) for the local blur model."""
+    balance matrix, ``sat`` clip level, ``inside`` (P,) pixels inside the disk, ``Sx``,
+    ``Sy`` (spatial derivatives of ``S``) for the local blur model, and ``xy`` (P, 2) pixel
+    offsets over R for the illumination planes."""
     bounds, mu, penalty_balance = spec.bounds, spec.mu, spec.penalty
     y, w = args["y"], args["w"]
     r = jnp.where(w, model_intensity(spec, params, args) - y, 0.0)

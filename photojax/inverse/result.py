@@ -44,6 +44,9 @@ class FitResult(NamedTuple):
       cov_x: (N, 2K, 2K) covariance of each disk's ``x = [fn, ft]`` (N^2); in Newton's-third-
         law mode the per-disk block of the frame covariance.
       start: (N,) int :class:`StartKind` codes (cold, warm, warm refitted cold, retried).
+      illumination: (N, 2) ``gx, gy`` (or (N, 4) with ``bx, by``) of the illumination planes
+        where the fit used them (:mod:`~photojax.inverse.illumination`; ``I0`` is then the
+        brightness at the centre), else None.
     """
 
     forces: Forces
@@ -64,6 +67,7 @@ class FitResult(NamedTuple):
     mode: str
     cov_x: np.ndarray | None = None
     start: np.ndarray | None = None
+    illumination: np.ndarray | None = None
 
 
 class FrameFit(NamedTuple):

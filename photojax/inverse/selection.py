@@ -11,7 +11,9 @@ model with residual sum of squares ``RSS`` over ``n`` pixels and ``k`` parameter
 (``k`` grows by one: the forces, brightness and background are fitted in both). The term is
 kept (``contact_width = "auto"``) when ``delta_BIC < -width_evidence``; ``"on"`` keeps it
 always and ``"off"`` never fits it. The unknown-variance form is used because on photographs
-the residual is dominated by model error, not by the image noise.
+the residual is dominated by model error, not by the image noise. The illumination planes
+(:mod:`photojax.inverse.illumination`) are selected the same way (:func:`evidence`), with two
+(or four) parameters per disk with data.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ import numpy as np
 from photojax.forward.stress import ArcLoad
 from photojax.inverse.result import FitResult
 
-__all__ = ["delta_bic", "select_contact_width"]
+__all__ = ["delta_bic", "evidence", "select_contact_width"]
 
 
 def delta_bic(cost, cost0, npix, extra: int = 1) -> float:
@@ -35,6 +37,18 @@ def delta_bic(cost, cost0, npix, extra: int = 1) -> float:
     if n <= 0 or rss0 <= 0 or rss <= 0:
         return 0.0
     return n * math.log(rss / rss0) + extra * math.log(n)
+
+
+def evidence(cost, cost0, npix, extra: int, threshold: float, forced: bool = False) -> dict:
+    """A frame's model-selection record for one term: ``delta_bic`` (:func:`delta_bic` with
+    ``extra`` more parameters), ``used`` (``forced``, or ``delta_bic < -threshold``),
+    ``rss_ratio`` (``RSS / RSS0`` over the disks with data) and ``n_pixels``."""
+    cost, cost0, npix = (np.asarray(v, float) for v in (cost, cost0, npix))
+    dbic = delta_bic(cost, cost0, npix, extra)
+    ok = npix > 0
+    return {"used": bool(forced or dbic < -float(threshold)), "delta_bic": dbic,
+            "rss_ratio": float(cost[ok].sum() / max(cost0[ok].sum(), 1e-300)) if ok.any() else 1.0,
+            "n_pixels": int(npix.sum())}
 
 
 def select_contact_width(image, scene, settings, point: FitResult, noise=None):
@@ -65,13 +79,10 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
     t0 = time.perf_counter()
     prob = width_problem(image, scene, settings, point, noise)
     wf = fit_width(prob, settings)
-    dbic = delta_bic(wf.cost, wf.cost0, wf.npix)
-    used = mode == "on" or dbic < -float(settings.width_evidence)
-    ok = wf.npix > 0
-    ev |= {"used": bool(used), "half_width_R": wf.h, "law": settings.contact_width_law,
-           "profile": settings.contact_profile, "delta_bic": dbic,
-           "rss_ratio": float(wf.cost[ok].sum() / max(wf.cost0[ok].sum(), 1e-300)) if ok.any() else 1.0,
-           "n_pixels": int(wf.npix.sum()), "time_s": time.perf_counter() - t0}
-    if not used:
+    ev |= {"used": False, "half_width_R": wf.h, "law": settings.contact_width_law,
+           "profile": settings.contact_profile}
+    ev |= evidence(wf.cost, wf.cost0, wf.npix, 1, settings.width_evidence, mode == "on")
+    ev["time_s"] = time.perf_counter() - t0
+    if not ev["used"]:
         return point, ev, None
     return wf.result, ev, ArcLoad(half_widths(prob, wf.h, settings.contact_width_law), settings.contact_profile)

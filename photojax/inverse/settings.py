@@ -80,6 +80,16 @@ class SolveSettings(Settings):
                                    "'uniform'", choices=("hertz", "uniform"))
     width_evidence: float = setting(10.0, "'auto' keeps the width term when the frame's BIC drops by more than "
                                     "this", lo=0.0, hi=1e6)
+    # ---- illumination planes (photojax.inverse.illumination)
+    illumination: str = setting("off", "each disk's fringe brightness a plane over the disk, I0 (1 + gx x/R + "
+                                "gy y/R), instead of a constant (vignetting, uneven light): 'off', 'plane' (always) "
+                                "or 'auto' (kept where it lowers the frame's BIC by illumination_evidence); a refit "
+                                "of the independent fit", choices=("off", "plane", "auto"))
+    illumination_background: bool = setting(False, "the background a plane over each disk too (four "
+                                             "illumination parameters per disk instead of two)")
+    illumination_evidence: float = setting(10.0, "'auto' keeps the illumination planes when the frame's BIC "
+                                           "(two or four parameters per disk) drops by more than this",
+                                           lo=0.0, hi=1e6)
     # ---- balance and bounds
     balance: str = setting("exact", "'exact' (forces in the null space of each disk's balance matrix) or "
                            "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))

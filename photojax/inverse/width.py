@@ -141,33 +141,39 @@ def chunk_bases(prob: WidthProblem, a, pad, settings):
                   nodes=NODES if np.any(np.asarray(a)[pad]) else 1, profile=settings.contact_profile, blur=p.blur > 0)
 
 
-def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings):
+def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int = 0):
     """LM refit of the chunk ``pad`` on its phase ``bases`` ``(S, Sx, Sy)`` from the
-    point-load start; the :class:`~photojax.inverse.lsq.LSQResult`."""
+    point-load start (with ``illum`` illumination-plane parameters, started at 0:
+    :class:`~photojax.inverse.model.ModelSpec`); the :class:`~photojax.inverse.lsq.LSQResult`."""
     p, s = prob.plan, settings
     dev = lambda v: lsq.to_device(np.asarray(v)[pad], p.dtype)
     sw = np.sqrt(np.maximum(prob.w.sum(1), 1.0))
-    pm = np.concatenate([prob.free, np.full((p.n, 1), s.fit_I0), np.full((p.n, 1), s.fit_background)], -1)
+    pm = np.concatenate([prob.free, np.full((p.n, 1), s.fit_I0), np.full((p.n, 1), s.fit_background),
+                         np.full((p.n, illum), True)], -1)
+    p0 = np.concatenate([prob.p0, np.zeros((p.n, illum))], -1)
     args = {"S": bases[0], "y": dev(prob.y), "w": lsq.to_device(prob.w[pad]), "B": dev(prob.B),
             "kmask": lsq.to_device(p.kmask[pad]), "pw": dev(s.bound_weight * sw), "bw": dev(s.balance_weight * sw),
             "A": dev(prob.A), "sat": lsq.to_device(np.full(len(pad), prob.pix.sat if prob.pix.censor else np.inf),
                                                     p.dtype), "inside": lsq.to_device(prob.inside[pad])}
     if p.blur > 0:
         args |= {"Sx": bases[1], "Sy": bases[2]}
-    return lsq.least_squares(residual_fn(prob.spec), dev(prob.p0), args, param_mask=lsq.to_device(pm[pad]),
-                             engine=s.engine, max_steps=int(steps), tol=p.tol)
+    if illum:
+        args["xy"] = dev(prob.pts / p.R[:, None, None])
+    return lsq.least_squares(residual_fn(prob.spec._replace(illum=int(illum))), dev(p0), args,
+                             param_mask=lsq.to_device(pm[pad]), engine=s.engine, max_steps=int(steps), tol=p.tol)
 
 
-def solve_at(prob: WidthProblem, a, idx, steps: int, settings):
+def solve_at(prob: WidthProblem, a, idx, steps: int, settings, illum: int = 0):
     """LM refit of the disks ``idx`` with arc half-lengths ``a`` (N, K) px from the point-load
-    start, in chunks. Returns a dict of host arrays over ``idx``: ``params`` (n, M + 2),
-    ``cost``, ``status``, ``iterations`` (n,), ``covariance`` (n, M + 2, M + 2)."""
+    start (and ``illum`` illumination parameters, :func:`solve_chunk`), in chunks. Returns a
+    dict of host arrays over ``idx``: ``params`` (n, M + 2 + illum), ``cost``, ``status``,
+    ``iterations`` (n,), ``covariance`` (n, M + 2 + illum, M + 2 + illum)."""
     out = {k: [] for k in ("params", "cost", "status", "iterations", "covariance")}
     bs = _chunks(len(idx))
     for c0 in range(0, len(idx), bs):
         sel = idx[c0:c0 + bs]
         pad = np.concatenate([sel, np.full(bs - len(sel), sel[-1])])
-        o = solve_chunk(prob, chunk_bases(prob, a, pad, settings), pad, steps, settings)
+        o = solve_chunk(prob, chunk_bases(prob, a, pad, settings), pad, steps, settings, illum)
         for k in out:
             out[k].append(np.asarray(getattr(o, k))[:len(sel)])
     return {k: np.concatenate(v) for k, v in out.items()}

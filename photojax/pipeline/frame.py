@@ -267,6 +267,7 @@ def _analysis(disks, solved, walls, shape, cfg: Config) -> _Analysis:
 def _fitted(fr, disks, disks_det, solved, optics):
     """The image rendered from the fitted forces and its correlation with the photograph."""
     from photojax.forward.render import render, render_width
+    from photojax.inverse.illumination import illuminated
 
     res, dtype = solved.fit, disks.radii.dtype
     shape = fr.fringe_image.shape
@@ -279,6 +280,8 @@ def _fitted(fr, disks, disks_det, solved, optics):
         kw = dict(I0=res.I0.astype(dtype), background=res.background.astype(dtype), dtype=dtype)
         fitted = np.asarray(render(shape, *scene, **kw) if solved.arcs is None else
                             render_width(shape, *scene, solved.arcs, **kw))
+        if res.illumination is not None:
+            fitted = illuminated(fitted, disks, res.background, res.illumination).astype(fitted.dtype)
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
 
 
@@ -331,8 +334,9 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
                               "force_N": float(analysis.threshold), "significance": ac.z_significance},
         "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
         "fit_correlation": corr, "two_sided_disagreement": solved.two_sided, "mode": solved.mode,
-        "model_terms": ["point_loads"] + (["contact_width"] if (solved.width or {}).get("used") else []),
-        "contact_width": solved.width,
+        "model_terms": ["point_loads"] + (["contact_width"] if (solved.width or {}).get("used") else [])
+        + (["illumination_plane"] if (solved.illumination or {}).get("used") else []),
+        "contact_width": solved.width, "illumination": solved.illumination,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
         "polariscope": pol or {"setting": cfg.optics.polariscope, "chosen": cfg.optics.polariscope},

@@ -20,6 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from photojax.image.contacts import build_contacts
+from photojax.inverse.illumination import select_illumination
 from photojax.inverse.selection import select_contact_width
 from photojax.inverse.solve import condition_on_zero, fit_forces
 from photojax.pipeline.compare import per_contact, two_sided
@@ -34,7 +35,9 @@ class Solved(NamedTuple):
     mode, how many contacts the model check dropped, how each disk's independent fit started
     ((N,) :class:`~photojax.inverse.result.StartKind` codes), the contact-width selection's
     evidence and, where the term is used, the contacts' arcs (an ``ArcLoad``)
-    (:func:`photojax.inverse.selection.select_contact_width`)."""
+    (:func:`photojax.inverse.selection.select_contact_width`), and the illumination planes'
+    evidence (:func:`photojax.inverse.illumination.select_illumination`; the planes, where
+    used, are the fit's ``illumination``)."""
 
     contacts: object
     slots: np.ndarray
@@ -46,6 +49,7 @@ class Solved(NamedTuple):
     start: np.ndarray | None = None
     width: dict | None = None
     arcs: object = None
+    illumination: dict | None = None
 
 
 def _build(n, ci, cj, cb, dtype):
@@ -137,6 +141,9 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     width, hw = {"mode": solver.contact_width, "used": False}, None
     if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
         res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res, noise)
+    illum = {"mode": solver.illumination, "used": False}
+    if solver.illumination != "off" and not solver.newton3:  # a refit of the independent fit, as the width's
+        res, illum = select_illumination(img, (disks, contacts, optics), solver, res, noise, hw)
     ci, cj, cb = cand
     two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
@@ -151,7 +158,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw, illum)
 
 
 def contact_slots(ci, cj, slots):

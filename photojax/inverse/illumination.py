@@ -1,0 +1,123 @@
+"""Refit of a frame with each disk's brightness a plane over the disk (uneven lighting, vignetting).
+
+The force fit's model has one brightness ``I0`` per disk; under vignetting or uneven light the
+fringe brightness changes across a disk, and a scalar ``I0`` trades the change off against the
+forces. The illumination term replaces it by the plane
+
+    I = I0 (1 + gx x / R + gy y / R) s2(phi) + bg
+
+(``(x, y)`` the pixel offset from the disk centre, px; optionally, ``illumination_background``,
+the background also a plane ``bg + bx x / R + by y / R``): two (four) more parameters per disk
+(:class:`~photojax.inverse.model.ModelSpec` ``illum``). As the finite-width refit
+(:mod:`photojax.inverse.width`), it is a Levenberg-Marquardt refit of every disk from the
+independent fit's answer (the planes started at 0) on the same pixels, with the contact arcs
+where the width term is used; the same refit without the planes, with the same LM budget, gives
+the cost the evidence compares with (:func:`photojax.inverse.selection.evidence`: the BIC with
+two or four parameters per disk with data). A disk whose plane refit ends above its plain refit
+keeps the plain one (the models are nested: that is the LM's path, not the data).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from photojax.inverse.result import FitResult, finalize
+
+__all__ = ["illuminated", "n_params", "refit_planes", "select_illumination"]
+
+
+def n_params(settings) -> int:
+    """Illumination parameters per disk: 2 (brightness plane), 4 with ``illumination_background``."""
+    return 4 if settings.illumination_background else 2
+
+
+def refit_planes(prob, a, settings, illum: int):
+    """Refit every disk of the width problem ``prob``
+    (:class:`~photojax.inverse.width.WidthProblem`) at arc half-lengths ``a`` (N, K) px with
+    and without ``illum`` plane parameters, ``settings.max_steps`` LM steps each from its start.
+
+    Returns ``(result, planes, cost, cost0, npix)``: the plane refit's :class:`FitResult`
+    (disks whose plane refit ends above their plain one take the plain one, planes 0),
+    ``planes`` (N, illum) ``gx, gy(, bx, by)`` (relative brightness change, and background
+    change in image units, from the centre to the rim), the plane and plain costs (N,) and
+    the fitted pixels (N,)."""
+    from photojax.inverse.width import _frame_fit, solve_at
+
+    idx = np.arange(prob.plan.n)
+    rec = solve_at(prob, a, idx, settings.max_steps, settings, illum)
+    rec0 = solve_at(prob, a, idx, settings.max_steps, settings, 0)
+    M = prob.B.shape[-1]
+    worse = ~(rec["cost"] <= rec0["cost"])  # NaN cost: the plain refit
+    planes = np.where(worse[:, None], 0.0, rec["params"][:, M + 2:].astype(float))
+    keep = {"params": rec["params"][:, :M + 2], "covariance": rec["covariance"][:, :M + 2, :M + 2]}
+    keep |= {k: rec[k] for k in ("cost", "status", "iterations")}
+    for k in keep:
+        sel = worse.reshape((-1,) + (1,) * (np.ndim(keep[k]) - 1))
+        rec0_k = rec0[k][:, :M + 2, :M + 2] if k == "covariance" else rec0[k]
+        keep[k] = np.where(sel, rec0_k, keep[k])
+    fit = _frame_fit(prob, keep)
+    res = finalize(prob.plan, prob.pix, fit, prob.A)._replace(illumination=planes)
+    return res, planes, keep["cost"].astype(float), rec0["cost"].astype(float), fit.npix
+
+
+def select_illumination(image, scene, settings, fit: FitResult, noise=None, arcs=None):
+    """The frame's fit with or without the illumination planes, and the evidence.
+
+    Args:
+      image: (H, W) the fitted fringe image.
+      scene: ``(disks, contacts, optics)`` of ``fit``.
+      settings: :class:`~photojax.inverse.settings.SolveSettings` (``illumination``,
+        ``illumination_background``, ``illumination_evidence``).
+      fit: the independent :class:`FitResult` (point loads, or the width refit's).
+      noise: image noise sigma or :class:`~photojax.inverse.noise.NoiseModel` (as the fit's).
+      arcs: the contacts' :class:`~photojax.forward.stress.ArcLoad` where the width term is
+        used (None: point loads).
+
+    Returns:
+      ``(result, evidence)``: ``fit`` itself unless the term is used (then the refit, its
+      ``illumination`` (N, 2 or 4) the planes); ``evidence`` (for ``summary.json``): ``mode``,
+      ``used``, ``parameters`` (per disk), ``delta_bic``, ``rss_ratio``, ``n_pixels``,
+      ``median_gradient`` (median ``sqrt(gx^2 + gy^2)`` over the disks with data), ``time_s``.
+    """
+    from photojax.inverse.selection import evidence
+    from photojax.inverse.width import width_problem
+
+    mode = settings.illumination
+    ev = {"mode": mode, "used": False}
+    if mode == "off":
+        return fit, ev
+    t0 = time.perf_counter()
+    illum = n_params(settings)
+    prob = width_problem(image, scene, settings, fit, noise)
+    a = np.zeros_like(prob.fk) if arcs is None else np.broadcast_to(np.asarray(arcs.half_width, float),
+                                                                    prob.fk.shape)
+    res, planes, cost, cost0, npix = refit_planes(prob, a, settings, illum)
+    ok = npix > 0
+    ev |= evidence(cost, cost0, npix, illum * int(ok.sum()), settings.illumination_evidence, mode == "plane")
+    ev |= {"parameters": illum, "median_gradient": float(np.median(np.hypot(planes[ok, 0], planes[ok, 1])))
+           if ok.any() else 0.0, "time_s": time.perf_counter() - t0}
+    return (res._replace(start=fit.start), ev) if ev["used"] else (fit, ev)
+
+
+def illuminated(fitted, disks, background, planes):
+    """The rendered fit ``fitted`` (H, W) (``I0 s2 + bg`` per disk, :func:`photojax.forward.render.render`)
+    with each disk's planes (N, 2 or 4) applied inside it:
+    ``(1 + g . u)(I - bg) + bg (+ b . u)``, ``u = (x, y) / R``. Exact without blur; with a camera
+    blur the blurred product is approximated by the product (the planes vary over R, the blur
+    over a few px). Returns a new float array."""
+    from photojax.forward.render import disk_pixels
+
+    out = np.array(fitted, dtype=float)
+    planes = np.asarray(planes, float)
+    pix = disk_pixels(disks, out.shape)
+    c, r = np.asarray(disks.centers, float), np.asarray(disks.radii, float)
+    bg = np.broadcast_to(np.asarray(background, float), r.shape)[:, None]
+    v = pix.valid
+    rows, cols = np.where(v, pix.rows, 0), np.where(v, pix.cols, 0)
+    u, w = (cols - c[:, :1]) / r[:, None], (rows - c[:, 1:]) / r[:, None]
+    new = (1.0 + planes[:, :1] * u + planes[:, 1:2] * w) * (out[rows, cols] - bg) + bg
+    if planes.shape[1] == 4:
+        new = new + planes[:, 2:3] * u + planes[:, 3:4] * w
+    out[rows[v], cols[v]] = new[v]
+    return out
