@@ -13,8 +13,25 @@ the background also a plane ``bg + bx x / R + by y / R``): two (four) more param
 independent fit's answer (the planes started at 0) on the same pixels, with the contact arcs
 where the width term is used; the same refit without the planes, with the same LM budget, gives
 the cost the evidence compares with (:func:`photojax.inverse.selection.evidence`: the BIC with
-two or four parameters per disk with data). A disk whose plane refit ends above its plain refit
-keeps the plain one (the models are nested: that is the LM's path, not the data).
+two or four parameters per disk with data). ``"auto"`` keeps the planes when
+``delta_BIC < -illumination_evidence n_disks`` (the disks with data): a threshold per disk,
+since the residual is mostly smooth model error, correlated over many pixels, which the BIC's
+``ln n`` per parameter undercounts (measured on evenly lit point-load frames of 4 disks, 2 x 2
+sub-pixel rendering, noise 0.01: the largest drop per disk was 23 at 1.5-4 rim fringes and 11
+at 5-10, 20 frames each; a plane of 0.04 per R lowered it by 530 per disk at 1.5-3 fringes).
+Where the frame's blur is modelled exactly (``blur_model``), ``"auto"`` leaves the planes off:
+the refit's local blur model is the less accurate there (measured at blur 1 px, R 30-36 px:
+median force error 0.23 % against 0.016 %); ``"plane"`` refits anyway. A disk whose plane
+refit ends above its plain refit keeps the plain one (the models are nested: that is the LM's
+path, not the data).
+
+Both refits model blur with the local plane-wave model (:func:`photojax.inverse.model.blur_contrast`)
+and add the pixels' own area to the camera blur (:data:`PIXEL_SIGMA`, in quadrature): a camera
+pixel averages the fringes over its area, a loss of contrast where the fringes are dense which,
+unmodelled, the plane partly absorbs (measured on point-load frames rendered with 2 x 2
+sub-pixel samples, 1.5-4 and 5-10 rim fringes: without the pixel area the plane was selected on
+18 of 20 and 12 of 12 frames (BIC alone), median fitted gradient 0.012 and 0.077 per R; with
+it 0.002 and 0.004).
 """
 from __future__ import annotations
 
@@ -24,7 +41,10 @@ import numpy as np
 
 from photojax.inverse.result import FitResult, finalize
 
-__all__ = ["illuminated", "n_params", "refit_planes", "select_illumination"]
+#: sigma (px) of a pixel's area (a 1-px box: 1 / sqrt(12)), added in quadrature to the camera blur in the refit
+PIXEL_SIGMA = 12.0 ** -0.5
+
+__all__ = ["PIXEL_SIGMA", "illuminated", "n_params", "refit_planes", "select_illumination"]
 
 
 def n_params(settings) -> int:
@@ -77,24 +97,33 @@ def select_illumination(image, scene, settings, fit: FitResult, noise=None, arcs
     Returns:
       ``(result, evidence)``: ``fit`` itself unless the term is used (then the refit, its
       ``illumination`` (N, 2 or 4) the planes); ``evidence`` (for ``summary.json``): ``mode``,
-      ``used``, ``parameters`` (per disk), ``delta_bic``, ``rss_ratio``, ``n_pixels``,
-      ``median_gradient`` (median ``sqrt(gx^2 + gy^2)`` over the disks with data), ``time_s``.
+      ``used``, ``parameters`` (per disk), ``delta_bic``, ``threshold``, ``rss_ratio``, ``n_pixels``,
+      ``median_gradient`` (median ``sqrt(gx^2 + gy^2)`` over the disks with data), ``time_s``;
+      or ``skipped`` (why "auto" did not try).
     """
     from photojax.inverse.selection import evidence
     from photojax.inverse.width import width_problem
+
+    from photojax.inverse.plan import _blur_plan
 
     mode = settings.illumination
     ev = {"mode": mode, "used": False}
     if mode == "off":
         return fit, ev
+    R = np.asarray(scene[0].radii, float)
+    if mode == "auto" and _blur_plan(R, settings, float(scene[2].blur_sigma_px), len(R))[0]:
+        return fit, ev | {"skipped": "exact blur model (the refit's local blur model is the less accurate there)"}
     t0 = time.perf_counter()
     illum = n_params(settings)
     prob = width_problem(image, scene, settings, fit, noise)
+    b = float(np.hypot(prob.plan.blur, PIXEL_SIGMA))  # the pixels' area (see the module docstring)
+    prob = prob._replace(plan=prob.plan._replace(blur=b), spec=prob.spec._replace(blur=b))
     a = np.zeros_like(prob.fk) if arcs is None else np.broadcast_to(np.asarray(arcs.half_width, float),
                                                                     prob.fk.shape)
     res, planes, cost, cost0, npix = refit_planes(prob, a, settings, illum)
     ok = npix > 0
-    ev |= evidence(cost, cost0, npix, illum * int(ok.sum()), settings.illumination_evidence, mode == "plane")
+    threshold = float(settings.illumination_evidence) * int(ok.sum())
+    ev |= evidence(cost, cost0, npix, illum * int(ok.sum()), threshold, mode == "plane") | {"threshold": threshold}
     ev |= {"parameters": illum, "median_gradient": float(np.median(np.hypot(planes[ok, 0], planes[ok, 1])))
            if ok.any() else 0.0, "time_s": time.perf_counter() - t0}
     return (res._replace(start=fit.start), ev) if ev["used"] else (fit, ev)

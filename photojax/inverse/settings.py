@@ -87,9 +87,10 @@ class SolveSettings(Settings):
                                 "of the independent fit", choices=("off", "plane", "auto"))
     illumination_background: bool = setting(False, "the background a plane over each disk too (four "
                                              "illumination parameters per disk instead of two)")
-    illumination_evidence: float = setting(10.0, "'auto' keeps the illumination planes when the frame's BIC "
-                                           "(two or four parameters per disk) drops by more than this",
-                                           lo=0.0, hi=1e6)
+    illumination_evidence: float = setting(30.0, "'auto' keeps the illumination planes when the frame's BIC "
+                                           "(two or four parameters per disk) drops by more than this times the "
+                                           "number of disks with data (not tried where the blur is modelled "
+                                           "exactly)", lo=0.0, hi=1e6)
     # ---- balance and bounds
     balance: str = setting("exact", "'exact' (forces in the null space of each disk's balance matrix) or "
                            "'penalty' (residuals on the net force and torque)", choices=("exact", "penalty"))
