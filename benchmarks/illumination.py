@@ -6,8 +6,9 @@ one run: ``solver.illumination = "off"``, ``"plane"`` and ``"plane"`` with
 ``illumination_background`` (fast solver settings: every ``--subsample``-th pixel, 6 scales,
 25 LM steps, independent mode). Per run: the median over the disks of rms residual / noise,
 the fraction of disks with rms within 2 noise, the fit correlation (summary.json's
-``fit_correlation``: the rendered fit against the photograph over the disks), the status
-counts, the illumination evidence ('auto' keeps the planes when its delta_bic is below
+``fit_correlation``: the rendered fit against the photograph over the disks), the two-sided
+disagreement of the shared contacts (the two disks' independent estimates of one force: a
+consistency check of the forces without ground truth), the status counts, the illumination evidence ('auto' keeps the planes when its delta_bic is below
 ``-illumination_evidence``) and the solve time relative to the "off" run.
 
     PYTHONPATH=$PWD python benchmarks/illumination.py [--subsample 4] [--only Step09-0002]
@@ -41,6 +42,8 @@ def _figures(fr, wall: float) -> dict:
     q = res.rms[ok] / res.noise[ok]
     return {"median_rms_over_noise": float(np.median(q)), "within_2_noise": float(np.mean(q <= 2.0)),
             "fit_correlation": float(s["fit_correlation"]), "status_counts": s["status_counts"],
+            "two_sided_median": s["two_sided_disagreement"]["median"],
+            "two_sided_magnitude_median": s["two_sided_disagreement"]["magnitude_median"],
             "illumination": s["illumination"], "n_disks": int(s["n_disks"]), "wall_s": wall}
 
 

@@ -7,11 +7,17 @@ import pytest
 
 from photojax.forward.render import render
 from photojax.inverse.illumination import illuminated, select_illumination
-from photojax.inverse.model import ModelSpec, model_intensity, residual
+from photojax.inverse.model import ModelSpec, plane_gradient
+from photojax.inverse.model import model_intensity as _model_intensity
+from photojax.inverse.model import residual as _residual
 from photojax.inverse.settings import SolveSettings
 from photojax.inverse.solve import fit_forces
 from photojax.scene import Optics
 from photojax.synthetic.scenes import random_frame
+
+
+model_intensity = jax.jit(_model_intensity, static_argnums=0)
+residual = jax.jit(_residual, static_argnums=0)
 
 
 def _args(P=60, M=5, pad=0, seed=0):
@@ -38,11 +44,13 @@ def test_plane_term_padding_and_gradients(blur):
         pz = jnp.concatenate([p0, jnp.zeros(illum)])
         np.testing.assert_allclose(model_intensity(spec, pz, a), model_intensity(spec0, p0, a), rtol=1e-14)
         # the plane: I0 (1 + g . u) s2 + bg (+ b . u)
-        g = jnp.array([0.3, -0.2, 0.02, -0.01])[:illum]
-        p = jnp.concatenate([p0, g])
+        q = jnp.array([0.3, -0.2, 0.02, -0.01])[:illum]
+        p = jnp.concatenate([p0, q])
         m0 = model_intensity(spec0, p0, a)
         u = a["xy"]
-        want = (m0 - 0.05) * (1 + 0.3 * u[:, 0] - 0.2 * u[:, 1]) + 0.05
+        gx, gy = np.asarray(plane_gradient(q[:2], spec.gmax))
+        assert np.hypot(gx, gy) < spec.gmax and np.allclose([gx, gy], spec.gmax * np.array([0.3, -0.2]), rtol=0.1)
+        want = (m0 - 0.05) * (1 + gx * u[:, 0] + gy * u[:, 1]) + 0.05
         if illum == 4:
             want = want + 0.02 * u[:, 0] - 0.01 * u[:, 1]
         np.testing.assert_allclose(model_intensity(spec, p, a), want, rtol=1e-12)
@@ -52,12 +60,12 @@ def test_plane_term_padding_and_gradients(blur):
         np.testing.assert_allclose(rp[:60], r, rtol=1e-14)
         assert np.all(np.asarray(rp)[60:] == 0) and not np.asarray(vp)[60:].any()
         cost = lambda q, args: 0.5 * jnp.sum(residual(spec, q, args)[0] ** 2)
-        gr, grp = jax.grad(cost)(p, a), jax.grad(cost)(p, ap)
+        gr, grp = jax.jit(jax.grad(cost))(p, a), jax.jit(jax.grad(cost))(p, ap)
         assert np.all(np.isfinite(gr)) and np.abs(gr[-illum:]).max() > 0
         np.testing.assert_allclose(grp, gr, rtol=1e-12, atol=1e-14)
         # finite at zero stress (the blur model's |grad phi|^2 at phi = 0)
         q = jnp.concatenate([jnp.zeros(5), p[5:]])
-        assert np.all(np.isfinite(jax.jacfwd(lambda t: residual(spec, t, a)[0])(q)))
+        assert np.all(np.isfinite(jax.jit(jax.jacfwd(lambda t: residual(spec, t, a)[0]))(q)))
 
 
 def _lit_frame(seed, strength, n=6, fringes=(0.3, 1.0)):
@@ -93,6 +101,7 @@ def test_lit_frame_recovered():
     assert e_plane < 0.005 and e_point > 3 * e_plane
     g = res.illumination
     assert g.shape == (6, 2) and np.all(np.isfinite(g)) and 0.1 < ev["median_gradient"] < 0.5
+    assert np.all(np.hypot(g[:, 0], g[:, 1]) < s.illumination_max_gradient)
     # the brightness grows to the right and down: every disk's fitted plane says so
     assert np.all(g[:, 0] > 0) and np.all(g[:, 1] > 0)
     assert np.all(res.status == 0)
@@ -144,3 +153,5 @@ def test_off_and_settings():
         SolveSettings(illumination="quadratic")
     with pytest.raises(ValueError):
         SolveSettings(illumination_evidence=-1.0)
+    with pytest.raises(ValueError):
+        SolveSettings(illumination_max_gradient=1.0)  # the brightness would reach 0 at the rim

@@ -39,6 +39,7 @@ import time
 
 import numpy as np
 
+from photojax.inverse.model import plane_gradient
 from photojax.inverse.result import FitResult, finalize
 
 #: sigma (px) of a pixel's area (a 1-px box: 1 / sqrt(12)), added in quadrature to the camera blur in the refit
@@ -69,7 +70,9 @@ def refit_planes(prob, a, settings, illum: int):
     rec0 = solve_at(prob, a, idx, settings.max_steps, settings, 0)
     M = prob.B.shape[-1]
     worse = ~(rec["cost"] <= rec0["cost"])  # NaN cost: the plain refit
-    planes = np.where(worse[:, None], 0.0, rec["params"][:, M + 2:].astype(float))
+    q = rec["params"][:, M + 2:].astype(float)
+    q[:, :2] = np.asarray(plane_gradient(q[:, :2], float(settings.illumination_max_gradient)))
+    planes = np.where(worse[:, None], 0.0, q)
     keep = {"params": rec["params"][:, :M + 2], "covariance": rec["covariance"][:, :M + 2, :M + 2]}
     keep |= {k: rec[k] for k in ("cost", "status", "iterations")}
     for k in keep:
@@ -101,10 +104,9 @@ def select_illumination(image, scene, settings, fit: FitResult, noise=None, arcs
       ``median_gradient`` (median ``sqrt(gx^2 + gy^2)`` over the disks with data), ``time_s``;
       or ``skipped`` (why "auto" did not try).
     """
+    from photojax.inverse.plan import _blur_plan
     from photojax.inverse.selection import evidence
     from photojax.inverse.width import width_problem
-
-    from photojax.inverse.plan import _blur_plan
 
     mode = settings.illumination
     ev = {"mode": mode, "used": False}

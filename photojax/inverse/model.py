@@ -9,7 +9,7 @@ and a cosine. ``theta`` are the coordinates of the contact forces ``x = [fn, ft]
 orthonormal basis of the disk's balanced forces, in units of the fringe force of the disk.
 
 Optionally (``ModelSpec.illum``) the brightness is a plane over the disk,
-``I = I0 (1 + gx x / R + gy y / R) s2(phi) + bg`` with ``(x, y)`` the pixel's offset from the
+``I = I0 (1 + gx x / R + gy y / R) s2(phi) + bg`` (``|g| < gmax``, :func:`plane_gradient`) with ``(x, y)`` the pixel's offset from the
 disk centre (px), and with ``illum = 4`` the background too, ``bg + bx x / R + by y / R``: the
 parameters grow to ``[theta (M), I0, bg, gx, gy(, bx, by)]`` (see
 :mod:`photojax.inverse.illumination`).
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from photojax.forward.optics import cos_sqrt, fast_cos
 from photojax.forward.render import gaussian_blur
 
-__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "illumination", "model_intensity", "phase_basis",
+__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "illumination", "model_intensity", "plane_gradient", "phase_basis",
            "phase_basis_arc", "residual",
            "residual_fn", "vp_cost", "vp_cost_clip"]
 
@@ -48,6 +48,7 @@ class ModelSpec(NamedTuple):
       illum: illumination parameters after ``[theta, I0, bg]``: 0 (scalar brightness), 2
         (brightness plane ``gx, gy``) or 4 (and background plane ``bx, by``); needs
         ``args["xy"]`` (P, 2), the pixel offsets over R.
+      gmax: the largest brightness gradient of the planes (:func:`plane_gradient`).
     """
 
     dark: bool
@@ -58,6 +59,7 @@ class ModelSpec(NamedTuple):
     mu: float = 0.85
     penalty: bool = False
     illum: int = 0
+    gmax: float = 0.6
 
 
 def phase_basis(points, R, beta, mask, B=None):
@@ -144,16 +146,25 @@ def blur_contrast(g2, sigma):
     return jnp.exp(-0.5 * sigma * sigma * g2)
 
 
+def plane_gradient(q, gmax):
+    """The brightness gradient ``g = gmax q / sqrt(1 + |q|^2)`` (..., 2) of the plane parameters
+    ``q`` (..., 2): ``|g| < gmax`` (with ``gmax < 1`` the brightness stays positive over the
+    disk), ``g ~ gmax q`` near 0, smooth everywhere."""
+    return gmax * q / jnp.sqrt(1.0 + jnp.sum(q * q, -1, keepdims=True))
+
+
 def illumination(spec: ModelSpec, params, args, M: int):
     """Brightness and background of one disk at its pixels: ``(I0, bg)``, scalars without the
     illumination term, else (P,) planes ``I0 (1 + gx x + gy y)`` and ``bg (+ bx x + by y)``
     over ``args["xy"]`` (P, 2) (offsets from the centre over R, so ``gx`` is the relative
-    brightness change from the centre to the rim)."""
+    brightness change from the centre to the rim), ``(gx, gy)`` the :func:`plane_gradient`
+    of ``params[M + 2:M + 4]`` with ``spec.gmax``."""
     I0, bg = params[M], params[M + 1]
     if spec.illum == 0:
         return I0, bg
     x, y = args["xy"][:, 0], args["xy"][:, 1]
-    I0 = I0 * (1.0 + params[M + 2] * x + params[M + 3] * y)
+    g = plane_gradient(params[M + 2:M + 4], spec.gmax)
+    I0 = I0 * (1.0 + g[0] * x + g[1] * y)
     if spec.illum == 4:
         bg = bg + params[M + 4] * x + params[M + 5] * y
     return I0, bg

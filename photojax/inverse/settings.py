@@ -87,6 +87,9 @@ class SolveSettings(Settings):
                                 "of the independent fit", choices=("off", "plane", "auto"))
     illumination_background: bool = setting(False, "the background a plane over each disk too (four "
                                              "illumination parameters per disk instead of two)")
+    illumination_max_gradient: float = setting(0.6, "largest brightness change of a plane from the disk centre to "
+                                               "its rim, relative to I0 (below 1: the brightness stays positive)",
+                                               lo=0.01, hi=0.99)
     illumination_evidence: float = setting(30.0, "'auto' keeps the illumination planes when the frame's BIC "
                                            "(two or four parameters per disk) drops by more than this times the "
                                            "number of disks with data (not tried where the blur is modelled "

@@ -159,7 +159,8 @@ def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int
         args |= {"Sx": bases[1], "Sy": bases[2]}
     if illum:
         args["xy"] = dev(prob.pts / p.R[:, None, None])
-    return lsq.least_squares(residual_fn(prob.spec._replace(illum=int(illum))), dev(p0), args,
+    spec = prob.spec._replace(illum=int(illum), gmax=float(s.illumination_max_gradient))
+    return lsq.least_squares(residual_fn(spec), dev(p0), args,
                              param_mask=lsq.to_device(pm[pad]), engine=s.engine, max_steps=int(steps), tol=p.tol)
 
 

@@ -24,7 +24,9 @@ Output tables (0-based ids and pixels, see ``docs/conventions.md``):
 * ``disks``: id, x, y, r, edge, cut, Z, rattler, sxx, syy, sxy (N/m, compressive positive),
   pressure, rms, noise (the noise estimate), chi2_red (``2 cost / (noise^2 (n_pix - M))``,
   M fitted parameters: about 1 where the model explains the disk's pixels down to the noise),
-  I0, background, status;
+  I0, background, status (where the illumination planes are used, ``solver.illumination``, also
+  illum_gx, illum_gy: the relative brightness change from the centre to the rim along x and y,
+  and with ``illumination_background`` illum_bx, illum_by: the background's);
 * ``contacts``: one row per disk and contact, as seen from ``id1`` (a shared contact
   appears twice, once from each disk, as in PeGS2's adjacency list): frame, id1, id2
   (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft, counted (whether Z counts it:
@@ -183,6 +185,9 @@ def _tables(ddf, solved, analysis, frame: int, solver):
         "sxx": sigma[:, 0, 0], "syy": sigma[:, 1, 1], "sxy": sigma[:, 0, 1], "pressure": P,
         "rms": res.rms, "noise": res.noise, "chi2_red": reduced_chi2(res, contacts.mask, solver.balance),
         "I0": res.I0, "background": res.background, "status": res.status})
+    if res.illumination is not None:  # the illumination planes (solver.illumination), where used
+        for j, name in enumerate(("illum_gx", "illum_gy", "illum_bx", "illum_by")[:res.illumination.shape[1]]):
+            ddf_out.insert(ddf_out.columns.get_loc("status"), name, res.illumination[:, j])
     ii, kk = np.nonzero(mask)
     partner = np.asarray(contacts.partner)
     cdf = pd.DataFrame({
