@@ -1,15 +1,16 @@
 """The illumination planes on the real photographs: scalar brightness against planes.
 
 Each photograph (Step09 frame 2, Step06 frame 11, shoham DSC_0022, with the channels of
-tests/test_real.py) is solved with :func:`photojax.pipeline.frame.solve_image` three times in
+tests/test_real.py; DSC_0022 in bright field) is solved with :func:`photojax.pipeline.frame.solve_image` three times in
 one run: ``solver.illumination = "off"``, ``"plane"`` and ``"plane"`` with
 ``illumination_background`` (fast solver settings: every ``--subsample``-th pixel, 6 scales,
 25 LM steps, independent mode). Per run: the median over the disks of rms residual / noise,
 the fraction of disks with rms within 2 noise, the fit correlation (summary.json's
 ``fit_correlation``: the rendered fit against the photograph over the disks), the two-sided
 disagreement of the shared contacts (the two disks' independent estimates of one force: a
-consistency check of the forces without ground truth), the status counts, the illumination evidence ('auto' keeps the planes when its delta_bic is below
-``-illumination_evidence``) and the solve time relative to the "off" run.
+consistency check of the forces without ground truth), the status counts, the illumination
+evidence ('auto' keeps the planes when its delta_bic is below its threshold,
+``illumination_evidence`` times the disks) and the solve time relative to the "off" run.
 
     PYTHONPATH=$PWD python benchmarks/illumination.py [--subsample 4] [--only Step09-0002]
 
@@ -29,7 +30,9 @@ REAL = ROOT.parent / "shared" / "data" / "real"
 CASES = {
     "Step09-0002": ("step09/Step09-0002.tif", {}),
     "Step06-0011": ("step06/Step06-0011.jpg", {}),
-    "DSC_0022": ("shoham_day4/DSC_0022.jpg", {"image": {"disk_channel": "green", "fringe_channel": "green"}}),
+    # bright field (its README): in the default dark field every disk misfits (fit correlation 0.62)
+    "DSC_0022": ("shoham_day4/DSC_0022.jpg", {"image": {"disk_channel": "green", "fringe_channel": "green"},
+                                              "optics": {"polariscope": "bright"}}),
 }
 RUNS = {"off": {"illumination": "off"}, "plane": {"illumination": "plane"},
         "plane_bg": {"illumination": "plane", "illumination_background": True}}

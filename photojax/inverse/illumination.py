@@ -23,7 +23,7 @@ Where the frame's blur is modelled exactly (``blur_model``), ``"auto"`` leaves t
 the refit's local blur model is the less accurate there (measured at blur 1 px, R 30-36 px:
 median force error 0.23 % against 0.016 %); ``"plane"`` refits anyway. A disk whose plane
 refit ends above its plain refit keeps the plain one (the models are nested: that is the LM's
-path, not the data).
+path, not the data), as does one whose brightness runs away (:data:`I0_LIMIT`).
 
 Both refits model blur with the local plane-wave model (:func:`photojax.inverse.model.blur_contrast`)
 and add the pixels' own area to the camera blur (:data:`PIXEL_SIGMA`, in quadrature): a camera
@@ -44,8 +44,12 @@ from photojax.inverse.result import FitResult, finalize
 
 #: sigma (px) of a pixel's area (a 1-px box: 1 / sqrt(12)), added in quadrature to the camera blur in the refit
 PIXEL_SIGMA = 12.0 ** -0.5
+#: a disk's plane refit is discarded (the plain one kept) where its I0 exceeds this many times the
+#: plain refit's or the image's estimate (measured: one disk of a frame fitted in the wrong
+#: polariscope ran to I0 = 2e5, the others 0.01-0.15)
+I0_LIMIT = 4.0
 
-__all__ = ["PIXEL_SIGMA", "illuminated", "n_params", "refit_planes", "select_illumination"]
+__all__ = ["I0_LIMIT", "PIXEL_SIGMA", "illuminated", "n_params", "refit_planes", "select_illumination"]
 
 
 def n_params(settings) -> int:
@@ -59,7 +63,8 @@ def refit_planes(prob, a, settings, illum: int):
     and without ``illum`` plane parameters, ``settings.max_steps`` LM steps each from its start.
 
     Returns ``(result, planes, cost, cost0, npix)``: the plane refit's :class:`FitResult`
-    (disks whose plane refit ends above their plain one take the plain one, planes 0),
+    (disks whose plane refit ends above their plain one, or whose I0 runs away, take the plain
+    one, planes 0),
     ``planes`` (N, illum) ``gx, gy(, bx, by)`` (relative brightness change, and background
     change in image units, from the centre to the rim), the plane and plain costs (N,) and
     the fitted pixels (N,)."""
@@ -69,7 +74,9 @@ def refit_planes(prob, a, settings, illum: int):
     rec = solve_at(prob, a, idx, settings.max_steps, settings, illum)
     rec0 = solve_at(prob, a, idx, settings.max_steps, settings, 0)
     M = prob.B.shape[-1]
-    worse = ~(rec["cost"] <= rec0["cost"])  # NaN cost: the plain refit
+    # NaN cost, or a brightness run away (I0 against a near-zero phase): the plain refit
+    I0, I0_plain = np.abs(rec["params"][:, M]), np.abs(rec0["params"][:, M])
+    worse = ~(rec["cost"] <= rec0["cost"]) | ~(I0 <= I0_LIMIT * np.maximum(I0_plain, prob.pix.I0est))
     q = rec["params"][:, M + 2:].astype(float)
     q[:, :2] = np.asarray(plane_gradient(q[:, :2], float(settings.illumination_max_gradient)))
     planes = np.where(worse[:, None], 0.0, q)

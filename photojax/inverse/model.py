@@ -9,10 +9,10 @@ and a cosine. ``theta`` are the coordinates of the contact forces ``x = [fn, ft]
 orthonormal basis of the disk's balanced forces, in units of the fringe force of the disk.
 
 Optionally (``ModelSpec.illum``) the brightness is a plane over the disk,
-``I = I0 (1 + gx x / R + gy y / R) s2(phi) + bg`` (``|g| < gmax``, :func:`plane_gradient`) with ``(x, y)`` the pixel's offset from the
-disk centre (px), and with ``illum = 4`` the background too, ``bg + bx x / R + by y / R``: the
-parameters grow to ``[theta (M), I0, bg, gx, gy(, bx, by)]`` (see
-:mod:`photojax.inverse.illumination`).
+``I = I0 (1 + gx x / R + gy y / R) s2(phi) + bg`` (``|g| < gmax``, :func:`plane_gradient`)
+with ``(x, y)`` the pixel's offset from the disk centre (px), and with ``illum = 4`` the
+background too, ``bg + bx x / R + by y / R``: the parameters grow to
+``[theta (M), I0, bg, q (2)(, bx, by)]`` (see :mod:`photojax.inverse.illumination`).
 
 A camera blur of width ``s`` is modelled either on pixel lists as the contrast loss of
 locally plane fringes, ``cos(phi) exp(-s^2 |grad phi|^2 / 2)`` (exact for a phase linear over
@@ -29,8 +29,8 @@ import jax.numpy as jnp
 from photojax.forward.optics import cos_sqrt, fast_cos
 from photojax.forward.render import gaussian_blur
 
-__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "illumination", "model_intensity", "plane_gradient", "phase_basis",
-           "phase_basis_arc", "residual",
+__all__ = ["ModelSpec", "blur_contrast", "fringe_s2", "grad_phase_sq", "illumination", "model_intensity",
+           "phase_basis", "phase_basis_arc", "plane_gradient", "residual",
            "residual_fn", "vp_cost", "vp_cost_clip"]
 
 
@@ -46,7 +46,8 @@ class ModelSpec(NamedTuple):
       mu: friction coefficient of the bounds.
       penalty: balance by penalty residuals (else exact, through the null-space basis).
       illum: illumination parameters after ``[theta, I0, bg]``: 0 (scalar brightness), 2
-        (brightness plane ``gx, gy``) or 4 (and background plane ``bx, by``); needs
+        (brightness plane, ``q`` of :func:`plane_gradient`) or 4 (and background plane
+        ``bx, by``); needs
         ``args["xy"]`` (P, 2), the pixel offsets over R.
       gmax: the largest brightness gradient of the planes (:func:`plane_gradient`).
     """
