@@ -16,9 +16,13 @@ the cost the evidence compares with (:func:`photojax.inverse.selection.evidence`
 two or four parameters per disk with data). ``"auto"`` keeps the planes when
 ``delta_BIC < -illumination_evidence n_disks`` (the disks with data): a threshold per disk,
 since the residual is mostly smooth model error, correlated over many pixels, which the BIC's
-``ln n`` per parameter undercounts (measured on evenly lit point-load frames of 4 disks, 2 x 2
-sub-pixel rendering, noise 0.01: the largest drop per disk was 23 at 1.5-4 rim fringes and 11
-at 5-10, 20 frames each; a plane of 0.04 per R lowered it by 530 per disk at 1.5-3 fringes).
+``ln n`` per parameter undercounts. Measured on evenly lit frames (the default 200 is above
+them all): point-load frames of 4 disks (2 x 2 sub-pixel rendering, noise 0.01), largest drop
+per disk 23 at 1.5-4 rim fringes and 11 at 5-10 (20 frames each); synthetic packings
+(:func:`photojax.synthetic.packing_frame`, 12-16 disks, blur 0.8 px, per-disk brightness and
+background spreads, no vignetting, 1 fringe force), 131 (11 frames: a few disks, next to
+brighter neighbours, gain most). Under lighting gradients: a plane of 0.04 per R lowered it by
+530 per disk at 1.5-3 fringes; the packings under the camera's vignetting 0.7 by 9000.
 Where the frame's blur is modelled exactly (``blur_model``), ``"auto"`` leaves the planes off:
 the refit's local blur model is the less accurate there (measured at blur 1 px, R 30-36 px:
 median force error 0.23 % against 0.016 %); ``"plane"`` refits anyway. A disk whose plane

@@ -90,7 +90,7 @@ class SolveSettings(Settings):
     illumination_max_gradient: float = setting(0.6, "largest brightness change of a plane from the disk centre to "
                                                "its rim, relative to I0 (below 1: the brightness stays positive)",
                                                lo=0.01, hi=0.99)
-    illumination_evidence: float = setting(30.0, "'auto' keeps the illumination planes when the frame's BIC "
+    illumination_evidence: float = setting(200.0, "'auto' keeps the illumination planes when the frame's BIC "
                                            "(two or four parameters per disk) drops by more than this times the "
                                            "number of disks with data (not tried where the blur is modelled "
                                            "exactly)", lo=0.0, hi=1e6)
