@@ -31,7 +31,7 @@ import numpy as np
 
 from photojax.inverse import lsq
 from photojax.inverse.result import FitResult, finalize
-from photojax.inverse.selection import MAJORITY, delta_bic, disk_vote
+from photojax.inverse.selection import evidence
 from photojax.inverse.width import WidthProblem, chunk_bases, frame_fit, solve_at, width_problem
 
 __all__ = ["HALO_P", "HaloFit", "augment", "fit_halo", "halo_column", "select_halo"]
@@ -122,7 +122,7 @@ def _search(aug: WidthProblem, hw, settings, score) -> float:
     idx = np.sort(np.argsort(-np.where(ok, score, -np.inf), kind="stable")[:min(SEARCH_DISKS, int(ok.sum()))])
     if len(idx) == 0:
         return HALO_P[0]
-    costs = [solve_at(aug, hw, idx, SEARCH_STEPS, settings, _bases(aug, hw, p, settings))["cost"].sum() for p in HALO_P]
+    costs = [solve_at(aug, hw, idx, SEARCH_STEPS, settings, bases=_bases(aug, hw, p, settings))["cost"].sum() for p in HALO_P]
     return HALO_P[int(np.argmin(costs))]
 
 
@@ -138,7 +138,7 @@ def fit_halo(prob: WidthProblem, settings, f_sigma: float, hw=None, score=None) 
     score = prob.w.sum(1).astype(float) if score is None else np.asarray(score, float)
     p = _search(aug, hw, settings, score) if settings.halo_p == "fit" else float(settings.halo_p)
     idx = np.arange(plan.n)
-    rec = solve_at(aug, hw, idx, settings.max_steps, settings, _bases(aug, hw, p, settings))
+    rec = solve_at(aug, hw, idx, settings.max_steps, settings, bases=_bases(aug, hw, p, settings))
     rec0 = solve_at(prob, hw, idx, settings.max_steps, settings)
     res = finalize(plan, prob.pix, frame_fit(aug, rec), prob.A)
     a = rec["params"][:, prob.B.shape[-1]].astype(float)
@@ -178,13 +178,9 @@ def select_halo(image, scene, settings, current: FitResult, noise=None, hw=None)
     # the exponent is searched on the disks fitted worst (residual over noise)
     hf = fit_halo(prob, settings, float(scene[2].f_sigma), hw, np.nan_to_num(current.rms / current.noise))
     ok = hf.npix > 0
-    dbic = delta_bic(hf.cost, hf.cost0, hf.npix, extra=int(ok.sum()) + 1)
-    vote = disk_vote(hf.cost, hf.cost0, hf.npix, settings.halo_evidence)
-    used = mode == "on" or (dbic < -float(settings.halo_evidence) and vote > MAJORITY)
-    ev |= {"used": bool(used), "p": hf.p, "delta_bic": dbic, "disks_favouring": vote,
-           "rss_ratio": float(hf.cost[ok].sum() / max(hf.cost0[ok].sum(), 1e-300)) if ok.any() else 1.0,
-           "K_median": float(np.median(hf.K[ok])) if ok.any() else 0.0, "n_pixels": int(hf.npix.sum()),
-           "time_s": time.perf_counter() - t0}
+    ev |= evidence(hf.cost, hf.cost0, hf.npix, int(ok.sum()) + 1, settings.halo_evidence, mode == "on", disk_extra=1)
+    ev |= {"p": hf.p, "K_median": float(np.median(hf.K[ok])) if ok.any() else 0.0, "time_s": time.perf_counter() - t0}
+    used = ev["used"]
     if not used:
         return current, ev, None
     return hf.result, ev, (np.where(ok, hf.K, 0.0), hf.p)

@@ -13,7 +13,8 @@ from photojax.forward.stress import fringe_force
 from photojax.inverse.settings import SolveSettings
 from photojax.scene import Contacts, Disks, Forces, Optics, validate_contacts, validate_disks, validate_optics
 
-__all__ = ["FramePlan", "check_against_image", "check_blur", "check_partners", "param_count", "plan_frame", "validate_image", "validate_inputs"]
+__all__ = ["FramePlan", "blur_plan", "check_against_image", "check_blur", "check_partners", "param_count", "plan_frame",
+           "validate_image", "validate_inputs"]
 
 #: near-field pixels per contact in the guess stage
 N_NEAR = 96
@@ -185,7 +186,7 @@ def _dtype_tol(img, s: SolveSettings):
     return dtype, tol
 
 
-def _blur_plan(R, s: SolveSettings, blur: float, n: int):
+def blur_plan(R, s: SolveSettings, blur: float, n: int):
     """``(exact_blur, rim, margin, side, rho_max)`` of the blur model."""
     # the local model's bias grows with blur / radius (median |F| bias 0.24 % at sigma = R / 50,
     # 0.6 % at R / 25): "auto" takes it up to sigma = R / 40
@@ -229,7 +230,7 @@ def plan_frame(img, disks: Disks, contacts: Contacts, optics: Optics, s: SolveSe
                            np.asarray(s.exclusion_px, float), (n,)).astype(float)
     if blur > 0:
         excl = excl + 2.0 * blur
-    exact, rim, margin, side, rho_max = _blur_plan(R, s, blur, n)
+    exact, rim, margin, side, rho_max = blur_plan(R, s, blur, n)
     # chunks: in independent mode the disks are sorted by active contacts and each chunk carries
     # only the contact slots its disks need (the basis costs P K M and the LM P M^2)
     bs = int(min(s.batch_size, max(8, 2 ** int(math.ceil(math.log2(max(n, 1)))))))

@@ -13,8 +13,11 @@ kept (``contact_width = "auto"``) when ``delta_BIC < -width_evidence`` and more 
 disks' own residuals favour it (:func:`disk_vote`; the frame's half-width is not a parameter
 of any one disk, so each disk's evidence is ``n_i ln(RSS_i / RSS0_i) < -width_evidence``):
 a fit stuck in a wrong minimum gains from any extra freedom, and a few such disks must not
-switch a term on for the frame. ``"on"`` keeps it always and ``"off"`` never fits it. The unknown-variance form is used because on photographs
-the residual is dominated by model error, not by the image noise.
+switch a term on for the frame. ``"on"`` keeps it always and ``"off"`` never fits it. The
+unknown-variance form is used because on photographs the residual is dominated by model
+error, not by the image noise. The illumination planes (:mod:`photojax.inverse.illumination`)
+and the residual-stress halo (:mod:`photojax.inverse.halo`) are selected the same way
+(:func:`evidence`), with their parameters per disk.
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ import numpy as np
 from photojax.forward.stress import ArcLoad
 from photojax.inverse.result import FitResult
 
-__all__ = ["MAJORITY", "delta_bic", "disk_vote", "select_contact_width"]
+__all__ = ["MAJORITY", "delta_bic", "disk_vote", "evidence", "select_contact_width"]
 
 #: fraction of the disks whose own evidence must favour a term (:func:`disk_vote`)
 MAJORITY = 0.5
@@ -43,9 +46,9 @@ def delta_bic(cost, cost0, npix, extra: int = 1) -> float:
     return n * math.log(rss / rss0) + extra * math.log(n)
 
 
-def disk_vote(cost, cost0, npix, evidence: float, extra: int = 1) -> float:
+def disk_vote(cost, cost0, npix, threshold: float, extra: int = 1) -> float:
     """The fraction of the disks with data whose own ``delta_BIC`` (:func:`delta_bic` over the
-    disk alone, ``extra`` parameters) is below ``-evidence``: a term a frame needs lowers
+    disk alone, ``extra`` parameters) is below ``-threshold``: a term a frame needs lowers
     most disks' residual, not only that of the few fits stuck in a wrong minimum, which any
     extra freedom relieves."""
     c, c0, n = (np.asarray(v, float) for v in (cost, cost0, npix))
@@ -53,7 +56,24 @@ def disk_vote(cost, cost0, npix, evidence: float, extra: int = 1) -> float:
     if not ok.any():
         return 0.0
     d = n[ok] * np.log(c[ok] / c0[ok]) + extra * np.log(n[ok])
-    return float(np.mean(d < -float(evidence)))
+    return float(np.mean(d < -float(threshold)))
+
+
+def evidence(cost, cost0, npix, extra: int, threshold: float, forced: bool = False, *, disk_extra: int = 0,
+             disk_threshold: float | None = None) -> dict:
+    """A frame's model-selection record for one term: ``delta_bic`` (:func:`delta_bic` with
+    ``extra`` more parameters), ``disks_favouring`` (:func:`disk_vote` with ``disk_extra``
+    parameters per disk and ``disk_threshold``, default ``threshold``), ``used`` (``forced``,
+    or ``delta_bic < -threshold`` with more than :data:`MAJORITY` of the disks favouring the
+    term), ``rss_ratio`` (``RSS / RSS0`` over the disks with data) and ``n_pixels``."""
+    cost, cost0, npix = (np.asarray(v, float) for v in (cost, cost0, npix))
+    dbic = delta_bic(cost, cost0, npix, extra)
+    vote = disk_vote(cost, cost0, npix, threshold if disk_threshold is None else disk_threshold, disk_extra)
+    ok = npix > 0
+    return {"used": bool(forced or (dbic < -float(threshold) and vote > MAJORITY)), "delta_bic": dbic,
+            "disks_favouring": vote,
+            "rss_ratio": float(cost[ok].sum() / max(cost0[ok].sum(), 1e-300)) if ok.any() else 1.0,
+            "n_pixels": int(npix.sum())}
 
 
 def select_contact_width(image, scene, settings, point: FitResult, noise=None):
@@ -85,14 +105,10 @@ def select_contact_width(image, scene, settings, point: FitResult, noise=None):
     t0 = time.perf_counter()
     prob = width_problem(image, scene, settings, point, noise)
     wf = fit_width(prob, settings)
-    dbic = delta_bic(wf.cost, wf.cost0, wf.npix)
-    vote = disk_vote(wf.cost, wf.cost0, wf.npix, settings.width_evidence, extra=0)
-    used = mode == "on" or (dbic < -float(settings.width_evidence) and vote > MAJORITY)
-    ok = wf.npix > 0
-    ev |= {"used": bool(used), "half_width_R": wf.h, "law": settings.contact_width_law,
-           "profile": settings.contact_profile, "delta_bic": dbic, "disks_favouring": vote,
-           "rss_ratio": float(wf.cost[ok].sum() / max(wf.cost0[ok].sum(), 1e-300)) if ok.any() else 1.0,
-           "n_pixels": int(wf.npix.sum()), "time_s": time.perf_counter() - t0}
-    if not used:
+    ev |= {"used": False, "half_width_R": wf.h, "law": settings.contact_width_law,
+           "profile": settings.contact_profile}
+    ev |= evidence(wf.cost, wf.cost0, wf.npix, 1, settings.width_evidence, mode == "on", disk_extra=0)
+    ev["time_s"] = time.perf_counter() - t0
+    if not ev["used"]:
         return point, ev, None
     return wf.result, ev, ArcLoad(half_widths(prob, wf.h, settings.contact_width_law), settings.contact_profile)

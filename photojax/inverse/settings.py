@@ -83,6 +83,20 @@ class SolveSettings(Settings):
                                    "'uniform'", choices=("hertz", "uniform"))
     width_evidence: float = setting(10.0, "'auto' keeps the width term when the frame's BIC drops by more than "
                                     "this", lo=0.0, hi=1e6)
+    # ---- illumination planes (photojax.inverse.illumination)
+    illumination: str = setting("off", "each disk's fringe brightness a plane over the disk, I0 (1 + gx x/R + "
+                                "gy y/R), instead of a constant (vignetting, uneven light): 'off', 'plane' (always) "
+                                "or 'auto' (kept where it lowers the frame's BIC by illumination_evidence); a refit "
+                                "of the independent fit", choices=("off", "plane", "auto"))
+    illumination_background: bool = setting(False, "the background a plane over each disk too (four "
+                                             "illumination parameters per disk instead of two)")
+    illumination_max_gradient: float = setting(0.6, "largest brightness change of a plane from the disk centre to "
+                                               "its rim, relative to I0 (below 1: the brightness stays positive)",
+                                               lo=0.01, hi=0.99)
+    illumination_evidence: float = setting(200.0, "'auto' keeps the illumination planes when the frame's BIC "
+                                           "(two or four parameters per disk) drops by more than this times the "
+                                           "number of disks with data (not tried where the blur is modelled "
+                                           "exactly)", lo=0.0, hi=1e6)
     # ---- residual-stress halo (photojax.inverse.halo)
     halo: str = setting("off", "a residual-stress rim halo in every disk (amplitude per disk, exponent per frame; "
                         "photojax.forward.stress.residual_halo): 'off', 'on' (always) or 'auto' (kept where it "
@@ -170,4 +184,4 @@ class SolveSettings(Settings):
 
 
 PRESETS = {"default": SolveSettings(), "fast": SolveSettings(subsample=2, n_scales=8),
-           "photograph": SolveSettings(contact_width="auto", halo="auto")}
+           "photograph": SolveSettings(contact_width="auto", illumination="auto", halo="auto")}

@@ -24,7 +24,9 @@ Output tables (0-based ids and pixels, see ``docs/conventions.md``):
 * ``disks``: id, x, y, r, edge, cut, Z, rattler, sxx, syy, sxy (N/m, compressive positive),
   pressure, rms, noise (the noise estimate), chi2_red (``2 cost / (noise^2 (n_pix - M))``,
   M fitted parameters: about 1 where the model explains the disk's pixels down to the noise),
-  I0, background, status;
+  I0, background, status (where the illumination planes are used, ``solver.illumination``, also
+  illum_gx, illum_gy: the relative brightness change from the centre to the rim along x and y,
+  and with ``illumination_background`` illum_bx, illum_by: the background's);
 * ``contacts``: one row per disk and contact, as seen from ``id1`` (a shared contact
   appears twice, once from each disk, as in PeGS2's adjacency list): frame, id1, id2
   (-1 for walls), beta, fn, ft, f, alpha, stderr_fn, stderr_ft, counted (whether Z counts it:
@@ -183,6 +185,9 @@ def _tables(ddf, solved, analysis, frame: int, solver):
         "sxx": sigma[:, 0, 0], "syy": sigma[:, 1, 1], "sxy": sigma[:, 0, 1], "pressure": P,
         "rms": res.rms, "noise": res.noise, "chi2_red": reduced_chi2(res, contacts.mask, solver.balance),
         "I0": res.I0, "background": res.background, "status": res.status})
+    if res.illumination is not None:  # the illumination planes (solver.illumination), where used
+        for j, name in enumerate(("illum_gx", "illum_gy", "illum_bx", "illum_by")[:res.illumination.shape[1]]):
+            ddf_out.insert(ddf_out.columns.get_loc("status"), name, res.illumination[:, j])
     ii, kk = np.nonzero(mask)
     partner = np.asarray(contacts.partner)
     cdf = pd.DataFrame({
@@ -267,6 +272,7 @@ def _analysis(disks, solved, walls, shape, cfg: Config) -> _Analysis:
 def _fitted(fr, disks, disks_det, solved, optics):
     """The image rendered from the fitted forces and its correlation with the photograph."""
     from photojax.forward.render import render, render_width
+    from photojax.inverse.illumination import illuminated
 
     res, dtype = solved.fit, disks.radii.dtype
     shape = fr.fringe_image.shape
@@ -280,6 +286,8 @@ def _fitted(fr, disks, disks_det, solved, optics):
                   halo=solved.halo_stress)
         fitted = np.asarray(render(shape, *scene, **kw) if solved.arcs is None else
                             render_width(shape, *scene, solved.arcs, **kw))
+        if res.illumination is not None:
+            fitted = illuminated(fitted, disks, res.background, res.illumination).astype(fitted.dtype)
         return fitted, fit_correlation(fr.fringe_image, fitted, disks_det, interior=interior.result())
 
 
@@ -333,9 +341,9 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
         "n_rattlers": int(rat.sum()), "P": float(np.nanmean(P)) if n else float("nan"),
         "fit_correlation": corr, "two_sided_disagreement": solved.two_sided, "mode": solved.mode,
         "model_terms": ["point_loads"] + (["contact_width"] if (solved.width or {}).get("used") else [])
+        + (["illumination_plane"] if (solved.illumination or {}).get("used") else [])
         + (["halo"] if (solved.halo or {}).get("used") else []),
-        "contact_width": solved.width,
-        "halo": solved.halo,
+        "contact_width": solved.width, "illumination": solved.illumination, "halo": solved.halo,
         "status_counts": {str(k): int(v) for k, v in zip(*np.unique(res.status, return_counts=True))},
         "median_rms": float(np.median(res.rms)) if n else float("nan"),
         "polariscope": pol or {"setting": cfg.optics.polariscope, "chosen": cfg.optics.polariscope},

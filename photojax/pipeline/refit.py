@@ -21,6 +21,7 @@ import numpy as np
 
 from photojax.image.contacts import build_contacts
 from photojax.inverse.halo import select_halo
+from photojax.inverse.illumination import select_illumination
 from photojax.inverse.selection import select_contact_width
 from photojax.inverse.solve import condition_on_zero, fit_forces
 from photojax.pipeline.compare import per_contact, two_sided
@@ -35,8 +36,10 @@ class Solved(NamedTuple):
     mode, how many contacts the model check dropped, how each disk's independent fit started
     ((N,) :class:`~photojax.inverse.result.StartKind` codes), the contact-width selection's
     evidence and, where the term is used, the contacts' arcs (an ``ArcLoad``)
-    (:func:`photojax.inverse.selection.select_contact_width`); the halo selection's evidence and,
-    where used, the halos' ``(K, p)`` (:func:`photojax.inverse.halo.select_halo`)."""
+    (:func:`photojax.inverse.selection.select_contact_width`), the illumination planes'
+    evidence (:func:`photojax.inverse.illumination.select_illumination`; the planes, where
+    used, are the fit's ``illumination``), and the halo selection's evidence and, where used,
+    the halos' ``(K, p)`` (:func:`photojax.inverse.halo.select_halo`)."""
 
     contacts: object
     slots: np.ndarray
@@ -48,6 +51,7 @@ class Solved(NamedTuple):
     start: np.ndarray | None = None
     width: dict | None = None
     arcs: object = None
+    illumination: dict | None = None
     halo: dict | None = None
     halo_stress: tuple | None = None
 
@@ -141,8 +145,13 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     width, hw = {"mode": solver.contact_width, "used": False}, None
     if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
         res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res, noise)
+    illum = {"mode": solver.illumination, "used": False}
+    if solver.illumination != "off" and not solver.newton3:  # a refit of the independent fit, as the width's
+        res, illum = select_illumination(img, (disks, contacts, optics), solver, res, noise, hw)
     halo, hs = {"mode": solver.halo, "used": False}, None
-    if solver.halo != "off" and not solver.newton3:  # the halo refit is independent-mode too
+    if solver.halo != "off" and not solver.newton3 and illum["used"]:
+        halo["skipped"] = "the illumination planes are used: the halo refit does not combine with them"
+    elif solver.halo != "off" and not solver.newton3:  # the halo refit is independent-mode too
         res, halo, hs = select_halo(img, (disks, contacts, optics), solver, res, noise,
                                     None if hw is None else hw.half_width)
     ci, cj, cb = cand
@@ -159,7 +168,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
                 ci, cj, cb = ci[keep], cj[keep], cb[keep]
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
-    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw, halo, hs)
+    return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw, illum, halo, hs)
 
 
 def contact_slots(ci, cj, slots):
