@@ -21,11 +21,18 @@ Settings compared: ``before`` (no retry rounds, ``retry_exclusion = []``: the re
 second on the dense 141 x 17 grid, and the neighbour rounds) and ``after`` (the defaults: then
 the retry rounds of :mod:`photojax.inverse.retry` for the disks still unresolved).
 
-    python benchmarks/convergence.py [--quick] [--disks 64] [--cases high_8_12,movie_100] [--out FILE]
+``--before`` / ``--after`` replace these by other settings (``name=value`` pairs, values as
+Python literals, e.g. ``--before retry_search=0``); ``--seed`` shifts every synthetic case's
+seed (the ``i``-th of ``high_8_12``, ``high_12_20``, ``moderate`` uses ``seed + i``, whichever
+cases run).
+
+    python benchmarks/convergence.py [--quick] [--disks 64] [--seed 11] [--cases high_8_12,movie_100]
+        [--before k=v,...] [--after k=v,...] [--out FILE]
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import tempfile
 import time
 from pathlib import Path
@@ -107,11 +114,35 @@ def measure(case, settings):
             "p95_disk_err": float(np.percentile(w, 95)), "seconds": dt}
 
 
+SHOWN = ("grid_magnitudes", "grid_directions", "rescue", "rescue_grid_magnitudes", "rescue_grid_directions",
+         "retry_exclusion", "retry_search", "warm_refit")
+
+
+def _pairs(text: str) -> dict:
+    """``"a=1,b=[0.2, 0.3]"`` -> ``{"a": 1, "b": (0.2, 0.3)}`` (values as Python literals; a
+    comma inside brackets stays in its value)."""
+    out, depth, cur = {}, 0, ""
+    for ch in text + ",":
+        depth += (ch in "[(") - (ch in "])")
+        if ch == "," and depth == 0:
+            if cur.strip():
+                k, v = cur.split("=", 1)
+                v = ast.literal_eval(v.strip())
+                out[k.strip()] = tuple(v) if isinstance(v, list) else v
+            cur = ""
+        else:
+            cur += ch
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="8 disks per synthetic case, one movie frame")
     ap.add_argument("--disks", type=int, default=0, help="disks per synthetic case (default 24, 8 with --quick)")
     ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
+    ap.add_argument("--seed", type=int, default=11, help="seed of the first synthetic case (default 11)")
+    ap.add_argument("--before", default=None, help="settings of 'before', k=v,... (default retry_exclusion=[])")
+    ap.add_argument("--after", default=None, help="settings of 'after', k=v,... (default: the defaults)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
@@ -120,12 +151,14 @@ def main(argv=None):
     if a.cases:
         names = [c for c in names if c in a.cases.split(",")]
     path = Path(a.out) if a.out else RES / ("convergence_quick.json" if a.quick else "convergence.json")
-    out = {"settings": {k: {f: getattr(v, f) for f in ("grid_magnitudes", "grid_directions", "rescue",
-                                                        "rescue_grid_magnitudes", "rescue_grid_directions", "retry_exclusion")}
-                        for k, v in SETTINGS.items()}, "cases": {}}
-    for i, name in enumerate(names):
+    for k in ("before", "after"):
+        if getattr(a, k) is not None:
+            SETTINGS[k] = SolveSettings(**_pairs(getattr(a, k)))
+    out = {"settings": {k: {f: getattr(v, f) for f in SHOWN} for k, v in SETTINGS.items()}, "seed": a.seed,
+           "cases": {}}
+    for name in names:
         case = movie_case(int(name.split("_")[1]), a.cache) if name.startswith("movie") else \
-            synthetic_case(name, n, 11 + i)
+            synthetic_case(name, n, a.seed + list(SYNTH).index(name))
         if case is None:
             print(f"{name}: no cached movie under {a.cache} (run benchmarks/series.py first); skipped")
             continue

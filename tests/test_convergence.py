@@ -97,3 +97,43 @@ def test_retry_subset_partners():
     np.testing.assert_array_equal(sc.partner, [[scene.WALL, 1], [0, scene.NONE]])
     with pytest.raises(ValueError, match="retry_exclusion"):
         SolveSettings(retry_exclusion=[0.3, 1.5])
+
+
+def test_contact_search_reaches_basin():
+    """One R = 40 px disk at 16 rim fringes, 6 contacts, started from the truth with contact 0's
+    magnitude 1.6x and contact 2's direction 0.4 rad off: Levenberg-Marquardt from there alone
+    ends in a wrong minimum (flagged ``failed``); the per-contact coordinate search of the retry
+    rounds (:func:`photojax.inverse.search.search_disks`), then the same warm fit, converges
+    within 2 %, and never raises the cost of its start."""
+    from photojax.inverse.pixels import build_pixels
+    from photojax.inverse.plan import N_NEAR, plan_frame
+    from photojax.inverse.search import contact_search, search_disks
+
+    rng = np.random.default_rng(5)
+    shape, disks, contacts, forces = synthetic.random_frame(rng, 1, radii=40.0, k=6,
+                                                            fringes=synthetic.rim_fringes_to_scale(16.0), K=6)
+    img = np.asarray(render(shape, disks, contacts, forces, OPT, supersample=2)) + rng.normal(0, 0.015, shape)
+    f, a = np.array(forces.f), np.array(forces.alpha)
+    f[0, 0] *= 1.6
+    a[0, 2] += 0.4
+    start = scene.Forces(f, a)
+    s = SolveSettings(retry_exclusion=(), rescue=0, neighbour_rescue=0, warm_refit="off")
+    warm = np.ones(1, bool)
+    lm = fit_forces(img, disks, contacts, OPT, s, init=start, warm=warm)
+    e0 = _worst(lm, forces, contacts)
+    assert e0[0] > 0.10 and lm.status[0] == Status.FAILED
+    F1 = fringe_force(40.0, OPT.f_sigma, OPT.m_per_px)
+    plan = plan_frame(img, disks, contacts, OPT, s)
+    pix = build_pixels(plan, img.astype(np.float64), None, N_NEAR)
+    x0 = np.concatenate([np.asarray(v) for v in scene.to_fnft(start)], 1) / F1
+    x = search_disks(plan, pix, x0, np.arange(1), 2) * F1
+    res = fit_forces(img, disks, contacts, OPT, s, init=scene.from_fnft(x[:, :6], x[:, 6:]), warm=warm)
+    e = _worst(res, forces, contacts)
+    assert e[0] <= 0.02 and res.status[0] == Status.CONVERGED
+    # the search keeps its start among the candidates: its cost never rises
+    from photojax.scene import nullspace_basis
+    B, free = nullspace_basis(plan.beta, plan.kmask)
+    data = (pix.yv[0], pix.w_fit[0], 0.6 * pix.I0est[0], 1.6 * pix.I0est[0])
+    _, c = contact_search(np.stack([pix.px[0], pix.py[0]], -1), 40.0, plan.beta[0], plan.kmask[0],
+                          B[0] * free[0][None], data, x0[0], dark=bool(plan.dark), blur=0.0, n_sweeps=2)
+    assert np.isfinite(c).all() and c[1] <= c[0]

@@ -401,8 +401,9 @@ class ChunkScheduler:
         return misfitted(self.plan, self.pix, self.best)
 
     def _warm_passes(self, x_init, use_init):
-        """The cold disks as usual, the warm ones from ``x_init`` alone, and a cold refit of
-        the warm fits that did not converge or fail the misfit test (the lower cost kept)."""
+        """The cold disks as usual, the warm ones from ``x_init`` alone, and (``warm_refit``
+        not ``"off"``) a cold refit of the warm fits that did not converge or fail the misfit test (the
+        lower cost kept)."""
         best = self.best
         cold, hot = np.nonzero(~self.warm)[0], np.nonzero(self.warm)[0]
         # the warm pass first: the cold pass's kernels compile ahead meanwhile (disjoint disks)
@@ -411,7 +412,7 @@ class ChunkScheduler:
         if len(cold):
             self._run_pass(cold, x_init, use_init, self._pass_size(len(cold)))
         bad = hot[(best.status[hot] != Status.CONVERGED) | self._misfits()[hot]]
-        if len(bad):
+        if len(bad) and self.s.warm_refit != "off":
             best.start[bad] = StartKind.REFIT
             self._run_pass(bad, x_init, False, self._pass_size(len(bad)))
         self.bs = self.plan.bs

@@ -110,6 +110,10 @@ class SolveSettings(Settings):
                                           hi=1024, integer=True)
     rescue_grid_directions: int = setting(17, "grid_directions of the rescue rounds after the first", lo=3,
                                           hi=129, integer=True)
+    warm_refit: str = setting("auto", "refit cold (from the guess stage) a warm-started disk whose fit does not "
+                              "converge or fails the misfit test, the lower cost kept: 'on', 'off', or 'auto' (on, "
+                              "except in the retry rounds' warm fits, where the cold answer would repeat the "
+                              "frame's own first pass)", choices=("auto", "on", "off"))
     neighbour_rescue: int = setting(4, "rounds restarting the disks that still fail from their converged "
                                     "neighbours' forces on shared contacts (warm, lower cost kept; 0: off)",
                                     lo=0, hi=10, integer=True)
@@ -118,6 +122,11 @@ class SolveSettings(Settings):
         "neighbour rounds, one per distance in turn: refitted from the guess stage with every pixel nearer than it "
         "to a contact left out (fewer, wider fringes: a wider basin), then warm on the ordinary pixels, kept where "
         "the cost per pixel is lower; [] turns them off", units="R", check=lambda v: _distances(v), kind="list")
+    retry_search: int = setting(2, "sweeps of the retry rounds' per-contact coordinate search (each contact's "
+                                "magnitude x direction grid, the others held, on the ordinary pixels), from each "
+                                "round's answer and, after the last round, from the best fit of each disk still "
+                                "unresolved; each result refitted warm, kept where the cost per pixel is lower; 0 "
+                                "turns it off", lo=0, hi=10, integer=True)
     retry_max_fraction: float = setting(0.5, "no retry round when more than this fraction of the frame's disks "
                                         "is unresolved (then the model, not the search, misses the photograph)",
                                         lo=0.0, hi=1.0)

@@ -1,0 +1,103 @@
+"""Per-contact coordinate search of a disk's balanced forces around a fit (the retry rounds).
+
+A disk left in a wrong minimum at many fringes usually has one to three contacts off by a
+factor in magnitude or a few tenths of a radian in direction, the others right; the basin of
+the right answer is about +-5 % per force wide, too narrow for Levenberg-Marquardt to reach
+from there. The search visits the active contacts in turn (Gauss-Seidel) and, for contact
+``k`` with the others held, scores a magnitude x direction grid of its force
+``f_k (cos a_k, sin a_k)``: magnitudes ``g f_k`` and ``g f_mean`` for ``g`` log-spaced over
+``[1/4, 4]`` (``f_mean``: the mean active force, so a contact fitted at zero can come back),
+directions ``a_k + delta`` over ``+-0.8`` rad. Each candidate ``x = [fn, ft]`` (2K,) is
+projected on the disk's balanced subspace, ``x <- B B^T x`` (``B`` (2K, M) orthonormal null
+space of the balance matrix), and scored on the disk's fitted pixels by the image model's
+cost with ``I0`` and background eliminated linearly (variable projection, ``I0`` within
+``[0.6, 1.6]`` of the disk's brightness estimate). The camera blur enters through the local
+model's contrast loss (pixel lists; none on square crops). The best candidate of each step is
+kept (the current ``x`` is one of them, so the cost never rises). The caller refits warm from
+the result and keeps it only where the fit's cost is lower.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from photojax.inverse.model import blur_contrast, fringe_s2, grad_phase_sq, phase_basis, vp_cost_clip
+from photojax.scene import nullspace_basis
+
+__all__ = ["contact_search", "search_disks"]
+
+#: the search grid: magnitude factors (log-spaced over [1/SPAN, SPAN], per reference
+#: magnitude), directions (over +-ARANGE rad)
+N_MAG, SPAN, N_DIR, ARANGE = 25, 4.0, 17, 0.8
+
+
+def _costs(S, dS, X, B, data, spec):
+    """Variable-projection cost (C,) of the candidates ``X`` (C, 2K) (fringe units);
+    ``S`` (P, 2, M) phase basis, ``dS`` its x / y derivatives (local blur) or None."""
+    y, w, lo, hi = data
+    dark, blur = spec
+    th = X @ B
+    ph = jnp.einsum("pcm,nm->npc", S, th)
+    contrast = None
+    if dS is not None:
+        g2 = grad_phase_sq(ph, jnp.einsum("pcm,nm->npc", dS[0], th), jnp.einsum("pcm,nm->npc", dS[1], th))
+        contrast = blur_contrast(g2, blur)
+    s2 = fringe_s2(ph[..., 0] ** 2 + ph[..., 1] ** 2, dark, True, contrast=contrast)
+    c = vp_cost_clip(s2, y, w, lo, hi)[0]
+    return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+
+@partial(jax.jit, static_argnames=("dark", "blur", "n_sweeps"))
+def contact_search(pts, R, beta, kmask, B, data, x0, *, dark: bool, blur: float, n_sweeps: int):
+    """The coordinate search of one disk (module docstring): ``n_sweeps`` sweeps over its
+    active contacts. ``pts`` (P, 2) pixel offsets from the centre (px), ``R`` px, ``beta``
+    / ``kmask`` (K,), ``B`` (2K, M) orthonormal balanced basis (zero columns allowed),
+    ``data = (y, w, I0lo, I0hi)`` (pixel values (P,), fitted pixels (P,) bool, brightness
+    range), ``x0`` (2K,) the start in fringe units. Returns ``(x (2K,), cost (2,))``: the
+    answer and the costs of the projected start and of the answer."""
+    K = beta.shape[0]
+    S = phase_basis(pts, R, beta, kmask, B)
+    dS = None
+    if blur > 0:
+        basis = lambda p: phase_basis(p, R, beta, kmask, B)
+        dS = [jax.jvp(basis, (pts,), (jnp.zeros_like(pts).at[:, i].set(1.0),))[1] for i in (0, 1)]
+    cost = partial(_costs, S, dS, B=B, data=data, spec=(dark, blur))
+    Pb = B @ B.T
+    fac = jnp.asarray(np.geomspace(1.0 / SPAN, SPAN, N_MAG), pts.dtype)
+    dal = jnp.asarray(np.linspace(-ARANGE, ARANGE, N_DIR), pts.dtype)
+    x = x0 @ Pb
+    fmean = jnp.sum(jnp.hypot(x[:K], x[K:]) * kmask) / jnp.maximum(kmask.sum(), 1)
+    act = jnp.argsort(~kmask, stable=True)  # active slots first
+    nact = kmask.sum()
+
+    def step(i, x):
+        k = act[i % jnp.maximum(nact, 1)]
+        f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), 0.05 * fmean)
+        a0 = jnp.arctan2(x[K + k], x[k])
+        fg, ag = jnp.broadcast_arrays(jnp.concatenate([f0 * fac, fmean * fac])[:, None], a0 + dal[None, :])
+        cf, sf = (fg * jnp.cos(ag)).reshape(-1), (fg * jnp.sin(ag)).reshape(-1)
+        X = jnp.broadcast_to(x, (cf.shape[0], 2 * K)).at[:, k].set(cf).at[:, K + k].set(sf)
+        X = jnp.concatenate([x[None], X @ Pb])
+        return X[jnp.argmin(cost(X))]
+
+    x1 = jax.lax.fori_loop(0, n_sweeps * nact, step, x)
+    return x1, cost(jnp.stack([x, x1]))
+
+
+def search_disks(plan, pix, x0, sel, n_sweeps: int) -> np.ndarray:
+    """:func:`contact_search` of the disks ``sel`` (m,) of a frame (its ``plan`` and pixel
+    lists ``pix``) from ``x0`` (m, 2K) (fringe units). Returns the answers (m, 2K) (fringe
+    units)."""
+    blur = float(plan.blur) if plan.side == 0 else 0.0
+    out = np.array(x0, float)
+    for j, i in enumerate(np.asarray(sel)):
+        B, free = nullspace_basis(plan.beta[i:i + 1], plan.kmask[i:i + 1])
+        pts = np.stack([pix.px[i], pix.py[i]], -1).astype(float)
+        data = (pix.yv[i], pix.w_fit[i], 0.6 * pix.I0est[i], 1.6 * pix.I0est[i] + 1e-6)
+        x, _ = contact_search(pts, float(plan.R[i]), plan.beta[i], plan.kmask[i], B[0] * free[0][None], data,
+                              out[j], dark=bool(plan.dark), blur=blur, n_sweeps=int(n_sweeps))
+        out[j] = np.asarray(x)
+    return out
