@@ -143,6 +143,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=11, help="seed of the first synthetic case (default 11)")
     ap.add_argument("--before", default=None, help="settings of 'before', k=v,... (default retry_exclusion=[])")
     ap.add_argument("--after", default=None, help="settings of 'after', k=v,... (default: the defaults)")
+    ap.add_argument("--note", default="", help="a note stored with the results (e.g. the command line)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "photojax_movies"))
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
@@ -155,7 +156,7 @@ def main(argv=None):
         if getattr(a, k) is not None:
             SETTINGS[k] = SolveSettings(**_pairs(getattr(a, k)))
     out = {"settings": {k: {f: getattr(v, f) for f in SHOWN} for k, v in SETTINGS.items()}, "seed": a.seed,
-           "cases": {}}
+           "note": a.note, "cases": {}}
     for name in names:
         case = movie_case(int(name.split("_")[1]), a.cache) if name.startswith("movie") else \
             synthetic_case(name, n, a.seed + list(SYNTH).index(name))

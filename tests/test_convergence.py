@@ -6,7 +6,8 @@ rendered with ``supersample=2`` plus noise 0.015 I0. The seeded frame's first di
 wrong basin from the guess on the guess stage's 36 x 9 refinement grid, with or without one
 rescue round on it; the second rescue round, on the denser grid (``rescue_grid_magnitudes`` x
 ``rescue_grid_directions``), finds the right one. Error: the disk's worst contact over its
-mean force (as ``tests/test_status.py``).
+mean force (as ``tests/test_status.py``). Then the per-contact coordinate search of the retry
+rounds on a disk started off its basin.
 """
 import numpy as np
 import pytest
@@ -15,7 +16,10 @@ from photojax import scene, synthetic
 from photojax.forward.render import render
 from photojax.forward.stress import fringe_force
 from photojax.inverse.guess import GuessSpec
+from photojax.inverse.pixels import build_pixels
+from photojax.inverse.plan import N_NEAR, plan_frame
 from photojax.inverse.result import StartKind
+from photojax.inverse.search import contact_search, search_disks
 from photojax.inverse.settings import SolveSettings
 from photojax.inverse.solve import fit_forces
 from photojax.status import Status
@@ -105,10 +109,6 @@ def test_contact_search_reaches_basin():
     ends in a wrong minimum (flagged ``failed``); the per-contact coordinate search of the retry
     rounds (:func:`photojax.inverse.search.search_disks`), then the same warm fit, converges
     within 2 %, and never raises the cost of its start."""
-    from photojax.inverse.pixels import build_pixels
-    from photojax.inverse.plan import N_NEAR, plan_frame
-    from photojax.inverse.search import contact_search, search_disks
-
     rng = np.random.default_rng(5)
     shape, disks, contacts, forces = synthetic.random_frame(rng, 1, radii=40.0, k=6,
                                                             fringes=synthetic.rim_fringes_to_scale(16.0), K=6)
@@ -131,8 +131,7 @@ def test_contact_search_reaches_basin():
     e = _worst(res, forces, contacts)
     assert e[0] <= 0.02 and res.status[0] == Status.CONVERGED
     # the search keeps its start among the candidates: its cost never rises
-    from photojax.scene import nullspace_basis
-    B, free = nullspace_basis(plan.beta, plan.kmask)
+    B, free = scene.nullspace_basis(plan.beta, plan.kmask)
     data = (pix.yv[0], pix.w_fit[0], 0.6 * pix.I0est[0], 1.6 * pix.I0est[0])
     _, c = contact_search(np.stack([pix.px[0], pix.py[0]], -1), 40.0, plan.beta[0], plan.kmask[0],
                           B[0] * free[0][None], data, x0[0], dark=bool(plan.dark), blur=0.0, n_sweeps=2)

@@ -90,9 +90,11 @@ def _searched(img, disks, contacts, optics, plan, pix, best, sel, x0, noise) -> 
 def retry_unresolved(img, disks: Disks, contacts: Contacts, optics, plan, pix, best, sel, d: float,
                      noise=None) -> int:
     """Refit the disks ``sel`` with the pixels nearer than ``d R`` (R: their median radius) to
-    a contact left out, then warm on the ordinary pixels (module docstring), and update
-    ``best`` (:class:`~photojax.inverse.chunks.Best`, fringe units) in place where the retry's
-    cost per fitted pixel is lower. Returns the number of disks improved."""
+    a contact left out, then warm on the ordinary pixels from that answer and (``retry_search``
+    > 0) from the coordinate search around it (module docstring), and update ``best``
+    (:class:`~photojax.inverse.chunks.Best`, fringe units) in place where a warm fit's cost per
+    fitted pixel is lower. Returns the number of improvements (a disk improved by both warm
+    fits counts twice)."""
     from photojax.inverse.solve import fit_forces  # the driver calls this module
 
     s = plan.settings

@@ -64,7 +64,7 @@ def fit_forces(image, disks: Disks, contacts: Contacts, optics: Optics, settings
         e.g. the previous frame's forces: :func:`photojax.series.warm_start`): no guess stage,
         Levenberg-Marquardt from the start; a warm disk whose fit does not converge or whose
         residual exceeds what noise and model error explain is refitted cold (full guess stage,
-        ``init`` ignored) and the lower cost kept. ``FitResult.start`` says which happened.
+        ``init`` ignored; ``settings.warm_refit``) and the lower cost kept. ``FitResult.start`` says which happened.
         Requires ``init``.
       noise: image noise sigma, or the image file's :class:`~photojax.inverse.noise.NoiseModel`
         (its quantisation step, JPEG) from which each disk's sigma is estimated (default: a
