@@ -10,7 +10,8 @@ unresolved disks alone) with every pixel nearer than ``retry_exclusion R`` to a 
 out, then warm from that answer on the ordinary pixels (no cold refit: that would repeat the
 frame's own first pass). With ``retry_search`` sweeps, a second warm fit starts from the
 per-contact coordinate search (:mod:`~photojax.inverse.search`) around the round's answer, and
-after the last round one more from the search around each disk's best fit so far. A warm
+after the last round one more from the search around each disk's best fit so far, then
+(``retry_beam``) one from each of the best few candidates of every contact's search grid. A warm
 answer replaces the disk's fit where its cost per fitted pixel is lower; the final status is
 decided as for any fit (:func:`~photojax.inverse.result.finalize`), so a retried disk is never
 called converged because it was retried.
@@ -21,19 +22,19 @@ import numpy as np
 
 from photojax.inverse.chunks import unresolved_disks
 from photojax.inverse.result import StartKind
-from photojax.inverse.search import search_disks
+from photojax.inverse.search import beam_disks, search_disks
 from photojax.scene import Contacts, Disks, Forces, from_fnft, subset_frame
 from photojax.status import Status
 
-__all__ = ["retry_rounds", "retry_unresolved", "search_unresolved"]
+__all__ = ["beam_unresolved", "retry_rounds", "retry_unresolved", "search_unresolved"]
 
 
 def retry_rounds(img, disks: Disks, contacts: Contacts, optics, plan, pix, best, noise=None) -> list:
     """One retry round per distance of ``plan.settings.retry_exclusion`` (units of R), each on
     the disks then unresolved (:func:`~photojax.inverse.chunks.unresolved_disks` of the frame's
     ``plan``, ``pix`` and ``best``), while they are at most ``retry_max_fraction`` of the
-    frame, then (``retry_search`` > 0) the search round (:func:`search_unresolved`); ``best`` is
-    updated in place. Returns ``(retried, improved)`` per round."""
+    frame, then (``retry_search`` > 0) the search round (:func:`search_unresolved`) and
+    (``retry_beam`` > 0) the beam round (:func:`beam_unresolved`); ``best`` is updated in place. Returns ``(retried, improved)`` per round."""
     out, s = [], plan.settings
     for d in s.retry_exclusion:
         sel = _retried(plan, pix, best)
@@ -43,7 +44,35 @@ def retry_rounds(img, disks: Disks, contacts: Contacts, optics, plan, pix, best,
     sel = _retried(plan, pix, best) if s.retry_search > 0 and s.retry_exclusion else []
     if len(sel):
         out.append((len(sel), search_unresolved(img, disks, contacts, optics, plan, pix, best, sel, noise)))
+    sel = _retried(plan, pix, best) if s.retry_beam > 0 and s.retry_exclusion else []
+    if len(sel):
+        out.append((len(sel), beam_unresolved(img, disks, contacts, optics, plan, pix, best, sel, noise)))
     return out
+
+
+def beam_unresolved(img, disks: Disks, contacts: Contacts, optics, plan, pix, best, sel, noise=None) -> int:
+    """The beam round: for each disk of ``sel``, the ``retry_beam`` best candidates of each
+    contact's search grid around its best fit (:func:`~photojax.inverse.search.beam_disks`),
+    each a warm start on the ordinary pixels; ``best`` updated in place where a start's cost
+    per fitted pixel is lower. Returns the number of improvements."""
+    X, own = beam_disks(plan, pix, best.x[sel], sel, int(plan.settings.retry_beam))
+    rep = np.asarray(sel)[own]
+    x = X * plan.F1[rep, None]
+    K = plan.K
+    warm = _warm_refit(img, disks, contacts, optics, plan, rep, from_fnft(x[:, :K], x[:, K:]), noise)
+    n, rank = 0, np.zeros(len(rep), int)
+    for j in range(len(sel)):  # each disk's q-th start, q = 0, 1, ...: unique disks per merge
+        rank[own == j] = np.arange((own == j).sum())
+    for q in range(int(rank.max()) + 1 if len(rank) else 0):
+        r = np.nonzero(rank == q)[0]
+        n += _merge(best, _rows(warm, r), rep[r], plan.F1)
+    return n
+
+
+def _rows(res, r):
+    """The rows ``r`` of a fit's per-disk fields that :func:`_merge` reads."""
+    return res._replace(**{k: np.asarray(getattr(res, k))[r] for k in
+                           ("fn", "ft", "cov_x", "I0", "background", "cost", "status", "iterations", "n_pixels")})
 
 
 def _retried(plan, pix, best) -> np.ndarray:

@@ -27,7 +27,7 @@ import numpy as np
 from photojax.inverse.model import blur_contrast, fringe_s2, grad_phase_sq, phase_basis, vp_cost_clip
 from photojax.scene import nullspace_basis
 
-__all__ = ["contact_search", "search_disks"]
+__all__ = ["beam_disks", "contact_beam", "contact_search", "search_disks"]
 
 #: the search grid: magnitude factors (log-spaced over [1/SPAN, SPAN], per reference
 #: magnitude), directions (over +-ARANGE rad)
@@ -85,6 +85,54 @@ def contact_search(pts, R, beta, kmask, B, data, x0, *, dark: bool, blur: float,
 
     x1 = jax.lax.fori_loop(0, n_sweeps * nact, step, x)
     return x1, cost(jnp.stack([x, x1]))
+
+
+@partial(jax.jit, static_argnames=("dark", "blur", "top"))
+def contact_beam(pts, R, beta, kmask, B, data, x0, *, dark: bool, blur: float, top: int):
+    """The ``top`` best candidates of each contact's grid (:func:`contact_search`'s step, the
+    other contacts at ``x0``), projected on the balanced subspace: ``(X (K top, 2K), ok (K
+    top,))`` (fringe units; ``ok`` False on padded slots). Arguments as :func:`contact_search`."""
+    K = beta.shape[0]
+    S = phase_basis(pts, R, beta, kmask, B)
+    dS = None
+    if blur > 0:
+        basis = lambda p: phase_basis(p, R, beta, kmask, B)
+        dS = [jax.jvp(basis, (pts,), (jnp.zeros_like(pts).at[:, i].set(1.0),))[1] for i in (0, 1)]
+    Pb = B @ B.T
+    x = x0 @ Pb
+    fac = jnp.asarray(np.geomspace(1.0 / SPAN, SPAN, N_MAG), pts.dtype)
+    dal = jnp.asarray(np.linspace(-ARANGE, ARANGE, N_DIR), pts.dtype)
+    fmean = jnp.sum(jnp.hypot(x[:K], x[K:]) * kmask) / jnp.maximum(kmask.sum(), 1)
+
+    def one(k):
+        f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), 0.05 * fmean)
+        a0 = jnp.arctan2(x[K + k], x[k])
+        fg, ag = jnp.broadcast_arrays(jnp.concatenate([f0 * fac, fmean * fac])[:, None], a0 + dal[None, :])
+        cf, sf = (fg * jnp.cos(ag)).reshape(-1), (fg * jnp.sin(ag)).reshape(-1)
+        X = jnp.broadcast_to(x, (cf.shape[0], 2 * K)).at[:, k].set(cf).at[:, K + k].set(sf) @ Pb
+        c = _costs(S, dS, X, B, data, (dark, blur))
+        return X[jnp.argsort(c)[:top]]
+
+    X = jax.lax.map(one, jnp.arange(K)).reshape(K * top, 2 * K)
+    return X, jnp.repeat(kmask, top)
+
+
+def beam_disks(plan, pix, x0, sel, top: int):
+    """:func:`contact_beam` of the disks ``sel`` (m,) from ``x0`` (m, 2K) (fringe units):
+    ``(X (q, 2K), owner (q,))``, the candidates of the active contacts and the position in
+    ``sel`` of the disk each belongs to."""
+    blur = float(plan.blur) if plan.side == 0 else 0.0
+    out, own = [], []
+    for j, i in enumerate(np.asarray(sel)):
+        B, free = nullspace_basis(plan.beta[i:i + 1], plan.kmask[i:i + 1])
+        pts = np.stack([pix.px[i], pix.py[i]], -1).astype(float)
+        data = (pix.yv[i], pix.w_fit[i], 0.6 * pix.I0est[i], 1.6 * pix.I0est[i] + 1e-6)
+        X, ok = contact_beam(pts, float(plan.R[i]), plan.beta[i], plan.kmask[i], B[0] * free[0][None], data,
+                             np.asarray(x0[j], float), dark=bool(plan.dark), blur=blur, top=int(top))
+        X = np.asarray(X)[np.asarray(ok)]
+        out.append(X)
+        own.append(np.full(len(X), j))
+    return np.concatenate(out), np.concatenate(own)
 
 
 def search_disks(plan, pix, x0, sel, n_sweeps: int) -> np.ndarray:

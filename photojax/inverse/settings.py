@@ -127,6 +127,10 @@ class SolveSettings(Settings):
                                 "round's answer and, after the last round, from the best fit of each disk still "
                                 "unresolved; each result refitted warm, kept where the cost per pixel is lower; 0 "
                                 "turns it off", lo=0, hi=10, integer=True)
+    retry_beam: int = setting(3, "after the search round, for each disk still unresolved, this many best "
+                              "candidates of each contact's search grid around its best fit, each a warm start "
+                              "on the ordinary pixels, kept where the cost per pixel is lower; 0 turns it off",
+                              lo=0, hi=16, integer=True)
     retry_max_fraction: float = setting(0.5, "no retry round when more than this fraction of the frame's disks "
                                         "is unresolved (then the model, not the search, misses the photograph)",
                                         lo=0.0, hi=1.0)
