@@ -50,6 +50,29 @@ def _costs(S, dS, X, B, data, spec):
     return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
 
+def _basis(pts, R, beta, kmask, B, blur: float):
+    """The phase basis ``S`` (P, 2, M) and, with a blur, its x / y derivatives (else None)."""
+    S = phase_basis(pts, R, beta, kmask, B)
+    if not blur > 0:
+        return S, None
+    basis = lambda p: phase_basis(p, R, beta, kmask, B)
+    return S, [jax.jvp(basis, (pts,), (jnp.zeros_like(pts).at[:, i].set(1.0),))[1] for i in (0, 1)]
+
+
+def _contact_grid(x, k, fmean):
+    """The candidates (C, 2K) of contact ``k``'s grid, the other contacts at ``x``: magnitudes
+    ``SPAN``-wide around the contact's own and around the disk's mean ``fmean``, directions
+    within ``ARANGE`` of its own (fringe units)."""
+    K = x.shape[0] // 2
+    fac = jnp.asarray(np.geomspace(1.0 / SPAN, SPAN, N_MAG), x.dtype)
+    dal = jnp.asarray(np.linspace(-ARANGE, ARANGE, N_DIR), x.dtype)
+    f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), 0.05 * fmean)
+    a0 = jnp.arctan2(x[K + k], x[k])
+    fg, ag = jnp.broadcast_arrays(jnp.concatenate([f0 * fac, fmean * fac])[:, None], a0 + dal[None, :])
+    cf, sf = (fg * jnp.cos(ag)).reshape(-1), (fg * jnp.sin(ag)).reshape(-1)
+    return jnp.broadcast_to(x, (cf.shape[0], 2 * K)).at[:, k].set(cf).at[:, K + k].set(sf)
+
+
 @partial(jax.jit, static_argnames=("dark", "blur", "n_sweeps"))
 def contact_search(pts, R, beta, kmask, B, data, x0, *, dark: bool, blur: float, n_sweeps: int):
     """The coordinate search of one disk (module docstring): ``n_sweeps`` sweeps over its
@@ -59,28 +82,16 @@ def contact_search(pts, R, beta, kmask, B, data, x0, *, dark: bool, blur: float,
     range), ``x0`` (2K,) the start in fringe units. Returns ``(x (2K,), cost (2,))``: the
     answer and the costs of the projected start and of the answer."""
     K = beta.shape[0]
-    S = phase_basis(pts, R, beta, kmask, B)
-    dS = None
-    if blur > 0:
-        basis = lambda p: phase_basis(p, R, beta, kmask, B)
-        dS = [jax.jvp(basis, (pts,), (jnp.zeros_like(pts).at[:, i].set(1.0),))[1] for i in (0, 1)]
+    S, dS = _basis(pts, R, beta, kmask, B, blur)
     cost = partial(_costs, S, dS, B=B, data=data, spec=(dark, blur))
     Pb = B @ B.T
-    fac = jnp.asarray(np.geomspace(1.0 / SPAN, SPAN, N_MAG), pts.dtype)
-    dal = jnp.asarray(np.linspace(-ARANGE, ARANGE, N_DIR), pts.dtype)
     x = x0 @ Pb
     fmean = jnp.sum(jnp.hypot(x[:K], x[K:]) * kmask) / jnp.maximum(kmask.sum(), 1)
     act = jnp.argsort(~kmask, stable=True)  # active slots first
     nact = kmask.sum()
 
     def step(i, x):
-        k = act[i % jnp.maximum(nact, 1)]
-        f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), 0.05 * fmean)
-        a0 = jnp.arctan2(x[K + k], x[k])
-        fg, ag = jnp.broadcast_arrays(jnp.concatenate([f0 * fac, fmean * fac])[:, None], a0 + dal[None, :])
-        cf, sf = (fg * jnp.cos(ag)).reshape(-1), (fg * jnp.sin(ag)).reshape(-1)
-        X = jnp.broadcast_to(x, (cf.shape[0], 2 * K)).at[:, k].set(cf).at[:, K + k].set(sf)
-        X = jnp.concatenate([x[None], X @ Pb])
+        X = jnp.concatenate([x[None], _contact_grid(x, act[i % jnp.maximum(nact, 1)], fmean) @ Pb])
         return X[jnp.argmin(cost(X))]
 
     x1 = jax.lax.fori_loop(0, n_sweeps * nact, step, x)
@@ -93,23 +104,13 @@ def contact_beam(pts, R, beta, kmask, B, data, x0, *, dark: bool, blur: float, t
     other contacts at ``x0``), projected on the balanced subspace: ``(X (K top, 2K), ok (K
     top,))`` (fringe units; ``ok`` False on padded slots). Arguments as :func:`contact_search`."""
     K = beta.shape[0]
-    S = phase_basis(pts, R, beta, kmask, B)
-    dS = None
-    if blur > 0:
-        basis = lambda p: phase_basis(p, R, beta, kmask, B)
-        dS = [jax.jvp(basis, (pts,), (jnp.zeros_like(pts).at[:, i].set(1.0),))[1] for i in (0, 1)]
+    S, dS = _basis(pts, R, beta, kmask, B, blur)
     Pb = B @ B.T
     x = x0 @ Pb
-    fac = jnp.asarray(np.geomspace(1.0 / SPAN, SPAN, N_MAG), pts.dtype)
-    dal = jnp.asarray(np.linspace(-ARANGE, ARANGE, N_DIR), pts.dtype)
     fmean = jnp.sum(jnp.hypot(x[:K], x[K:]) * kmask) / jnp.maximum(kmask.sum(), 1)
 
     def one(k):
-        f0 = jnp.maximum(jnp.hypot(x[k], x[K + k]), 0.05 * fmean)
-        a0 = jnp.arctan2(x[K + k], x[k])
-        fg, ag = jnp.broadcast_arrays(jnp.concatenate([f0 * fac, fmean * fac])[:, None], a0 + dal[None, :])
-        cf, sf = (fg * jnp.cos(ag)).reshape(-1), (fg * jnp.sin(ag)).reshape(-1)
-        X = jnp.broadcast_to(x, (cf.shape[0], 2 * K)).at[:, k].set(cf).at[:, K + k].set(sf) @ Pb
+        X = _contact_grid(x, k, fmean) @ Pb
         c = _costs(S, dS, X, B, data, (dark, blur))
         return X[jnp.argsort(c)[:top]]
 
