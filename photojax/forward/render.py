@@ -239,8 +239,8 @@ def _render_jit(data: _RenderData, *, spec: _RenderSpec):
     column x row broadcast run 2.2x faster than per-disk point lists; a loop is 3x faster
     than one big vmap followed by pasting (the per-disk working set stays in cache) and
     ~100x faster than a scatter (XLA's CPU scatter costs ~150 ns per element)."""
-    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, half_width = data[:13]
-    shape, half, polariscope, supersample, exclusion_px, pad, groups, arc = spec[:8]
+    centers, radii, f, alpha, beta, mask, f_sigma, m_per_px, I0, bg, bg_out, bounds, half_width, hK, hp = data
+    shape, half, polariscope, supersample, exclusion_px, pad, groups, arc, halo = spec
     H, W = shape
     S = 2 * half + 1
     light = _Light(f_sigma, polariscope, supersample, exclusion_px, arc is not None)
@@ -267,7 +267,7 @@ def _render_jit(data: _RenderData, *, spec: _RenderSpec):
         x, y = dx[i][None, :], dy[i][:, None]
         # one sample per pixel: pixels with |x| >= R keep the background (one test, here)
         vals = _intensity_xy(x, y, (radii[i], geo[i, :k * nq], emask[i, :k * nq], I0[i], bg[i]), light,
-                             clip_rim=not single, halo=(data.halo_K[i], data.halo_p[i]) if spec.halo else None)
+                             clip_rim=not single, halo=(hK[i], hp[i]) if halo else None)
         d2 = x * x + y * y
         inside = d2 < radii[i] ** 2 if single else d2 <= (radii[i] + pad) ** 2
         old = jax.lax.dynamic_slice(im, (r0[i], c0[i]), (S, S))

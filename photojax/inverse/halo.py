@@ -180,7 +180,6 @@ def select_halo(image, scene, settings, current: FitResult, noise=None, hw=None)
     ok = hf.npix > 0
     ev |= evidence(hf.cost, hf.cost0, hf.npix, int(ok.sum()) + 1, settings.halo_evidence, mode == "on", disk_extra=1)
     ev |= {"p": hf.p, "K_median": float(np.median(hf.K[ok])) if ok.any() else 0.0, "time_s": time.perf_counter() - t0}
-    used = ev["used"]
-    if not used:
+    if not ev["used"]:
         return current, ev, None
     return hf.result, ev, (np.where(ok, hf.K, 0.0), hf.p)
