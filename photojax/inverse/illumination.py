@@ -72,11 +72,9 @@ def refit_planes(prob, a, settings, illum: int):
     ``planes`` (N, illum) ``gx, gy(, bx, by)`` (relative brightness change, and background
     change in image units, from the centre to the rim), the plane and plain costs (N,) and
     the fitted pixels (N,)."""
-    from photojax.inverse.width import frame_fit, solve_at
+    from photojax.inverse.width import frame_fit, solve_variants
 
-    idx = np.arange(prob.plan.n)
-    rec = solve_at(prob, a, idx, settings.max_steps, settings, illum)
-    rec0 = solve_at(prob, a, idx, settings.max_steps, settings, 0)
+    rec, rec0 = solve_variants(prob, a, np.arange(prob.plan.n), settings.max_steps, settings, (illum, 0))
     M = prob.B.shape[-1]
     # NaN cost, or a brightness run away (I0 against a near-zero phase): the plain refit
     I0, I0_plain = np.abs(rec["params"][:, M]), np.abs(rec0["params"][:, M])

@@ -31,9 +31,10 @@ from photojax.inverse.pixels import build_pixels, bucket
 from photojax.inverse.plan import N_NEAR, plan_frame, validate_inputs
 from photojax.inverse.result import FitResult, FrameFit, finalize
 from photojax.scene import balance_matrix
+from photojax.status import Status
 
 __all__ = ["WidthFit", "WidthProblem", "chunk_bases", "fit_width", "frame_fit", "half_widths", "solve_at",
-           "solve_chunk", "width_problem"]
+           "solve_chunk", "solve_variants", "width_problem"]
 
 #: most disks per compiled chunk of the refit
 CHUNK = 32
@@ -43,6 +44,10 @@ SEARCH_DISKS = 16
 SEARCH_STEPS = 4
 #: quadrature nodes per contact arc
 NODES = 8
+#: LM steps of a refit round (:func:`solve_at`); the disks still iterating after it continue
+ROUND = 8
+#: chunk size of the disks that continue after a round
+STRAGGLER_CHUNK = 8
 
 
 class WidthProblem(NamedTuple):
@@ -141,16 +146,17 @@ def chunk_bases(prob: WidthProblem, a, pad, settings):
                   nodes=NODES if np.any(np.asarray(a)[pad]) else 1, profile=settings.contact_profile, blur=p.blur > 0)
 
 
-def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int = 0):
+def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int = 0, start=None):
     """LM refit of the chunk ``pad`` on its phase ``bases`` ``(S, Sx, Sy)`` from the
     point-load start (with ``illum`` illumination-plane parameters, started at 0:
-    :class:`~photojax.inverse.model.ModelSpec`); the :class:`~photojax.inverse.lsq.LSQResult`."""
+    :class:`~photojax.inverse.model.ModelSpec`), or from ``start`` (len(pad), M + 2 + illum)
+    where given; the :class:`~photojax.inverse.lsq.LSQResult`."""
     p, s = prob.plan, settings
     dev = lambda v: lsq.to_device(np.asarray(v)[pad], p.dtype)
     sw = np.sqrt(np.maximum(prob.w.sum(1), 1.0))
     pm = np.concatenate([prob.free, np.full((p.n, 1), s.fit_I0), np.full((p.n, 1), s.fit_background),
                          np.full((p.n, illum), True)], -1)
-    p0 = np.concatenate([prob.p0, np.zeros((p.n, illum))], -1)
+    p0 = np.concatenate([prob.p0, np.zeros((p.n, illum))], -1)[pad] if start is None else np.asarray(start)
     args = {"S": bases[0], "y": dev(prob.y), "w": lsq.to_device(prob.w[pad]), "B": dev(prob.B),
             "kmask": lsq.to_device(p.kmask[pad]), "pw": dev(s.bound_weight * sw), "bw": dev(s.balance_weight * sw),
             "A": dev(prob.A), "sat": lsq.to_device(np.full(len(pad), prob.pix.sat if prob.pix.censor else np.inf),
@@ -160,7 +166,7 @@ def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int
     if illum:
         args["xy"] = dev(prob.pts / p.R[:, None, None])
     spec = prob.spec._replace(illum=int(illum), gmax=float(s.illumination_max_gradient))
-    return lsq.least_squares(residual_fn(spec), dev(p0), args,
+    return lsq.least_squares(residual_fn(spec), lsq.to_device(p0, p.dtype), args,
                              param_mask=lsq.to_device(pm[pad]), engine=s.engine, max_steps=int(steps), tol=p.tol)
 
 
@@ -169,17 +175,55 @@ def solve_at(prob: WidthProblem, a, idx, steps: int, settings, illum: int = 0, b
     start (and ``illum`` illumination parameters, :func:`solve_chunk`), in chunks.
     ``bases(pad)``: the phase bases ``(S, Sx, Sy)`` of a chunk (default :func:`chunk_bases` at
     ``a``). Returns a dict of host arrays over ``idx``: ``params`` (n, M + 2 + illum),
-    ``cost``, ``status``, ``iterations`` (n,), ``covariance`` (n, M + 2 + illum, M + 2 + illum)."""
-    out = {k: [] for k in ("params", "cost", "status", "iterations", "covariance")}
-    bs = _chunks(len(idx))
+    ``cost``, ``status``, ``iterations`` (n,), ``covariance`` (n, M + 2 + illum, M + 2 + illum).
+
+    A batched LM runs as long as its slowest disk, so each chunk runs :data:`ROUND` steps and
+    its disks still iterating continue from where they stopped, in chunks of
+    :data:`STRAGGLER_CHUNK` on the same bases, :data:`ROUND` steps a round, up to ``steps``
+    in all (Step09: mean 2.4 iterations, one disk at 40, had the whole chunk run 40)."""
+    return solve_variants(prob, a, idx, steps, settings, (illum,), bases)[0]
+
+
+def solve_variants(prob: WidthProblem, a, idx, steps: int, settings, illums=(0,), bases=None) -> list:
+    """:func:`solve_at` once per illumination parameter count of ``illums`` on the same
+    pixels and bases (each chunk's bases computed once: they cost more than the LM); a list of
+    records, one per entry of ``illums``."""
+    idx = np.asarray(idx)
     bases = bases or (lambda pad: chunk_bases(prob, a, pad, settings))
+    outs = [{k: [] for k in ("params", "cost", "status", "iterations", "covariance")} for _ in illums]
+    bs = _chunks(len(idx))
     for c0 in range(0, len(idx), bs):
         sel = idx[c0:c0 + bs]
         pad = np.concatenate([sel, np.full(bs - len(sel), sel[-1])])
-        o = solve_chunk(prob, bases(pad), pad, steps, settings, illum)
-        for k in out:
-            out[k].append(np.asarray(getattr(o, k))[:len(sel)])
-    return {k: np.concatenate(v) for k, v in out.items()}
+        S = bases(pad)
+        for out, illum in zip(outs, illums):
+            rec = _chunk_rounds(prob, S, pad, len(sel), int(steps), settings, int(illum))
+            for k in out:
+                out[k].append(rec[k][:len(sel)])
+    return [{k: np.concatenate(v) for k, v in out.items()} for out in outs]
+
+
+def _chunk_rounds(prob, S, pad, n_real: int, steps: int, settings, illum: int) -> dict:
+    """:func:`solve_at` on one chunk ``pad`` with bases ``S``: a first round, then the rounds
+    of its real disks (the first ``n_real``) that are still iterating."""
+    o = solve_chunk(prob, S, pad, min(steps, ROUND), settings, illum)
+    rec = {k: np.array(getattr(o, k)) for k in ("params", "cost", "status", "iterations", "covariance")}
+    left = steps - ROUND
+    while left > 0:
+        go = np.nonzero(rec["status"][:n_real] == Status.MAX_STEPS)[0]
+        for g0 in range(0, len(go), STRAGGLER_CHUNK):
+            g = go[g0:g0 + STRAGGLER_CHUNK]
+            rows = np.concatenate([g, np.full(STRAGGLER_CHUNK - len(g), g[-1])])
+            on = lsq.to_device(rows)
+            o = solve_chunk(prob, tuple(x[on] for x in S), pad[rows], min(left, ROUND), settings, illum,
+                            rec["params"][rows])
+            for k in ("params", "cost", "status", "covariance"):
+                rec[k][g] = np.asarray(getattr(o, k))[:len(g)]
+            rec["iterations"][g] += np.asarray(o.iterations)[:len(g)]
+        if not len(go):
+            break
+        left -= ROUND
+    return rec
 
 
 class WidthFit(NamedTuple):
