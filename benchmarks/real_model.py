@@ -32,9 +32,12 @@ S9 = {"detect": {"radius_ranges": [[45, 56], [68, 80]]}}
 SHOHAM = {"image": {"disk_channel": "green", "fringe_channel": "green"}, "optics": {"polariscope": "bright"}}
 HOPPER = {"image": {"disk_channel": "red", "fringe_channel": "red"}, "detect": {"radius_ranges": [[105, 140]]}}
 IMAGES = {f"Step09-000{f}": (f"step09/Step09-000{f}.tif", S9) for f in (1, 2, 3, 4)}
-IMAGES |= {"Step06-0011": ("step06/Step06-0011.jpg", {}), "hopper": ("hopper/hopper.jpg", HOPPER),
-           "DSC_0022": ("shoham_day4/DSC_0022.jpg", SHOHAM)}
+IMAGES |= {"Step06-0011": ("step06/Step06-0011.jpg", {}),
+           "hopper": ("hopper/hopper.jpg", HOPPER)}
+IMAGES |= {f"DSC_00{f}": (f"shoham_day4/DSC_00{f}.jpg", SHOHAM) for f in range(19, 25)}
 TERMS = ("contact_width", "halo", "illumination")
+#: the two settings compared: every optional term off, and each on "auto"
+SETTINGS = {"point": {}, "photograph": {"preset": "photograph"}}
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -67,6 +70,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="Step09 frame 1 only")
     p.add_argument("--only", nargs="*", help="image names (keys of IMAGES)")
+    p.add_argument("--settings", nargs="*", default=list(SETTINGS), choices=list(SETTINGS),
+                   help="which settings to run (default both); the others keep their stored rows")
     a = p.parse_args(argv)
     names = ["Step09-0001"] if a.quick else (a.only or list(IMAGES))
     path = RES / "real_model.json"
@@ -77,11 +82,13 @@ def main(argv=None):
         if not (REAL / rel).exists():
             print(f"{rel} absent: skipped")
             continue
-        row = {}
-        for label, solver in (("point", {}), ("photograph", {"preset": "photograph"})):
+        row = out.get(name, {})
+        for label in a.settings:
+            solver = SETTINGS[label]
             row[label] = measure(REAL / rel, _merge(cfg, {"solver": solver}))
             print(name, label, json.dumps(row[label], default=float), flush=True)
-        row["solve_time_ratio"] = row["photograph"]["solve_s"] / max(row["point"]["solve_s"], 1e-9)
+        if "point" in row and "photograph" in row:
+            row["solve_time_ratio"] = row["photograph"]["solve_s"] / max(row["point"]["solve_s"], 1e-9)
         out[name] = row
         write_json_atomic(path, out)
     print("wrote", path)

@@ -92,3 +92,31 @@ def test_halo_selection_leaves_point_load_frames_alone(seed):
     point = fit_forces(img, disks, contacts, OPT, st)
     res, ev, halo = select_halo(img, (disks, contacts, OPT), st, point)
     assert not ev["used"] and halo is None and res is point, ev
+
+
+def test_halo_with_the_illumination_planes():
+    """A frame with halos (0.05 f_sigma) under a lighting gradient (brightness 0.7 to 1.3
+    across it): the planes are selected first, then the halo refit carries them, and the
+    two terms together recover the forces (each alone does not)."""
+    from photojax.inverse.illumination import select_illumination
+
+    img, disks, contacts, forces, K = _halo_frame(3, 0.05)
+    H, W = img.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    light = 1.0 + 1.2 * (xx - W / 2) / W + 0.6 * (yy - H / 2) / H
+    lit = img * light
+    st = SolveSettings(halo="auto", illumination="auto")
+    scene = (disks, contacts, OPT)
+    point = fit_forces(lit, disks, contacts, OPT, st)
+    planes, ev_p = select_illumination(lit, scene, st, point)
+    res, ev, halo = select_halo(lit, scene, st, planes)
+    e = [_median_err(r, forces, contacts) for r in (point, planes, res)]
+    print(f"\nhalo + lighting: median |F| error point {e[0]:.4f}, planes {e[1]:.4f}, planes + halo {e[2]:.5f}; {ev_p}; {ev}")
+    assert ev_p["used"] and ev["used"] and halo is not None
+    assert res.illumination is not None and res.illumination.shape == (len(K), 2)
+    g = res.illumination
+    assert np.all(g[:, 0] > 0) and np.all(g[:, 1] > 0)  # brighter to the right and down
+    assert e[2] < 0.005 and e[1] > 3 * e[2]
+    # halo-only, without the planes, on the same lit frame: far worse
+    res_h, ev_h, _ = select_halo(lit, scene, st, point)
+    assert _median_err(res_h, forces, contacts) > 2 * e[2]

@@ -126,3 +126,26 @@ def test_blurred_float32_frame():
     worst = lambda r: np.max(np.where(m, np.abs(np.asarray(r.forces.f) - f.f) / np.where(m, f.f, 1.0), 0.0), 1)
     good = worst(point) < 0.05
     assert good.any() and np.all(worst(res)[good] < 0.01) and np.all(worst(res)[good] < worst(point)[good])
+
+
+def test_rounds_match_one_long_run(width_frame, monkeypatch):
+    """The refit's rounds (a few LM steps, then the disks still iterating continue from there,
+    in chunks of 8) reach the answer of one uninterrupted run of the same budget."""
+    import photojax.inverse.width as W
+
+    img, scene, f, s, point, (res, ev, arcs) = width_frame
+    prob = W.width_problem(img, scene, s, point)
+    a = np.asarray(arcs.half_width)
+    idx = np.arange(prob.plan.n)
+    monkeypatch.setattr(W, "ROUND", 2)  # short rounds: every disk here needs 4-6 steps
+    rounds = W.solve_at(prob, a, idx, s.max_steps, s)
+    assert rounds["iterations"].max() > 2 * W.ROUND  # disks went on for several rounds
+    monkeypatch.setattr(W, "ROUND", s.max_steps)
+    once = W.solve_at(prob, a, idx, s.max_steps, s)
+    np.testing.assert_allclose(rounds["cost"], once["cost"], rtol=1e-6)
+    M = prob.B.shape[-1]
+    np.testing.assert_allclose(rounds["params"][:, :M], once["params"][:, :M], rtol=1e-4, atol=1e-6)
+    # the two variants of one call share the bases and equal two separate calls
+    planes, plain = W.solve_variants(prob, a, idx, s.max_steps, s, (2, 0))
+    np.testing.assert_allclose(plain["cost"], once["cost"], rtol=1e-6)
+    assert np.all(planes["cost"] <= plain["cost"] * (1 + 1e-6))

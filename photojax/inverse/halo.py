@@ -16,7 +16,8 @@ Levenberg-Marquardt fit of :mod:`photojax.inverse.width` on that augmented basis
 from the frame's answer at ``a = 0``: ``a`` per disk, ``p`` per frame, the best of
 :data:`HALO_P` on the :data:`SEARCH_DISKS` disks fitted worst (or ``solver.halo_p``). The same
 refit without the column, on the same pixels and LM budget, gives the cost for the model
-selection (:func:`select_halo`).
+selection (:func:`select_halo`). Where the frame uses the illumination planes
+(:mod:`photojax.inverse.illumination`), both refits carry them, started from the frame's.
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ import numpy as np
 from photojax.inverse import lsq
 from photojax.inverse.result import FitResult, finalize
 from photojax.inverse.selection import evidence
-from photojax.inverse.width import WidthProblem, chunk_bases, frame_fit, solve_at, width_problem
+from photojax.inverse.width import WidthProblem, chunk_bases, frame_fit, solve_at, solve_variants, width_problem
 
 __all__ = ["HALO_P", "HaloFit", "augment", "fit_halo", "halo_column", "select_halo"]
 
@@ -82,13 +83,19 @@ def augment(prob: WidthProblem) -> WidthProblem:
     return prob._replace(B=B, free=free, p0=p0)
 
 
-def _bases(aug: WidthProblem, hw, p: float, settings):
+def _bases(aug: WidthProblem, hw, p: float, settings, loads=None):
     """``bases(pad)`` of :func:`~photojax.inverse.width.solve_at`: the load basis at the arc
-    half-lengths ``hw`` (N, K) px with the halo column of exponent ``p`` last."""
+    half-lengths ``hw`` (N, K) px with the halo column of exponent ``p`` last. ``loads``: an
+    optional dict keeping each chunk's load basis across calls (the search tries several
+    ``p`` on one chunk: the load basis, the costly part, is the same)."""
     plan = aug.plan
+    loads = {} if loads is None else loads
 
     def bases(pad):
-        S = chunk_bases(aug, hw, pad, settings)  # last column 0 (B's zero column)
+        key = np.asarray(pad).tobytes()
+        if key not in loads:
+            loads[key] = chunk_bases(aug, hw, pad, settings)  # last column 0 (B's zero column)
+        S = loads[key]
         dev = lambda v: lsq.to_device(np.asarray(v)[pad], plan.dtype)
         h = _columns(dev(aug.pts), dev(plan.R), jnp.asarray(p, plan.dtype), blur=plan.blur > 0)
         return tuple(s.at[..., -1].set(c) for s, c in zip(S, h))
@@ -115,32 +122,43 @@ class HaloFit(NamedTuple):
     npix: np.ndarray
 
 
-def _search(aug: WidthProblem, hw, settings, score) -> float:
+def _search(aug: WidthProblem, hw, settings, score, illum: int = 0) -> float:
     """The frame's exponent: the lowest summed cost over :data:`HALO_P` of the
     :data:`SEARCH_DISKS` disks with data and the highest ``score`` (N,)."""
     ok = aug.w.sum(1) > 0
     idx = np.sort(np.argsort(-np.where(ok, score, -np.inf), kind="stable")[:min(SEARCH_DISKS, int(ok.sum()))])
     if len(idx) == 0:
         return HALO_P[0]
-    costs = [solve_at(aug, hw, idx, SEARCH_STEPS, settings, bases=_bases(aug, hw, p, settings))["cost"].sum() for p in HALO_P]
+    loads = {}
+    costs = [solve_at(aug, hw, idx, SEARCH_STEPS, settings, illum, _bases(aug, hw, p, settings, loads))["cost"].sum()
+             for p in HALO_P]
     return HALO_P[int(np.argmin(costs))]
 
 
-def fit_halo(prob: WidthProblem, settings, f_sigma: float, hw=None, score=None) -> HaloFit:
+def fit_halo(prob: WidthProblem, settings, f_sigma: float, hw=None, score=None, illum: int = 0) -> HaloFit:
     """Fit the frame's halo exponent (or take ``settings.halo_p``) and every disk's amplitude
     (``settings.max_steps`` LM steps from ``prob``'s start); ``f_sigma`` (N/m) converts the
     amplitudes to ``K``; ``hw`` (N, K): the contacts' arc half-lengths (px; None: point
     loads); ``score`` (N,): the disks searched for the exponent are those scoring highest
-    (default: the most fitted pixels). The same refit without the halo gives ``cost0``."""
+    (default: the most fitted pixels); ``illum``: illumination-plane parameters per disk,
+    fitted with the halo (their start in ``prob``:
+    :func:`~photojax.inverse.illumination.carry_planes`). The same refit without the halo
+    gives ``cost0``."""
+    from photojax.inverse.illumination import plane_values
+
     plan = prob.plan
     hw = np.zeros(plan.kmask.shape) if hw is None else np.asarray(hw, float)
     aug = augment(prob)
     score = prob.w.sum(1).astype(float) if score is None else np.asarray(score, float)
-    p = _search(aug, hw, settings, score) if settings.halo_p == "fit" else float(settings.halo_p)
+    p = _search(aug, hw, settings, score, illum) if settings.halo_p == "fit" else float(settings.halo_p)
     idx = np.arange(plan.n)
-    rec = solve_at(aug, hw, idx, settings.max_steps, settings, bases=_bases(aug, hw, p, settings))
-    rec0 = solve_at(prob, hw, idx, settings.max_steps, settings)
+    # without the halo: its column held at 0, on the same bases (computed once)
+    held = aug._replace(free=np.concatenate([prob.free, np.zeros((plan.n, 1), bool)], -1))
+    rec, rec0 = solve_variants(aug, hw, idx, settings.max_steps, settings, (illum, illum),
+                               _bases(aug, hw, p, settings), [aug, held])
     res = finalize(plan, prob.pix, frame_fit(aug, rec), prob.A)
+    if illum:
+        res = res._replace(illumination=plane_values(rec, aug.B.shape[-1], settings))
     a = rec["params"][:, prob.B.shape[-1]].astype(float)
     return HaloFit(res, p, a, a * float(f_sigma) / (2.0 * math.pi * p), rec["cost"].astype(float),
                    rec0["cost"].astype(float), prob.w.sum(1).astype(float))
@@ -174,9 +192,14 @@ def select_halo(image, scene, settings, current: FitResult, noise=None, hw=None)
     if mode == "off":
         return current, ev, None
     t0 = time.perf_counter()
+    from photojax.inverse.illumination import carry_planes
+
     prob = width_problem(image, scene, settings, current, noise)
+    illum = 0 if current.illumination is None else int(np.shape(current.illumination)[1])
+    if illum:  # the planes the frame selected are refitted with the halo (and without, for cost0)
+        prob = carry_planes(prob, current.illumination, settings)
     # the exponent is searched on the disks fitted worst (residual over noise)
-    hf = fit_halo(prob, settings, float(scene[2].f_sigma), hw, np.nan_to_num(current.rms / current.noise))
+    hf = fit_halo(prob, settings, float(scene[2].f_sigma), hw, np.nan_to_num(current.rms / current.noise), illum)
     ok = hf.npix > 0
     ev |= evidence(hf.cost, hf.cost0, hf.npix, int(ok.sum()) + 1, settings.halo_evidence, mode == "on", disk_extra=1)
     ev |= {"p": hf.p, "K_median": float(np.median(hf.K[ok])) if ok.any() else 0.0, "time_s": time.perf_counter() - t0}

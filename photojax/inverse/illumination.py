@@ -53,12 +53,40 @@ PIXEL_SIGMA = 12.0 ** -0.5
 #: polariscope ran to I0 = 2e5, the others 0.01-0.15)
 I0_LIMIT = 4.0
 
-__all__ = ["I0_LIMIT", "PIXEL_SIGMA", "illuminated", "n_params", "refit_planes", "select_illumination"]
+__all__ = ["I0_LIMIT", "PIXEL_SIGMA", "carry_planes", "illuminated", "n_params", "pixel_area", "refit_planes",
+           "select_illumination"]
 
 
 def n_params(settings) -> int:
     """Illumination parameters per disk: 2 (brightness plane), 4 with ``illumination_background``."""
     return 4 if settings.illumination_background else 2
+
+
+def pixel_area(prob):
+    """The width problem ``prob`` with the pixels' own area added to its blur
+    (:data:`PIXEL_SIGMA` in quadrature): the blur every refit with planes models."""
+    b = float(np.hypot(prob.plan.blur, PIXEL_SIGMA))
+    return prob._replace(plan=prob.plan._replace(blur=b), spec=prob.spec._replace(blur=b))
+
+
+def carry_planes(prob, planes, settings):
+    """The width problem ``prob`` (:class:`~photojax.inverse.width.WidthProblem`) refitted
+    with a fit's illumination ``planes`` (N, 2 or 4) as the start of its plane parameters (the
+    inverse of :func:`~photojax.inverse.model.plane_gradient` for ``gx, gy``), with
+    :func:`pixel_area`: a later term's refit keeps the planes the frame selected."""
+    g = np.asarray(planes, float)
+    gmax = float(settings.illumination_max_gradient)
+    q = g.copy()
+    q[:, :2] = g[:, :2] / np.sqrt(np.maximum(gmax ** 2 - np.sum(g[:, :2] ** 2, -1, keepdims=True), 1e-12))
+    return pixel_area(prob)._replace(p0=np.concatenate([prob.p0, q], -1))
+
+
+def plane_values(rec, M: int, settings) -> np.ndarray:
+    """The planes (N, 2 or 4) ``gx, gy(, bx, by)`` of a refit record's parameters after the
+    ``M`` force coordinates, ``I0`` and ``bg``."""
+    q = rec["params"][:, M + 2:].astype(float)
+    q[:, :2] = np.asarray(plane_gradient(q[:, :2], float(settings.illumination_max_gradient)))
+    return q
 
 
 def refit_planes(prob, a, settings, illum: int):
@@ -79,9 +107,7 @@ def refit_planes(prob, a, settings, illum: int):
     # NaN cost, or a brightness run away (I0 against a near-zero phase): the plain refit
     I0, I0_plain = np.abs(rec["params"][:, M]), np.abs(rec0["params"][:, M])
     worse = ~(rec["cost"] <= rec0["cost"]) | ~(I0 <= I0_LIMIT * np.maximum(I0_plain, prob.pix.I0est))
-    q = rec["params"][:, M + 2:].astype(float)
-    q[:, :2] = np.asarray(plane_gradient(q[:, :2], float(settings.illumination_max_gradient)))
-    planes = np.where(worse[:, None], 0.0, q)
+    planes = np.where(worse[:, None], 0.0, plane_values(rec, M, settings))
     keep = {"params": rec["params"][:, :M + 2], "covariance": rec["covariance"][:, :M + 2, :M + 2]}
     keep |= {k: rec[k] for k in ("cost", "status", "iterations")}
     for k in keep:
@@ -126,9 +152,7 @@ def select_illumination(image, scene, settings, fit: FitResult, noise=None, arcs
         return fit, ev | {"skipped": "exact blur model (the refit's local blur model is the less accurate there)"}
     t0 = time.perf_counter()
     illum = n_params(settings)
-    prob = width_problem(image, scene, settings, fit, noise)
-    b = float(np.hypot(prob.plan.blur, PIXEL_SIGMA))  # the pixels' area (see the module docstring)
-    prob = prob._replace(plan=prob.plan._replace(blur=b), spec=prob.spec._replace(blur=b))
+    prob = pixel_area(width_problem(image, scene, settings, fit, noise))  # see the module docstring
     a = np.zeros_like(prob.fk) if arcs is None else np.broadcast_to(np.asarray(arcs.half_width, float),
                                                                     prob.fk.shape)
     res, planes, cost, cost0, npix = refit_planes(prob, a, settings, illum)

@@ -58,7 +58,8 @@ class WidthProblem(NamedTuple):
       B, free, A: (N, 2K, M) force basis, (N, M) real columns, (N, 3, 2K) balance matrix.
       pts, y, w, inside: (N, Pl, 2) fitted pixel coordinates (px), (N, Pl) values, valid
         slots and inside-disk flags.
-      p0: (N, M + 2) the point-load answer ``[theta, I0, bg]`` (fringe units).
+      p0: (N, M + 2) the point-load answer ``[theta, I0, bg]`` (fringe units), optionally
+        followed by illumination-plane parameters (:func:`~photojax.inverse.illumination.carry_planes`).
       fk: (N, K) the point-load force magnitudes in fringe units.
       spec: the :class:`~photojax.inverse.model.ModelSpec`.
     """
@@ -156,7 +157,11 @@ def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int
     sw = np.sqrt(np.maximum(prob.w.sum(1), 1.0))
     pm = np.concatenate([prob.free, np.full((p.n, 1), s.fit_I0), np.full((p.n, 1), s.fit_background),
                          np.full((p.n, illum), True)], -1)
-    p0 = np.concatenate([prob.p0, np.zeros((p.n, illum))], -1)[pad] if start is None else np.asarray(start)
+    if start is None:  # illumination parameters the problem does not start start at 0
+        n_par = prob.B.shape[-1] + 2 + illum
+        p0 = np.concatenate([prob.p0[:, :n_par], np.zeros((p.n, max(n_par - prob.p0.shape[1], 0)))], -1)[pad]
+    else:
+        p0 = np.asarray(start)
     args = {"S": bases[0], "y": dev(prob.y), "w": lsq.to_device(prob.w[pad]), "B": dev(prob.B),
             "kmask": lsq.to_device(p.kmask[pad]), "pw": dev(s.bound_weight * sw), "bw": dev(s.balance_weight * sw),
             "A": dev(prob.A), "sat": lsq.to_device(np.full(len(pad), prob.pix.sat if prob.pix.censor else np.inf),
@@ -184,20 +189,22 @@ def solve_at(prob: WidthProblem, a, idx, steps: int, settings, illum: int = 0, b
     return solve_variants(prob, a, idx, steps, settings, (illum,), bases)[0]
 
 
-def solve_variants(prob: WidthProblem, a, idx, steps: int, settings, illums=(0,), bases=None) -> list:
+def solve_variants(prob: WidthProblem, a, idx, steps: int, settings, illums=(0,), bases=None, problems=None) -> list:
     """:func:`solve_at` once per illumination parameter count of ``illums`` on the same
     pixels and bases (each chunk's bases computed once: they cost more than the LM); a list of
-    records, one per entry of ``illums``."""
+    records, one per entry of ``illums``. ``problems``: optionally one problem per variant in
+    place of ``prob``, differing from it in ``free`` only (e.g. a column held at its start)."""
     idx = np.asarray(idx)
     bases = bases or (lambda pad: chunk_bases(prob, a, pad, settings))
+    problems = problems or [prob] * len(illums)
     outs = [{k: [] for k in ("params", "cost", "status", "iterations", "covariance")} for _ in illums]
     bs = _chunks(len(idx))
     for c0 in range(0, len(idx), bs):
         sel = idx[c0:c0 + bs]
         pad = np.concatenate([sel, np.full(bs - len(sel), sel[-1])])
         S = bases(pad)
-        for out, illum in zip(outs, illums):
-            rec = _chunk_rounds(prob, S, pad, len(sel), int(steps), settings, int(illum))
+        for out, illum, pv in zip(outs, illums, problems):
+            rec = _chunk_rounds(pv, S, pad, len(sel), int(steps), settings, int(illum))
             for k in out:
                 out[k].append(rec[k][:len(sel)])
     return [{k: np.concatenate(v) for k, v in out.items()} for out in outs]

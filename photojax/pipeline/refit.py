@@ -149,9 +149,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
     if solver.illumination != "off" and not solver.newton3:  # a refit of the independent fit, as the width's
         res, illum = select_illumination(img, (disks, contacts, optics), solver, res, noise, hw)
     halo, hs = {"mode": solver.halo, "used": False}, None
-    if solver.halo != "off" and not solver.newton3 and illum["used"]:
-        halo["skipped"] = "the illumination planes are used: the halo refit does not combine with them"
-    elif solver.halo != "off" and not solver.newton3:  # the halo refit is independent-mode too
+    if solver.halo != "off" and not solver.newton3:  # independent-mode too; it carries the planes
         res, halo, hs = select_halo(img, (disks, contacts, optics), solver, res, noise,
                                     None if hw is None else hw.half_width)
     ci, cj, cb = cand
