@@ -87,15 +87,20 @@ def _bases(aug: WidthProblem, hw, p: float, settings, loads=None):
     """``bases(pad)`` of :func:`~photojax.inverse.width.solve_at`: the load basis at the arc
     half-lengths ``hw`` (N, K) px with the halo column of exponent ``p`` last. ``loads``: an
     optional dict keeping each chunk's load basis across calls (the search tries several
-    ``p`` on one chunk: the load basis, the costly part, is the same)."""
+    ``p`` on one chunk: the load basis, the costly part, is the same); without it nothing is
+    kept (a frame's chunks are visited once)."""
     plan = aug.plan
-    loads = {} if loads is None else loads
 
-    def bases(pad):
+    def load_basis(pad):
+        if loads is None:
+            return chunk_bases(aug, hw, pad, settings)
         key = np.asarray(pad).tobytes()
         if key not in loads:
-            loads[key] = chunk_bases(aug, hw, pad, settings)  # last column 0 (B's zero column)
-        S = loads[key]
+            loads[key] = chunk_bases(aug, hw, pad, settings)
+        return loads[key]
+
+    def bases(pad):
+        S = load_basis(pad)  # last column 0 (B's zero column)
         dev = lambda v: lsq.to_device(np.asarray(v)[pad], plan.dtype)
         h = _columns(dev(aug.pts), dev(plan.R), jnp.asarray(p, plan.dtype), blur=plan.blur > 0)
         return tuple(s.at[..., -1].set(c) for s, c in zip(S, h))

@@ -157,7 +157,7 @@ def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int
     sw = np.sqrt(np.maximum(prob.w.sum(1), 1.0))
     pm = np.concatenate([prob.free, np.full((p.n, 1), s.fit_I0), np.full((p.n, 1), s.fit_background),
                          np.full((p.n, illum), True)], -1)
-    if start is None:  # illumination parameters the problem does not start start at 0
+    if start is None:  # plane parameters missing from the problem's start begin at 0
         n_par = prob.B.shape[-1] + 2 + illum
         p0 = np.concatenate([prob.p0[:, :n_par], np.zeros((p.n, max(n_par - prob.p0.shape[1], 0)))], -1)[pad]
     else:
@@ -218,6 +218,8 @@ def _chunk_rounds(prob, S, pad, n_real: int, steps: int, settings, illum: int) -
     left = steps - ROUND
     while left > 0:
         go = np.nonzero(rec["status"][:n_real] == Status.MAX_STEPS)[0]
+        if not len(go):
+            break
         for g0 in range(0, len(go), STRAGGLER_CHUNK):
             g = go[g0:g0 + STRAGGLER_CHUNK]
             rows = np.concatenate([g, np.full(STRAGGLER_CHUNK - len(g), g[-1])])
@@ -227,8 +229,6 @@ def _chunk_rounds(prob, S, pad, n_real: int, steps: int, settings, illum: int) -
             for k in ("params", "cost", "status", "covariance"):
                 rec[k][g] = np.asarray(getattr(o, k))[:len(g)]
             rec["iterations"][g] += np.asarray(o.iterations)[:len(g)]
-        if not len(go):
-            break
         left -= ROUND
     return rec
 
