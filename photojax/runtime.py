@@ -10,9 +10,10 @@ Environment variables (read once, when :mod:`photojax.runtime` is first imported
 ======================== ============ ==========================================================
 variable                 default      effect
 ======================== ============ ==========================================================
-``PHOTOJAX_CACHE_DIR``   ``~/.cache/  persistent XLA compilation cache of the command line;
-                         photojax/    ``none`` disables it (:func:`enable_compilation_cache`)
-                         jax``
+``PHOTOJAX_CACHE_DIR``   ``~/.cache/  persistent XLA compilation cache of the command line (at most
+                         photojax/    1 GiB, least recently used entries dropped first, shared
+                         jax``        safely by parallel processes); ``none`` disables it
+                                      (:func:`enable_compilation_cache`)
 ``PHOTOJAX_MALLOC``      (tuned)      ``default`` leaves glibc's malloc settings alone
                                       (:func:`tune_malloc`)
 ``PHOTOJAX_YNN``         ``0``        ``1`` keeps XLA:CPU's YNNPACK fusions in the solver kernels
@@ -116,6 +117,9 @@ def preimport(modules=LAZY_IMPORTS) -> None:
     threading.Thread(target=run, name="photojax-imports", daemon=True).start()
 
 
+CACHE_MAX_BYTES = 1 << 30  # 1 GiB; a full Step09-to-shoham session leaves ~60 MB
+
+
 def enable_compilation_cache() -> str | None:
     """Persistent XLA compilation cache (compiled solvers are reused by the next process:
     a first frame no longer pays its compilation). Directory ``$PHOTOJAX_CACHE_DIR``, default
@@ -131,6 +135,10 @@ def enable_compilation_cache() -> str | None:
         # every kernel, small ones included: ~80 kernels of < 0.5 s each still cost ~4 s per
         # process when only the big ones are cached (1200-disk frame, measured)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        # a size cap turns on JAX's LRU mode, which holds a file lock around every read and
+        # write: processes sharing the folder (Dask workers, parallel runs) never read an entry
+        # another is still writing (without the lock one can, and XLA's loader trusts the bytes)
+        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     except Exception:  # noqa: BLE001 - a cache is an optimisation, never an error
         return None
     return path

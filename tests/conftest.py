@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import jax
@@ -5,6 +6,9 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# no persistent compilation cache in the tests: each run compiles from scratch, as CI does, and
+# parallel test workers never share one cache folder (test_runtime checks the cache itself)
+os.environ["PHOTOJAX_CACHE_DIR"] = "none"
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
