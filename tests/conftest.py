@@ -1,4 +1,7 @@
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
@@ -6,9 +9,11 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-# no persistent compilation cache in the tests: each run compiles from scratch, as CI does, and
-# parallel test workers never share one cache folder (test_runtime checks the cache itself)
-os.environ["PHOTOJAX_CACHE_DIR"] = "none"
+# each test worker (and the command lines it starts) has a persistent compilation cache of its
+# own, new for the run: parallel workers never share one folder (test_runtime checks sharing)
+_CACHE = tempfile.mkdtemp(prefix=f"photojax-jax-{os.environ.get('PYTEST_XDIST_WORKER', 'main')}-")
+os.environ["PHOTOJAX_CACHE_DIR"] = _CACHE
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"

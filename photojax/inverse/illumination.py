@@ -43,7 +43,7 @@ import time
 
 import numpy as np
 
-from photojax.inverse.model import plane_gradient
+from photojax.inverse.model import plane_gradient, plane_parameters
 from photojax.inverse.result import FitResult, finalize
 
 #: sigma (px) of a pixel's area (a 1-px box: 1 / sqrt(12)), added in quadrature to the camera blur in the refit
@@ -71,13 +71,11 @@ def pixel_area(prob):
 
 def carry_planes(prob, planes, settings):
     """The width problem ``prob`` (:class:`~photojax.inverse.width.WidthProblem`) refitted
-    with a fit's illumination ``planes`` (N, 2 or 4) as the start of its plane parameters (the
-    inverse of :func:`~photojax.inverse.model.plane_gradient` for ``gx, gy``), with
+    with a fit's illumination ``planes`` (N, 2 or 4) as the start of its plane parameters
+    (``gx, gy`` through :func:`~photojax.inverse.model.plane_parameters`), with
     :func:`pixel_area`: a later term's refit keeps the planes the frame selected."""
-    g = np.asarray(planes, float)
-    gmax = float(settings.illumination_max_gradient)
-    q = g.copy()
-    q[:, :2] = g[:, :2] / np.sqrt(np.maximum(gmax ** 2 - np.sum(g[:, :2] ** 2, -1, keepdims=True), 1e-12))
+    q = np.array(planes, float)
+    q[:, :2] = plane_parameters(q[:, :2], float(settings.illumination_max_gradient))
     return pixel_area(prob)._replace(p0=np.concatenate([prob.p0, q], -1))
 
 

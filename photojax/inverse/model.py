@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from photojax.forward.optics import cos_sqrt, fast_cos
 from photojax.forward.render import gaussian_blur
@@ -152,6 +153,13 @@ def plane_gradient(q, gmax):
     ``q`` (..., 2): ``|g| < gmax`` (with ``gmax < 1`` the brightness stays positive over the
     disk), ``g ~ gmax q`` near 0, smooth everywhere."""
     return gmax * q / jnp.sqrt(1.0 + jnp.sum(q * q, -1, keepdims=True))
+
+
+def plane_parameters(g, gmax):
+    """The inverse of :func:`plane_gradient`: ``q = g / sqrt(gmax^2 - |g|^2)`` (..., 2) for
+    gradients ``g`` (..., 2) with ``|g| < gmax`` (NumPy; a start for a refit)."""
+    g = np.asarray(g, float)
+    return g / np.sqrt(np.maximum(gmax ** 2 - np.sum(g * g, -1, keepdims=True), 1e-12))
 
 
 def illumination(spec: ModelSpec, params, args, M: int):
