@@ -21,6 +21,8 @@ variable                 default      effect
 ``PHOTOJAX_PRECOMPILE``  ``1``        ``0`` compiles the solver's kernels on first use instead of
                                       ahead in a worker thread (:data:`PRECOMPILE`)
 ``PHOTOJAX_THREADS``     CPU count    threads of the host-side block work (:func:`disk_blocks`)
+``PHOTOJAX_BASIS_MB``    ``1024``     memory (MB) a frame's refits may keep their phase bases in, to
+                                      reuse them across terms (:data:`BASIS_CACHE_BYTES`)
 ======================== ============ ==========================================================
 """
 from __future__ import annotations
@@ -29,8 +31,8 @@ import concurrent.futures as cf
 import os
 import sys
 
-__all__ = ["JIT_OPTIONS", "JIT_OPTIONS_GUESS", "PRECOMPILE", "compile_pool", "disk_blocks",
-           "enable_compilation_cache", "preimport", "threads", "tune_malloc", "worker"]
+__all__ = ["BASIS_CACHE_BYTES", "CACHE_MAX_BYTES", "JIT_OPTIONS", "JIT_OPTIONS_GUESS", "PRECOMPILE", "compile_pool",
+           "disk_blocks", "enable_compilation_cache", "preimport", "threads", "tune_malloc", "worker"]
 
 
 def _jit_options() -> dict:
@@ -53,6 +55,9 @@ JIT_OPTIONS = _jit_options()
 JIT_OPTIONS_GUESS = {**JIT_OPTIONS, "xla_cpu_use_fusion_emitters": False} if JIT_OPTIONS else {}
 #: compile each chunk shape's kernels in a worker thread ahead of use (results identical)
 PRECOMPILE = os.environ.get("PHOTOJAX_PRECOMPILE", "1") != "0"
+#: bytes of phase bases a frame's model-term refits keep for reuse
+#: (:func:`photojax.inverse.width.basis_cache`; beyond it they are recomputed, results identical)
+BASIS_CACHE_BYTES = int(float(os.environ.get("PHOTOJAX_BASIS_MB", "1024")) * 2 ** 20)
 
 
 def threads() -> int:

@@ -117,6 +117,12 @@ def test_halo_with_the_illumination_planes():
     g = res.illumination
     assert np.all(g[:, 0] > 0) and np.all(g[:, 1] > 0)  # brighter to the right and down
     assert e[2] < 0.005 and e[1] > 3 * e[2]
+    # the pipeline's sequence, whose refits share their phase bases: the same answer
+    from photojax.pipeline.refit import model_terms
+
+    shared, (_, _, ev_ps, ev_s, _) = model_terms(lit, scene, st, point, None)
+    assert ev_ps["used"] and ev_s["used"] and ev_s["p"] == ev["p"]
+    np.testing.assert_allclose(shared.fn, res.fn, rtol=1e-9, atol=1e-12)
     # halo-only, without the planes, on the same lit frame: far worse
     res_h, ev_h, _ = select_halo(lit, scene, st, point)
     assert _median_err(res_h, forces, contacts) > 2 * e[2]

@@ -149,3 +149,29 @@ def test_rounds_match_one_long_run(width_frame, monkeypatch):
     planes, plain = W.solve_variants(prob, a, idx, s.max_steps, s, (2, 0))
     np.testing.assert_allclose(plain["cost"], once["cost"], rtol=1e-6)
     assert np.all(planes["cost"] <= plain["cost"] * (1 + 1e-6))
+
+
+def test_basis_cache_serves_the_same_bases(width_frame):
+    """Within :func:`basis_cache` a chunk's bases are computed once and served again, whole
+    or as rows gathered for another chunk; other arcs are computed anew; outside it, nothing
+    is kept; a zero budget keeps nothing."""
+    import photojax.inverse.width as W
+
+    img, scene, f, s, point, (res, ev, arcs) = width_frame
+    prob = W.width_problem(img, scene, s, point)
+    a, pad = np.asarray(arcs.half_width), np.arange(prob.plan.n)
+    fresh = [np.asarray(x) for x in W.chunk_bases(prob, a, pad, s)]
+    with W.basis_cache() as cache:
+        first = W.chunk_bases(prob, a, pad, s)
+        assert cache.bytes > 0 and W.chunk_bases(prob, a, pad, s) is first
+        for x, y in zip(W.chunk_bases(prob, a, pad[[3, 1, 1]], s), fresh):
+            np.testing.assert_array_equal(np.asarray(x), y[[3, 1, 1]])
+        held = cache.bytes
+        half = W.chunk_bases(prob, 0.5 * a, pad, s)
+        assert cache.bytes == 2 * held and not np.allclose(np.asarray(half[0]), fresh[0])
+        with W.basis_cache() as inner:
+            assert inner is cache
+    assert W._ACTIVE.get() is None
+    with W.basis_cache(budget=0) as empty:
+        W.chunk_bases(prob, a, pad, s)
+        assert empty.bytes == 0 and not empty.rows

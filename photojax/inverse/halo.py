@@ -33,7 +33,8 @@ import numpy as np
 from photojax.inverse import lsq
 from photojax.inverse.result import FitResult, finalize
 from photojax.inverse.selection import evidence
-from photojax.inverse.width import WidthProblem, chunk_bases, frame_fit, solve_at, solve_variants, width_problem
+from photojax.inverse.width import (WidthProblem, basis_cache, chunk_bases, frame_fit, solve_at, solve_variants,
+                                    width_problem)
 
 __all__ = ["HALO_P", "HaloFit", "augment", "fit_halo", "halo_column", "select_halo"]
 
@@ -83,27 +84,18 @@ def augment(prob: WidthProblem) -> WidthProblem:
     return prob._replace(B=B, free=free, p0=p0)
 
 
-def _bases(aug: WidthProblem, hw, p: float, settings, loads=None):
+def _bases(aug: WidthProblem, hw, p: float, settings):
     """``bases(pad)`` of :func:`~photojax.inverse.width.solve_at`: the load basis at the arc
-    half-lengths ``hw`` (N, K) px with the halo column of exponent ``p`` last. ``loads``: an
-    optional dict keeping each chunk's load basis across calls (the search tries several
-    ``p`` on one chunk: the load basis, the costly part, is the same); without it nothing is
-    kept (a frame's chunks are visited once)."""
-    plan = aug.plan
-
-    def load_basis(pad):
-        if loads is None:
-            return chunk_bases(aug, hw, pad, settings)
-        key = np.asarray(pad).tobytes()
-        if key not in loads:
-            loads[key] = chunk_bases(aug, hw, pad, settings)
-        return loads[key]
+    half-lengths ``hw`` (N, K) px (:func:`~photojax.inverse.width.chunk_bases` of the problem
+    without the halo column: the same bases as the other refits', reused from the active
+    :func:`~photojax.inverse.width.basis_cache`) with the halo column of exponent ``p`` last."""
+    plan, plain = aug.plan, aug._replace(B=aug.B[..., :-1])
 
     def bases(pad):
-        S = load_basis(pad)  # last column 0 (B's zero column)
+        S = chunk_bases(plain, hw, pad, settings)
         dev = lambda v: lsq.to_device(np.asarray(v)[pad], plan.dtype)
         h = _columns(dev(aug.pts), dev(plan.R), jnp.asarray(p, plan.dtype), blur=plan.blur > 0)
-        return tuple(s.at[..., -1].set(c) for s, c in zip(S, h))
+        return tuple(jnp.concatenate([s, c[..., None]], -1) for s, c in zip(S, h))
 
     return bases
 
@@ -134,9 +126,9 @@ def _search(aug: WidthProblem, hw, settings, score, illum: int = 0) -> float:
     idx = np.sort(np.argsort(-np.where(ok, score, -np.inf), kind="stable")[:min(SEARCH_DISKS, int(ok.sum()))])
     if len(idx) == 0:
         return HALO_P[0]
-    loads = {}
-    costs = [solve_at(aug, hw, idx, SEARCH_STEPS, settings, illum, _bases(aug, hw, p, settings, loads))["cost"].sum()
-             for p in HALO_P]
+    with basis_cache():  # the load basis of the searched disks, computed once for every exponent
+        costs = [solve_at(aug, hw, idx, SEARCH_STEPS, settings, illum, _bases(aug, hw, p, settings))["cost"].sum()
+                 for p in HALO_P]
     return HALO_P[int(np.argmin(costs))]
 
 

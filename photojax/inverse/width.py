@@ -16,6 +16,9 @@ The refit models blur with the local plane-wave model on pixel lists (the point-
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import hashlib
 from functools import partial
 from typing import NamedTuple
 
@@ -23,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from photojax import runtime
 from photojax.forward.stress import arc_nodes
 from photojax.inverse import lsq
 from photojax.inverse.chunks import adaptive_exclusion, force_basis
@@ -33,8 +37,8 @@ from photojax.inverse.result import FitResult, FrameFit, finalize
 from photojax.scene import balance_matrix
 from photojax.status import Status
 
-__all__ = ["WidthFit", "WidthProblem", "chunk_bases", "fit_width", "frame_fit", "half_widths", "solve_at",
-           "solve_chunk", "solve_variants", "width_problem"]
+__all__ = ["BasisCache", "WidthFit", "WidthProblem", "basis_cache", "chunk_bases", "fit_width", "frame_fit",
+           "half_widths", "solve_at", "solve_chunk", "solve_variants", "width_problem"]
 
 #: most disks per compiled chunk of the refit
 CHUNK = 32
@@ -138,13 +142,80 @@ def _chunks(n: int):
     return min(CHUNK, max(8, 1 << (max(n, 1) - 1).bit_length()))
 
 
+class BasisCache:
+    """Phase bases of a frame's refits, per disk, keyed by a digest of everything they depend
+    on (pixels, radius, contact angles and mask, arc half-lengths, force basis, nodes, profile,
+    blur derivatives, dtype): the width, illumination and halo refits of one frame fit the
+    same pixels at the same arcs, and the bases cost more than the LM (Step09: 1.5-1.8 s of a
+    32-disk chunk's refit). Holds at most ``budget`` bytes; what does not fit is recomputed."""
+
+    def __init__(self, budget: int):
+        self.budget, self.bytes, self.rows = int(budget), 0, {}
+
+    @staticmethod
+    def keys(prob: WidthProblem, a, pad, static) -> list:
+        p, out = prob.plan, []
+        for i in np.asarray(pad):
+            h = hashlib.blake2b(repr(static).encode(), digest_size=16)
+            for v in (prob.pts[i], p.R[i], p.beta[i], p.kmask[i], np.asarray(a)[i], prob.B[i]):
+                h.update(np.ascontiguousarray(v).tobytes())
+            out.append(h.digest())
+        return out
+
+    def get(self, keys):
+        """The chunk's ``(S, Sx, Sy)`` if every disk is held (one stored chunk as it was, or
+        its rows gathered), else None."""
+        locs = [self.rows.get(k) for k in keys]
+        if any(loc is None for loc in locs):
+            return None
+        first = locs[0][0]
+        if all(arr is first for arr, _ in locs) and [r for _, r in locs] == list(range(first[0].shape[0])):
+            return first
+        return tuple(jnp.stack([arr[j][r] for arr, r in locs]) for j in range(3))
+
+    def put(self, keys, bases) -> None:
+        size = sum(x.nbytes for x in {id(x): x for x in bases}.values())
+        if self.bytes + size > self.budget:
+            return
+        self.bytes += size
+        for r, k in enumerate(keys):
+            self.rows.setdefault(k, (bases, r))
+
+
+_ACTIVE: contextvars.ContextVar = contextvars.ContextVar("photojax_basis_cache", default=None)
+
+
+@contextlib.contextmanager
+def basis_cache(budget: int | None = None):
+    """Within it, :func:`chunk_bases` keeps and reuses bases (:class:`BasisCache`, at most
+    ``budget`` bytes, default :data:`photojax.runtime.BASIS_CACHE_BYTES`); nested uses share
+    the outer cache. The bases are released when the outermost one ends."""
+    if _ACTIVE.get() is not None:
+        yield _ACTIVE.get()
+        return
+    token = _ACTIVE.set(BasisCache(runtime.BASIS_CACHE_BYTES if budget is None else budget))
+    try:
+        yield _ACTIVE.get()
+    finally:
+        _ACTIVE.reset(token)
+
+
 def chunk_bases(prob: WidthProblem, a, pad, settings):
     """``(S, Sx, Sy)`` of the disks ``pad`` (a full chunk) at arc half-lengths ``a`` (N, K) px
-    (one node per contact where every ``a`` is 0: the point loads, exactly)."""
+    (one node per contact where every ``a`` is 0: the point loads, exactly); from the active
+    :func:`basis_cache` where it holds them."""
     p = prob.plan
+    static = (NODES if np.any(np.asarray(a)[pad]) else 1, settings.contact_profile, p.blur > 0, str(p.dtype))
+    cache = _ACTIVE.get()
+    keys = cache.keys(prob, a, pad, static) if cache is not None else None
+    if keys is not None and (held := cache.get(keys)) is not None:
+        return held
     dev = lambda v: lsq.to_device(np.asarray(v)[pad], p.dtype)
-    return _bases(dev(prob.pts), dev(p.R), dev(p.beta), lsq.to_device(p.kmask[pad]), dev(a), dev(prob.B),
-                  nodes=NODES if np.any(np.asarray(a)[pad]) else 1, profile=settings.contact_profile, blur=p.blur > 0)
+    out = _bases(dev(prob.pts), dev(p.R), dev(p.beta), lsq.to_device(p.kmask[pad]), dev(a), dev(prob.B),
+                 nodes=static[0], profile=static[1], blur=static[2])
+    if keys is not None:
+        cache.put(keys, out)
+    return out
 
 
 def solve_chunk(prob: WidthProblem, bases, pad, steps: int, settings, illum: int = 0, start=None):

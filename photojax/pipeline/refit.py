@@ -24,10 +24,11 @@ from photojax.inverse.halo import select_halo
 from photojax.inverse.illumination import select_illumination
 from photojax.inverse.selection import select_contact_width
 from photojax.inverse.solve import condition_on_zero, fit_forces
+from photojax.inverse.width import basis_cache
 from photojax.pipeline.compare import per_contact, two_sided
 from photojax.scene import Forces
 
-__all__ = ["Solved", "contact_slots", "independent_problem", "relayout", "significant", "solve_contacts"]
+__all__ = ["Solved", "contact_slots", "independent_problem", "model_terms", "relayout", "significant", "solve_contacts"]
 
 
 class Solved(NamedTuple):
@@ -142,16 +143,7 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
                                                                           first)
     protect, vis = protect[kept], vis[kept]
     started = res.start  # how the point-load fit started (the width refit starts from it)
-    width, hw = {"mode": solver.contact_width, "used": False}, None
-    if solver.contact_width != "off" and not solver.newton3:  # the width refit is independent-mode
-        res, width, hw = select_contact_width(img, (disks, contacts, optics), solver, res, noise)
-    illum = {"mode": solver.illumination, "used": False}
-    if solver.illumination != "off" and not solver.newton3:  # a refit of the independent fit, as the width's
-        res, illum = select_illumination(img, (disks, contacts, optics), solver, res, noise, hw)
-    halo, hs = {"mode": solver.halo, "used": False}, None
-    if solver.halo != "off" and not solver.newton3:  # independent-mode too; it carries the planes
-        res, halo, hs = select_halo(img, (disks, contacts, optics), solver, res, noise,
-                                    None if hw is None else hw.half_width)
+    res, (width, hw, illum, halo, hs) = model_terms(img, (disks, contacts, optics), solver, res, noise)
     ci, cj, cb = cand
     two = two_sided(res, slots[vis], ci[vis], cj[vis])
     mode = "independent"
@@ -167,6 +159,28 @@ def solve_contacts(img, disks, cand, optics, cfg, previous=None, *, keep=None, v
                 contacts, slots = _build(n, ci, cj, cb, img.dtype)
                 res = fit(contacts, True)
     return Solved(contacts, slots, res, (ci, cj, cb), two, mode, dropped, started, width, hw, illum, halo, hs)
+
+
+def model_terms(img, scene, solver, res, noise):
+    """The independent fit ``res`` refitted with the model terms the frame needs, in turn:
+    contact width, illumination planes, halo (each :func:`~photojax.inverse.selection.select_contact_width`,
+    :func:`~photojax.inverse.illumination.select_illumination`, :func:`~photojax.inverse.halo.select_halo`;
+    independent mode only). The three refits fit the same pixels at the same arcs and share
+    their phase bases (:func:`~photojax.inverse.width.basis_cache`).
+    Returns ``(result, (width, arcs, illumination, halo, halos))``: the evidence dicts, the
+    contacts' arcs and the halos' ``(K, p)`` (None where unused)."""
+    off = solver.newton3
+    width, hw = {"mode": solver.contact_width, "used": False}, None
+    illum = {"mode": solver.illumination, "used": False}
+    halo, hs = {"mode": solver.halo, "used": False}, None
+    with basis_cache():
+        if solver.contact_width != "off" and not off:
+            res, width, hw = select_contact_width(img, scene, solver, res, noise)
+        if solver.illumination != "off" and not off:
+            res, illum = select_illumination(img, scene, solver, res, noise, hw)
+        if solver.halo != "off" and not off:  # it carries the planes
+            res, halo, hs = select_halo(img, scene, solver, res, noise, None if hw is None else hw.half_width)
+    return res, (width, hw, illum, halo, hs)
 
 
 def contact_slots(ci, cj, slots):
