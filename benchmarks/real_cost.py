@@ -11,15 +11,10 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
 from photojax.files import write_json_atomic
-
-ROOT = Path(__file__).resolve().parents[1]
-REAL = (ROOT / ".." / "shared" / "data" / "real").resolve()
-CFG = {"detect": {"radius_ranges": [[45, 56], [68, 80]]}}
-SETTINGS = {"point": {}, "photograph": {"preset": "photograph"}}
-TERMS = ("contact_width", "illumination", "halo")
+from real_model import REAL, ROOT, SETTINGS, TERMS  # the Step09 settings of the quality benchmark
+from real_model import S9 as CFG
 
 
 def solve(path, label):

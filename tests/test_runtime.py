@@ -28,7 +28,8 @@ def _run(folder, n):
     env = dict(os.environ, PHOTOJAX_CACHE_DIR=str(folder), JAX_PLATFORMS="cpu")
     procs = [subprocess.Popen([sys.executable, "-c", _JOB, str(folder)], env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(n)]
-    return [(p.wait(timeout=300), *p.communicate()) for p in procs]
+    outs = [p.communicate(timeout=300) for p in procs]
+    return [(p.returncode, *o) for p, o in zip(procs, outs)]
 
 
 def test_cache_shared_by_concurrent_processes(tmp_path):

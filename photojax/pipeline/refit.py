@@ -169,16 +169,16 @@ def model_terms(img, scene, solver, res, noise):
     their phase bases (:func:`~photojax.inverse.width.basis_cache`).
     Returns ``(result, (width, arcs, illumination, halo, halos))``: the evidence dicts, the
     contacts' arcs and the halos' ``(K, p)`` (None where unused)."""
-    off = solver.newton3
+    independent = not solver.newton3  # the refits are independent-mode
     width, hw = {"mode": solver.contact_width, "used": False}, None
     illum = {"mode": solver.illumination, "used": False}
     halo, hs = {"mode": solver.halo, "used": False}, None
     with basis_cache():
-        if solver.contact_width != "off" and not off:
+        if solver.contact_width != "off" and independent:
             res, width, hw = select_contact_width(img, scene, solver, res, noise)
-        if solver.illumination != "off" and not off:
+        if solver.illumination != "off" and independent:
             res, illum = select_illumination(img, scene, solver, res, noise, hw)
-        if solver.halo != "off" and not off:  # it carries the planes
+        if solver.halo != "off" and independent:  # it carries the planes
             res, halo, hs = select_halo(img, scene, solver, res, noise, None if hw is None else hw.half_width)
     return res, (width, hw, illum, halo, hs)
 
