@@ -17,7 +17,8 @@ machine), in a second process that finds the compiled solvers in that cache (eve
 
 Usage: ``python benchmarks/frame.py [--quick] [--out benchmarks/results/frame.json]``.
 ``--quick``: a 300-disk synthetic frame and Step09 only; ``--n``, ``--subsample`` and
-``--independent`` override the frame size and solver settings (recorded in the JSON). Results are written after every
+``--independent`` override the frame size and solver settings (recorded in the JSON);
+``--no-real`` leaves out the real photographs. Results are written after every
 case (JSON), so a run stopped early keeps what it measured.
 """
 from __future__ import annotations
@@ -186,6 +187,7 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=None, help="disks in the synthetic frame (default 1200, quick 300)")
     ap.add_argument("--subsample", type=int, default=None, help="solver.subsample (default: the config default)")
     ap.add_argument("--independent", action="store_true", help="solver.newton3 = false (one fit per disk)")
+    ap.add_argument("--no-real", action="store_true", help="the synthetic frame only (no real photographs)")
     a = ap.parse_args(argv)
     out = Path(a.out or ROOT / "benchmarks" / "results" / ("frame_quick.json" if a.quick else "frame.json"))
     # a fresh, empty persistent compilation cache: the first solve below is a true cold start
@@ -217,7 +219,7 @@ def main(argv=None):
                       title=f"synthetic {n} disks")
     except Exception as e:  # figure is optional
         print("overlay failed:", e, file=sys.stderr)
-    for c in real_cases(a.quick, extra):
+    for c in () if a.no_real else real_cases(a.quick, extra):
         res["cases"].append(c)
         write_json_atomic(out, res)
         print(json.dumps(c, indent=1, default=str), flush=True)

@@ -43,8 +43,10 @@ else
 fi
 run forward 90 $PY benchmarks/forward.py $QUICK
 if [[ $MODE == cpu ]]; then
-  run speed_vs_error 300 $PY benchmarks/speed_vs_error.py --quick --no-pepe --no-big --out "$DEST/speed_vs_error"
-  run frame 300 $PY benchmarks/frame.py --quick --n 40 --independent --out "$DEST/frame.json"
+  # CPU mode checks that each script runs end to end: two settings of a small suite, a
+  # synthetic frame without the real photographs (the test suite covers those)
+  run speed_vs_error 300 $PY benchmarks/speed_vs_error.py --quick --n 24 --only default f32 --no-pepe --no-big --out "$DEST/speed_vs_error"
+  run frame 300 $PY benchmarks/frame.py --quick --n 40 --independent --no-real --out "$DEST/frame.json"
 else
   run speed_vs_error 200 $PY benchmarks/speed_vs_error.py --no-pepe --out "$DEST/speed_vs_error"
   run frame 150 $PY benchmarks/frame.py --subsample 2 --out "$DEST/frame.json"

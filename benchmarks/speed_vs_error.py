@@ -14,7 +14,7 @@
 
 Writes ``benchmarks/results/speed_vs_error.json`` and ``.png``.
 
-    python benchmarks/speed_vs_error.py [--quick] [--no-pepe] [--no-big]
+    python benchmarks/speed_vs_error.py [--quick] [--no-pepe] [--no-big] [--n N] [--only LABEL ...]
 """
 from __future__ import annotations
 
@@ -232,9 +232,10 @@ def main(argv=None):
     ap.add_argument("--no-pepe", action="store_true")
     ap.add_argument("--no-big", action="store_true")
     ap.add_argument("--only", nargs="*", help="run only these settings labels")
+    ap.add_argument("--n", type=int, default=None, help="disks in the suite (default 200, quick 48)")
     ap.add_argument("--out", default=str(RES / ("speed_vs_error_quick" if "--quick" in (argv or sys.argv) else "speed_vs_error")))
     a = ap.parse_args(argv)
-    n = 48 if a.quick else 200
+    n = a.n or (48 if a.quick else 200)
     frames = suite(n)
     settings = [("default", {}), ("bounds off", dict(bounds=False)), ("fast preset", dict(preset="fast")), ("2 starts", dict(n_starts=2)),
                 ("sub2", dict(subsample=2)), ("f32", dict(dtype=np.float32)),
