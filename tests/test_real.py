@@ -132,10 +132,12 @@ def test_step09_and_step06_end_to_end(real_data, tmp_path):
     trk = read_centers(real_data / "step06" / "centers_tracked.txt")
     adj = read_adjacency(real_data / "step09" / "pegs2_reference" / "Adjacency_list.txt")
     pos = read_centers(real_data / "step09" / "particle_positions.txt")
+    unloaded = []
     for p in s9 + s6:
         from pathlib import Path
 
         s = json.loads((out / Path(p).stem / "summary.json").read_text())
+        unloaded += s["unloaded_residual"]["over_noise"]
         print(f"\n{Path(p).name}: {s['n_disks']} disks, {s['n_contacts']} contacts, Z {s['Z']:.2f}, "
               f"fit correlation {s['fit_correlation']:.3f}, radius classes {s['radius_ranges']}, "
               f"time {s['timings_s']['total']:.1f} s")
@@ -155,6 +157,9 @@ def test_step09_and_step06_end_to_end(real_data, tmp_path):
             assert ts["median"] < two_pegs["median"]
         else:
             assert 27 <= s["n_disks"] <= 31
+    # the disks left unloaded show a frozen-in texture well above the noise (docs/status.md)
+    print(f"unloaded disks' residual over noise: {np.round(unloaded, 1).tolist()}")
+    assert len(unloaded) >= 2 and np.median(unloaded) > 3
     # Step06: detected centres agree with the tracked centres of the run
     import pandas as pd
 

@@ -9,8 +9,11 @@ import pandas as pd
 
 from photojax.scene import WALL, Contacts, Disks, Forces, Optics
 
-__all__ = ["contact_gap_correction", "disk_interior", "fit_correlation", "forces_correlation", "pegs_forces",
-           "per_contact", "two_sided", "two_sided_stats"]
+__all__ = ["UNLOADED_INNER", "contact_gap_correction", "disk_interior", "fit_correlation", "forces_correlation",
+           "pegs_forces", "per_contact", "two_sided", "two_sided_stats", "unloaded_residual"]
+
+#: fraction of R within which :func:`unloaded_residual` reads a disk (off the rim band)
+UNLOADED_INNER = 0.85
 
 
 def contact_gap_correction(ddf, ci, cj, *, max_frac: float = 0.05) -> float:
@@ -99,6 +102,52 @@ def fit_correlation(observed, fitted, disks: Disks, *, interior=None) -> float:
     if a.size < 3 or a.std() == 0 or b.std() == 0:
         return float("nan")
     return float(np.corrcoef(a, b)[0, 1])
+
+
+def unloaded_residual(observed, fitted, disks: Disks, fit, inner: float = UNLOADED_INNER) -> dict:
+    """What no load model explains: the residual of the disks the fit leaves unloaded.
+
+    On a disk with no force (every contact's ``f`` 0, e.g. by the zero-force test of
+    ``docs/status.md``) the residual ``observed - fitted`` within ``inner R`` of the centre is
+    the image noise alone if the disk is stress-free and evenly transparent; frozen-in stress
+    or uneven transmission raise it. Disks with fewer than half of that disc inside the image,
+    and those without data, are left out.
+
+    Args:
+      observed, fitted: (H, W) the fringe image and the image rendered from the fit.
+      disks: the fit's :class:`~photojax.scene.Disks` (centres and radii, px).
+      fit: its :class:`~photojax.inverse.FitResult` (``forces.f`` (N, K), ``status``, ``noise`` (N,)).
+      inner: the disc read, in units of R.
+
+    Returns:
+      ``{"ids": [...], "residual_std": [...], "over_noise": [...], "over_noise_median": x}``:
+      the unloaded disks (0-based rows), their residual std (image units) and its ratio to their
+      noise estimate, and the median ratio (None without such a disk): about 1 where the
+      unloaded disks show only noise.
+    """
+    from photojax.status import Status
+
+    f = np.nan_to_num(np.asarray(fit.forces.f, float))
+    flat = np.all(f == 0.0, axis=1) & (np.asarray(fit.status) != Status.NO_DATA)
+    obs, fim = np.asarray(observed), np.asarray(fitted)
+    H, W = obs.shape
+    cen, rad = np.asarray(disks.centers, float), np.asarray(disks.radii, float)
+    ids, std = [], []
+    for i in np.nonzero(flat)[0]:
+        (x, y), r = cen[i], inner * rad[i]
+        y0, y1 = max(int(y - r), 0), min(int(y + r) + 2, H)
+        x0, x1 = max(int(x - r), 0), min(int(x + r) + 2, W)
+        Y, X = np.ogrid[y0:y1, x0:x1]
+        m = (X - x) ** 2 + (Y - y) ** 2 <= r * r
+        if m.sum() < 0.5 * math.pi * r * r:
+            continue
+        ids.append(int(i))
+        std.append(float(np.std(obs[y0:y1, x0:x1][m].astype(float) - fim[y0:y1, x0:x1][m])))
+    noise = np.asarray(fit.noise, float)
+    ratio = [s / noise[i] if noise[i] > 0 else float("nan") for s, i in zip(std, ids)]  # no noise read: NaN
+    finite = [v for v in ratio if math.isfinite(v)]
+    return {"ids": ids, "residual_std": std, "over_noise": ratio,
+            "over_noise_median": float(np.median(finite)) if finite else None}
 
 
 def forces_correlation(observed, disks: Disks, contacts: Contacts, forces: Forces, optics: Optics) -> float:

@@ -45,7 +45,7 @@ import pandas as pd
 
 from photojax import runtime
 from photojax.inverse.result import BOUNDS_CODES, bounds_codes
-from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit_correlation
+from photojax.pipeline.compare import contact_gap_correction, disk_interior, fit_correlation, unloaded_residual
 from photojax.pipeline.config import Config, validate_config
 from photojax.scene import Disks, Forces
 
@@ -306,6 +306,7 @@ class _Found(NamedTuple):
     touch: np.ndarray  #: (C,) bool, kept contacts that touch (geometry)
     seeded: bool = False
     polariscope: dict | None = None  #: the choice of ``optics.polariscope = "auto"``
+    unloaded: dict | None = None  #: :func:`~photojax.pipeline.compare.unloaded_residual`
 
 
 def _bounds_summary(res, contacts, solver) -> dict:
@@ -323,7 +324,7 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
     from photojax import __version__
     from photojax import analysis as A
 
-    ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch, seeded, pol = parts
+    ddf, ranges, walls, sig, cand, dr, solved, corr, frame, touch, seeded, pol, unloaded = parts
     ci, cj, _ = solved.cand
     res, contacts, rat, P = solved.fit, solved.contacts, analysis.rat, analysis.P
     n = len(ddf)
@@ -349,6 +350,7 @@ def _summary(fr, cfg, parts: _Found, analysis, timings):
         "polariscope": pol or {"setting": cfg.optics.polariscope, "chosen": cfg.optics.polariscope},
         "noise_model": {"quantisation_sigma": float(fr.noise_step), "jpeg": bool(fr.jpeg),
                         "median_noise": float(np.median(res.noise)) if n else float("nan")},
+        "unloaded_residual": unloaded,
         **_bounds_summary(res, contacts, cfg.solver),
         "radius_ranges": ranges, "walls": list(walls) if walls is not None else None,
         "contact_gap_correction_px": float(dr),
@@ -464,8 +466,9 @@ def finish_image(prep: Prepared, first=None) -> FrameResult:
     ddf = prep.found.ddf
     ddf_out, cdf = _tables(ddf, solved, analysis, prep.found.frame, cfg.solver)
     fitted, corr = _fitted(fr, disks, prep.disks_det, solved, cfg_fit.optics.optics())
+    unloaded = unloaded_residual(fr.fringe_image, fitted, disks, solved.fit)
     stage("analysis")
-    found = prep.found._replace(solved=solved, corr=corr, touch=touch[0])
+    found = prep.found._replace(solved=solved, corr=corr, touch=touch[0], unloaded=unloaded)
     summary = _summary(fr, cfg, found, analysis, stage.timings)
     stage.timings["total"] = time.perf_counter() - stage.t0
     return FrameResult(ddf_out, cdf, fitted, fr.fringe_image, summary, prep.found.walls, solved.fit,
