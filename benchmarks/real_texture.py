@@ -7,10 +7,12 @@ noise estimate. Per photograph (the ``"photograph"`` solver preset, settings of
 ``real_model.py``) this writes:
 
 * ``noise``: the median per-disk noise estimate the status and chi^2 use;
-* per unloaded disk (fitted image std < 1e-4 within 0.85 R): the observed std within 0.85 R
-  (``texture_std``), its pixel-scale part (first differences / sqrt 2, ``pixel_std``) and its
-  part smoother than 3 px (``smooth_std``);
-* the loaded disks' median residual rms within 0.85 R;
+* per unloaded disk (no force; summary.json's ``unloaded_residual``,
+  :func:`photojax.pipeline.compare.unloaded_residual`): the residual std within 0.85 R
+  (``texture_std``) and its ratio to the disk's noise (``texture_over_noise``), the residual's
+  pixel-scale part (first differences / sqrt 2, ``pixel_std``) and its part smoother than
+  3 px (``smooth_std``);
+* the other disks' median residual rms within 0.85 R;
 * for a series of the same disks (Step09 frames 1-4), the median correlation of each disk's
   residual with its residual in the next frame (disks matched by centre within 10 px): a
   residual that belongs to the disk, not to its loads, repeats from frame to frame.
@@ -31,9 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from real_model import IMAGES, REAL, RES, _merge  # noqa: E402
 
 from photojax.files import write_json_atomic  # noqa: E402
+from photojax.pipeline.compare import UNLOADED_INNER as INNER  # noqa: E402
 
 NAMES = [f"Step09-000{f}" for f in (1, 2, 3, 4)] + ["Step06-0011"]
-INNER = 0.85  # of R: away from the rim band and the contacts
 
 
 def _solve(name):
@@ -43,7 +45,8 @@ def _solve(name):
     r = solve_image(REAL / rel, _merge(cfg, {"solver": {"preset": "photograph"}}))
     d = r.disks
     return dict(obs=np.asarray(r.observed, float), fit=np.asarray(r.fitted, float), x=d.x.to_numpy(),
-                y=d.y.to_numpy(), r=d.r.to_numpy(), noise=d.noise.to_numpy(), corr=r.summary["fit_correlation"])
+                y=d.y.to_numpy(), r=d.r.to_numpy(), noise=d.noise.to_numpy(), corr=r.summary["fit_correlation"],
+                unloaded=r.summary["unloaded_residual"])
 
 
 def _disk(s, i, n=61):
@@ -55,30 +58,28 @@ def _disk(s, i, n=61):
     return at(s["obs"]), at(s["obs"] - s["fit"])
 
 
-def _texture(s, i):
-    """Texture figures of an unloaded disk i, from its pixels within INNER R."""
-    H, W = s["obs"].shape
-    Y, X = np.mgrid[:H, :W]
-    d = (X - s["x"][i]) ** 2 + (Y - s["y"][i]) ** 2 <= (INNER * s["r"][i]) ** 2
-    a = np.where(d, s["obs"] - s["obs"][d].mean(), 0.0)
+def _parts(s, i):
+    """The pixel-scale and smooth (> 3 px) parts of disk i's residual within INNER R."""
+    (x, y), r = (s["x"][i], s["y"][i]), INNER * s["r"][i]
+    sl = (slice(max(int(y - r) - 8, 0), int(y + r) + 9), slice(max(int(x - r) - 8, 0), int(x + r) + 9))
+    Y, X = np.ogrid[sl[0], sl[1]]
+    d = (X - x) ** 2 + (Y - y) ** 2 <= r * r
+    res = (s["obs"] - s["fit"])[sl]
+    a = np.where(d, res - res[d].mean(), 0.0)
     dx = (a[:, 1:] - a[:, :-1])[d[:, 1:] & d[:, :-1]]
     smooth = gaussian_filter(a, 3) / np.maximum(gaussian_filter(d.astype(float), 3), 1e-9)
-    return {"disk": int(i), "texture_std": float(a[d].std()), "pixel_std": float(dx.std() / np.sqrt(2)),
-            "smooth_std": float(smooth[d].std())}
+    return {"pixel_std": float(dx.std() / np.sqrt(2)), "smooth_std": float(smooth[d].std())}
 
 
 def summarise(s) -> dict:
     """The module docstring's figures of one solved photograph ``s``."""
-    flat, loaded = [], []
-    for i in range(len(s["x"])):
-        obs, res = _disk(s, i)
-        fitted = obs - res
-        (flat if fitted.std() < 1e-4 else loaded).append((i, float(np.sqrt(np.mean(res ** 2)))))
-    noise = float(np.median(s["noise"]))
-    tex = [_texture(s, i) for i, _ in flat]
-    return {"fit_correlation": s["corr"], "n_disks": int(len(s["x"])), "noise": noise, "unloaded": tex,
-            "texture_over_noise": [t["texture_std"] / noise for t in tex],
-            "loaded_median_rms": float(np.median([v for _, v in loaded])) if loaded else None}
+    u = s["unloaded"]
+    tex = [{"disk": i, "texture_std": v, **_parts(s, i)} for i, v in zip(u["ids"], u["residual_std"])]
+    others = [i for i in range(len(s["x"])) if i not in u["ids"] and np.isfinite(s["noise"][i])]
+    rms = [float(np.sqrt(np.mean(_disk(s, i)[1] ** 2))) for i in others]
+    return {"fit_correlation": s["corr"], "n_disks": int(len(s["x"])), "noise": float(np.median(s["noise"])),
+            "unloaded": tex, "texture_over_noise": u["over_noise"],
+            "loaded_median_rms": float(np.median(rms)) if rms else None}
 
 
 def repeat_correlation(a, b) -> float:
